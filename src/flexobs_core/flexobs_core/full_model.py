@@ -1,0 +1,226 @@
+"""Full-order ERLS model of a planar flexible-link mechanism (paper eq. 2).
+
+State x = [q; u] (n = n_q + n_u).  With the nodal vector b = r(q) + P u and the
+matrix X = [S(q), P] (so that b_dot = X x_dot), eq. 2 reads
+
+    M_bar = X^T M X,      K_bar = [[0, 0], [0, P^T K P]],
+    C_bar = X^T [ M S_dot,  (2 M_G + C) P ],     F_bar tau = X^T A tau,
+
+where M, K are the assembled consistent element matrices plus lumped masses (global
+axes), M_G = sum_l theta_dot_l T_l^T W_l T_l (beam.gyro_matrix), C = alpha M + beta K
+(Rayleigh) and A maps actuator torques to nodal moments (+T on the driven link's node,
+-T on the reaction link's node).  Because every node of a link rotates with the link
+angle, M = T^T M_loc T with a *constant* block-diagonal M_loc; we rotate X instead
+(X_loc = T X), so no element matrix is rotated at run time.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import linalg as sla
+
+from . import beam
+from .kinematics import Kinematics, KinState
+from .mechanism import Mechanism, load_mechanism
+
+
+def rayleigh_coefficients(zeta: float, f1_hz: float, f2_hz: float) -> tuple[float, float]:
+    """alpha, beta of C = alpha M + beta K giving damping ratio zeta at f1 and f2."""
+    w1, w2 = 2 * np.pi * f1_hz, 2 * np.pi * f2_hz
+    return 2 * zeta * w1 * w2 / (w1 + w2), 2 * zeta / (w1 + w2)
+
+
+class FullModel:
+    """Eq. 2 of the paper for a Mechanism: matrices, accelerations, energy, modes, outputs."""
+
+    def __init__(self, mech: Mechanism | str | None = None, payload_factor: float = 1.0,
+                 E_scale: float = 1.0, damping: bool = True):
+        if mech is None or isinstance(mech, str):
+            mech = load_mechanism(mech)
+        if not np.isfinite(payload_factor) or payload_factor < 0:
+            raise ValueError(f"payload_factor must be finite and >= 0, got {payload_factor}")
+        if not np.isfinite(E_scale) or E_scale <= 0:
+            raise ValueError(f"E_scale must be positive, got {E_scale}")
+        self.mech = mech
+        self.kin = Kinematics(mech)
+        self.payload_factor = float(payload_factor)
+        self.n_q, self.n_u = mech.n_q, mech.n_u
+        self.n = self.n_q + self.n_u
+        N = mech.n_nodes
+        self.n_nodes = N
+        Mloc = np.zeros((3 * N, 3 * N))
+        Kloc = np.zeros((3 * N, 3 * N))
+        Wloc = np.zeros((3 * N, 3 * N))
+        self.elements = []  # (link index, node a, node b, L)
+        for li, lk in enumerate(mech.links):
+            A, I = beam.circular_section(lk.diameter)
+            for k in range(len(lk.nodes) - 1):
+                a, b = int(lk.nodes[k]), int(lk.nodes[k + 1])
+                Le = float(lk.node_s[k + 1] - lk.node_s[k])
+                idx = np.r_[3 * a: 3 * a + 3, 3 * b: 3 * b + 3]
+                Mloc[np.ix_(idx, idx)] += beam.mass_matrix(lk.rho * A, Le)
+                Kloc[np.ix_(idx, idx)] += beam.stiffness_matrix(E_scale * lk.E * A, E_scale * lk.E * I, Le)
+                Wloc[np.ix_(idx, idx)] += beam.gyro_matrix(lk.rho * A, Le)
+                self.elements.append((li, a, b, Le))
+        for m in mech.masses:
+            nd = mech.node_at(m["link"], m["point"])
+            Mloc[3 * nd, 3 * nd] += m["mass"]
+            Mloc[3 * nd + 1, 3 * nd + 1] += m["mass"]
+            Mloc[3 * nd + 2, 3 * nd + 2] += m["inertia"]
+        if mech.payload:
+            nd = mech.node_at(mech.payload["link"], mech.payload["point"])
+            mp = mech.payload["mass"] * self.payload_factor
+            Mloc[3 * nd, 3 * nd] += mp
+            Mloc[3 * nd + 1, 3 * nd + 1] += mp
+        self.Mloc, self.Kloc, self.Wloc = Mloc, Kloc, Wloc
+        self.P = mech.P
+        # actuators -> nodal moments
+        self.A_act = np.zeros((3 * N, len(mech.actuators)))
+        for k, a in enumerate(mech.actuators):
+            self.A_act[3 * mech.node_at(a.link, a.point) + 2, k] += 1.0
+            if a.reaction_link:
+                self.A_act[3 * mech.node_at(a.reaction_link, a.point) + 2, k] -= 1.0
+        # damping
+        d = dict(mech.damping)
+        if not damping:
+            self.alpha = self.beta = 0.0
+        elif "alpha" in d or "beta" in d:
+            self.alpha, self.beta = float(d.get("alpha", 0.0)), float(d.get("beta", 0.0))
+        else:
+            self.alpha, self.beta = rayleigh_coefficients(float(d["zeta"]), float(d["f_low_hz"]),
+                                                          float(d["f_high_hz"]))
+        self.Dloc = self.alpha * Mloc + self.beta * Kloc
+        self.node_link = mech.node_link
+        tl, ts = mech.tip
+        self.tip_node = mech.node_at(tl, ts)
+        self.tip_link = mech.link_index(tl)
+        self.tip_s = mech.links[self.tip_link].point_s[ts]
+        self.tip_u = np.array([mech.udof(self.tip_node, 0), mech.udof(self.tip_node, 1)])
+        self._curv = [self._curvature_stencil(s) for s in mech.sensors if s.type == "curvature"]
+
+    # ------------------------------------------------------------ helpers
+    def rotate_rows(self, z: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """T X: express the translation rows of X in the axes of each node's link."""
+        th = z[2::3][self.node_link]
+        c, s = np.cos(th), np.sin(th)
+        Y = X.copy()
+        if X.ndim == 1:
+            Y[0::3] = c * X[0::3] + s * X[1::3]
+            Y[1::3] = -s * X[0::3] + c * X[1::3]
+        else:
+            Y[0::3] = c[:, None] * X[0::3] + s[:, None] * X[1::3]
+            Y[1::3] = -s[:, None] * X[0::3] + c[:, None] * X[1::3]
+        return Y
+
+    def kin_state(self, q: np.ndarray) -> KinState:
+        return self.kin.state(q)
+
+    def theta_dot_rows(self, st: KinState, qd: np.ndarray) -> np.ndarray:
+        thd = (st.Z @ qd)[2::3]
+        return np.repeat(thd[self.node_link], 3)
+
+    # ------------------------------------------------------------ eq. 2
+    def matrices(self, q: np.ndarray, qd: np.ndarray):
+        """M_bar(q), C_bar(q, q_dot), K_bar(q), F_bar(q) (n x n_act) of eq. 2."""
+        st = self.kin.state(q)
+        z = st.z
+        X = np.hstack([st.S, self.P])
+        Xl = self.rotate_rows(z, X)
+        Pl = Xl[:, self.n_q:]
+        M_bar = Xl.T @ (self.Mloc @ Xl)
+        K_bar = np.zeros((self.n, self.n))
+        K_bar[self.n_q:, self.n_q:] = Pl.T @ (self.Kloc @ Pl)
+        Sd = self.rotate_rows(z, self.kin.Sdot(st, qd))
+        G = 2.0 * self.theta_dot_rows(st, qd)[:, None] * self.Wloc + self.Dloc
+        C_bar = Xl.T @ np.hstack([self.Mloc @ Sd, G @ Pl])
+        F_bar = Xl.T @ self.A_act
+        return M_bar, C_bar, K_bar, F_bar
+
+    def accel(self, x: np.ndarray, xd: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """x_ddot from eq. 2: M_bar x_ddot = F_bar tau - C_bar x_dot - K_bar x."""
+        q, qd, u, ud = x[: self.n_q], xd[: self.n_q], x[self.n_q:], xd[self.n_q:]
+        st = self.kin.state(q)
+        z = st.z
+        X = np.hstack([st.S, self.P])
+        Xl = self.rotate_rows(z, X)
+        Pl = Xl[:, self.n_q:]
+        ub = Pl @ u
+        udb = Pl @ ud
+        sdq = self.rotate_rows(z, self.kin.Sdot_qdot(st, qd))
+        thr = self.theta_dot_rows(st, qd)
+        nodal = (self.Mloc @ sdq + 2.0 * thr * (self.Wloc @ udb) + self.Dloc @ udb
+                 - self.A_act @ tau)
+        rhs = -(Xl.T @ nodal)
+        rhs[self.n_q:] -= Pl.T @ (self.Kloc @ ub)
+        M_bar = Xl.T @ (self.Mloc @ Xl)
+        return np.linalg.solve(M_bar, rhs)
+
+    def rhs(self, t: float, y: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """State-space right-hand side, y = [x; x_dot]."""
+        n = self.n
+        return np.concatenate([y[n:], self.accel(y[:n], y[n:], tau)])
+
+    # ------------------------------------------------------------ energy, modes
+    def energy(self, x: np.ndarray, xd: np.ndarray) -> tuple[float, float]:
+        """Kinetic 0.5 x_dot^T M_bar x_dot and elastic 0.5 u^T K u energies."""
+        M, _, K, _ = self.matrices(x[: self.n_q], xd[: self.n_q])
+        return 0.5 * xd @ M @ xd, 0.5 * x @ K @ x
+
+    def modes(self, q: np.ndarray | None = None, clamped: bool = False, n_modes: int | None = None):
+        """Natural frequencies [Hz] and mass-normalised mode shapes at configuration q.
+
+        clamped=False: eigenproblem of (K_bar, M_bar) (n dofs) without its n_q zero-frequency
+        rigid modes (what Table 2 of the paper compares); clamped=True: the ERLS coordinates
+        are held, eigenproblem of (P^T K P, P^T M P) (n_u dofs).  Mode shapes are columns.
+        """
+        q = self.mech.q_star if q is None else np.asarray(q, float)
+        M, _, K, _ = self.matrices(q, np.zeros(self.n_q))
+        if clamped:
+            M, K = M[self.n_q:, self.n_q:], K[self.n_q:, self.n_q:]
+        w2, V = sla.eigh(K, M)
+        if not clamped:
+            w2, V = w2[self.n_q:], V[:, self.n_q:]
+        f = np.sqrt(np.clip(w2, 0, None)) / (2 * np.pi)
+        if n_modes is not None:
+            f, V = f[:n_modes], V[:, :n_modes]
+        return f, V
+
+    # ------------------------------------------------------------ outputs
+    def _curvature_stencil(self, sensor):
+        """Elements and Hermite curvature rows for a curvature sensor (method notes sec. 6)."""
+        li = self.mech.link_index(sensor.link)
+        lk = self.mech.links[li]
+        s = sensor.at * lk.length
+        rows = []
+        for (eli, a, b, Le) in self.elements:
+            if eli != li:
+                continue
+            sa = self.mech.node_s[a]
+            xi = (s - sa) / Le
+            if -1e-9 <= xi <= 1 + 1e-9:
+                _, B = beam.shape_functions(min(max(xi, 0.0), 1.0), Le)
+                rows.append((a, b, B))
+        if not rows:
+            raise ValueError(f"curvature sensor {sensor.name}: no element at s={s}")
+        w = 1.0 / len(rows)  # a sensor on a node averages the adjacent elements' end values
+        return [(a, b, w * B) for a, b, B in rows]
+
+    def curvature_matrix(self, q: np.ndarray) -> np.ndarray:
+        """C_kappa(q) (n_sens x n_u): curvatures kappa = C_kappa(q) u [1/m]."""
+        st = self.kin.state(q)
+        Pl = self.rotate_rows(st.z, self.P)
+        out = np.zeros((len(self._curv), self.n_u))
+        for i, stencil in enumerate(self._curv):
+            for a, b, B in stencil:
+                idx = np.r_[3 * a: 3 * a + 3, 3 * b: 3 * b + 3]
+                out[i] += B @ Pl[idx]
+        return out
+
+    def tip_position(self, x: np.ndarray) -> np.ndarray:
+        """Absolute tip position (rigid ERLS point + elastic displacement), global axes [m]."""
+        st = self.kin.state(x[: self.n_q])
+        p = self.kin.point(st.z, self.tip_link, self.tip_s)
+        return p + self.tip_elastic(x)
+
+    def tip_elastic(self, x: np.ndarray) -> np.ndarray:
+        u = x[self.n_q:]
+        return np.array([u[i] if i >= 0 else 0.0 for i in self.tip_u])

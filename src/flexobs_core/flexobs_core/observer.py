@@ -1,0 +1,266 @@
+"""The observer system: reduced-order (or full-order) model + multirate EKF (paper sec. 3, 4.2).
+
+State z = [p; p_dot] (2r).  Input: the *measured* torques, held over each measurement
+interval.  Measurements y = [angles; curvatures] (eq. 20):  g(z) = [q; C_kappa(q) H_u(q) p],
+nonlinear in z through the configuration-dependent H (eq. 8/10).
+
+Prediction over an interval dt (eq. 11-12), two discretisations of eq. 9:
+- ``"rk4"``: the paper's, classic RK4 at h = 0.1 ms (``n_substeps`` per interval) on the
+  frozen-coefficient form of eq. 9 (M~, C~, K~, F~ evaluated at the interval start: they vary
+  on the rigid-motion time scale, and freezing them over 2 ms makes each substep a 2r x 2r
+  matrix product).  Stable only if omega_max h <= 2.78.
+- ``"ll"``: local linearisation z+ = z + phi1(A dt) dt f(z) with A = df/dz (exact for linear
+  systems, A-stable): needed for the full-order baseline whose modes reach tens of kHz.
+A = df/dz (eq. 12): exact in p, p_dot for the frozen matrices; the q and q_dot columns (through
+which the matrices depend on the state) by central finite differences.
+
+Noise: R = diag(Table 3 sigma^2) (+ the ADC's LSB^2/12).  Q is built per interval from the
+physics of the input: the measured torques carry white noise of Table 3's sigma_T, held over
+the interval, so  Q_d = G Sigma_T G^T + q_model * diag(0, I_p_dot) dt  with
+G = [dt^2/2; dt] M~^-1 F~ (the response of z to a held torque error), plus a model-error
+spectral density ``q_model`` on the accelerations (tuned: see README "Q tuning").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from .kalman import ExtendedKalmanFilter
+from .plant import sensor_layout
+from .sensors import TABLE3_SIGMA
+
+
+@dataclass
+class ObserverConfig:
+    dt: float = 2e-3               # measurement interval [s] (500 Hz)
+    n_substeps: int = 20           # RK4 substeps per interval (0.1 ms)
+    predictor: str = "auto"        # "rk4" | "ll" | "auto" (rk4 if stable, else ll)
+    q_model: float = 1e-2          # model-error spectral density on accelerations [(unit/s^2)^2 s]
+    q_model_rigid: float = 1e-2    # same, on the ERLS accelerations [(rad/s^2)^2 s]
+    sigma_scale_R: float = 1.0     # scale of Table 3's sigma in R
+    p0_q: float = 1e-2             # initial std of q [rad]
+    p0_u: float = 1e-4             # initial std of elastic masters [m or rad] and eta
+    p0_rate: float = 1e-2          # initial std of the rates
+    gate: float | None = None      # Mahalanobis (NIS) gate, None = off
+    max_gap: float = 0.1           # a gap longer than this [s] is "stale": reset needed
+
+
+def _rk4_poly(Ah: np.ndarray) -> np.ndarray:
+    """RK4 transition of a linear system over one step: I + Ah + Ah^2/2 + Ah^3/6 + Ah^4/24."""
+    Id = np.eye(Ah.shape[0])
+    return Id + Ah @ (Id + Ah / 2 @ (Id + Ah / 3 @ (Id + Ah / 4)))
+
+
+class _FullAsReduced:
+    """Adapter: the full model with the reduced-model interface (p = x, H = I)."""
+
+    def __init__(self, full):
+        self.full = full
+        self.n_q, self.r = full.n_q, full.n
+        self.p_names = full.mech.q_names + full.mech.u_labels
+        self.tip_p = full.n_q + full.tip_u
+
+    def matrices(self, q, qd):
+        return self.full.matrices(q, qd)
+
+    def curvature_matrix(self, q):
+        C = self.full.curvature_matrix(q)
+        return np.hstack([np.zeros((C.shape[0], self.n_q)), C])
+
+    def expand(self, p):
+        return p
+
+    def max_frequency_hz(self):
+        return float(self.full.modes()[0][-1])
+
+
+class Observer:
+    """Multirate EKF on a (reduced) model; ``step(t, angles, curvatures, torques)``."""
+
+    def __init__(self, model, config: ObserverConfig | None = None, full=None):
+        self.cfg = cfg = config or ObserverConfig()
+        if hasattr(model, "mech"):           # a FullModel: full-order baseline
+            full = model
+            model = _FullAsReduced(model)
+            self.filter_type = "full"
+        else:
+            self.filter_type = "reduced"
+        self.model, self.full = model, full if full is not None else model.full
+        mech = self.full.mech
+        self.r, self.n_q = model.r, model.n_q
+        self.nz = 2 * self.r
+        ang, self.curv_names = sensor_layout(mech)
+        self.angle_idx = np.array([i for _, i in ang])
+        self.y_names = [n for n, _ in ang] + self.curv_names
+        self.ny = len(self.y_names)
+        self.torque_names = [a.name for a in mech.actuators]
+        sig_y = np.array([TABLE3_SIGMA[n] for n in self.y_names]) * cfg.sigma_scale_R
+        self.R = np.diag(sig_y**2)
+        self.Sigma_T = np.diag([TABLE3_SIGMA[n] ** 2 for n in self.torque_names])
+        if cfg.dt <= 0 or cfg.n_substeps < 1:
+            raise ValueError("dt must be > 0 and n_substeps >= 1")
+        self.h = cfg.dt / cfg.n_substeps
+        self.f_max = model.max_frequency_hz()
+        stable = 2 * np.pi * self.f_max * self.h <= 2.78
+        if cfg.predictor == "auto":
+            self.predictor = "rk4" if stable else "ll"
+        elif cfg.predictor in ("rk4", "ll"):
+            self.predictor = cfg.predictor
+            if cfg.predictor == "rk4" and not stable:
+                raise ValueError(f"RK4 at h={self.h:.1e} s is unstable for a model whose highest mode "
+                                 f"is {self.f_max:.0f} Hz (omega h > 2.78): use predictor 'll'")
+        else:
+            raise ValueError(f"predictor must be 'rk4', 'll' or 'auto', got {cfg.predictor!r}")
+        self.ekf = ExtendedKalmanFilter(self.nz, self.ny, q_mode="discrete", R=self.R,
+                                        gate_threshold=cfg.gate)
+        self.t = None
+        self.n_stale = 0
+        self.n_out_of_order = 0
+
+    # ---------------------------------------------------------------- init
+    def reset(self, t: float, q0, x0_full=None) -> None:
+        """Start at time t, at rest at configuration q0 (elastic state zero)."""
+        cfg = self.cfg
+        z = np.zeros(self.nz)
+        z[: self.n_q] = np.asarray(q0, float)
+        sd = np.r_[np.full(self.n_q, cfg.p0_q), np.full(self.r - self.n_q, cfg.p0_u),
+                   np.full(self.r, cfg.p0_rate)]
+        self.ekf.reset(z, np.diag(sd**2))
+        self.t = float(t)
+
+    # ---------------------------------------------------------------- model
+    def f(self, z, tau):
+        r, nq = self.r, self.n_q
+        p, pd = z[:r], z[r:]
+        M, C, K, F = self.model.matrices(p[:nq], pd[:nq])
+        return np.concatenate([pd, np.linalg.solve(M, F @ tau - C @ pd - K @ p)])
+
+    def _linear(self, z, tau):
+        """Frozen matrices at z: A_lin (2r x 2r), input map b (2r x n_act) and M^-1 F."""
+        r, nq = self.r, self.n_q
+        M, C, K, F = self.model.matrices(z[:nq], z[r:r + nq])
+        Minv = np.linalg.solve(M, np.hstack([K, C, F]))
+        A = np.zeros((self.nz, self.nz))
+        A[:r, r:] = np.eye(r)
+        A[r:, :r] = -Minv[:, :r]
+        A[r:, r:] = -Minv[:, r:2 * r]
+        return A, Minv[:, 2 * r:]
+
+    def jacobian(self, z, tau, A_lin=None):
+        """A = df/dz: frozen-matrix part + finite differences on the q, q_dot columns."""
+        A = self._linear(z, tau)[0] if A_lin is None else A_lin.copy()
+        cols = list(range(self.n_q)) + list(range(self.r, self.r + self.n_q))
+        for c in cols:
+            e = 1e-6 * max(1.0, abs(z[c]))
+            zp, zm = z.copy(), z.copy()
+            zp[c] += e
+            zm[c] -= e
+            A[:, c] = (self.f(zp, tau) - self.f(zm, tau)) / (2 * e)
+        return A
+
+    def g(self, z):
+        p = z[: self.r]
+        q = p[: self.n_q]
+        return np.concatenate([q[self.angle_idx], self.model.curvature_matrix(q) @ p])
+
+    def g_jac(self, z):
+        p = z[: self.r]
+        q = p[: self.n_q]
+        D = np.zeros((self.ny, self.nz))
+        na = len(self.angle_idx)
+        D[np.arange(na), self.angle_idx] = 1.0
+        D[na:, : self.r] = self.model.curvature_matrix(q)
+        for c in range(self.n_q):
+            e = 1e-6
+            pp, pm = p.copy(), p.copy()
+            pp[c] += e
+            pm[c] -= e
+            D[na:, c] = (self.model.curvature_matrix(pp[: self.n_q]) @ pp
+                         - self.model.curvature_matrix(pm[: self.n_q]) @ pm) / (2 * e)
+        return D
+
+    # ---------------------------------------------------------------- filter
+    def predict(self, dt: float, tau) -> None:
+        z = self.ekf.x
+        A_lin, MF = self._linear(z, tau)
+        A = self.jacobian(z, tau, A_lin)
+        nz, r = self.nz, self.r
+        if self.predictor == "rk4":
+            n, h = int(round(dt / self.h)), self.h
+            # frozen affine system z' = A_lin z + b as a linear one on [z; 1]
+            Aa = np.zeros((nz + 1, nz + 1))
+            Aa[:nz, :nz] = A_lin
+            Aa[r:nz, nz] = MF @ tau
+            z_new = (np.linalg.matrix_power(_rk4_poly(Aa * h), n) @ np.r_[z, 1.0])[:nz]
+            Phi = np.linalg.matrix_power(_rk4_poly(A * h), n)
+        else:
+            fz = self.f(z, tau)
+            Aa = np.zeros((nz + 1, nz + 1))
+            Aa[:nz, :nz], Aa[:nz, nz] = A, fz
+            E = expm(Aa * dt)
+            Phi = E[:nz, :nz]
+            z_new = z + E[:nz, nz]
+        G = np.zeros((nz, MF.shape[1]))
+        G[:r] = 0.5 * dt * dt * MF
+        G[r:] = dt * MF
+        Qd = G @ self.Sigma_T @ G.T
+        qm = np.r_[np.full(self.n_q, self.cfg.q_model_rigid), np.full(r - self.n_q, self.cfg.q_model)]
+        Qd[r:, r:] += np.diag(qm * dt)
+        Qd[:r, :r] += np.diag(qm * dt**3 / 3)
+        Qd = 0.5 * (Qd + Qd.T)
+        self.ekf.Q = Qd
+        self.ekf.predict_linear(Phi, np.eye(nz), z_new - Phi @ z)
+
+    def step(self, t: float, angles, curvatures, torques_held) -> dict:
+        """Predict from the last time to t with the torques held, then correct with y(t).
+
+        ``torques_held``: the measured torques applied over the *previous* interval.
+        Returns a small status dict: {"accepted", "reason", "nis"}.  Out-of-order or
+        duplicate stamps are rejected (counted), a gap > max_gap is 'stale' (counted,
+        prediction skipped: the caller should reset)."""
+        if self.t is None:
+            raise RuntimeError("observer not initialised: call reset(t, q0) first")
+        dt = t - self.t
+        if not dt > 0:
+            self.n_out_of_order += 1
+            return {"accepted": False, "reason": "out_of_order", "nis": float("nan")}
+        if dt > self.cfg.max_gap:
+            self.n_stale += 1
+            return {"accepted": False, "reason": "stale", "nis": float("nan")}
+        tau = np.asarray(torques_held, float)
+        if tau.shape != (len(self.torque_names),):
+            raise ValueError(f"torques must have {len(self.torque_names)} values, got shape {tau.shape}")
+        if not np.all(np.isfinite(tau)):
+            tau = np.where(np.isfinite(tau), tau, 0.0)
+        self.predict(dt, tau)
+        self.t = float(t)
+        y = np.concatenate([np.asarray(angles, float), np.asarray(curvatures, float)])
+        if y.shape != (self.ny,):
+            raise ValueError(f"measurement must have {self.ny} values ({self.y_names}), got {y.shape}")
+        res = self.ekf.update(y, self.g, self.g_jac)
+        return {"accepted": bool(res), "reason": getattr(res, "reason", ""), "nis": float(self.ekf.nis)}
+
+    # ---------------------------------------------------------------- outputs
+    def estimate(self) -> dict:
+        """Current estimate: p, p_dot, q, q_dot, tip elastic state and covariance."""
+        z, P = self.ekf.x, self.ekf.P
+        r, nq = self.r, self.n_q
+        tp = np.asarray(self.model.tip_p)
+        full = self.full
+        q = z[:nq]
+        st = full.kin.state(q)
+        tip_rigid = full.kin.point(st.z, full.tip_link, full.tip_s)
+        return {"t": self.t, "p": z[:r].copy(), "p_dot": z[r:].copy(), "q": q.copy(), "q_dot": z[r:r + nq].copy(),
+                "tip_elastic": z[tp].copy(), "tip_elastic_velocity": z[r + tp].copy(),
+                "tip_position": tip_rigid + z[tp], "tip_position_cov": self._tip_cov(st, P, tp),
+                "tip_yaw": float(q[-1]), "P": P.copy(), "tip_cov": P[np.ix_(tp, tp)].copy()}
+
+    def _tip_cov(self, st, P, tp):
+        """Covariance of rigid_tip(q) + u_tip: J P J^T with J = [J_tip(q), I]."""
+        full = self.full
+        J = np.zeros((2, self.nz))
+        J[:, : self.n_q] = full.kin.point_Dz(st.z, full.tip_link, full.tip_s) @ st.Z
+        J[:, tp] += np.eye(2)
+        return J @ P @ J.T

@@ -1,0 +1,135 @@
+"""The plant system: the "real mechanism" (full model + Newmark at 0.1 ms) with its sensors.
+
+Paper sec. 4.2: measurements at 500 Hz of the three ERLS angles q1, q2, q3 and of the
+curvatures at the midpoints of links 1, 2, 4 (the mechanism's ``sensors``), plus the applied
+torques, all with Gaussian noise of Table 3's sigma and a 24-bit ADC over +-10 V
+(``sensors.SensorChain``; gains below).  No ROS, no clock: ``advance()`` moves the time
+``t`` (float seconds) by one sample period.
+
+Inputs: ``input_mode="reference"`` applies the rigid computed torques of the semicircle
+(zero-order hold at the sample rate, evaluated at the sample instant); ``"external"``
+applies the last ``command()`` (NaN entries = no command = zero torque on that motor).
+``end_mode`` after the motion: ``"hold"`` (zero torque, the mechanism rings down) or
+``"repeat"`` (the motion is played backwards, then forwards again, ...: rest-to-rest, and
+the rigid torques of a time-reversed motion are the time-reversed torques).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .full_model import FullModel
+from .integrators import Newmark
+from .sensors import TABLE3_SIGMA, SensorChain
+from .trajectory import ReferenceMotion
+
+#: Sensor gains to volts of the 24-bit ADC (+-10 V). Chosen so the signals of the default
+#: motion use a good part of the range without clipping: torques +-20 N m, angles +-6.6 rad
+#: (no offset), curvatures +-0.1 1/m.  The LSB is 1.19 uV, i.e. 6e-7 N m, 8e-7 rad and
+#: 1.2e-8 1/m: far below Table 3's sigma (quantisation is visible only with noise off).
+DEFAULT_GAINS = {"torque": 0.5, "angle": 1.5, "curvature": 100.0}
+
+
+@dataclass
+class Sample:
+    """One 500 Hz sample: what the sensors read, and the simulator's truth (for evaluation)."""
+
+    t: float
+    angles: np.ndarray        # measured ERLS joint angles [rad]
+    curvatures: np.ndarray    # measured curvatures [1/m]
+    torques: np.ndarray       # measured applied torques [N m] (held over [t, t + dt))
+    true_torques: np.ndarray
+    x: np.ndarray             # truth: [q; u]
+    v: np.ndarray             # truth: velocities
+    tip: np.ndarray           # truth: absolute tip position [m]
+    tip_elastic: np.ndarray   # truth: tip elastic displacement (global axes) [m]
+    tip_elastic_velocity: np.ndarray
+    true_curvatures: np.ndarray
+
+
+def sensor_layout(mech):
+    """Names and kinds of the measured outputs y, in the mechanism's sensor order."""
+    angles = [(s.name, mech.q_names.index(s.coordinate)) for s in mech.sensors if s.type == "angle"]
+    curv = [s.name for s in mech.sensors if s.type == "curvature"]
+    return angles, curv
+
+
+class Plant:
+    """Full-order truth + sensors, stepped one sample at a time (see module docstring)."""
+
+    def __init__(self, model: FullModel, ref: ReferenceMotion | None = None, sample_dt: float = 2e-3,
+                 h: float = 1e-4, noise: bool = True, seed: int | None = 0, adc_bits: int = 24,
+                 adc_range: float = 10.0, input_mode: str = "reference", end_mode: str = "hold",
+                 gains: dict | None = None):
+        if input_mode not in ("reference", "external"):
+            raise ValueError(f"input_mode must be 'reference' or 'external', got {input_mode!r}")
+        if end_mode not in ("hold", "repeat"):
+            raise ValueError(f"end_mode must be 'hold' or 'repeat', got {end_mode!r}")
+        ratio = int(round(sample_dt / h))
+        if ratio < 1 or abs(ratio * h - sample_dt) > 1e-12:
+            raise ValueError(f"sample_dt ({sample_dt}) must be an integer multiple of h ({h})")
+        self.model = model
+        self.ref = ref if ref is not None else ReferenceMotion(model)
+        self.sample_dt, self.h, self.ratio = float(sample_dt), float(h), ratio
+        self.input_mode, self.end_mode = input_mode, end_mode
+        mech = model.mech
+        self.angle_sensors, self.curv_names = sensor_layout(mech)
+        g = dict(DEFAULT_GAINS, **(gains or {}))
+        act = [a.name for a in mech.actuators]
+        self.torque_names = act
+        names = act + [n for n, _ in self.angle_sensors] + self.curv_names
+        sigma = ([TABLE3_SIGMA.get(n, 0.0) for n in act]
+                 + [TABLE3_SIGMA.get(n, 0.0) for n, _ in self.angle_sensors]
+                 + [TABLE3_SIGMA.get(n, 0.0) for n in self.curv_names])
+        gain = ([g["torque"]] * len(act) + [g["angle"]] * len(self.angle_sensors)
+                + [g["curvature"]] * len(self.curv_names))
+        self.sensors = SensorChain(names, sigma, gain, bits=adc_bits, v_range=adc_range, seed=seed,
+                                   noise=noise)
+        self.sensor_names = names
+        x0 = np.zeros(model.n)
+        x0[: model.n_q] = self.ref.q(0.0)
+        self._cmd = np.zeros(len(act))
+        self.integ = Newmark(model, h, x0=x0, tau0=self._torque(0.0))
+        self.k = 0
+
+    @property
+    def t(self) -> float:
+        return self.k * self.sample_dt
+
+    def command(self, tau) -> None:
+        """External torque command (input_mode='external'); NaN = no command (zero torque)."""
+        tau = np.asarray(tau, float)
+        if tau.shape != self._cmd.shape:
+            raise ValueError(f"torque command must have {self._cmd.size} values, got shape {tau.shape}")
+        self._cmd = np.where(np.isfinite(tau), tau, 0.0)
+
+    def _torque(self, t: float) -> np.ndarray:
+        if self.input_mode == "external":
+            return self._cmd.copy()
+        T = self.ref.duration
+        if self.end_mode == "hold" or t < T:
+            return self.ref.torque(t) if t < T else np.zeros_like(self._cmd)
+        cycle, tau = divmod(t, T)
+        return self.ref.torque(T - tau if int(cycle) % 2 else tau)
+
+    def measure(self) -> Sample:
+        """Sensor readings and truth at the current time t."""
+        m = self.model
+        x, v = self.integ.x, self.integ.v
+        q = x[: m.n_q]
+        kappa = m.curvature_matrix(q) @ x[m.n_q:]
+        tau = self._torque(self.t)
+        truth = np.concatenate([tau, q[[i for _, i in self.angle_sensors]], kappa])
+        y = self.sensors.measure(truth)
+        na, nq = len(self.torque_names), len(self.angle_sensors)
+        vel = np.array([v[m.n_q + i] if i >= 0 else 0.0 for i in m.tip_u])
+        return Sample(self.t, y[na:na + nq], y[na + nq:], y[:na], tau, x.copy(), v.copy(),
+                      m.tip_position(x), m.tip_elastic(x), vel, kappa)
+
+    def advance(self) -> None:
+        """Integrate one sample period with the torque held (ZOH) from the current sample."""
+        tau = self._torque(self.t)
+        for _ in range(self.ratio):
+            self.integ.step(tau)
+        self.k += 1

@@ -240,7 +240,7 @@ class Observer:
         if y.shape != (self.ny,):
             raise ValueError(f"measurement must have {self.ny} values ({self.y_names}), got {y.shape}")
         res = self.ekf.update(y, self.g, self.g_jac)
-        return {"accepted": bool(res), "reason": getattr(res, "reason", ""), "nis": float(self.ekf.nis)}
+        return {"accepted": bool(res), "reason": res.reason, "nis": float(res.nis)}
 
     # ---------------------------------------------------------------- outputs
     def estimate(self) -> dict:

@@ -132,3 +132,94 @@ def metrics(res: StudyResult, observer: Observer) -> dict:
         "diverged": bool(observer.ekf.diverged or not np.all(np.isfinite(res.est["q"]))),
         "rejected": {"nan": observer.ekf.n_rejected_nan, "gated": observer.ekf.n_rejected_gated},
     }
+
+
+def observability_rank(observer: Observer, configurations, tol: float = 1e-9) -> list[int]:
+    """Rank of the linearised system at rest at each configuration (PBH eigenvector test).
+
+    At z = [q, 0] the pair (A, D) is observable iff no eigenvector v of A has D v = 0; the
+    rank reported is 2r minus the number of eigenvectors with |D v| < tol |D| |v|
+    (more robust than the Kalman matrix [D; DA; ...], whose powers of A span kHz modes)."""
+    ranks = []
+    tau0 = np.zeros(len(observer.torque_names))
+    for q in configurations:
+        z = np.zeros(observer.nz)
+        z[: observer.n_q] = q
+        A = observer.jacobian(z, tau0)
+        D = observer.g_jac(z)
+        w, V = np.linalg.eig(A)
+        Dn = np.linalg.norm(D, 2)
+        bad = sum(np.linalg.norm(D @ V[:, i]) < tol * Dn * np.linalg.norm(V[:, i]) for i in range(len(w)))
+        ranks.append(int(observer.nz - bad))
+    return ranks
+
+
+def workspace_configurations(ref: ReferenceMotion, n: int = 24, seed: int = 1):
+    """n configurations over the workspace: along the path and scattered around it."""
+    rng = np.random.default_rng(seed)
+    idx = np.linspace(0, len(ref.t) - 1, n // 2).astype(int)
+    qs = [ref.Q[i] for i in idx]
+    kin = ref.model.kin
+    while len(qs) < n:
+        q = ref.Q[rng.integers(len(ref.t))] + rng.normal(0, 0.15, ref.model.n_q)
+        try:
+            kin.solve(q)
+            qs.append(q)
+        except Exception:  # unreachable configuration: draw again
+            continue
+    return qs
+
+
+def cmd_study(args) -> int:
+    import json
+    from pathlib import Path
+
+    from .cli import UserError, _dump
+    from .mechanism import MechanismError
+    from .plots import plot_study
+    if not args.payload_factor >= 0:
+        raise UserError("--payload-factor must be >= 0")
+    try:
+        obs = make_observer(args.filter, args.mechanism)
+    except MechanismError as exc:
+        raise UserError(str(exc)) from None
+    res = run_study(obs, payload_factor=args.payload_factor, seed=args.seed, duration=args.duration,
+                    settle=args.settle, mechanism=args.mechanism)
+    ref = ReferenceMotion(FullModel(args.mechanism), duration=args.duration)
+    ranks = observability_rank(obs, workspace_configurations(ref))
+    m = res.metrics
+    m["observability_rank_min"] = int(min(ranks))
+    m["observability_configurations"] = len(ranks)
+    m["state_dim"] = obs.nz
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    m["files"] = [str(p) for p in plot_study(res, out, obs.full.mech.q_names)]
+    (out / "study.json").write_text(json.dumps(json.loads(_dump(m)), indent=2))
+    if args.json:
+        print(_dump(m))
+    else:
+        r = m["rms_error"]
+        print(f"{m['filter']} EKF ({m['state_dim']} states, predictor {m['predictor']}), seed {args.seed}, "
+              f"payload x{args.payload_factor}")
+        for k in obs.full.mech.q_names:
+            print(f"  {k}: RMS error {r[k]:.2e} rad (sigma {m['sigma'][k]:.1e}), {k}_dot {r[k + '_dot']:.2e} rad/s")
+        for a in "xy":
+            print(f"  tip {a}: RMS error {r['tip_' + a]:.2e} m of signal RMS {m['rms_true_tip_elastic']['tip_' + a]:.2e} m; "
+                  f"velocity {r['tip_' + a + '_dot']:.2e} m/s")
+        print(f"  NIS mean {m['nis_mean']:.2f} (dim {m['measurement_dim']}), observability rank min "
+              f"{m['observability_rank_min']}/{obs.nz}, step {m['ekf_step_ms']['median']:.3f} ms median, "
+              f"{m['ekf_step_ms']['p99']:.3f} ms p99")
+        print(f"  figures and study.json in {out}")
+    return 0
+
+
+def add_study_parser(sub, common) -> None:
+    p = common(sub.add_parser("study", help="offline estimation study (paper Figs. 3-10)"))
+    p.add_argument("--payload-factor", type=float, default=1.0, help="plant payload x F; the observer keeps 1")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--filter", choices=("reduced", "full"), default="reduced", help="observer model")
+    p.add_argument("--duration", type=float, default=3.0, help="motion time [s]")
+    p.add_argument("--settle", type=float, default=0.5, help="time after the motion [s]")
+    p.add_argument("--out", default="out/study", help="output directory (PNG + study.json)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_study)

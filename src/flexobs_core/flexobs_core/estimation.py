@@ -1,0 +1,366 @@
+"""Live estimation core: measurement streams in, estimates out (no ROS, no clock).
+
+:class:`EstimatorCore` is what the estimator node (and the offline bag re-estimation) runs.
+It receives the three measurement streams of the plant one *part* at a time, each part
+stamped with integer nanoseconds::
+
+    core = EstimatorCore(EstimatorConfig(filter="reduced"))
+    for kind, stamp_ns, names, values in stream:          # kind: angles|curvatures|torques
+        for out in core.add(kind, stamp_ns, names, values):
+            publish(out)                                   # plain dict, see below
+    core.status()                                          # counters, NIS, timing
+    core.reset()                                           # re-initialise on the next sample
+
+Grouping.  Parts are grouped by stamp into one sample; a sample goes to the filter as soon as
+its three parts are there.  Up to ``max_pending`` incomplete stamps wait; an incomplete stamp
+is dropped (``incomplete_dropped``) when it falls more than ``max_pending`` sample periods
+behind the newest part, when the buffer overflows, or when a newer sample is filtered (it
+could then never be used: the filter only moves forward).  A part whose stamp is not newer
+than the last filtered sample is ``late_parts``; a second part of one kind for a pending stamp
+is ``duplicate_parts``; a part with NaN/Inf is ``nonfinite_parts``, one with the wrong number of
+values ``bad_size_parts``, one whose names do not match the mechanism's ``bad_name_parts``
+(names are matched and reordered; empty names = the expected order).  Skipped parts never
+reach the filter and never raise.
+
+Filtering.  The first complete sample (after construction or :meth:`reset`) initialises the
+observer at rest at the measured angles, as the offline study does; every later one is an
+``Observer.step`` with the measured torques of the *previous* filtered sample held over the
+interval.  Filter time is ``(stamp_ns - stamp of the initialising sample) * 1e-9`` seconds, so
+float precision does not depend on the epoch.  A gap longer than ``max_gap`` re-initialises at
+the new sample (``stale_resets``); a diverged filter (non-finite state) is re-initialised on the
+next sample when ``reset_on_divergence`` (``divergences``); a run of late parts longer than
+``time_jump_parts`` (time went backwards, e.g. a bag played again) resets (``time_jump_resets``).
+
+Outputs are plain dicts (numpy arrays inside), one per filtered sample:
+``stamp_ns, t, initialized, accepted, reason, nis, innovation, step_ms, estimate`` where
+``estimate`` is ``Observer.estimate()`` (p, p_dot, q, q_dot, tip_elastic,
+tip_elastic_velocity, tip_position, tip_position_cov, tip_yaw, P, tip_cov).  Everything but
+``step_ms`` (wall-clock timing) is a deterministic function of the input sequence.
+
+Convergence.  ``status()["converged"]`` is true while the mean NIS over the last
+``converged_window`` accepted updates is below ``converged_nis_factor`` x the measurement
+dimension (its expectation for a consistent filter is the dimension itself).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from .kalman import FilterDivergedError
+from .observer import Observer, ObserverConfig
+
+KINDS = ("angles", "curvatures", "torques")
+
+_OC = ObserverConfig()
+
+
+@dataclass
+class EstimatorConfig:
+    """Parameters of the estimator (the ROS parameters of the estimator node, same names)."""
+
+    filter: str = "reduced"            # "reduced" (modified Craig-Bampton) | "full" (baseline)
+    mechanism: str = ""                # mechanism YAML path; "" = the packaged six-bar
+    sample_dt: float = _OC.dt          # nominal measurement period [s]
+    n_substeps: int = _OC.n_substeps   # RK4 substeps per period
+    predictor: str = _OC.predictor     # "rk4" | "ll" | "auto"
+    q_model: float = _OC.q_model
+    q_model_rigid: float = _OC.q_model_rigid
+    sigma_scale_R: float = _OC.sigma_scale_R
+    p0_q: float = _OC.p0_q
+    p0_u: float = _OC.p0_u
+    p0_rate: float = _OC.p0_rate
+    gate: float = 0.0                  # NIS gate (chi-square); 0 = off
+    max_gap: float = _OC.max_gap       # [s] longer gap between samples: re-initialise
+    max_pending: int = 8               # incomplete samples kept waiting for their parts
+    reset_on_divergence: bool = True
+    time_jump_parts: int = 30          # consecutive late parts that mean "time went back"
+    converged_window: int = 250        # accepted updates in the convergence NIS window
+    converged_nis_factor: float = 2.0  # converged: window mean NIS < factor * dim(y)
+    timing_window: int = 1000          # step times kept for the median/p99
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> EstimatorConfig:
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown estimator parameter(s): {', '.join(unknown)}")
+        return cls(**d)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad parameter."""
+        def bad(name, why):
+            raise ValueError(f"parameter '{name}' = {getattr(self, name)!r}: {why}")
+        if self.filter not in ("reduced", "full"):
+            bad("filter", "must be 'reduced' or 'full'")
+        if self.predictor not in ("rk4", "ll", "auto"):
+            bad("predictor", "must be 'rk4', 'll' or 'auto'")
+        for name in ("sample_dt", "q_model", "q_model_rigid", "sigma_scale_R", "p0_q", "p0_u",
+                     "p0_rate", "max_gap", "converged_nis_factor"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(name, "must be a finite number > 0")
+        if not (isinstance(self.gate, (int, float)) and math.isfinite(self.gate) and self.gate >= 0):
+            bad("gate", "must be >= 0 (0 = off)")
+        for name, lo in (("n_substeps", 1), ("max_pending", 1), ("time_jump_parts", 1),
+                         ("converged_window", 1), ("timing_window", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                bad(name, f"must be an integer >= {lo}")
+        if self.max_gap < self.sample_dt:
+            bad("max_gap", f"must be >= sample_dt ({self.sample_dt})")
+
+    def observer_config(self) -> ObserverConfig:
+        return ObserverConfig(dt=self.sample_dt, n_substeps=self.n_substeps, predictor=self.predictor,
+                              q_model=self.q_model, q_model_rigid=self.q_model_rigid,
+                              sigma_scale_R=self.sigma_scale_R, p0_q=self.p0_q, p0_u=self.p0_u,
+                              p0_rate=self.p0_rate, gate=self.gate if self.gate > 0 else None,
+                              max_gap=self.max_gap)
+
+
+def make_core_observer(cfg: EstimatorConfig) -> Observer:
+    """The observer named by ``cfg.filter`` on the nominal model of ``cfg.mechanism``."""
+    from .study import make_observer
+    if cfg.filter == "reduced":
+        try:
+            from . import reduction  # noqa: F401
+        except ImportError as e:
+            raise ValueError("parameter 'filter' = 'reduced': the reduced model "
+                             f"(flexobs_core.reduction) is not available ({e}); use 'full'") from e
+    return make_observer(cfg.filter, cfg.mechanism or None, cfg.observer_config())
+
+
+_COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
+             "incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
+             "bad_size_parts", "bad_name_parts", "bad_kind_parts", "initializations",
+             "stale_resets", "divergences", "time_jump_resets", "step_errors")
+_EKF_COUNTERS = ("n_update", "n_predict", "n_rejected_nan", "n_rejected_gated", "n_rejected_singular")
+
+
+class EstimatorCore:
+    """Stamp grouping + observer; see the module docstring.  ``observer`` may be injected."""
+
+    def __init__(self, config: EstimatorConfig | dict | None = None, observer: Observer | None = None):
+        cfg = config if isinstance(config, EstimatorConfig) else EstimatorConfig.from_dict(config)
+        cfg.validate()
+        self.cfg = cfg
+        self.obs = observer if observer is not None else make_core_observer(cfg)
+        o = self.obs
+        na = len(o.angle_idx)
+        self.expected = {"angles": list(o.y_names[:na]), "curvatures": list(o.curv_names),
+                         "torques": list(o.torque_names)}
+        self._dt_ns = int(round(cfg.sample_dt * 1e9))
+        self.resets = 0
+        self.last_error = ""
+        self.reset()
+        self.resets = 0
+
+    # ------------------------------------------------------------------ info
+    def info(self) -> dict:
+        """Static description: names of every vector in the outputs, filter type, sizes."""
+        o = self.obs
+        return {"filter_type": o.filter_type, "predictor": o.predictor, "state_dim": int(o.nz),
+                "p_names": list(o.model.p_names), "q_names": list(o.full.mech.q_names),
+                "tip_names": ["tip_x", "tip_y"], "y_names": list(o.y_names),
+                "angle_names": self.expected["angles"], "curvature_names": self.expected["curvatures"],
+                "torque_names": self.expected["torques"], "config": asdict(self.cfg)}
+
+    # ------------------------------------------------------------------ control
+    def reset(self) -> None:
+        """Forget the filter state, the pending parts and the counters; the next complete
+        sample initialises the filter."""
+        self.resets += 1
+        self._reset_stream()
+        self.counters = dict.fromkeys(_COUNTERS, 0)
+        self._nis_win: deque[float] = deque(maxlen=self.cfg.converged_window)
+        self._nis_sum, self._nis_n = 0.0, 0
+        self._step_ms: deque[float] = deque(maxlen=self.cfg.timing_window)
+        self._last_nis = math.nan
+        self._last_innovation = np.zeros(self.obs.ny)
+        self.ever_converged = False
+        self._ekf_acc = dict.fromkeys(_EKF_COUNTERS, 0)
+        self._ekf_base = self._ekf_now()
+        self._out_of_order_base = self.obs.n_out_of_order
+
+    def _reset_stream(self) -> None:
+        self._pending: dict[int, dict[str, np.ndarray]] = {}
+        self._last_stamp: int | None = None
+        self._t0_ns: int | None = None
+        self._held: np.ndarray | None = None
+        self._need_init = True
+        self._late_streak = 0
+
+    def _ekf_now(self) -> dict:
+        return {k: int(getattr(self.obs.ekf, k, 0)) for k in _EKF_COUNTERS}
+
+    # ------------------------------------------------------------------ input
+    def add(self, kind: str, stamp_ns: int, names, values) -> list[dict]:
+        """One measurement part; returns the outputs it completed (0 or 1 dicts)."""
+        c = self.counters
+        c["parts_received"] += 1
+        if kind not in KINDS:
+            c["bad_kind_parts"] += 1
+            return []
+        try:
+            stamp = int(stamp_ns)
+            vals = np.asarray(values, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            c["bad_size_parts"] += 1
+            return []
+        exp = self.expected[kind]
+        if vals.size != len(exp):
+            c["bad_size_parts"] += 1
+            return []
+        names = list(names) if names is not None else []
+        if names and names != exp:
+            if sorted(names) != sorted(exp) or len(set(names)) != len(names):
+                c["bad_name_parts"] += 1
+                return []
+            vals = vals[[names.index(n) for n in exp]]
+        if not np.all(np.isfinite(vals)):
+            c["nonfinite_parts"] += 1
+            return []
+        if self._last_stamp is not None and stamp <= self._last_stamp:
+            c["late_parts"] += 1
+            self._late_streak += 1
+            if self._late_streak >= self.cfg.time_jump_parts:
+                self._time_jump()
+            return []
+        self._late_streak = 0
+        parts = self._pending.get(stamp)
+        if parts is None:
+            self._expire(stamp)
+            parts = self._pending[stamp] = {}
+        elif kind in parts:
+            c["duplicate_parts"] += 1
+            return []
+        parts[kind] = vals
+        c["parts_accepted"] += 1
+        if len(parts) < len(KINDS):
+            return []
+        # complete: older pending stamps can never be used any more
+        del self._pending[stamp]
+        for s in [s for s in self._pending if s < stamp]:
+            del self._pending[s]
+            c["incomplete_dropped"] += 1
+        c["samples_complete"] += 1
+        out = self._filter(stamp, parts)
+        return [out] if out is not None else []
+
+    def _expire(self, newest: int) -> None:
+        c = self.counters
+        horizon = newest - self.cfg.max_pending * self._dt_ns
+        for s in [s for s in self._pending if s < horizon]:
+            del self._pending[s]
+            c["incomplete_dropped"] += 1
+        while len(self._pending) >= self.cfg.max_pending:
+            del self._pending[min(self._pending)]
+            c["incomplete_dropped"] += 1
+
+    def _time_jump(self) -> None:
+        self._reset_stream()
+        self.counters["time_jump_resets"] += 1
+
+    # ------------------------------------------------------------------ filter
+    def _init_at(self, stamp: int, parts) -> None:
+        # the EKF zeroes its counters on reset: fold them in first, so ours stay cumulative
+        now = self._ekf_now()
+        for k in _EKF_COUNTERS:
+            self._ekf_acc[k] += now[k] - self._ekf_base[k]
+        self.obs.reset(0.0, parts["angles"])
+        self._ekf_base = self._ekf_now()
+        self._t0_ns = stamp
+        self._need_init = False
+        self.counters["initializations"] += 1
+
+    def _filter(self, stamp: int, parts) -> dict | None:
+        o, c = self.obs, self.counters
+        t_start = time.perf_counter()
+        res = {"accepted": False, "reason": "initialized", "nis": math.nan}
+        initialized = False
+        try:
+            if self._need_init:
+                self._init_at(stamp, parts)
+                initialized = True
+            else:
+                t = (stamp - self._t0_ns) * 1e-9
+                res = o.step(t, parts["angles"], parts["curvatures"], self._held)
+                if res["reason"] == "stale":
+                    c["stale_resets"] += 1
+                    self._init_at(stamp, parts)
+                    initialized = True
+                    res = {"accepted": False, "reason": "stale_reset", "nis": math.nan}
+            est = o.estimate()
+        except Exception as e:  # noqa: BLE001 - the live estimator must not die on one sample
+            if isinstance(e, FilterDivergedError):
+                c["divergences"] += 1
+                if self.cfg.reset_on_divergence:
+                    self._need_init = True
+            else:
+                c["step_errors"] += 1
+            self.last_error = f"{type(e).__name__}: {e}"
+            self._last_stamp = stamp
+            self._held = parts["torques"]
+            return None
+        step_ms = 1e3 * (time.perf_counter() - t_start)
+        self._last_stamp = stamp
+        self._held = parts["torques"]
+        self._step_ms.append(step_ms)
+        nis = float(res.get("nis", math.nan))
+        if res.get("accepted"):
+            self._last_nis = nis
+            self._last_innovation = np.array(o.ekf.y, float)
+            self._nis_win.append(nis)
+            self._nis_sum += nis
+            self._nis_n += 1
+            if self.converged:
+                self.ever_converged = True
+        c["samples_estimated"] += 1
+        return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": initialized,
+                "accepted": bool(res.get("accepted")), "reason": str(res.get("reason", "")),
+                "nis": nis, "innovation": self._last_innovation.copy(), "step_ms": step_ms,
+                "estimate": est}
+
+    # ------------------------------------------------------------------ status
+    @property
+    def converged(self) -> bool:
+        w = self._nis_win
+        if len(w) < w.maxlen or self.obs.ekf.diverged:
+            return False
+        return sum(w) / len(w) < self.cfg.converged_nis_factor * self.obs.ny
+
+    def status(self) -> dict:
+        """Counters since the last reset (see the module docstring), NIS and timing."""
+        ekf = self.obs.ekf
+        now = self._ekf_now()
+        ekf_now = {k: self._ekf_acc[k] + now[k] - self._ekf_base[k] for k in _EKF_COUNTERS}
+        sm = np.array(self._step_ms) if self._step_ms else np.array([math.nan])
+        w = self._nis_win
+        return {
+            **self.counters,
+            "pending": len(self._pending),
+            "updates": int(ekf_now["n_update"]), "predictions": int(ekf_now["n_predict"]),
+            "rejected_nan": int(ekf_now["n_rejected_nan"]),
+            "rejected_gated": int(ekf_now["n_rejected_gated"]),
+            "rejected_singular": int(ekf_now["n_rejected_singular"]),
+            "out_of_order": int(self.obs.n_out_of_order - self._out_of_order_base),
+            "nis": self._last_nis,
+            "nis_mean": self._nis_sum / self._nis_n if self._nis_n else math.nan,
+            "nis_window_mean": sum(w) / len(w) if w else math.nan,
+            "converged": self.converged, "ever_converged": self.ever_converged,
+            "diverged": bool(ekf.diverged), "initialized": not self._need_init,
+            "step_ms": float(sm[-1]), "step_ms_median": float(np.median(sm)),
+            "step_ms_p99": float(np.percentile(sm, 99)), "step_ms_max": float(np.max(sm)),
+            "last_stamp_ns": self._last_stamp, "resets": self.resets, "last_error": self.last_error,
+            "filter_type": self.obs.filter_type,
+        }
+
+
+def config_fields() -> dict[str, Any]:
+    """Default value of every :class:`EstimatorConfig` field (for parameter declaration)."""
+    return asdict(EstimatorConfig())

@@ -1,0 +1,288 @@
+"""Record ROS 2 topics into a rosbag2 bag (rosbags writer; mcap by default, as Jazzy).
+
+How it stays cheap and loses nothing:
+- raw subscriptions (the DDS bytes, no rclpy message objects), each with the QoS that
+  matches every publisher found for the topic (reliable only if all publishers are) and a
+  deep keep-last queue (1000 samples: 2 s at 500 Hz);
+- no executor: a poll loop takes every queued sample of every subscription each few ms, and
+  writes them ordered by their DDS reception time (the bag's log time). A sample received
+  before the start of a poll is taken in that poll, so the ordering is exact;
+- each sample's CDR structure is walked (bag_common.strict_cdr, ~2-4 us) to check it holds
+  a whole message of its type and to cut trailing bytes that rosbags' strict reader rejects;
+  ``reserialize=True`` (``--reserialize``) instead decodes and re-encodes every sample with
+  rosbags (canonical bytes, zeroed padding; ~10x the CPU);
+- the DDS publication sequence numbers count samples lost on the way (reported; 0 expected).
+SIGINT/SIGTERM stop the loop, the remaining queue is taken and the bag is closed and only
+then renamed to its final name.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .bag_common import (
+    AtomicBag,
+    BagError,
+    canonical_cdr,
+    check_known,
+    qos_from_rclpy,
+    rclpy_class,
+    recording_qos,
+    strict_cdr,
+)
+
+DEFAULT_PREFIX = "/flexobs/"
+
+
+@dataclass
+class TopicStats:
+    topic: str
+    typename: str
+    received: int = 0
+    lost: int = 0              # gaps in the publisher's sequence numbers
+    last_seq: int | None = None
+    publishers: int = 0
+    qos: list = field(default_factory=list)
+
+
+class Recorder:
+    """Record topics (default: every /flexobs/... topic, as they appear) into ``out``.
+
+    Use from Python (e.g. the demo): ``r = Recorder(out); r.start(); ...; r.stop()`` runs the
+    loop in a thread; or ``r.run(duration)`` in the calling thread.
+    """
+
+    def __init__(self, out: str | Path, topics: list[str] | None = None, storage: str = "mcap",
+                 *, context=None, node_name: str = "flexobs_recorder",
+                 poll_period: float = 0.004, discovery_period: float = 0.1,
+                 depth: int = 1000, reserialize: bool = False, log=None):
+        import rclpy
+
+        self.out = Path(out)
+        self.explicit = [t if t.startswith("/") else "/" + t for t in topics] if topics else None
+        self.poll_period = poll_period
+        self.discovery_period = discovery_period
+        self.depth = depth
+        self.reserialize = reserialize
+        self.log = log or (lambda text: print(f"flexobs record: {text}", file=sys.stderr, flush=True))
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.stats: dict[str, TopicStats] = {}
+        self._subs = []   # (topic, subscription, stats)
+        self._pending: list = []   # (received ns, n, stats, raw) not yet written
+        self._seq = 0
+        self.bag = AtomicBag(self.out, storage)  # fails early on a bad output path
+        self._own_context = context is None
+        try:
+            if context is None:
+                from rclpy.signals import SignalHandlerOptions
+
+                context = rclpy.Context()
+                rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+            self.context = context
+            self.node = rclpy.create_node(node_name, context=context,
+                                          start_parameter_services=False)
+        except BaseException:
+            self.bag.abort()
+            raise
+        self.t_start_ns: int | None = None
+        self.t_end_ns: int | None = None
+        self.error: BaseException | None = None
+
+    # -- discovery ---------------------------------------------------------------------------
+    def _wanted(self, topic: str) -> bool:
+        if self.explicit is not None:
+            return topic in self.explicit
+        return topic.startswith(DEFAULT_PREFIX)
+
+    def discover(self) -> None:
+        known = {t for t, _s, _st in self._subs}
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic in known or not self._wanted(topic):
+                continue
+            pubs = self.node.get_publishers_info_by_topic(topic)
+            if not pubs:
+                continue  # no publisher yet: its QoS is not known
+            typename = types[0]
+            if len(types) > 1:
+                self.log(f"warning: {topic} has several types {types}; recording {typename}")
+            try:
+                check_known(typename, topic)
+                msg_cls = rclpy_class(typename, topic)
+            except BagError as exc:
+                if self.explicit is not None:
+                    raise
+                self.log(f"warning: skipping {topic}: {exc}")
+                known.add(topic)
+                self._subs.append((topic, None, None))
+                continue
+            offered = [p.qos_profile for p in pubs]
+            qos = recording_qos(offered, self.depth)
+            stats = TopicStats(topic, typename, publishers=len(pubs),
+                               qos=[qos_from_rclpy(p) for p in offered])
+            self.bag.add_topic(topic, typename, stats.qos)
+            sub = self.node.create_subscription(msg_cls, topic, lambda _m: None, qos, raw=True)
+            self._subs.append((topic, sub, stats))
+            self.stats[topic] = stats
+            self.log(f"recording {topic} [{typename}] ({len(pubs)} publisher(s), "
+                     f"{qos.reliability.name.lower()})")
+
+    # -- the loop ----------------------------------------------------------------------------
+    def _take_all(self) -> None:
+        pending = self._pending
+        for _topic, sub, stats in self._subs:
+            if sub is None:
+                continue
+            handle = sub.handle
+            msg_type = sub.msg_type
+            with handle:
+                while True:
+                    got = handle.take_message(msg_type, True)
+                    if got is None:
+                        break
+                    raw, info = got
+                    ts = info.get("received_timestamp") or time.time_ns()
+                    seq = info.get("publication_sequence_number")
+                    if seq is not None and stats.publishers == 1:
+                        if stats.last_seq is not None and seq > stats.last_seq + 1:
+                            stats.lost += seq - stats.last_seq - 1
+                        stats.last_seq = seq
+                    stats.received += 1
+                    self._seq += 1
+                    pending.append((ts, self._seq, stats, raw))
+
+    def _flush(self, before_ns: int | None) -> None:
+        """Write the pending samples received before ``before_ns`` (all if None), in order."""
+        pending = self._pending
+        if not pending:
+            return
+        pending.sort(key=_sort_key)
+        if before_ns is None:
+            cut = len(pending)
+        else:
+            cut = 0
+            for cut, item in enumerate(pending):  # noqa: B007
+                if item[0] >= before_ns:
+                    break
+            else:
+                cut = len(pending)
+        write = self.bag.write
+        fix = canonical_cdr if self.reserialize else strict_cdr
+        for ts, _n, stats, raw in pending[:cut]:
+            write(stats.topic, ts, fix(raw, stats.typename))
+        del pending[:cut]
+
+    def run(self, duration: float | None = None) -> dict:
+        """Record until stop() / SIGINT (when installed) or ``duration`` seconds."""
+        try:
+            self.t_start_ns = time.time_ns()
+            t0 = time.monotonic()
+            next_disc = t0
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if duration is not None and now - t0 >= duration:
+                    break
+                if now >= next_disc:
+                    self.discover()
+                    next_disc = now + self.discovery_period
+                cut = time.time_ns()
+                self._take_all()
+                self._flush(cut)
+                self._stop.wait(self.poll_period)
+            self._take_all()
+            self._flush(None)
+            self.t_end_ns = time.time_ns()
+            return self.finish()
+        except BaseException as exc:
+            self.error = exc
+            self.bag.abort()
+            raise
+        finally:
+            self._shutdown_ros()
+
+    def finish(self) -> dict:
+        summary = self.summary()
+        self.bag.set_custom_data("flexobs.recorder", _yamlish(summary))
+        self.bag.close()
+        return summary
+
+    def summary(self) -> dict:
+        topics = {t: {"type": s.typename, "recorded": s.received, "lost": s.lost,
+                      "publishers": s.publishers} for t, s in sorted(self.stats.items())}
+        return {
+            "bag": str(self.out),
+            "messages": sum(s.received for s in self.stats.values()),
+            "lost": sum(s.lost for s in self.stats.values()),
+            "duration_s": ((self.t_end_ns or time.time_ns()) - (self.t_start_ns or 0)) / 1e9,
+            "topics": topics,
+        }
+
+    def _shutdown_ros(self) -> None:
+        import rclpy
+
+        try:
+            self.node.destroy_node()
+        except Exception:  # noqa: BLE001
+            pass
+        if self._own_context:
+            rclpy.try_shutdown(context=self.context)
+
+    # -- threaded use --------------------------------------------------------------------------
+    def start(self, duration: float | None = None) -> None:
+        def target():
+            try:
+                self.result = self.run(duration)
+            except BaseException as exc:  # noqa: BLE001 - reported by stop()
+                self.error = exc
+
+        self._thread = threading.Thread(target=target, name="flexobs-recorder", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 30.0) -> dict:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        if self.error is not None:
+            raise self.error
+        return getattr(self, "result", self.summary())
+
+    def request_stop(self, *_args) -> None:
+        self._stop.set()
+
+
+def _sort_key(item):
+    return item[0], item[1]
+
+
+def _yamlish(summary: dict) -> str:
+    import json
+
+    return json.dumps(summary, sort_keys=True)
+
+
+def record_cli(out: str, topics: list[str] | None, storage: str, duration: float | None,
+               as_json: bool = False, reserialize: bool = False) -> int:
+    rec = Recorder(out, topics, storage, reserialize=reserialize)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, rec.request_stop)
+    rec.log(f"writing {out} ({storage}); Ctrl-C to stop"
+            + (f", or after {duration:g} s" if duration else ""))
+    summary = rec.run(duration)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    if rec.explicit:
+        missing = [t for t in rec.explicit if t not in rec.stats]
+        if missing:
+            rec.log(f"warning: never saw a publisher on {', '.join(missing)}")
+    rec.log(f"wrote {out}: {summary['messages']} messages on {len(summary['topics'])} topics"
+            f" in {summary['duration_s']:.1f} s, {summary['lost']} lost")
+    if as_json:
+        import json
+
+        print(json.dumps(summary, indent=2, sort_keys=True))
+    return 0

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from .full_model import FullModel
 from .kalman import ExtendedKalmanFilter
 from .plant import sensor_layout
 from .sensors import TABLE3_SIGMA
@@ -37,14 +38,15 @@ class ObserverConfig:
     dt: float = 2e-3               # measurement interval [s] (500 Hz)
     n_substeps: int = 20           # RK4 substeps per interval (0.1 ms)
     predictor: str = "auto"        # "rk4" | "ll" | "auto" (rk4 if stable, else ll)
-    q_model: float = 1e-2          # model-error spectral density on accelerations [(unit/s^2)^2 s]
-    q_model_rigid: float = 1e-2    # same, on the ERLS accelerations [(rad/s^2)^2 s]
+    q_model: float = 1e-6          # model-error spectral density on accelerations [(unit/s^2)^2 s]
+    q_model_rigid: float = 1e-6    # same, on the ERLS accelerations [(rad/s^2)^2 s]
     sigma_scale_R: float = 1.0     # scale of Table 3's sigma in R
     p0_q: float = 1e-2             # initial std of q [rad]
     p0_u: float = 1e-4             # initial std of elastic masters [m or rad] and eta
     p0_rate: float = 1e-2          # initial std of the rates
     gate: float | None = None      # Mahalanobis (NIS) gate, None = off
     max_gap: float = 0.1           # a gap longer than this [s] is "stale": reset needed
+    torque_filter_hz: float = 0.0  # first-order low-pass of the measured torques, 0 = off (paper)
 
 
 def _rk4_poly(Ah: np.ndarray) -> np.ndarray:
@@ -81,7 +83,7 @@ class Observer:
 
     def __init__(self, model, config: ObserverConfig | None = None, full=None):
         self.cfg = cfg = config or ObserverConfig()
-        if hasattr(model, "mech"):           # a FullModel: full-order baseline
+        if isinstance(model, FullModel):     # the full-order baseline
             full = model
             model = _FullAsReduced(model)
             self.filter_type = "full"
@@ -129,6 +131,7 @@ class Observer:
                    np.full(self.r, cfg.p0_rate)]
         self.ekf.reset(z, np.diag(sd**2))
         self.t = float(t)
+        self._tau_f = None
 
     # ---------------------------------------------------------------- model
     def f(self, z, tau):
@@ -149,15 +152,18 @@ class Observer:
         return A, Minv[:, 2 * r:]
 
     def jacobian(self, z, tau, A_lin=None):
-        """A = df/dz: frozen-matrix part + finite differences on the q, q_dot columns."""
+        """A = df/dz: frozen-matrix part + finite differences on the q, q_dot columns.
+
+        f is linear in the other coordinates at frozen matrices, so only the 2 n_q columns
+        through which M~, C~, K~, F~ depend on the state need differences (forward, step
+        1e-7: the columns' curvature is on the rigid-motion scale)."""
         A = self._linear(z, tau)[0] if A_lin is None else A_lin.copy()
-        cols = list(range(self.n_q)) + list(range(self.r, self.r + self.n_q))
-        for c in cols:
-            e = 1e-6 * max(1.0, abs(z[c]))
-            zp, zm = z.copy(), z.copy()
+        f0 = self.f(z, tau)
+        for c in list(range(self.n_q)) + list(range(self.r, self.r + self.n_q)):
+            e = 1e-7 * max(1.0, abs(z[c]))
+            zp = z.copy()
             zp[c] += e
-            zm[c] -= e
-            A[:, c] = (self.f(zp, tau) - self.f(zm, tau)) / (2 * e)
+            A[:, c] = (self.f(zp, tau) - f0) / e
         return A
 
     def g(self, z):
@@ -205,7 +211,12 @@ class Observer:
         G = np.zeros((nz, MF.shape[1]))
         G[:r] = 0.5 * dt * dt * MF
         G[r:] = dt * MF
-        Qd = G @ self.Sigma_T @ G.T
+        fc = self.cfg.torque_filter_hz
+        if fc > 0:  # variance of first-order low-passed white noise: a / (2 - a)
+            a = 1.0 - np.exp(-2 * np.pi * fc * dt)
+            Qd = (a / (2 - a)) * (G @ self.Sigma_T @ G.T)
+        else:
+            Qd = G @ self.Sigma_T @ G.T
         qm = np.r_[np.full(self.n_q, self.cfg.q_model_rigid), np.full(r - self.n_q, self.cfg.q_model)]
         Qd[r:, r:] += np.diag(qm * dt)
         Qd[:r, :r] += np.diag(qm * dt**3 / 3)
@@ -222,6 +233,12 @@ class Observer:
         prediction skipped: the caller should reset)."""
         if self.t is None:
             raise RuntimeError("observer not initialised: call reset(t, q0) first")
+        y = np.concatenate([np.ravel(np.asarray(angles, float)), np.ravel(np.asarray(curvatures, float))])
+        if y.shape != (self.ny,):
+            raise ValueError(f"measurement must have {self.ny} values ({self.y_names}), got {y.shape}")
+        tau = np.asarray(torques_held, float)
+        if tau.shape != (len(self.torque_names),):
+            raise ValueError(f"torques must have {len(self.torque_names)} values, got shape {tau.shape}")
         dt = t - self.t
         if not dt > 0:
             self.n_out_of_order += 1
@@ -229,16 +246,14 @@ class Observer:
         if dt > self.cfg.max_gap:
             self.n_stale += 1
             return {"accepted": False, "reason": "stale", "nis": float("nan")}
-        tau = np.asarray(torques_held, float)
-        if tau.shape != (len(self.torque_names),):
-            raise ValueError(f"torques must have {len(self.torque_names)} values, got shape {tau.shape}")
         if not np.all(np.isfinite(tau)):
             tau = np.where(np.isfinite(tau), tau, 0.0)
+        if self.cfg.torque_filter_hz > 0:
+            a = 1.0 - np.exp(-2 * np.pi * self.cfg.torque_filter_hz * dt)
+            self._tau_f = tau if self._tau_f is None else self._tau_f + a * (tau - self._tau_f)
+            tau = self._tau_f
         self.predict(dt, tau)
         self.t = float(t)
-        y = np.concatenate([np.asarray(angles, float), np.asarray(curvatures, float)])
-        if y.shape != (self.ny,):
-            raise ValueError(f"measurement must have {self.ny} values ({self.y_names}), got {y.shape}")
         res = self.ekf.update(y, self.g, self.g_jac)
         return {"accepted": bool(res), "reason": res.reason, "nis": float(res.nis)}
 

@@ -59,6 +59,14 @@ KINDS = ("angles", "curvatures", "torques")
 _OC = ObserverConfig()
 
 
+class ConfigError(ValueError):
+    """A bad estimator parameter; ``name`` is the parameter's name."""
+
+    def __init__(self, name: str, why: str):
+        super().__init__(f"parameter '{name}': {why}")
+        self.name = name
+
+
 @dataclass
 class EstimatorConfig:
     """Parameters of the estimator (the ROS parameters of the estimator node, same names)."""
@@ -76,6 +84,7 @@ class EstimatorConfig:
     p0_rate: float = _OC.p0_rate
     gate: float = 0.0                  # NIS gate (chi-square); 0 = off
     max_gap: float = _OC.max_gap       # [s] longer gap between samples: re-initialise
+    torque_filter_hz: float = getattr(_OC, "torque_filter_hz", 0.0)  # torque low-pass, 0 = off
     max_pending: int = 8               # incomplete samples kept waiting for their parts
     reset_on_divergence: bool = True
     time_jump_parts: int = 30          # consecutive late parts that mean "time went back"
@@ -89,13 +98,13 @@ class EstimatorConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"unknown estimator parameter(s): {', '.join(unknown)}")
+            raise ConfigError(unknown[0], f"unknown estimator parameter(s): {', '.join(unknown)}")
         return cls(**d)
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad parameter."""
         def bad(name, why):
-            raise ValueError(f"parameter '{name}' = {getattr(self, name)!r}: {why}")
+            raise ConfigError(name, f"{getattr(self, name)!r} {why}")
         if self.filter not in ("reduced", "full"):
             bad("filter", "must be 'reduced' or 'full'")
         if self.predictor not in ("rk4", "ll", "auto"):
@@ -105,8 +114,10 @@ class EstimatorConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "must be a finite number > 0")
-        if not (isinstance(self.gate, (int, float)) and math.isfinite(self.gate) and self.gate >= 0):
-            bad("gate", "must be >= 0 (0 = off)")
+        for name in ("gate", "torque_filter_hz"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                bad(name, "must be a finite number >= 0 (0 = off)")
         for name, lo in (("n_substeps", 1), ("max_pending", 1), ("time_jump_parts", 1),
                          ("converged_window", 1), ("timing_window", 1)):
             v = getattr(self, name)
@@ -116,23 +127,36 @@ class EstimatorConfig:
             bad("max_gap", f"must be >= sample_dt ({self.sample_dt})")
 
     def observer_config(self) -> ObserverConfig:
-        return ObserverConfig(dt=self.sample_dt, n_substeps=self.n_substeps, predictor=self.predictor,
-                              q_model=self.q_model, q_model_rigid=self.q_model_rigid,
-                              sigma_scale_R=self.sigma_scale_R, p0_q=self.p0_q, p0_u=self.p0_u,
-                              p0_rate=self.p0_rate, gate=self.gate if self.gate > 0 else None,
-                              max_gap=self.max_gap)
+        kw = dict(dt=self.sample_dt, n_substeps=self.n_substeps, predictor=self.predictor,
+                  q_model=self.q_model, q_model_rigid=self.q_model_rigid,
+                  sigma_scale_R=self.sigma_scale_R, p0_q=self.p0_q, p0_u=self.p0_u,
+                  p0_rate=self.p0_rate, gate=self.gate if self.gate > 0 else None,
+                  max_gap=self.max_gap)
+        if self.torque_filter_hz:
+            kw["torque_filter_hz"] = self.torque_filter_hz
+        return ObserverConfig(**kw)
 
 
 def make_core_observer(cfg: EstimatorConfig) -> Observer:
-    """The observer named by ``cfg.filter`` on the nominal model of ``cfg.mechanism``."""
+    """The observer named by ``cfg.filter`` on the nominal model of ``cfg.mechanism``.
+
+    Raises :class:`ConfigError` naming the parameter at fault."""
+    from .mechanism import load_mechanism
     from .study import make_observer
+    try:
+        mech = load_mechanism(cfg.mechanism or None)
+    except Exception as e:  # noqa: BLE001 - any load/validation error is the file's fault
+        raise ConfigError("mechanism", f"{cfg.mechanism or 'six-bar'!r}: {e}") from e
     if cfg.filter == "reduced":
         try:
             from . import reduction  # noqa: F401
         except ImportError as e:
-            raise ValueError("parameter 'filter' = 'reduced': the reduced model "
-                             f"(flexobs_core.reduction) is not available ({e}); use 'full'") from e
-    return make_observer(cfg.filter, cfg.mechanism or None, cfg.observer_config())
+            raise ConfigError("filter", "'reduced' needs flexobs_core.reduction, not available "
+                              f"({e}): use 'full'") from e
+    try:
+        return make_observer(cfg.filter, mech, cfg.observer_config())
+    except ValueError as e:
+        raise ConfigError("predictor" if "predictor" in str(e) else "filter", str(e)) from e
 
 
 _COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",

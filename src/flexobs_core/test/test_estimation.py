@@ -252,10 +252,11 @@ def test_real_observer_reproduces_the_offline_study_loop():
             plant.advance()
         s = plant.measure()
         # run_study's loop
+        t = (k * DT) * 1e-9  # the core's filter time (stamp - first stamp)
         if k == 0:
-            obs.reset(s.t, s.angles)
+            obs.reset(t, s.angles)
         else:
-            obs.step(s.t, s.angles, s.curvatures, held)
+            obs.step(t, s.angles, s.curvatures, held)
         held = s.torques
         e = obs.estimate()
         ref_q.append(e["q"])
@@ -266,9 +267,8 @@ def test_real_observer_reproduces_the_offline_study_loop():
         outs += core.add("curvatures", stamp, core.expected["curvatures"], s.curvatures)
         outs += core.add("angles", stamp, core.expected["angles"], s.angles)
     assert len(outs) == n
-    np.testing.assert_allclose([o["estimate"]["q"] for o in outs], ref_q, rtol=0, atol=1e-12)
-    np.testing.assert_allclose([o["estimate"]["tip_elastic"] for o in outs], ref_tip, rtol=0,
-                               atol=1e-12)
+    np.testing.assert_array_equal([o["estimate"]["q"] for o in outs], ref_q)
+    np.testing.assert_array_equal([o["estimate"]["tip_elastic"] for o in outs], ref_tip)
     st = core.status()
     assert st["updates"] == n - 1 and st["filter_type"] == "full" and not st["diverged"]
     info = core.info()

@@ -234,7 +234,7 @@ def _converter(typename: str):
     steps = []
     for name, (nodetype, detail) in fields:
         if nodetype == Nodetype.BASE:
-            steps.append((name, None))
+            steps.append((name, ("octet", None) if detail[0] in ("byte", "char", "octet") else None))
         elif nodetype == Nodetype.NAME:
             steps.append((name, ("msg", detail)))
         else:  # ARRAY or SEQUENCE
@@ -249,12 +249,15 @@ def _converter(typename: str):
     def convert(msg):
         kwargs = {}
         for name, how in steps:
-            value = getattr(msg, name)
+            value = getattr(msg, name, 0)  # 0: the dummy member of an empty message
             if how is None:
                 kwargs[name] = value
                 continue
             kind, arg = how
-            if kind == "msg":
+            if kind == "octet":  # rclpy: bytes of length 1 (byte) or str (char)
+                kwargs[name] = (value[0] if isinstance(value, bytes)
+                                else ord(value) if isinstance(value, str) else value)
+            elif kind == "msg":
                 kwargs[name] = _converter(arg)(value)
             elif kind == "msgs":
                 sub = _converter(arg)

@@ -10,6 +10,7 @@ continues an interrupted study.
 """
 from __future__ import annotations
 
+import copy
 import json
 import os
 import sys
@@ -51,10 +52,17 @@ def run_one(factor: float, run: int, seed0: int = 0, mechanism=None, duration: f
     key = (mechanism, filter_kind)
     if key not in _OBS:
         _OBS[key] = make_observer(filter_kind, mechanism)
-    obs = _OBS[key]
+    # a pristine copy per run: no warm-start or cache state carries over from earlier runs,
+    # so a run's numbers do not depend on which worker ran what before it
+    obs = copy.deepcopy(_OBS[key])
     t0 = time.perf_counter()
-    res = run_study(obs, payload_factor=factor, seed=seed0 + run, duration=duration, settle=settle,
-                    mechanism=mechanism)
+    try:
+        res = run_study(obs, payload_factor=factor, seed=seed0 + run, duration=duration, settle=settle,
+                        mechanism=mechanism)
+    except Exception as exc:  # a diverged observer is a result of the study, not a crash of it
+        return {"payload_factor": factor, "run": run, "seed": seed0 + run, "diverged": True,
+                "error": f"{type(exc).__name__}: {exc}", "eq21": {}, "nis_mean": float("nan"),
+                "wall_s": time.perf_counter() - t0}
     errs = _errors(res)
     diverged = bool(res.metrics["diverged"]) or not all(np.all(np.isfinite(e)) for e in errs.values())
     return {"payload_factor": factor, "run": run, "seed": seed0 + run, "diverged": diverged,
@@ -68,6 +76,7 @@ def _worker_init():
 
 
 def summarise(records: list[dict], factors, runs: int) -> dict:
+    records = sorted(records, key=lambda r: (r["payload_factor"], r["run"]))  # order-independent sums
     cases = []
     for f in factors:
         recs = [r for r in records if r["payload_factor"] == f]

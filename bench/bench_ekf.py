@@ -1,0 +1,58 @@
+"""Benchmark: reduced vs full-order EKF cost per 2 ms measurement interval (issue 5).
+
+One interval = prediction over 2 ms (20 RK4 substeps of 0.1 ms for the reduced model; local
+linearisation for the full one) + correction with 6 measurements.  Runs the 3 s semicircle
+study (truth + sensors + observer) and times each observer step.  Single-threaded BLAS.
+Usage: python bench/bench_ekf.py [--duration S] [--skip-full]
+Writes bench/results/ekf.json.
+"""
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from flexobs_core.study import make_observer, run_study  # noqa: E402
+
+
+def stats(ms):
+    ms = np.asarray(ms)
+    return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "mean": float(ms.mean()),
+            "n": int(ms.size)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=3.0)
+    ap.add_argument("--skip-full", action="store_true")
+    a = ap.parse_args()
+    out = {}
+    for kind in ("reduced",) + (() if a.skip_full else ("full",)):
+        obs = make_observer(kind)
+        t0 = time.perf_counter()
+        res = run_study(obs, duration=a.duration, settle=0.0)
+        out[kind] = {"state_dim": obs.nz, "predictor": obs.predictor, "step_ms": stats(res.step_ms),
+                     "study_wall_s": time.perf_counter() - t0,
+                     "tip_rms_error_m": [res.metrics["rms_error"]["tip_x"], res.metrics["rms_error"]["tip_y"]]}
+        s = out[kind]["step_ms"]
+        print(f"{kind:8s} EKF ({obs.nz} states, {obs.predictor}): per 2 ms interval median {s['median']:.3f} ms, "
+              f"p99 {s['p99']:.3f} ms, mean {s['mean']:.3f} ms")
+    if "full" in out:
+        ratio = out["full"]["step_ms"]["median"] / out["reduced"]["step_ms"]["median"]
+        out["full_over_reduced_cost"] = ratio
+        print(f"reduced EKF is {ratio:.1f}x cheaper than the full-order EKF (median step)")
+    out["real_time_budget_ms"] = 2.0
+    p = Path(__file__).resolve().parent / "results" / "ekf.json"
+    p.parent.mkdir(exist_ok=True)
+    p.write_text(json.dumps(out, indent=2))
+    print("wrote", p)
+
+
+if __name__ == "__main__":
+    main()

@@ -2,6 +2,7 @@
 streams on /flexobs/... topics and print how many messages went out (JSON on stdout).
 
     python tests/bag_publisher.py PREFIX N RATE_HZ [--wait-subscribers S] [--outputs]
+                                  [--wait-for SUFFIX ...]
 
 Topics (same types and QoS as the plant, issue 6): PREFIX/joint_angles JointState,
 PREFIX/curvatures CurvatureArray, PREFIX/measured_torques JointState (sensor topics:
@@ -36,6 +37,8 @@ def main() -> None:
     ap.add_argument("rate", type=float)
     ap.add_argument("--wait-subscribers", type=float, default=20.0)
     ap.add_argument("--outputs", action="store_true")
+    ap.add_argument("--wait-for", nargs="*", default=None,
+                    help="topic suffixes whose subscribers to wait for (default: all)")
     a = ap.parse_args()
     rclpy.init()
     node = rclpy.create_node("flexobs_test_bag_publisher")
@@ -48,8 +51,9 @@ def main() -> None:
                   ("tip_pose", PoseWithCovarianceStamped, RELIABLE_QOS),
                   ("estimator_status", EstimatorStatus, RELIABLE_QOS)]
     pubs = {name: node.create_publisher(cls, f"{p}/{name}", qos) for name, cls, qos in specs}
+    waited = [pubs[k] for k in (a.wait_for if a.wait_for is not None else pubs)]
     deadline = time.monotonic() + a.wait_subscribers
-    while time.monotonic() < deadline and not all(x.get_subscription_count() for x in pubs.values()):
+    while time.monotonic() < deadline and not all(x.get_subscription_count() for x in waited):
         time.sleep(0.02)
     time.sleep(0.3)
     counts = dict.fromkeys(pubs, 0)

@@ -1,123 +1,121 @@
-"""Message <-> EstimatorCore conversion used by the offline re-estimation.
+"""The live estimator node, driven offline: re-estimation runs the node's own code.
 
-Re-estimation must equal the live estimator node, so it uses the node's own conversion code
-when the node module provides it; this module only adapts that code to one interface:
+:class:`OfflineEstimator` builds the real :class:`~flexobs_estimator.estimator_node.EstimatorNode`
+(same parameters, same EstimatorCore, same message -> core and output -> message code) in a
+private rclpy context with DDS discovery off, and never spins it. Instead each bag message is
+handed to the node's own subscription callback for its topic (what the executor does live),
+and the node's publishers are replaced by captures that serialise each published message at
+once (canonical CDR, see bag_common). So the offline outputs are, field for field, what the
+live node publishes for the same samples in the same order; the node's timers
+(/diagnostics) never fire offline.
 
-    INPUT_TOPICS   {topic: (kind, ros type)}      the node's measurement subscriptions
-    OUTPUT_TOPICS  {topic: (ros type, QoSProfile)} the node's publications
-    make_core(params) -> EstimatorCore
-    new_state(core) -> object                      per-run state of the conversion
-    to_part(topic, msg) -> (kind, stamp_ns, names, values)
-    to_messages(output, core, state, offline) -> [(topic, rclpy message), ...]
+The two wall-clock fields of EstimatorStatus (step_time_ms, latency_ms) are set to 0 in the
+captured messages, so that re-estimation is deterministic.
 """
 
 from __future__ import annotations
 
-import importlib
-from types import SimpleNamespace
+import os
+
+from .bag_common import BagError, ros_typename, serialize_rclpy
+
+# Publications of the node that are not per-sample estimator outputs.
+NOT_OUTPUTS = {"/diagnostics", "/rosout", "/parameter_events"}
+WALL_CLOCK_FIELDS = {"flexobs_msgs/msg/EstimatorStatus": ("step_time_ms", "latency_ms")}
 
 
-def load_codec():
-    """The estimator node's conversion functions (see the module docstring)."""
-    try:
-        node = importlib.import_module("flexobs_estimator.estimator_node")
-    except ImportError:
-        node = None
-    if node is not None and hasattr(node, "bag_codec"):
-        return node.bag_codec()
-    return _fallback()
+class OfflineEstimator:
+    def __init__(self, params: dict | None = None):
+        import rclpy
+        from rclpy.parameter import Parameter
+        from rclpy.signals import SignalHandlerOptions
 
+        from . import estimator_node as en
 
-def _fallback():
-    """Conversion written to the topic contract of issue 6, for use until the node exposes its
-    own (``flexobs_estimator.estimator_node.bag_codec()``)."""
-    import math
+        params = dict(params or {})
+        known = {s.name for s in en.PARAMS}
+        unknown = sorted(set(params) - known)
+        if unknown:
+            raise BagError(f"unknown estimator parameter(s): {', '.join(unknown)} "
+                           f"(known: {', '.join(sorted(known))})")
+        overrides = []
+        for name, value in params.items():
+            try:
+                overrides.append(Parameter(name, value=value))
+            except TypeError as exc:
+                raise BagError(f"estimator parameter '{name}': {exc}") from None
+        self.context = rclpy.Context()
+        saved = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"   # this node talks to no one
+        try:
+            rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        finally:
+            if saved is None:
+                os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)
+            else:
+                os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = saved
+        try:
+            self.node = en.EstimatorNode(context=self.context, parameter_overrides=overrides,
+                                         enable_rosout=False, start_parameter_services=False)
+        except en.ParameterError as exc:
+            self.close()
+            raise BagError(str(exc)) from None
+        except BaseException:
+            self.close()
+            raise
+        self.sink: list[tuple[str, bytes]] = []
+        self.callbacks = {}
+        self.inputs = {}            # topic -> (ros type, rclpy class)
+        for sub in self.node.subscriptions:
+            if sub.topic_name in NOT_OUTPUTS:
+                continue
+            self.callbacks[sub.topic_name] = sub.callback
+            self.inputs[sub.topic_name] = (ros_typename(sub.msg_type()), sub.msg_type)
+        self.outputs = {}           # topic -> (ros type, QoSProfile)
+        for pub in self.node.publishers:
+            topic = pub.topic_name
+            if topic in NOT_OUTPUTS:
+                continue
+            typename = ros_typename(pub.msg_type())
+            self.outputs[topic] = (typename, pub.qos_profile)
+            pub.publish = self._capture(topic, typename)
 
-    import numpy as np
-    from geometry_msgs.msg import PoseWithCovarianceStamped
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import JointState
+    def _capture(self, topic: str, typename: str):
+        sink = self.sink
+        zero = WALL_CLOCK_FIELDS.get(typename, ())
 
-    from flexobs_core.estimation import EstimatorCore
-    from flexobs_msgs.msg import EstimatorStatus, FlexState
+        def publish(msg):
+            for name in zero:
+                setattr(msg, name, 0.0)
+            sink.append((topic, serialize_rclpy(msg, typename)))
 
-    out_qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
-                         history=HistoryPolicy.KEEP_LAST, depth=10)
-    inputs = {
-        "/flexobs/joint_angles": ("angles", "sensor_msgs/msg/JointState"),
-        "/flexobs/curvatures": ("curvatures", "flexobs_msgs/msg/CurvatureArray"),
-        "/flexobs/measured_torques": ("torques", "sensor_msgs/msg/JointState"),
-    }
-    outputs = {
-        "/flexobs/state": ("flexobs_msgs/msg/FlexState", out_qos),
-        "/flexobs/joint_states": ("sensor_msgs/msg/JointState", out_qos),
-        "/flexobs/tip_pose": ("geometry_msgs/msg/PoseWithCovarianceStamped", out_qos),
-        "/flexobs/estimator_status": ("flexobs_msgs/msg/EstimatorStatus", out_qos),
-    }
+        return publish
 
-    def stamp_ns(msg) -> int:
-        return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    def feed(self, topic: str, msg) -> list[tuple[str, bytes]]:
+        """Hand one input message to the node; return what it published (topic, CDR)."""
+        self.callbacks[topic](msg)
+        out = list(self.sink)
+        self.sink.clear()
+        return out
 
-    def to_part(topic, msg):
-        if topic == "/flexobs/joint_angles":
-            return "angles", stamp_ns(msg), list(msg.name), np.asarray(msg.position, float)
-        if topic == "/flexobs/curvatures":
-            return "curvatures", stamp_ns(msg), list(msg.names), np.asarray(msg.curvature, float)
-        return "torques", stamp_ns(msg), list(msg.name), np.asarray(msg.effort, float)
+    def status(self) -> dict:
+        return self.node.core.status()
 
-    def make_core(params):
-        return EstimatorCore(dict(params))
+    def close(self) -> None:
+        import rclpy
 
-    def new_state(core):
-        return SimpleNamespace(info=core.info(), frame_id="world")
+        node = getattr(self, "node", None)
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+            self.node = None
+        rclpy.try_shutdown(context=self.context)
 
-    def to_messages(out, core, state, offline=False):
-        info, est = state.info, out["estimate"]
-        sec, nsec = divmod(int(out["stamp_ns"]), 1_000_000_000)
-        fs = FlexState()
-        fs.header.stamp.sec, fs.header.stamp.nanosec = sec, nsec
-        fs.header.frame_id = state.frame_id
-        fs.p_names = info["p_names"]
-        fs.p = est["p"].tolist()
-        fs.p_dot = est["p_dot"].tolist()
-        fs.q_names = info["q_names"]
-        fs.q = est["q"].tolist()
-        fs.q_dot = est["q_dot"].tolist()
-        fs.tip_names = info["tip_names"]
-        fs.tip_elastic = est["tip_elastic"].tolist()
-        fs.tip_elastic_velocity = est["tip_elastic_velocity"].tolist()
-        fs.covariance = np.asarray(est["P"], float).reshape(-1).tolist()
-        fs.state_dim = int(info["state_dim"])
-        js = JointState()
-        js.header = fs.header
-        js.name = info["q_names"]
-        js.position = fs.q
-        js.velocity = fs.q_dot
-        tp = PoseWithCovarianceStamped()
-        tp.header = fs.header
-        tp.pose.pose.position.x = float(est["tip_position"][0])
-        tp.pose.pose.position.y = float(est["tip_position"][1])
-        yaw = float(est["tip_yaw"])
-        tp.pose.pose.orientation.z, tp.pose.pose.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
-        cov = np.zeros((6, 6))
-        cov[:2, :2] = est["tip_position_cov"]
-        tp.pose.covariance = cov.reshape(-1)
-        st = EstimatorStatus()
-        st.header.stamp = fs.header.stamp
-        s = core.status()
-        st.innovation = np.asarray(out["innovation"], float).tolist()
-        st.nis = float(out["nis"])
-        st.nis_mean = float(s["nis_mean"])
-        st.updates, st.predictions = s["updates"], s["predictions"]
-        st.rejected_nan, st.rejected_gated = s["rejected_nan"], s["rejected_gated"]
-        st.rejected_stale = s["late_parts"]
-        st.incomplete_samples = s["incomplete_dropped"]
-        st.step_time_ms = 0.0 if offline else float(out["step_ms"])
-        st.latency_ms = 0.0
-        st.diverged = bool(s["diverged"])
-        st.filter_type = str(s["filter_type"])
-        return [("/flexobs/state", fs), ("/flexobs/joint_states", js),
-                ("/flexobs/tip_pose", tp), ("/flexobs/estimator_status", st)]
+    def __enter__(self):
+        return self
 
-    return SimpleNamespace(INPUT_TOPICS=inputs, OUTPUT_TOPICS=outputs, make_core=make_core,
-                           new_state=new_state, to_part=to_part, to_messages=to_messages)
+    def __exit__(self, *exc):
+        self.close()
+        return False

@@ -27,6 +27,7 @@ WALL_CLOCK_FIELDS = {"flexobs_msgs/msg/EstimatorStatus": ("step_time_ms", "laten
 class OfflineEstimator:
     def __init__(self, params: dict | None = None):
         import rclpy
+        import rclpy.logging
         from rclpy.parameter import Parameter
         from rclpy.signals import SignalHandlerOptions
 
@@ -54,6 +55,8 @@ class OfflineEstimator:
                 os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)
             else:
                 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = saved
+        # the node's start-up INFO line is noise on the command line
+        rclpy.logging.set_logger_level("flexobs_estimator", rclpy.logging.LoggingSeverity.WARN)
         try:
             self.node = en.EstimatorNode(context=self.context, parameter_overrides=overrides,
                                          enable_rosout=False, start_parameter_services=False)

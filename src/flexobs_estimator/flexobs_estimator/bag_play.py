@@ -13,7 +13,7 @@ import threading
 import time
 from pathlib import Path
 
-from .bag_common import BagError, BagReader, playback_qos, rclpy_class
+from .bag_common import BagError, BagReader, cdr_end, check_known, playback_qos, rclpy_class
 
 
 class Player:
@@ -41,6 +41,8 @@ class Player:
             self.topics = sorted(self.reader.topics)
         if not self.topics:
             raise BagError(f"bag {bag} has no topics")
+        for t in self.topics:
+            check_known(self.reader.topics[t].msgtype, t)
         classes = {t: rclpy_class(self.reader.topics[t].msgtype, t) for t in self.topics}
         start = self.reader.reader.start_time
         self.t0 = start + int(round(start_offset * 1e9))
@@ -110,6 +112,10 @@ class Player:
             self._sleep_until(wall_start + (ts - self.t0) / 1e9 / self.rate, wall_start, self.t0)
             if self._stop.is_set():
                 break
+            try:
+                cdr_end(raw, conn.msgtype)   # never send a subscriber a broken message
+            except BagError as exc:
+                raise BagError(f"bag {self.reader.path}: message at {ts} on {conn.topic}: {exc}") from None
             pubs[conn.topic].publish(bytes(raw))
             self.published[conn.topic] += 1
             n += 1

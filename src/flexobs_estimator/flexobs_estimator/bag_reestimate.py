@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from .bag_codec import OfflineEstimator
-from .bag_common import AtomicBag, BagError, BagReader, qos_from_rclpy
+from .bag_common import AtomicBag, BagError, BagReader, cdr_end, qos_from_rclpy
 
 INPUT_TOPICS = {
     "/flexobs/joint_angles": "sensor_msgs/msg/JointState",
@@ -87,7 +87,13 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                     if t_first is None:
                         t_first = ts
                     t_last = ts
-                    msg = rser.deserialize_message(bytes(raw), classes[conn.topic])
+                    # rclpy's decoder accepts some garbage: check the CDR structure first
+                    try:
+                        cdr_end(raw, INPUT_TOPICS[conn.topic])
+                        msg = rser.deserialize_message(bytes(raw), classes[conn.topic])
+                    except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
+                        raise BagError(f"bag {bag}: corrupt message #{n_in} on {conn.topic} "
+                                       f"({' '.join(str(exc).split())[:120]})") from None
                     for topic, data in est.feed(conn.topic, msg):
                         writer.write(topic, ts, data)
                         n_out[topic] += 1

@@ -43,14 +43,21 @@ def _nonneg(text: str) -> float:
     return v
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (the usage is in --help)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(prog="flexobs-bag", description=__doc__.split("\n\n")[0],
-                                  epilog=EPILOG)
-    subs = top.add_subparsers(dest="cmd", required=True, metavar="{record,play,reestimate}")
+    top = _Parser(prog="flexobs bagtools", description=__doc__.split("\n\n")[0], epilog=EPILOG)
+    subs = top.add_subparsers(dest="cmd", required=True, metavar="{record,play,reestimate}",
+                              parser_class=_Parser)
 
     rec = subs.add_parser(
         "record", help="record topics to a rosbag2 bag", epilog=EPILOG,
-        prog="./flexobs record",
+        prog="flexobs record",
         description="Record ROS 2 topics into a rosbag2 bag. By default every /flexobs/... "
                     "topic is recorded, including topics that appear later; each is subscribed "
                     "with a QoS matching its publishers (best-effort publishers -> best-effort). "
@@ -71,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
     play = subs.add_parser(
-        "play", help="play a bag back onto its topics", epilog=EPILOG, prog="./flexobs play",
+        "play", help="play a bag back onto its topics", epilog=EPILOG, prog="flexobs play",
         description="Publish a bag's messages with their recorded timing divided by --rate, "
                     "each topic with the QoS recorded in the bag's metadata.")
     play.add_argument("bag", metavar="DIR", help="rosbag2 bag directory")
@@ -91,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ree = subs.add_parser(
         "reestimate", help="re-run the estimator over a bag offline", epilog=EPILOG,
-        prog="./flexobs reestimate",
+        prog="flexobs reestimate",
         description="Run the estimator core directly on the bag's measurement topics "
                     "(/flexobs/joint_angles, /flexobs/curvatures, /flexobs/measured_torques), "
                     "as fast as possible and deterministically, and write its outputs (the live "

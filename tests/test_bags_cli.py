@@ -1,0 +1,244 @@
+"""`./flexobs record|play|reestimate` on bad input: one clear line, non-zero exit, no traceback,
+and no output left behind that could pass for a finished bag.
+
+The tools run as subprocesses (python -m flexobs_estimator.bagtools), as a user runs them.
+Bags are small synthetic ones written with the project's own writer (bag_common.AtomicBag).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexobs_estimator import bag_common as bc
+
+MEAS = {
+    "/flexobs/joint_angles": "sensor_msgs/msg/JointState",
+    "/flexobs/curvatures": "flexobs_msgs/msg/CurvatureArray",
+    "/flexobs/measured_torques": "sensor_msgs/msg/JointState",
+}
+
+
+def run(*args, timeout=120, env=None):
+    env = dict(os.environ if env is None else env)
+    env.setdefault("ROS_DOMAIN_ID", str(100 + (os.getpid() + 11) % 100))
+    res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bagtools", *map(str, args)],
+                         capture_output=True, text=True, timeout=timeout, env=env)
+    return res.returncode, res.stdout, res.stderr
+
+
+def assert_one_line_error(rc, err, *words, code=1):
+    assert rc == code, f"exit {rc}, stderr:\n{err}"
+    lines = [x for x in err.splitlines() if x.strip() and "[INFO]" not in x]
+    assert len(lines) == 1, f"expected one line, got:\n{err}"
+    assert "Traceback" not in err
+    assert lines[0].startswith("flexobs "), lines[0]
+    for w in words:
+        assert w.lower() in lines[0].lower(), f"{w!r} not in {lines[0]!r}"
+
+
+def _msg(store, typename, k, **fields):
+    T = store.types
+    stamp = T["builtin_interfaces/msg/Time"](sec=10 + k // 500, nanosec=(k % 500) * 2_000_000)
+    header = T["std_msgs/msg/Header"](stamp=stamp, frame_id="")
+    if typename == "sensor_msgs/msg/JointState":
+        e = np.array([], float)
+        return T[typename](header=header, name=fields["name"], position=fields.get("position", e),
+                           velocity=e, effort=fields.get("effort", e))
+    return T[typename](header=header, names=fields["names"], curvature=fields["curvature"])
+
+
+def make_bag(path: Path, n=60, topics=MEAS, storage="mcap", corrupt_at=None, extra=None):
+    """A measurement bag at rest (angles 0, curvatures 0, torques 0), 500 Hz."""
+    store = bc.typestore()
+    bag = bc.AtomicBag(path, storage)
+    for t, ty in topics.items():
+        bag.add_topic(t, ty)
+    for t, ty in (extra or {}).items():
+        bag.add_topic(t, ty)
+    for k in range(n):
+        ts = 10_000_000_000 + k * 2_000_000
+        msgs = {
+            "/flexobs/joint_angles": _msg(store, MEAS["/flexobs/joint_angles"], k,
+                                          name=["q1", "q2", "q3"], position=np.zeros(3)),
+            "/flexobs/curvatures": _msg(store, MEAS["/flexobs/curvatures"], k,
+                                        names=["gamma1", "gamma2", "gamma4"], curvature=np.zeros(3)),
+            "/flexobs/measured_torques": _msg(store, MEAS["/flexobs/measured_torques"], k,
+                                              name=["T1", "T2", "T3"], effort=np.zeros(3)),
+        }
+        for t in topics:
+            raw = bytes(store.serialize_cdr(msgs[t], MEAS[t]))
+            if corrupt_at is not None and k == corrupt_at and t == "/flexobs/curvatures":
+                raw = raw[:12] + b"\xff\xff\xff\x7f" + raw[16:]   # absurd frame_id length
+            bag.write(t, ts, raw)
+    return bag.close()
+
+
+@pytest.fixture(scope="module")
+def good_bag(tmp_path_factory):
+    return make_bag(tmp_path_factory.mktemp("good") / "meas")
+
+
+def leftovers(d: Path, name: str):
+    return [p.name for p in d.iterdir() if p.name == name or p.name.startswith(f".{name}.partial")]
+
+
+@pytest.mark.parametrize("cmd", ["record", "play", "reestimate"])
+def test_help(cmd):
+    rc, out, err = run(cmd, "--help")
+    assert rc == 0 and "usage:" in out and err == ""
+    rc, out, _ = run("--help")
+    assert rc == 0 and "record" in out and "reestimate" in out
+
+
+def test_missing_dir(tmp_path):
+    for cmd in (["play", tmp_path / "nope"], ["reestimate", tmp_path / "nope", "-o", tmp_path / "o"]):
+        rc, _out, err = run(*cmd)
+        assert_one_line_error(rc, err, "no bag", "nope")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_not_a_bag(tmp_path):
+    (tmp_path / "empty").mkdir()
+    rc, _out, err = run("play", tmp_path / "empty")
+    assert_one_line_error(rc, err, "not a rosbag2 bag")
+    (tmp_path / "file").write_text("x")
+    rc, _out, err = run("play", tmp_path / "file")
+    assert_one_line_error(rc, err, "not a bag directory")
+
+
+def test_truncated_bag(tmp_path, good_bag):
+    bag = tmp_path / "meas"
+    shutil.copytree(good_bag, bag)
+    data = bag / "meas.mcap"
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    rc, _out, err = run("reestimate", bag, "-o", tmp_path / "out")
+    assert_one_line_error(rc, err, "bag")
+    assert leftovers(tmp_path, "out") == []
+    rc, _out, err = run("play", bag)
+    assert_one_line_error(rc, err, "bag")
+
+
+def test_corrupt_metadata_and_storage(tmp_path, good_bag):
+    bag = tmp_path / "meas"
+    shutil.copytree(good_bag, bag)
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed\n")
+    rc, _out, err = run("play", bag)
+    assert_one_line_error(rc, err, "cannot open bag")
+    shutil.rmtree(bag)
+    shutil.copytree(good_bag, bag)
+    data = bag / "meas.mcap"
+    raw = bytearray(data.read_bytes())
+    raw[len(raw) // 3: len(raw) // 3 + 64] = b"\xa5" * 64     # garbage inside the chunk
+    data.write_bytes(bytes(raw))
+    rc, _out, err = run("reestimate", bag, "-o", tmp_path / "out")
+    assert_one_line_error(rc, err, "bag")
+    assert leftovers(tmp_path, "out") == []
+
+
+def test_sqlite_truncated(tmp_path):
+    bag = make_bag(tmp_path / "sq", storage="sqlite3", n=20)
+    db = next(bag.glob("*.db3"))
+    db.write_bytes(db.read_bytes()[:1000])
+    rc, _out, err = run("play", bag)
+    assert_one_line_error(rc, err, "bag")
+
+
+def test_corrupt_message_midway_leaves_no_output(tmp_path):
+    bag = make_bag(tmp_path / "meas", n=60, corrupt_at=40)
+    rc, _out, err = run("reestimate", bag, "-o", tmp_path / "out")
+    assert_one_line_error(rc, err, "corrupt", "/flexobs/curvatures")
+    assert leftovers(tmp_path, "out") == []
+
+
+def test_missing_topics(tmp_path):
+    bag = make_bag(tmp_path / "two", topics={k: v for k, v in MEAS.items()
+                                             if k != "/flexobs/measured_torques"})
+    rc, _out, err = run("reestimate", bag, "-o", tmp_path / "out")
+    assert_one_line_error(rc, err, "lacks", "/flexobs/measured_torques")
+    assert leftovers(tmp_path, "out") == []
+    rc, _out, err = run("play", bag, "--topics", "/flexobs/nothing")
+    assert_one_line_error(rc, err, "lacks", "/flexobs/nothing")
+
+
+def test_unknown_type(tmp_path):
+    """A bag whose topic has a type that neither the typestore nor python knows."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg("float64 x\nstring label", "nosuch_msgs/msg/Thing"))
+    with Writer(tmp_path / "odd", version=9) as w:
+        conn = w.add_connection("/flexobs/thing", "nosuch_msgs/msg/Thing", typestore=store)
+        cls = store.types["nosuch_msgs/msg/Thing"]
+        w.write(conn, 1, store.serialize_cdr(cls(x=1.0, label="a"), "nosuch_msgs/msg/Thing"))
+    rc, _out, err = run("play", tmp_path / "odd")
+    assert_one_line_error(rc, err, "unknown message type", "nosuch_msgs/msg/Thing")
+    # a measurement topic with the wrong type
+    odd = {**MEAS, "/flexobs/curvatures": "sensor_msgs/msg/JointState"}
+    store2 = bc.typestore()
+    bag = bc.AtomicBag(tmp_path / "wrong")
+    for t, ty in odd.items():
+        bag.add_topic(t, ty)
+    js = _msg(store2, "sensor_msgs/msg/JointState", 0, name=["q1"], position=np.zeros(1))
+    bag.write("/flexobs/curvatures", 1, bytes(store2.serialize_cdr(js, "sensor_msgs/msg/JointState")))
+    bag.close()
+    rc, _out, err = run("reestimate", tmp_path / "wrong", "-o", tmp_path / "out")
+    assert_one_line_error(rc, err, "/flexobs/curvatures", "expected flexobs_msgs/msg/CurvatureArray")
+    assert leftovers(tmp_path, "out") == []
+
+
+def test_output_problems(tmp_path, good_bag):
+    (tmp_path / "exists").mkdir()
+    rc, _out, err = run("reestimate", good_bag, "-o", tmp_path / "exists")
+    assert_one_line_error(rc, err, "exists already")
+    rc, _out, err = run("reestimate", good_bag, "-o", tmp_path / "no" / "such" / "out")
+    assert_one_line_error(rc, err, "does not exist")
+    rc, _out, err = run("record", "-o", tmp_path / "exists", "--duration", "1")
+    assert_one_line_error(rc, err, "exists already")
+
+
+def test_bad_params(tmp_path, good_bag):
+    p = tmp_path / "p.yaml"
+    p.write_text("flexobs_estimator:\n  ros__parameters:\n    no_such_param: 1\n")
+    rc, _out, err = run("reestimate", good_bag, "-o", tmp_path / "out", "--params", p)
+    assert_one_line_error(rc, err, "no_such_param")
+    p.write_text("q_model: -1.0\n")
+    rc, _out, err = run("reestimate", good_bag, "-o", tmp_path / "out", "--params", p)
+    assert_one_line_error(rc, err, "q_model")
+    p.write_text("q_model: [1, 2\n")
+    rc, _out, err = run("reestimate", good_bag, "-o", tmp_path / "out", "--params", p)
+    assert_one_line_error(rc, err, "not valid YAML")
+    rc, _out, err = run("reestimate", good_bag, "-o", tmp_path / "out", "--params", tmp_path / "x")
+    assert_one_line_error(rc, err, "no parameter file")
+    assert leftovers(tmp_path, "out") == []
+
+
+def test_bad_options():
+    rc, _out, err = run("play", "x", "--rate", "0")
+    assert_one_line_error(rc, err, "--rate", code=2)
+    rc, _out, err = run("record")
+    assert_one_line_error(rc, err, "-o", code=2)
+    rc, _out, err = run("frobnicate")
+    assert_one_line_error(rc, err, "frobnicate", code=2)
+
+
+def test_reestimate_small_bag(tmp_path, good_bag):
+    """The synthetic bag re-estimates: one output per sample on the estimator's topics."""
+    t0 = time.monotonic()
+    rc, out, err = run("reestimate", good_bag, "-o", tmp_path / "out", "--json")
+    assert rc == 0, err
+    import json
+
+    summary = json.loads(out)
+    assert summary["samples_estimated"] == 60
+    assert summary["outputs"] == {"/flexobs/state": 60, "/flexobs/joint_states": 60,
+                                  "/flexobs/tip_pose": 60, "/flexobs/estimator_status": 60}
+    assert time.monotonic() - t0 < 100

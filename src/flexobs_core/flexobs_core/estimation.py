@@ -358,13 +358,19 @@ class EstimatorCore:
             return False
         return sum(w) / len(w) < self.cfg.converged_nis_factor * self.obs.ny
 
-    def status(self) -> dict:
-        """Counters since the last reset (see the module docstring), NIS and timing."""
+    def status(self, timing: bool = True) -> dict:
+        """Counters since the last reset (see the module docstring), NIS and timing
+        (``timing=False``: without the step-time statistics, cheap enough for every sample)."""
         ekf = self.obs.ekf
         now = self._ekf_now()
         ekf_now = {k: self._ekf_acc[k] + now[k] - self._ekf_base[k] for k in _EKF_COUNTERS}
-        sm = np.array(self._step_ms) if self._step_ms else np.array([math.nan])
         w = self._nis_win
+        if timing:
+            sm = np.array(self._step_ms) if self._step_ms else np.array([math.nan])
+            tm = {"step_ms": float(sm[-1]), "step_ms_median": float(np.median(sm)),
+                  "step_ms_p99": float(np.percentile(sm, 99)), "step_ms_max": float(np.max(sm))}
+        else:
+            tm = {"step_ms": self._step_ms[-1] if self._step_ms else math.nan}
         return {
             **self.counters,
             "pending": len(self._pending),
@@ -378,9 +384,7 @@ class EstimatorCore:
             "nis_window_mean": sum(w) / len(w) if w else math.nan,
             "converged": self.converged, "ever_converged": self.ever_converged,
             "diverged": bool(ekf.diverged), "initialized": not self._need_init,
-            "step_ms": float(sm[-1]), "step_ms_median": float(np.median(sm)),
-            "step_ms_p99": float(np.percentile(sm, 99)), "step_ms_max": float(np.max(sm)),
-            "last_stamp_ns": self._last_stamp, "resets": self.resets, "last_error": self.last_error,
+            **tm, "last_stamp_ns": self._last_stamp, "resets": self.resets, "last_error": self.last_error,
             "filter_type": self.obs.filter_type,
         }
 

@@ -1,0 +1,438 @@
+"""Bringup (``./flexobs demo``): plant + estimator nodes as processes, a monitor, a summary.
+
+There is no ``launch`` here: this script starts ``flexobs_estimator.estimator_node`` and
+``flexobs_plant.plant_node`` (and, with ``--record DIR``, ``flexobs_estimator.bagtools record``)
+as child processes with their parameter files, each in its own process group and killed if
+this script dies.  The plant starts its clock only once the estimator and the monitor (this
+process) are subscribed.  After ``--duration`` seconds of plant samples it stops the plant,
+then the estimator, with SIGINT (then SIGTERM, SIGKILL after timeouts), and reports:
+
+- ``rates_hz``: receive rate of every topic at the monitor;
+- ``latency_ms``: {median, p99, max} of the estimator's publication latency (EstimatorStatus
+  ``latency_ms``: publication time of /flexobs/state minus the measurement stamp);
+  ``receive_latency_ms``: the same at the monitor, one more DDS hop;
+- ``rms_error``: estimate against /flexobs/truth joined by stamp, the keys of
+  ``./flexobs study`` (q1, q1_dot, ..., tip_x, tip_x_dot, tip_y, tip_y_dot, tip_position);
+- ``samples_published`` (truth stamps received), ``samples_estimated`` (of those, estimated),
+  ``dropped`` (the difference);
+- ``converged`` (the estimator's diagnostics said so at least once), ``nodes`` (exit codes,
+  log files, tracebacks found in the logs).
+
+Exit status: 0 on success; 1 if a node died or exited non-zero, a log holds a traceback, the
+estimator never converged or estimated nothing; 2 on bad arguments; 130 on Ctrl-C.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import importlib.util
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+TOPICS = {  # topic: (type path, reliable?)
+    "/flexobs/joint_angles": ("sensor_msgs.msg.JointState", False),
+    "/flexobs/curvatures": ("flexobs_msgs.msg.CurvatureArray", False),
+    "/flexobs/measured_torques": ("sensor_msgs.msg.JointState", False),
+    "/flexobs/truth": ("flexobs_msgs.msg.FlexState", True),
+    "/flexobs/truth/tip_pose": ("geometry_msgs.msg.PoseStamped", True),
+    "/flexobs/state": ("flexobs_msgs.msg.FlexState", True),
+    "/flexobs/joint_states": ("sensor_msgs.msg.JointState", True),
+    "/flexobs/tip_pose": ("geometry_msgs.msg.PoseWithCovarianceStamped", True),
+    "/flexobs/estimator_status": ("flexobs_msgs.msg.EstimatorStatus", True),
+}
+KEEP = ("/flexobs/truth", "/flexobs/truth/tip_pose", "/flexobs/state", "/flexobs/tip_pose",
+        "/flexobs/estimator_status")   # kept as bytes, decoded after the run
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _msg_type(path: str):
+    mod, name = path.rsplit(".", 1)
+    return getattr(importlib.import_module(mod), name)
+
+
+def _config(pkg: str, name: str) -> Path:
+    """The shipped parameter file: installed share/ dir, else the package's source tree."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    try:
+        f = Path(get_package_share_directory(pkg)) / "config" / name
+        if f.is_file():
+            return f
+    except PackageNotFoundError:
+        pass
+    spec = importlib.util.find_spec(pkg)
+    src = Path(spec.origin).resolve().parents[1] if spec and spec.origin else Path(".")
+    return src / "config" / name
+
+
+def _child_setup():  # runs in the child between fork and exec: no Python-level locks
+    os.setsid()
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+class Proc:
+    """A node process in its own process group, output to a log file."""
+
+    def __init__(self, name: str, cmd: list[str], log_dir: Path, env: dict):
+        self.name, self.cmd = name, cmd
+        self.log = log_dir / f"{name}.log"
+        self._f = open(self.log, "wb")  # noqa: SIM115 - closed in stop()
+        self.p = subprocess.Popen(cmd, stdout=self._f, stderr=subprocess.STDOUT, env=env,
+                                  stdin=subprocess.DEVNULL, preexec_fn=_child_setup)
+        self.died_early: int | None = None
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def stop(self, sigint_timeout: float = 10.0) -> int:
+        if self.p.poll() is None:
+            for sig, wait in ((signal.SIGINT, sigint_timeout), (signal.SIGTERM, 5.0),
+                              (signal.SIGKILL, 5.0)):
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.p.pid, sig)
+                try:
+                    self.p.wait(wait)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+        # whatever is left in the group (e.g. the plant's simulation process)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.p.pid, signal.SIGKILL)
+        self._f.close()
+        return self.p.returncode
+
+    def text(self) -> str:
+        try:
+            return self.log.read_text(errors="replace")
+        except OSError:
+            return ""
+
+
+class Monitor:
+    """Subscribes every flexobs topic raw (cheap), keeps stamps, receive times and some bytes."""
+
+    def __init__(self, node):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        self.node = node
+        self.recv: dict[str, list] = {t: [] for t in TOPICS}
+        self.raw: dict[str, list] = {t: [] for t in KEEP}
+        self.diag: list = []
+        from .pump import SubscriptionPump
+        self.pump = SubscriptionPump(node)
+        for topic, (tpath, reliable) in TOPICS.items():
+            qos = QoSProfile(depth=500, history=HistoryPolicy.KEEP_LAST,
+                             reliability=ReliabilityPolicy.RELIABLE if reliable
+                             else ReliabilityPolicy.BEST_EFFORT)
+            self.pump.create_subscription(_msg_type(tpath), topic, self._cb(topic), qos, raw=True)
+        node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 50)
+        self.pump.start()
+
+    def _cb(self, topic):
+        rec, keep = self.recv[topic], self.raw.get(topic)
+
+        def cb(b: bytes):
+            now = time.time_ns()
+            sec, nsec = struct.unpack_from("<iI", b, 4)   # CDR: 4-byte encapsulation, header.stamp
+            rec.append((sec * 1_000_000_000 + nsec, now))
+            if keep is not None:
+                keep.append(b)
+        return cb
+
+
+def _rms(a) -> float:
+    a = np.asarray(a, float)
+    return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
+
+
+def analyse(mon: Monitor, t_window: tuple[int, int]) -> dict:
+    from rclpy.serialization import deserialize_message
+    lo, hi = t_window
+    rates = {}
+    for topic, rec in mon.recv.items():
+        r = np.array([t for _, t in rec if lo <= t <= hi], dtype=np.int64)
+        rates[topic] = float((r.size - 1) / ((r[-1] - r[0]) * 1e-9)) if r.size > 1 else 0.0
+    dec = {t: [deserialize_message(b, _msg_type(TOPICS[t][0])) for b in mon.raw[t]] for t in KEEP}
+    st = lambda m: m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec  # noqa: E731
+    truth = {st(m): m for m in dec["/flexobs/truth"]}
+    est = {st(m): m for m in dec["/flexobs/state"]}
+    ttip = {st(m): m for m in dec["/flexobs/truth/tip_pose"]}
+    etip = {st(m): m for m in dec["/flexobs/tip_pose"]}
+    common = sorted(set(truth) & set(est))
+    rms: dict[str, float] = {}
+    if common:
+        names = list(truth[common[0]].q_names)
+        for i, n in enumerate(names):
+            rms[n] = _rms([est[s].q[i] - truth[s].q[i] for s in common])
+            rms[f"{n}_dot"] = _rms([est[s].q_dot[i] - truth[s].q_dot[i] for s in common])
+        for i, a in enumerate("xy"):
+            rms[f"tip_{a}"] = _rms([est[s].tip_elastic[i] - truth[s].tip_elastic[i] for s in common])
+            rms[f"tip_{a}_dot"] = _rms([est[s].tip_elastic_velocity[i] - truth[s].tip_elastic_velocity[i]
+                                        for s in common])
+        both = sorted(set(ttip) & set(etip))
+        rms["tip_position"] = _rms([math.hypot(etip[s].pose.pose.position.x - ttip[s].pose.position.x,
+                                               etip[s].pose.pose.position.y - ttip[s].pose.position.y)
+                                    for s in both])
+    status = dec["/flexobs/estimator_status"]
+    lat = np.array([m.latency_ms for m in status]) if status else np.array([math.nan])
+    rstate = {s: t for s, t in mon.recv["/flexobs/state"]}
+    rlat = np.array([(t - s) * 1e-6 for s, t in rstate.items()]) if rstate else np.array([math.nan])
+    step = np.array([m.step_time_ms for m in status]) if status else np.array([math.nan])
+    pub = set(truth) | {s for s, _ in mon.recv["/flexobs/joint_angles"]}
+    estimated = set(est) & pub
+    diag = {}
+    converged = False
+    for arr in mon.diag:
+        for d in arr.status:
+            if d.name.startswith("flexobs_estimator"):
+                diag = {kv.key: kv.value for kv in d.values}
+                converged |= diag.get("ever_converged") == "true"
+    pct = lambda a, q: float(np.nanpercentile(a, q)) if np.isfinite(a).any() else math.nan  # noqa: E731
+    return {
+        "rates_hz": rates,
+        "latency_ms": {"median": pct(lat, 50), "p99": pct(lat, 99), "max": float(np.nanmax(lat))},
+        "receive_latency_ms": {"median": pct(rlat, 50), "p99": pct(rlat, 99)},
+        "step_ms": {"median": pct(step, 50), "p99": pct(step, 99)},
+        "rms_error": rms,
+        "samples_published": len(pub),
+        "samples_estimated": len(estimated),
+        "dropped": len(pub) - len(estimated),
+        "samples_with_truth": len(common),
+        "converged": converged,
+        "diverged": bool(status[-1].diverged) if status else False,
+        "estimator_diagnostics": diag,
+    }
+
+
+def group_cpu_s(pgid: int) -> float:
+    """CPU time [s] (user + system) of every live process of process group ``pgid`` (/proc)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:        # fields after "(comm)": state ppid pgrp ...
+            total += int(fields[11]) + int(fields[12])   # utime stime
+    return total / tick
+
+
+def self_cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _tracebacks(text: str) -> list[str]:
+    lines = text.splitlines()
+    return [" | ".join(lines[i:i + 6]) for i, ln in enumerate(lines) if ln.startswith("Traceback")]
+
+
+def _print_summary(res: dict, out) -> None:
+    p = lambda *a: print(*a, file=out)  # noqa: E731
+    p(f"flexobs demo: {res['duration_s']:.1f} s, filter {res.get('filter_type', '?')}, "
+      f"payload x{res['payload_factor']}")
+    p("  rates [Hz]:")
+    for t, r in res["rates_hz"].items():
+        p(f"    {t:28s} {r:7.1f}")
+    lat = res["latency_ms"]
+    p(f"  latency stamp->estimate published [ms]: median {lat['median']:.3f}  p99 {lat['p99']:.3f}  "
+      f"max {lat['max']:.3f}")
+    p(f"  samples: published {res['samples_published']}, estimated {res['samples_estimated']}, "
+      f"dropped {res['dropped']}")
+    if res["rms_error"]:
+        p("  RMS error vs truth: " + ", ".join(f"{k} {v:.3g}" for k, v in res["rms_error"].items()))
+    p(f"  converged: {res['converged']}   diverged: {res['diverged']}")
+    if res.get("cpu_percent"):
+        p("  CPU [% of a core]: " + ", ".join(f"{k} {v:.0f}" for k, v in res["cpu_percent"].items()))
+    for n, d in res["nodes"].items():
+        p(f"  node {n}: exit {d['exit_code']}{' (died early)' if d['died_early'] else ''}, "
+          f"{len(d['tracebacks'])} traceback(s), log {d['log']}")
+    if res["errors"]:
+        p("  FAILED: " + "; ".join(res["errors"]))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="flexobs demo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration", type=float, default=10.0, help="seconds of plant samples (default 10)")
+    ap.add_argument("--payload-factor", type=float, default=1.0,
+                    help="payload mass factor of the plant (model mismatch; default 1)")
+    ap.add_argument("--record", metavar="DIR", help="also record the topics to a bag in DIR")
+    ap.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    ap.add_argument("--filter", choices=("reduced", "full"), help="override the estimator's filter")
+    ap.add_argument("--plant-params", type=Path, help="plant parameter file (default: shipped)")
+    ap.add_argument("--estimator-params", type=Path, help="estimator parameter file (default: shipped)")
+    ap.add_argument("--log-dir", type=Path, help="node logs (default log/demo/<time> or a temp dir)")
+    ap.add_argument("--startup-timeout", type=float, default=180.0,
+                    help="seconds to wait for the first estimate (default 180)")
+    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor")
+    a = ap.parse_args(argv)
+    if not (a.duration > 0 and math.isfinite(a.duration)):
+        ap.error("--duration must be > 0")
+    if not (a.payload_factor >= 0 and math.isfinite(a.payload_factor)):
+        ap.error("--payload-factor must be >= 0")
+    if a.record and importlib.util.find_spec("flexobs_estimator.bagtools") is None:
+        print("flexobs demo: recording not available (flexobs_estimator.bagtools missing)",
+              file=sys.stderr)
+        return 2
+    plant_yaml = a.plant_params or _config("flexobs_plant", "plant.yaml")
+    est_yaml = a.estimator_params or _config("flexobs_estimator", "estimator.yaml")
+    for f in (plant_yaml, est_yaml):
+        if not Path(f).is_file():
+            ap.error(f"parameter file not found: {f}")
+    if a.log_dir is None:
+        base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
+        a.log_dir = base / "demo" / time.strftime("%Y%m%d-%H%M%S")
+    a.log_dir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
+    if a.domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(a.domain_id)
+        os.environ["ROS_DOMAIN_ID"] = str(a.domain_id)
+
+    stop = {"sig": None}
+
+    def on_signal(sig, _frame):
+        stop["sig"] = sig
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    py = sys.executable
+    n_subs = 2 + (1 if a.record else 0)
+    est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args", "--params-file", str(est_yaml)]
+    if a.filter:
+        est_cmd += ["-p", f"filter:={a.filter}"]
+    plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(plant_yaml),
+                 "-p", f"payload_factor:={float(a.payload_factor)}",
+                 "-p", f"wait_for_subscribers:={n_subs}",
+                 "-p", f"wait_timeout:={float(a.startup_timeout)}"]
+    procs: dict[str, Proc] = {}
+    errors: list[str] = []
+    t_first = t_end = None
+    cpu0: dict = {}
+    cpu_pct: dict = {}
+    rclpy = None
+    ctx = None
+    try:
+        # children first (fork before this process has DDS threads), then the monitor
+        procs["estimator"] = Proc("estimator", est_cmd, a.log_dir, env)
+        if a.record:
+            procs["recorder"] = Proc("recorder", [py, "-m", "flexobs_estimator.bagtools", "record",
+                                                  "-o", str(a.record)], a.log_dir, env)
+        procs["plant"] = Proc("plant", plant_cmd, a.log_dir, env)
+        import rclpy as _rclpy
+        from rclpy.signals import SignalHandlerOptions
+        rclpy = _rclpy
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("flexobs_demo_monitor", context=ctx)
+        from rclpy.executors import SingleThreadedExecutor
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        mon = Monitor(node)
+        t0 = time.monotonic()
+        phase = "startup"
+        while stop["sig"] is None:
+            ex.spin_once(timeout_sec=0.02)
+            now = time.monotonic()
+            dead = [n for n, p in procs.items() if not p.alive()]
+            if dead:
+                for n in dead:
+                    procs[n].died_early = procs[n].p.returncode
+                errors.append(f"node(s) exited during the run: {', '.join(dead)}")
+                break
+            if phase == "startup":
+                if mon.recv["/flexobs/state"]:
+                    phase, t_first = "run", now
+                    t_end = now + a.duration
+                    cpu0 = {n: group_cpu_s(p.p.pid) for n, p in procs.items()}
+                    cpu0["monitor"] = self_cpu_s()
+                    first_ns = mon.recv["/flexobs/truth"][0][1] if mon.recv["/flexobs/truth"] \
+                        else time.time_ns()
+                elif now - t0 > a.startup_timeout:
+                    errors.append(f"no estimate within --startup-timeout {a.startup_timeout:g} s")
+                    break
+            elif now >= t_end:
+                break
+        if stop["sig"] is not None:
+            errors.append("interrupted")
+        # stop the plant first, let the estimator finish its queue, then the rest
+        last_ns = time.time_ns()
+        if t_first is not None:
+            span = time.monotonic() - t_first
+            cpu = {n: group_cpu_s(p.p.pid) for n, p in procs.items()}
+            cpu["monitor"] = self_cpu_s()
+            cpu_pct = {n: 100.0 * (cpu[n] - cpu0.get(n, 0.0)) / span for n in cpu}
+        for name in ("plant", "estimator", "recorder"):
+            if name in procs:
+                if name == "estimator":
+                    t_drain = time.monotonic() + 0.5
+                    while time.monotonic() < t_drain:
+                        ex.spin_once(timeout_sec=0.02)
+                procs[name].stop()
+        for _ in range(10):
+            ex.spin_once(timeout_sec=0.01)
+    finally:
+        for p in procs.values():
+            if p.p.returncode is None:
+                p.stop(sigint_timeout=3.0)
+        if ctx is not None:
+            with contextlib.suppress(Exception):
+                mon.pump.stop()
+            with contextlib.suppress(Exception):
+                node.destroy_node()
+            rclpy.try_shutdown(context=ctx)
+
+    res: dict = {"duration_s": 0.0, "payload_factor": a.payload_factor}
+    if t_first is not None:
+        res.update(analyse(mon, (first_ns, last_ns)))
+        res["duration_s"] = (last_ns - first_ns) * 1e-9
+        res["filter_type"] = res["estimator_diagnostics"].get("filter_type", "?")
+        res["cpu_percent"] = cpu_pct   # of one core, per process group, over the run
+    else:
+        res.update({"rates_hz": {}, "latency_ms": {"median": math.nan, "p99": math.nan, "max": math.nan},
+                    "rms_error": {}, "samples_published": 0, "samples_estimated": 0, "dropped": 0,
+                    "converged": False, "diverged": False})
+    res["nodes"] = {}
+    for n, p in procs.items():
+        tb = _tracebacks(p.text())
+        res["nodes"][n] = {"exit_code": p.p.returncode, "died_early": p.died_early is not None,
+                           "log": str(p.log), "tracebacks": tb}
+        if p.p.returncode not in (0, None) and p.died_early is None:
+            errors.append(f"{n} exited with {p.p.returncode}")
+        if tb:
+            errors.append(f"traceback in the {n} log")
+    if t_first is not None:
+        if not res["samples_estimated"]:
+            errors.append("no sample estimated")
+        if not res["converged"]:
+            errors.append("the estimator never converged")
+        if res["diverged"]:
+            errors.append("the estimator diverged")
+    res["errors"] = errors
+    res["log_dir"] = str(a.log_dir)
+    if a.json:
+        print(json.dumps(res, indent=2, default=float))
+        _print_summary(res, sys.stderr)
+    else:
+        _print_summary(res, sys.stdout)
+    if stop["sig"] is not None:
+        return 130
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,311 @@
+"""Estimator node: the plant's measurement streams in, the flexible state out.
+
+A thin ROS wrapper of :class:`flexobs_core.estimation.EstimatorCore` (robot_localization
+style: all numerics and all stream bookkeeping live in the ROS-free core; this file only
+converts messages).  Per filtered sample it publishes, stamped with the measurement stamp:
+
+  /flexobs/state            flexobs_msgs/FlexState          reduced state, covariance, q, q_dot, tip
+  /flexobs/joint_states     sensor_msgs/JointState          estimated q (position), q_dot (velocity)
+  /flexobs/tip_pose         geometry_msgs/PoseWithCovarianceStamped  end effector (rigid + elastic)
+  /flexobs/estimator_status flexobs_msgs/EstimatorStatus    counters, NIS, step time, latency
+and at ``diagnostics_period``: /diagnostics (diagnostic_msgs/DiagnosticArray).
+Service ~/reset (std_srvs/Trigger): the filter re-initialises on the next complete sample.
+Inputs (best effort, keep last ``sensor_qos_depth``): /flexobs/joint_angles (JointState,
+position), /flexobs/curvatures (CurvatureArray), /flexobs/measured_torques (JointState, effort).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections import deque
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
+from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
+
+from .params import ParameterError, Spec, declare_all
+from .pump import SubscriptionPump
+
+_D = EstimatorConfig()
+CORE_PARAMS = (
+    Spec("filter", _D.filter, "observer: 'reduced' (modified Craig-Bampton, the paper's) or 'full' "
+         "(full-order baseline, slow)", choices=("reduced", "full")),
+    Spec("mechanism", _D.mechanism, "mechanism YAML of the nominal model; empty = packaged six-bar"),
+    Spec("sample_dt", float(_D.sample_dt), "nominal measurement period [s]", 1e-4, 1.0),
+    Spec("n_substeps", int(_D.n_substeps), "RK4 substeps per measurement period", 1, 1000),
+    Spec("predictor", _D.predictor, "prediction: 'rk4' (paper), 'll' (local linearisation), "
+         "'auto' (rk4 if stable)", choices=("rk4", "ll", "auto")),
+    Spec("q_model", float(_D.q_model), "Q: model-error spectral density on the elastic "
+         "accelerations", 1e-20, 1e6),
+    Spec("q_model_rigid", float(_D.q_model_rigid), "Q: same on the ERLS accelerations "
+         "[(rad/s^2)^2 s]", 1e-20, 1e6),
+    Spec("sigma_scale_R", float(_D.sigma_scale_R), "R = diag((scale x Table-3 sigma)^2)", 1e-6, 1e6),
+    Spec("p0_q", float(_D.p0_q), "initial std of q [rad]", 1e-12, 10.0),
+    Spec("p0_u", float(_D.p0_u), "initial std of the elastic coordinates", 1e-12, 10.0),
+    Spec("p0_rate", float(_D.p0_rate), "initial std of the rates", 1e-12, 100.0),
+    Spec("gate", float(_D.gate), "NIS (chi-square) gate on updates; 0 = off", 0.0, 1e9),
+    Spec("max_gap", float(_D.max_gap), "a longer gap between samples [s] re-initialises the "
+         "filter", 1e-4, 3600.0),
+    Spec("torque_filter_hz", float(_D.torque_filter_hz), "low-pass of the measured torques [Hz]; "
+         "0 = off (paper)", 0.0, 1e4),
+    Spec("max_pending", int(_D.max_pending), "incomplete samples kept waiting for their parts", 1, 1000),
+    Spec("reset_on_divergence", bool(_D.reset_on_divergence), "re-initialise after a divergence"),
+    Spec("time_jump_parts", int(_D.time_jump_parts), "consecutive late parts taken as time going "
+         "back (reset)", 1, 100000),
+    Spec("converged_window", int(_D.converged_window), "accepted updates in the convergence NIS "
+         "window", 1, 100000),
+    Spec("converged_nis_factor", float(_D.converged_nis_factor), "converged: window mean NIS < "
+         "factor x dim(y)", 1e-3, 1e6),
+)
+NODE_PARAMS = (
+    Spec("frame_id", "world", "fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose"),
+    Spec("sensor_qos_depth", 10, "keep-last depth of the best-effort measurement subscriptions", 1, 1000),
+    Spec("diagnostics_period", 1.0, "period of /diagnostics [s]", 0.05, 60.0),
+    Spec("publish_covariance", True, "fill FlexState.covariance (state_dim^2 values)"),
+)
+PARAMS = CORE_PARAMS + NODE_PARAMS
+
+OUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=50)
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+class EstimatorNode(Node):
+    """See the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("flexobs_estimator", **kwargs)
+        self.p = p = declare_all(self, PARAMS)
+        try:
+            self.core = EstimatorCore(EstimatorConfig(**{s.name: p[s.name] for s in CORE_PARAMS}))
+        except ConfigError as e:
+            raise ParameterError(e.name, str(e).split(": ", 1)[-1]) from None
+        info = self.core.info()
+        self.info = info
+        self.joint_names = info["q_names"]
+        sensor_qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
+                                history=HistoryPolicy.KEEP_LAST, depth=p["sensor_qos_depth"])
+        self.pub_state = self.create_publisher(FlexState, "/flexobs/state", OUT_QOS)
+        self.pub_joints = self.create_publisher(JointState, "/flexobs/joint_states", OUT_QOS)
+        self.pub_tip = self.create_publisher(PoseWithCovarianceStamped, "/flexobs/tip_pose", OUT_QOS)
+        self.pub_status = self.create_publisher(EstimatorStatus, "/flexobs/estimator_status", OUT_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # the three measurement streams are served by a pump thread (pump.py: the executor's
+        # per-message overhead is too large at 1500 msg/s); services and timers by the executor
+        self.lock = threading.Lock()
+        self.pump = SubscriptionPump(self)
+        self.pump.create_subscription(JointState, "/flexobs/joint_angles",
+                                      lambda m: self._on("angles", m.header.stamp, m.name, m.position),
+                                      sensor_qos)
+        self.pump.create_subscription(CurvatureArray, "/flexobs/curvatures",
+                                      lambda m: self._on("curvatures", m.header.stamp, m.names,
+                                                         m.curvature), sensor_qos)
+        self.pump.create_subscription(JointState, "/flexobs/measured_torques",
+                                      lambda m: self._on("torques", m.header.stamp, m.name, m.effort),
+                                      sensor_qos)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.create_timer(p["diagnostics_period"], self._publish_diagnostics)
+        self._lat_window: deque[float] = deque(maxlen=5000)   # since the last diagnostics
+        self._n_out_window = 0
+        self._t_window = time.monotonic()
+        self._last_counts: dict = {}
+        self._last_error_logged = ""
+        self.latency_ms = math.nan
+        self.get_logger().info(
+            f"estimator ready: filter {info['filter_type']} ({info['predictor']}), state dim "
+            f"{info['state_dim']}, inputs {info['angle_names']} {info['curvature_names']} "
+            f"{info['torque_names']}")
+
+    # ------------------------------------------------------------------ inputs
+    def start(self) -> None:
+        """Start taking measurements (the pump thread)."""
+        self.pump.start()
+
+    def stop(self) -> None:
+        self.pump.stop()
+
+    def _on(self, kind, stamp, names, values) -> None:
+        with self.lock:
+            try:
+                for out in self.core.add(kind, _ns(stamp), names, values):
+                    self._publish(out)
+            except Exception as e:  # noqa: BLE001 - e.g. publishing while shutting down
+                if self.context.ok():
+                    self.get_logger().error(f"output failed: {type(e).__name__}: {e}",
+                                            throttle_duration_sec=1.0)
+                return
+            err = self.core.last_error
+        if err and err != self._last_error_logged:
+            self._last_error_logged = err
+            self.get_logger().error(f"filter step failed: {err}")
+
+    def _on_reset(self, request, response):
+        with self.lock:
+            self.core.reset()
+            self._last_counts = {}
+        self.get_logger().info("filter reset by ~/reset: re-initialising on the next sample")
+        response.success = True
+        response.message = "filter reset; it re-initialises on the next complete sample"
+        return response
+
+    # ------------------------------------------------------------------ outputs
+    def _publish(self, out: dict) -> None:
+        e, info = out["estimate"], self.info
+        sec, nsec = divmod(out["stamp_ns"], 1_000_000_000)
+        st = FlexState()
+        st.header.stamp.sec, st.header.stamp.nanosec = sec, nsec
+        st.header.frame_id = self.p["frame_id"]
+        st.p_names = info["p_names"]
+        st.p = e["p"].tolist()
+        st.p_dot = e["p_dot"].tolist()
+        st.q_names = info["q_names"]
+        st.q = e["q"].tolist()
+        st.q_dot = e["q_dot"].tolist()
+        st.tip_names = info["tip_names"]
+        st.tip_elastic = e["tip_elastic"].tolist()
+        st.tip_elastic_velocity = e["tip_elastic_velocity"].tolist()
+        if self.p["publish_covariance"]:
+            st.covariance = e["P"].ravel().tolist()
+        st.state_dim = info["state_dim"]
+        self.pub_state.publish(st)
+        now_ns = self.get_clock().now().nanoseconds
+        self.latency_ms = lat = (now_ns - out["stamp_ns"]) * 1e-6
+        js = JointState()
+        js.header.stamp = st.header.stamp
+        js.name = self.joint_names
+        js.position = st.q
+        js.velocity = st.q_dot
+        self.pub_joints.publish(js)
+        tp = PoseWithCovarianceStamped()
+        tp.header = st.header
+        pos = e["tip_position"]
+        tp.pose.pose.position.x, tp.pose.pose.position.y = float(pos[0]), float(pos[1])
+        yaw = float(e["tip_yaw"])
+        o = tp.pose.pose.orientation
+        o.z, o.w = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+        cov = np.zeros((6, 6))        # x y z roll pitch yaw; planar: z, roll, pitch exact
+        cov[:2, :2] = e["tip_position_cov"]
+        nq = len(info["q_names"])
+        cov[5, 5] = float(e["P"][nq - 1, nq - 1])
+        tp.pose.covariance = cov.ravel().tolist()
+        self.pub_tip.publish(tp)
+        self.pub_status.publish(self._status_msg(st.header, out, lat))
+        self._lat_window.append(lat)
+        self._n_out_window += 1
+
+    def _status_msg(self, header, out, lat) -> EstimatorStatus:
+        s = self.core.status(timing=False)
+        m = EstimatorStatus()
+        m.header = header
+        m.header.frame_id = ""
+        m.innovation = out["innovation"].tolist()
+        m.nis = float(s["nis"])
+        m.nis_mean = float(s["nis_mean"])
+        m.updates, m.predictions = s["updates"], s["predictions"]
+        m.rejected_nan = s["rejected_nan"] + s["nonfinite_parts"]
+        m.rejected_gated = s["rejected_gated"]
+        m.rejected_stale = s["late_parts"] + s["duplicate_parts"]
+        m.incomplete_samples = s["incomplete_dropped"]
+        m.step_time_ms = float(out["step_ms"])
+        m.latency_ms = float(lat)
+        m.diverged = bool(s["diverged"])
+        m.filter_type = s["filter_type"]
+        return m
+
+    def _publish_diagnostics(self) -> None:
+        with self.lock:
+            s = self.core.status()
+            now = time.monotonic()
+            span = max(now - self._t_window, 1e-9)
+            rate = self._n_out_window / span
+            lat = np.array(self._lat_window) if self._lat_window else np.array([math.nan])
+            self._lat_window.clear()
+            self._n_out_window, self._t_window = 0, now
+        watch = ("incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
+                 "bad_size_parts", "bad_name_parts", "divergences", "step_errors", "stale_resets")
+        new = {k: s[k] - self._last_counts.get(k, 0) for k in watch}
+        self._last_counts = {k: s[k] for k in watch}
+        d = DiagnosticStatus(name="flexobs_estimator: filter", hardware_id=self.info["filter_type"])
+        if s["diverged"] or new["divergences"] or new["step_errors"]:
+            d.level, d.message = DiagnosticStatus.ERROR, "diverged" if s["diverged"] or new["divergences"] \
+                else f"filter step errors: {s['last_error']}"
+        elif rate == 0:
+            d.level, d.message = DiagnosticStatus.STALE, "no complete samples"
+        elif any(new.values()) or not s["converged"]:
+            bad = [f"{k} +{v}" for k, v in new.items() if v]
+            d.level = DiagnosticStatus.WARN
+            d.message = ", ".join(bad + ([] if s["converged"] else ["not converged"]))
+        else:
+            d.level, d.message = DiagnosticStatus.OK, "converged"
+        d.level = bytes([d.level]) if isinstance(d.level, int) else d.level
+        values = {"rate_hz": f"{rate:.1f}",
+                  "latency_ms_median": f"{np.median(lat):.3f}",
+                  "latency_ms_p99": f"{np.percentile(lat, 99):.3f}",
+                  "latency_ms_max": f"{np.max(lat):.3f}",
+                  "step_ms_median": f"{s['step_ms_median']:.3f}",
+                  "step_ms_p99": f"{s['step_ms_p99']:.3f}",
+                  "nis": f"{s['nis']:.3f}", "nis_mean": f"{s['nis_mean']:.3f}",
+                  "nis_window_mean": f"{s['nis_window_mean']:.3f}",
+                  "converged": str(s["converged"]).lower(),
+                  "ever_converged": str(s["ever_converged"]).lower(),
+                  "diverged": str(s["diverged"]).lower(),
+                  "filter_type": s["filter_type"]}
+        for k in ("samples_estimated", "samples_complete", "parts_received", "incomplete_dropped",
+                  "late_parts", "duplicate_parts", "nonfinite_parts", "bad_size_parts",
+                  "bad_name_parts", "bad_kind_parts", "updates", "rejected_nan", "rejected_gated",
+                  "rejected_singular", "initializations", "stale_resets", "divergences",
+                  "time_jump_resets", "step_errors", "resets", "pending"):
+            values[k] = str(s[k])
+        d.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [d]
+        self.pub_diag.publish(arr)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    rc = 0
+    try:
+        node = EstimatorNode()
+        node.start()
+        while rclpy.ok() and node.pump.thread.is_alive():
+            rclpy.spin_once(node, timeout_sec=0.2)
+        if rclpy.ok():
+            rc = 1   # the pump died (logged)
+    except ParameterError as e:
+        get_logger("flexobs_estimator").fatal(str(e))
+        rc = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.stop()
+            s = node.core.status()
+            node.get_logger().info(
+                f"estimated {s['samples_estimated']} samples; incomplete dropped "
+                f"{s['incomplete_dropped']}, late {s['late_parts']}, duplicate {s['duplicate_parts']}, "
+                f"bad {s['bad_size_parts'] + s['nonfinite_parts'] + s['bad_name_parts']}; step "
+                f"median {s['step_ms_median']:.3f} ms, p99 {s['step_ms_p99']:.3f} ms")
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,47 @@
+# flexobs plant node parameters (plant_node --ros-args --params-file plant.yaml).
+# Every parameter is read-only (set at start) and validated: a bad value stops the node
+# with an error naming it. `/**` applies to the node under any name.
+/**:
+  ros__parameters:
+    # mechanism YAML file; empty = the packaged six-bar (paper sec. 4.1)
+    mechanism: ""
+    # payload mass x this factor in the plant (model mismatch) [-] [range 0 .. 100]
+    payload_factor: 1.0
+    # add Table-3 Gaussian noise to every sensor
+    noise: true
+    # seed of the sensor noise (same seed = same noise sequence) [range 0 .. 2.14748e+09]
+    seed: 0
+    # ADC resolution [bit] [range 4 .. 32]
+    adc_bits: 24
+    # ADC input range +-[V] [range 0.001 .. 1000]
+    adc_range: 10.0
+    # sample (publication) rate [Hz]; 1/rate must be a multiple of integration_step [range 1 ..
+    # 2000]
+    publish_rate: 500.0
+    # internal step of the truth integrator [s] [range 1e-06 .. 0.01]
+    integration_step: 0.0001
+    # 'reference': computed torques of the semicircle; 'external': torques from
+    # /flexobs/torque_commands [reference | external]
+    input_mode: "reference"
+    # duration of the semicircle motion [s] [range 0.1 .. 3600]
+    motion_duration: 3.0
+    # radius of the semicircle of the tip [m] [range 0.001 .. 1]
+    motion_radius: 0.15
+    # after the motion: 'hold' (zero torque, rings down) or 'repeat' (back and forth) [hold |
+    # repeat]
+    end_mode: "hold"
+    # stop publishing and exit after this simulated time [s]; 0 = run until shut down [range 0 ..
+    # 1e+06]
+    duration: 0.0
+    # fixed (ground) frame of the truth tip pose and FlexState
+    frame_id: "world"
+    # publish /flexobs/truth and /flexobs/truth/tip_pose
+    publish_truth: true
+    # before starting the clock, wait until this many subscriptions match each measurement topic
+    # (0 = start at once) [range 0 .. 100]
+    wait_for_subscribers: 0
+    # give up waiting for subscribers after this [s] and start [range 0 .. 3600]
+    wait_timeout: 60.0
+    # input_mode=reference: samples the simulation may run ahead of publication (absorbs
+    # integrator jitter; external mode is strictly causal) [range 1 .. 10000]
+    lead: 50

@@ -1,0 +1,325 @@
+"""Plant node: the simulated flexible mechanism, in real time, on ROS 2 topics.
+
+A thin adapter of :class:`flexobs_core.plant.Plant` (full-order model, Newmark at
+``integration_step``, Table-3 noise, ADC), which runs in a child process
+(:mod:`flexobs_plant.sim_worker`: the integrator takes most of a core).  A dedicated thread of
+the node paces publication to the wall clock on the monotonic clock: sample k, computed
+ahead, is published when its time comes, every topic of one sample with the same stamp
+``start + k / publish_rate`` (ROS system time at the start + simulation time).  The executor
+thread serves the command subscription.
+
+Topics (frames and QoS: README "ROS interface"):
+  /flexobs/joint_angles      sensor_msgs/JointState      measured angles (position) [rad]
+  /flexobs/curvatures        flexobs_msgs/CurvatureArray measured curvatures [1/m]
+  /flexobs/measured_torques  sensor_msgs/JointState      measured torques (effort) [N m]
+  /flexobs/truth             flexobs_msgs/FlexState      simulator ground truth (evaluation only)
+  /flexobs/truth/tip_pose    geometry_msgs/PoseStamped   true tip pose (evaluation only)
+  /flexobs/torque_commands   std_msgs/Float64MultiArray  (sub) input_mode=external: one value
+                             per actuator, NaN = no command (zero torque), wrong size rejected
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from flexobs_msgs.msg import CurvatureArray, FlexState
+
+from .params import ParameterError, Spec, declare_all
+
+SENSOR_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
+                        depth=10)
+TRUTH_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                       depth=100)
+COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
+                         depth=1)
+
+PARAMS = (
+    Spec("mechanism", "", "mechanism YAML file; empty = the packaged six-bar (paper sec. 4.1)"),
+    Spec("payload_factor", 1.0, "payload mass x this factor in the plant (model mismatch) [-]", 0.0, 100.0),
+    Spec("noise", True, "add Table-3 Gaussian noise to every sensor"),
+    Spec("seed", 0, "seed of the sensor noise (same seed = same noise sequence)", 0, 2**31 - 1),
+    Spec("adc_bits", 24, "ADC resolution [bit]", 4, 32),
+    Spec("adc_range", 10.0, "ADC input range +-[V]", 1e-3, 1e3),
+    Spec("publish_rate", 500.0, "sample (publication) rate [Hz]; 1/rate must be a multiple of "
+         "integration_step", 1.0, 2000.0),
+    Spec("integration_step", 1e-4, "internal step of the truth integrator [s]", 1e-6, 1e-2),
+    Spec("input_mode", "reference", "'reference': computed torques of the semicircle; 'external': "
+         "torques from /flexobs/torque_commands", choices=("reference", "external")),
+    Spec("motion_duration", 3.0, "duration of the semicircle motion [s]", 0.1, 3600.0),
+    Spec("motion_radius", 0.15, "radius of the semicircle of the tip [m]", 1e-3, 1.0),
+    Spec("end_mode", "hold", "after the motion: 'hold' (zero torque, rings down) or 'repeat' "
+         "(back and forth)", choices=("hold", "repeat")),
+    Spec("duration", 0.0, "stop publishing and exit after this simulated time [s]; 0 = run "
+         "until shut down", 0.0, 1e6),
+    Spec("frame_id", "world", "fixed (ground) frame of the truth tip pose and FlexState"),
+    Spec("publish_truth", True, "publish /flexobs/truth and /flexobs/truth/tip_pose"),
+    Spec("wait_for_subscribers", 0, "before starting the clock, wait until this many subscriptions "
+         "match each measurement topic (0 = start at once)", 0, 100),
+    Spec("wait_timeout", 60.0, "give up waiting for subscribers after this [s] and start", 0.0, 3600.0),
+    Spec("lead", 50, "input_mode=reference: samples the simulation may run ahead of publication "
+         "(absorbs integrator jitter; external mode is strictly causal)", 1, 10000),
+)
+
+
+def _yaw_quaternion(yaw: float):
+    return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+
+
+class PlantNode(Node):
+    """See the module docstring.  ``start()`` launches the real-time loop."""
+
+    def __init__(self, **kwargs):
+        super().__init__("flexobs_plant", **kwargs)
+        self.p = p = declare_all(self, PARAMS)
+        ratio = 1.0 / (p["publish_rate"] * p["integration_step"])
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ParameterError("publish_rate", f"1/publish_rate ({1 / p['publish_rate']:g} s) must be "
+                                 f"an integer multiple of integration_step ({p['integration_step']:g} s)")
+        from flexobs_core.full_model import FullModel
+        from flexobs_core.plant import sensor_layout
+        try:  # validate the mechanism here (fast); the worker builds the plant itself
+            mech = FullModel(p["mechanism"] or None, payload_factor=p["payload_factor"]).mech
+        except (OSError, ValueError) as e:
+            raise ParameterError("mechanism", f"cannot load {p['mechanism'] or 'six-bar'!r}: {e}") from e
+        angles, self.curv_names = sensor_layout(mech)
+        self.angle_names = [n for n, _ in angles]
+        self.torque_names = [a.name for a in mech.actuators]
+        self.mech_name = getattr(mech, "name", "") or "mechanism"
+        self.q_names = list(mech.q_names)
+        self.p_names = self.q_names + list(mech.u_labels)
+        self.period_ns = int(round(1e9 / p["publish_rate"]))
+        self.pub_angles = self.create_publisher(JointState, "/flexobs/joint_angles", SENSOR_QOS)
+        self.pub_curv = self.create_publisher(CurvatureArray, "/flexobs/curvatures", SENSOR_QOS)
+        self.pub_torque = self.create_publisher(JointState, "/flexobs/measured_torques", SENSOR_QOS)
+        if p["publish_truth"]:
+            self.pub_truth = self.create_publisher(FlexState, "/flexobs/truth", TRUTH_QOS)
+            self.pub_tip = self.create_publisher(PoseStamped, "/flexobs/truth/tip_pose", TRUTH_QOS)
+        self.create_subscription(Float64MultiArray, "/flexobs/torque_commands", self._on_command,
+                                 COMMAND_QOS)
+        self.n_published = 0
+        self.n_late = 0               # samples published more than one period after their time
+        self.max_lateness_ms = 0.0
+        self.commands_accepted = 0
+        self.commands_rejected = 0
+        self.failed: Exception | None = None
+        self.finished = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._start_worker()
+        self.get_logger().info(
+            f"plant ready: {self.mech_name}, {len(self.p_names)} dof, payload x{p['payload_factor']}, "
+            f"{p['publish_rate']:g} Hz, input {p['input_mode']}, end {p['end_mode']}, "
+            f"noise {'on (seed %d)' % p['seed'] if p['noise'] else 'off'}")
+
+    # ------------------------------------------------------------------ commands
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        n = len(self.torque_names)
+        if len(msg.data) != n:
+            self.commands_rejected += 1
+            self.get_logger().error(
+                f"/flexobs/torque_commands: {len(msg.data)} values, expected {n} "
+                f"({', '.join(self.torque_names)}): rejected", throttle_duration_sec=1.0)
+            return
+        if self.p["input_mode"] != "external":
+            self.get_logger().warning("torque command ignored: input_mode is 'reference'",
+                                      once=True)
+            return
+        self._command = np.array(msg.data, float)   # latched at the next sample
+        self.commands_accepted += 1
+
+    # ------------------------------------------------------------------ worker + loop
+    def _start_worker(self) -> None:
+        import multiprocessing as mp
+
+        from . import sim_worker
+        p = self.p
+        self.external = p["input_mode"] == "external"
+        self._command = np.full(len(self.torque_names), np.nan)
+        ctx = mp.get_context("spawn")   # never fork a process that runs DDS threads
+        self._conn, child = ctx.Pipe()
+        self._credits = ctx.Semaphore(0 if self.external else p["lead"])
+        self._proc = ctx.Process(target=sim_worker.run, name="flexobs_plant_sim", daemon=True,
+                                 args=(child, self._credits, {s.name: p[s.name] for s in PARAMS}))
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(120.0):
+            self._kill_worker()
+            raise RuntimeError("plant simulation process did not start within 120 s")
+        kind, info = self._conn.recv()
+        if kind != "ready":
+            self._kill_worker()
+            raise ParameterError("mechanism", f"plant simulation failed to start: {info}")
+        self._unpack = sim_worker.unpacker(info)
+
+    def _kill_worker(self) -> None:
+        proc = getattr(self, "_proc", None)
+        if proc is None:
+            return
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(3.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(3.0)
+        self._proc = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="plant_loop", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        self._kill_worker()   # unblocks the loop if it waits for a sample
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def _wait_for_subscribers(self) -> None:
+        want, t_end = self.p["wait_for_subscribers"], time.monotonic() + self.p["wait_timeout"]
+        if want <= 0:
+            return
+        pubs = (self.pub_angles, self.pub_curv, self.pub_torque)
+        while not self._stop.is_set():
+            counts = [pub.get_subscription_count() for pub in pubs]
+            if min(counts) >= want:
+                self.get_logger().info(f"{min(counts)} subscriber(s) matched: starting")
+                return
+            if time.monotonic() > t_end:
+                self.get_logger().warning(f"only {counts} subscriber(s) after "
+                                          f"{self.p['wait_timeout']:g} s: starting anyway")
+                return
+            time.sleep(0.02)
+
+    def _run(self) -> None:
+        try:
+            self._wait_for_subscribers()
+            self._loop()
+        except Exception as e:  # noqa: BLE001
+            if self.context.ok() and not self._stop.is_set():
+                self.get_logger().fatal(f"plant loop failed: {type(e).__name__}: {e}")
+                self.failed = e
+        finally:
+            self.finished.set()
+
+    def _loop(self) -> None:
+        period, conn, unpack = self.period_ns, self._conn, self._unpack
+        n_stop = int(round(self.p["duration"] * self.p["publish_rate"])) if self.p["duration"] > 0 else -1
+        if not self.external:   # let the worker fill its lead (bounded wait)
+            t_end = time.monotonic() + 2.0 + self.p["lead"] * period * 1e-9 * 5
+            while self._credits.get_value() > 0 and time.monotonic() < t_end:
+                time.sleep(0.005)
+        start_ros = self.get_clock().now().nanoseconds
+        start_mono = time.monotonic_ns()
+        self.start_stamp_ns = start_ros
+        k = 0
+        while not self._stop.is_set():
+            s = unpack(conn.recv_bytes())
+            due = start_mono + k * period
+            wait = due - time.monotonic_ns()
+            if wait > 0:
+                time.sleep(wait * 1e-9)
+            late_ns = time.monotonic_ns() - due
+            self._publish(s, start_ros + k * period)
+            if self.external:
+                conn.send(self._command)
+            else:
+                self._credits.release()
+            self.n_published += 1
+            if late_ns > period:
+                self.n_late += 1
+            self.max_lateness_ms = max(self.max_lateness_ms, late_ns * 1e-6)
+            if k == n_stop:
+                self.get_logger().info(f"duration {self.p['duration']:g} s reached")
+                break
+            k += 1
+
+    def _publish(self, s, stamp_ns: int) -> None:
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        ja = JointState()
+        ja.header.stamp.sec, ja.header.stamp.nanosec = sec, nsec
+        ja.name = self.angle_names
+        ja.position = s["angles"].tolist()
+        cu = CurvatureArray()
+        cu.header.stamp = ja.header.stamp
+        cu.header.frame_id = self.mech_name
+        cu.names = self.curv_names
+        cu.curvature = s["curvatures"].tolist()
+        tq = JointState()
+        tq.header.stamp = ja.header.stamp
+        tq.name = self.torque_names
+        tq.effort = s["torques"].tolist()
+        self.pub_angles.publish(ja)
+        self.pub_curv.publish(cu)
+        self.pub_torque.publish(tq)
+        if not self.p["publish_truth"]:
+            return
+        nq = len(self.q_names)
+        tr = FlexState()
+        tr.header.stamp = ja.header.stamp
+        tr.header.frame_id = self.p["frame_id"]
+        tr.p_names = self.p_names
+        tr.p = s["x"].tolist()
+        tr.p_dot = s["v"].tolist()
+        tr.q_names = self.q_names
+        tr.q = tr.p[:nq]
+        tr.q_dot = tr.p_dot[:nq]
+        tr.tip_names = ["tip_x", "tip_y"]
+        tr.tip_elastic = s["tip_elastic"].tolist()
+        tr.tip_elastic_velocity = s["tip_elastic_velocity"].tolist()
+        tr.state_dim = 2 * len(self.p_names)   # covariance left empty: this is the truth
+        self.pub_truth.publish(tr)
+        tp = PoseStamped()
+        tp.header = tr.header
+        tp.pose.position.x, tp.pose.position.y = float(s["tip"][0]), float(s["tip"][1])
+        o = tp.pose.orientation
+        o.x, o.y, o.z, o.w = _yaw_quaternion(float(s["x"][nq - 1]))
+        self.pub_tip.publish(tp)
+
+    def summary(self) -> str:
+        return (f"published {self.n_published} samples; {self.n_late} later than one period "
+                f"(max lateness {self.max_lateness_ms:.2f} ms); commands accepted "
+                f"{self.commands_accepted}, rejected {self.commands_rejected}")
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    rc = 0
+    try:
+        node = PlantNode()
+        node.start()
+        # spin until Ctrl-C / external shutdown, or the loop thread is done
+        while rclpy.ok() and not node.finished.is_set():
+            rclpy.spin_once(node, timeout_sec=0.1)
+        if node.failed is not None:
+            rc = 1
+    except ParameterError as e:
+        get_logger("flexobs_plant").fatal(str(e))
+        rc = 2
+    except RuntimeError as e:
+        get_logger("flexobs_plant").fatal(str(e))
+        rc = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.stop()
+            node.get_logger().info(node.summary())
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

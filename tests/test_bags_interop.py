@@ -121,12 +121,12 @@ def test_walker_rejects_truncated():
         bc.cdr_end(b"\x07\x07\x00\x00" + raw[4:], "flexobs_msgs/msg/FlexState")
 
 
-def _write_bag(path: Path, storage: str, msgs_by_type, fast=True):
+def _write_bag(path: Path, storage: str, msgs_by_type, fast=True, compress=False):
     """A bag through AtomicBag: each type on its own topic, from the rclpy messages."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     qos = bc.qos_from_rclpy(QoSProfile(depth=7, reliability=ReliabilityPolicy.BEST_EFFORT))
-    bag = bc.AtomicBag(path, storage)
+    bag = bc.AtomicBag(path, storage, compress)
     bag._fast &= fast
     t = 1_000_000_000
     for typename in msgs_by_type:
@@ -144,9 +144,11 @@ def sample_msgs():
     return {tn: _rclpy_msgs(tn, n=12, seed=7) for tn in TYPES}
 
 
-@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("storage", ["mcap", "mcap+zstd", "sqlite3"])
 def test_bag_reads_everywhere(tmp_path, storage, sample_msgs):
-    out = _write_bag(tmp_path / "bag", storage, sample_msgs)
+    compress = storage.endswith("+zstd")
+    storage = storage.split("+")[0]
+    out = _write_bag(tmp_path / "bag", storage, sample_msgs, compress=compress)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp dir left"
     total = sum(len(v) for v in sample_msgs.values())
     store = bc.typestore()

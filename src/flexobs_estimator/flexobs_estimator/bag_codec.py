@@ -67,12 +67,12 @@ class OfflineEstimator:
             self.close()
             raise
         self.sink: list[tuple[str, bytes]] = []
-        self.callbacks = {}
+        self.callbacks = {}         # topic -> (callback, takes raw CDR bytes?)
         self.inputs = {}            # topic -> (ros type, rclpy class)
         for sub in self.node.subscriptions:
             if sub.topic_name in NOT_OUTPUTS:
                 continue
-            self.callbacks[sub.topic_name] = sub.callback
+            self.callbacks[sub.topic_name] = (sub.callback, bool(getattr(sub, "raw", False)))
             self.inputs[sub.topic_name] = (ros_typename(sub.msg_type()), sub.msg_type)
         self.outputs = {}           # topic -> (ros type, QoSProfile)
         for pub in self.node.publishers:
@@ -94,9 +94,13 @@ class OfflineEstimator:
 
         return publish
 
+    def wants_raw(self, topic: str) -> bool:
+        return self.callbacks[topic][1]
+
     def feed(self, topic: str, msg) -> list[tuple[str, bytes]]:
-        """Hand one input message to the node; return what it published (topic, CDR)."""
-        self.callbacks[topic](msg)
+        """Hand one input message (rclpy message, or CDR bytes for a raw subscription) to the
+        node's callback for ``topic``; return what the node published (topic, CDR)."""
+        self.callbacks[topic][0](msg)
         out = list(self.sink)
         self.sink.clear()
         return out

@@ -42,6 +42,7 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Nodetype, Typestore
@@ -406,7 +407,7 @@ class AtomicBag:
     it closed cleanly. On error (or :meth:`abort`) the temp dir is removed: nothing that
     looks like a finished bag is left behind."""
 
-    def __init__(self, out: str | Path, storage: str = "mcap"):
+    def __init__(self, out: str | Path, storage: str = "mcap", compress: bool = False):
         self.out = Path(out)
         if storage not in STORAGES:
             raise BagError(f"unknown storage {storage!r} (mcap or sqlite3)")
@@ -418,6 +419,13 @@ class AtomicBag:
         self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=parent))
         self.writer = Writer(self.tmp / self.out.name, version=BAG_VERSION,
                              storage_plugin=STORAGES[storage])
+        if compress:
+            if storage != "mcap":
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                raise BagError("compression is for mcap storage only")
+            # zstd-compressed mcap chunks (rosbag2's mcap 'zstd' presets): the bag stays one
+            # plain mcap file that every reader opens, metadata says compression ''
+            self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self.writer.open()
         # rosbags' mcap writer spends ~4 us a message in small struct packs; the same record
         # is written in one pack when the storage is the known McapWriter (byte-identical

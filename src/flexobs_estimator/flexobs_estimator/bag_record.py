@@ -60,7 +60,8 @@ class Recorder:
     def __init__(self, out: str | Path, topics: list[str] | None = None, storage: str = "mcap",
                  *, context=None, node_name: str = "flexobs_recorder",
                  poll_period: float = 0.004, discovery_period: float = 0.1,
-                 depth: int = 1000, reserialize: bool = False, log=None):
+                 depth: int = 1000, reserialize: bool = False, compress: bool = False,
+                 log=None):
         import rclpy
 
         self.out = Path(out)
@@ -76,7 +77,7 @@ class Recorder:
         self._subs = []   # (topic, subscription, stats)
         self._pending: list = []   # (received ns, n, stats, raw) not yet written
         self._seq = 0
-        self.bag = AtomicBag(self.out, storage)  # fails early on a bad output path
+        self.bag = AtomicBag(self.out, storage, compress)  # fails early on a bad output path
         self._own_context = context is None
         try:
             if context is None:
@@ -266,8 +267,8 @@ def _yamlish(summary: dict) -> str:
 
 
 def record_cli(out: str, topics: list[str] | None, storage: str, duration: float | None,
-               as_json: bool = False, reserialize: bool = False) -> int:
-    rec = Recorder(out, topics, storage, reserialize=reserialize)
+               as_json: bool = False, reserialize: bool = False, compress: bool = False) -> int:
+    rec = Recorder(out, topics, storage, reserialize=reserialize, compress=compress)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, rec.request_stop)
     rec.log(f"writing {out} ({storage}); Ctrl-C to stop"

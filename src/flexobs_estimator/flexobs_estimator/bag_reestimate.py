@@ -73,6 +73,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                 raise BagError(f"the estimator node subscribes {sorted(est.inputs)}, "
                                f"bagtools expects {sorted(INPUT_TOPICS)}")
             classes = {t: cls for t, (_tn, cls) in est.inputs.items()}
+            raw_topics = {t: est.wants_raw(t) for t in est.inputs}
             t_setup = time.perf_counter() - t_wall
             writer = AtomicBag(out, storage)
             try:
@@ -90,7 +91,8 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                     # rclpy's decoder accepts some garbage: check the CDR structure first
                     try:
                         cdr_end(raw, INPUT_TOPICS[conn.topic])
-                        msg = rser.deserialize_message(bytes(raw), classes[conn.topic])
+                        msg = (bytes(raw) if raw_topics[conn.topic]
+                               else rser.deserialize_message(bytes(raw), classes[conn.topic]))
                     except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
                         raise BagError(f"bag {bag}: corrupt message #{n_in} on {conn.topic} "
                                        f"({' '.join(str(exc).split())[:120]})") from None

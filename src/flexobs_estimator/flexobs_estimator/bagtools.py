@@ -71,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="storage plugin (default: mcap, as Jazzy's ros2 bag record)")
     rec.add_argument("--duration", type=_positive, metavar="S",
                      help="stop after S seconds (default: until Ctrl-C)")
+    rec.add_argument("--compress", action="store_true",
+                     help="zstd-compress the mcap chunks (about half the size for flexobs data)")
     rec.add_argument("--reserialize", action="store_true",
                      help="decode and re-encode every message with rosbags (canonical bytes, "
                           "zeroed padding; ~10x the CPU). Default: check each message's CDR "
@@ -121,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         from .bag_record import record_cli
 
         return record_cli(args.output, args.topics, args.storage, args.duration, args.json,
-                          args.reserialize)
+                          args.reserialize, args.compress)
     if args.cmd == "play":
         from .bag_play import play_cli
 

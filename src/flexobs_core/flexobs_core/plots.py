@@ -88,9 +88,10 @@ def plot_study(res, out: Path, names=("q1", "q2", "q3")) -> list[Path]:
         fig, axs = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
         for k in range(n):
             lab = names[k] if key.startswith("q") else "xy"[k]
-            axs[0].plot(t, tr[key][:, k], lw=1, label=f"{lab} actual")
-            axs[0].plot(t, es[key][:, k], "--", lw=1, label=f"{lab} estimated")
-            axs[1].plot(t, es[key][:, k] - tr[key][:, k], lw=0.6, label=lab)
+            c = f"C{k}"
+            axs[0].plot(t, tr[key][:, k], color=c, lw=1.2, label=f"{lab} actual")
+            axs[0].plot(t, es[key][:, k], "--", color=c, lw=0.8, alpha=0.8, label=f"{lab} estimated")
+            axs[1].plot(t, es[key][:, k] - tr[key][:, k], color=c, lw=0.6, label=lab)
         axs[0].set(ylabel=unit, title=f"Fig. {fig_no}: {title}")
         axs[1].set(ylabel=f"error [{unit}]", xlabel="t [s]")
         axs[0].legend(fontsize=7, ncol=2)

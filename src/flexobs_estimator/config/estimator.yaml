@@ -46,8 +46,9 @@
     converged_nis_factor: 2.0
     # fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose
     frame_id: "world"
-    # keep-last depth of the best-effort measurement subscriptions [range 1 .. 1000]
-    sensor_qos_depth: 10
+    # keep-last depth of the best-effort measurement subscriptions (absorbs bursts of a late
+    # plant) [range 1 .. 1000]
+    sensor_qos_depth: 50
     # period of /diagnostics [s] [range 0.05 .. 60]
     diagnostics_period: 1.0
     # fill FlexState.covariance (state_dim^2 values)

@@ -333,6 +333,8 @@ def main(argv=None) -> int:
             procs["recorder"] = Proc("recorder", [py, "-m", "flexobs_estimator.bagtools", "record",
                                                   "-o", str(a.record)], a.log_dir, env)
         procs["plant"] = Proc("plant", plant_cmd, a.log_dir, env)
+        print("flexobs demo: started " + ", ".join(f"{n} (pid {p.p.pid})" for n, p in procs.items())
+              + f"; logs in {a.log_dir}", file=sys.stderr, flush=True)
         import rclpy as _rclpy
         from rclpy.signals import SignalHandlerOptions
         rclpy = _rclpy
@@ -358,6 +360,7 @@ def main(argv=None) -> int:
                 if mon.recv["/flexobs/state"]:
                     phase, t_first = "run", now
                     t_end = now + a.duration
+                    print(f"flexobs demo: running ({a.duration:g} s)", file=sys.stderr, flush=True)
                     cpu0 = {n: group_cpu_s(p.p.pid) for n, p in procs.items()}
                     cpu0["monitor"] = self_cpu_s()
                     first_ns = mon.recv["/flexobs/truth"][0][1] if mon.recv["/flexobs/truth"] \

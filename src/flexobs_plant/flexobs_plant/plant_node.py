@@ -20,6 +20,7 @@ Topics (frames and QoS: README "ROS interface"):
 from __future__ import annotations
 
 import math
+import subprocess
 import sys
 import threading
 import time
@@ -36,6 +37,7 @@ from std_msgs.msg import Float64MultiArray
 
 from flexobs_msgs.msg import CurvatureArray, FlexState
 
+from . import sim_worker
 from .params import ParameterError, Spec, declare_all
 
 SENSOR_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
@@ -141,38 +143,48 @@ class PlantNode(Node):
 
     # ------------------------------------------------------------------ worker + loop
     def _start_worker(self) -> None:
-        import multiprocessing as mp
-
-        from . import sim_worker
+        import json
         p = self.p
         self.external = p["input_mode"] == "external"
         self._command = np.full(len(self.torque_names), np.nan)
-        ctx = mp.get_context("spawn")   # never fork a process that runs DDS threads
-        self._conn, child = ctx.Pipe()
-        self._credits = ctx.Semaphore(0 if self.external else p["lead"])
-        self._proc = ctx.Process(target=sim_worker.run, name="flexobs_plant_sim", daemon=True,
-                                 args=(child, self._credits, {s.name: p[s.name] for s in PARAMS}))
-        self._proc.start()
-        child.close()
-        if not self._conn.poll(120.0):
+        cfg = json.dumps({s.name: p[s.name] for s in PARAMS})
+        self._proc = subprocess.Popen([sys.executable, "-m", "flexobs_plant.sim_worker", cfg],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+        line = self._proc.stdout.readline()   # blocks until the plant is built (seconds)
+        try:
+            head = json.loads(line)
+        except ValueError:
             self._kill_worker()
-            raise RuntimeError("plant simulation process did not start within 120 s")
-        kind, info = self._conn.recv()
-        if kind != "ready":
+            raise RuntimeError("plant simulation process failed to start (see its output above)") from None
+        if "ready" not in head:
             self._kill_worker()
-            raise ParameterError("mechanism", f"plant simulation failed to start: {info}")
-        self._unpack = sim_worker.unpacker(info)
+            raise ParameterError("mechanism", f"plant simulation failed to start: {head.get('error')}")
+        self._unpack = sim_worker.unpacker(head["ready"])
+        self._frame = 8 * sum(head["ready"].values())
+        self._credit = np.zeros(len(self.torque_names)).tobytes()
+        if not self.external:
+            self._proc.stdin.write(self._credit * p["lead"])
+
+    def _read_sample(self):
+        b = sim_worker._read_exact(self._proc.stdout, self._frame)
+        if b is None:
+            raise EOFError("plant simulation process exited")
+        return self._unpack(b)
 
     def _kill_worker(self) -> None:
         proc = getattr(self, "_proc", None)
         if proc is None:
             return
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(3.0)
-            if proc.is_alive():
-                proc.kill()
-                proc.join(3.0)
+        for f in (proc.stdin, proc.stdout):
+            try:
+                f.close()
+            except OSError:
+                pass
+        try:
+            proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(3.0)
         self._proc = None
 
     def start(self) -> None:
@@ -213,28 +225,23 @@ class PlantNode(Node):
             self.finished.set()
 
     def _loop(self) -> None:
-        period, conn, unpack = self.period_ns, self._conn, self._unpack
+        period, stdin = self.period_ns, self._proc.stdin
         n_stop = int(round(self.p["duration"] * self.p["publish_rate"])) if self.p["duration"] > 0 else -1
-        if not self.external:   # let the worker fill its lead (bounded wait)
-            t_end = time.monotonic() + 2.0 + self.p["lead"] * period * 1e-9 * 5
-            while self._credits.get_value() > 0 and time.monotonic() < t_end:
-                time.sleep(0.005)
+        if not self.external:   # let the worker fill (part of) its lead: bounded wait
+            time.sleep(min(2.0, self.p["lead"] * period * 1e-9))
         start_ros = self.get_clock().now().nanoseconds
         start_mono = time.monotonic_ns()
         self.start_stamp_ns = start_ros
         k = 0
         while not self._stop.is_set():
-            s = unpack(conn.recv_bytes())
+            s = self._read_sample()
             due = start_mono + k * period
             wait = due - time.monotonic_ns()
             if wait > 0:
                 time.sleep(wait * 1e-9)
             late_ns = time.monotonic_ns() - due
             self._publish(s, start_ros + k * period)
-            if self.external:
-                conn.send(self._command)
-            else:
-                self._credits.release()
+            stdin.write(self._command.tobytes() if self.external else self._credit)
             self.n_published += 1
             if late_ns > period:
                 self.n_late += 1

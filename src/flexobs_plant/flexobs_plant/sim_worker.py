@@ -1,24 +1,30 @@
 """The plant's simulation process (no ROS): ``Plant.advance()`` + ``measure()`` in a loop.
 
 The full-order truth takes most of a core at 500 Hz (20 Newmark steps of 0.1 ms per sample),
-so the node runs it in a child process (spawned, not forked: the parent has DDS threads) and
-keeps its own process for pacing and publishing, where the GIL never waits on the integrator.
+so the node runs it as a child process (``python -m flexobs_plant.sim_worker CONFIG_JSON``,
+started with subprocess: nothing of the node is re-imported) and keeps its own process for
+pacing and publishing, where the GIL never waits on the integrator.
 
-Flow control.  ``input_mode="reference"``: the motion does not depend on anything outside, so
-the worker may compute up to ``lead`` samples ahead of publication (a semaphore of credits,
-one released per published sample): this absorbs the integrator's jitter without changing any
-number.  ``"external"``: strictly causal, the worker advances sample k -> k+1 only when the
-node sends the torque command latched at the publication of sample k.
-
-Wire format: each sample is one float64 vector ``[t, angles, curvatures, torques, x, v, tip,
-tip_elastic, tip_elastic_velocity]`` (sizes in the ``ready`` header).
+Protocol over the child's stdin/stdout (binary, native float64):
+- child -> node: one JSON line ``{"ready": {field: size}}`` (or ``{"error": text}``), then one
+  frame per sample, the float64 vector ``[t, angles, curvatures, torques, x, v, tip,
+  tip_elastic, tip_elastic_velocity]`` (sizes from the header), sample 0 first;
+- node -> child: one *credit* per sample to compute, each the n_act float64 torque command
+  to apply over the next interval (used in ``input_mode="external"``, ignored otherwise).
+  In reference mode the node grants ``lead`` credits up front, so the simulation may run up to
+  ``lead`` samples ahead of publication (absorbs the integrator's jitter, changes no number);
+  in external mode it grants one per published sample, with the command latched at that
+  moment: strictly causal.
+The child exits when its stdin closes (the node went away).
 """
 from __future__ import annotations
 
-import os
 import signal
 
-import numpy as np
+if __name__ == "__main__":   # the node handles Ctrl-C and stops us: ignore it from the start
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+import numpy as np  # noqa: E402
 
 FIELDS = ("t", "angles", "curvatures", "torques", "x", "v", "tip", "tip_elastic",
           "tip_elastic_velocity")
@@ -54,34 +60,50 @@ def unpacker(sizes: dict):
     return unpack
 
 
-def run(conn, credits, cfg: dict) -> None:
-    """Entry point of the child process."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the node handles Ctrl-C and stops us
-    parent = os.getppid()
+def _read_exact(f, n: int) -> bytes | None:
+    buf = b""
+    while len(buf) < n:
+        chunk = f.read(n - len(buf))
+        if not chunk:
+            return None
+        buf += chunk
+    return buf
+
+
+def main(argv=None) -> int:
+    import json
+    import sys
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cfg = json.loads((argv or sys.argv[1:])[0])
+    out, inp = sys.stdout.buffer, sys.stdin.buffer
     try:
         plant = build_plant(cfg)
     except Exception as e:  # noqa: BLE001 - reported to the node, which exits with it
-        conn.send(("error", f"{type(e).__name__}: {e}"))
-        return
+        out.write((json.dumps({"error": f"{type(e).__name__}: {e}"}) + "\n").encode())
+        out.flush()
+        return 1
     s = plant.measure()
     sizes = {"t": 1, "angles": s.angles.size, "curvatures": s.curvatures.size,
              "torques": s.torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,
              "tip_elastic_velocity": 2}
-    conn.send(("ready", sizes))
+    n_act = len(plant.torque_names)
     external = cfg["input_mode"] == "external"
     try:
-        conn.send_bytes(pack(s))
+        out.write((json.dumps({"ready": sizes}) + "\n").encode())
+        out.write(pack(s))
+        out.flush()
         while True:
+            credit = _read_exact(inp, 8 * n_act)
+            if credit is None:
+                return 0
             if external:
-                cmd = conn.recv()
-                if cmd is None:
-                    return
-                plant.command(cmd)
-            else:
-                while not credits.acquire(timeout=0.5):
-                    if os.getppid() != parent:
-                        return
+                plant.command(np.frombuffer(credit, dtype=float))
             plant.advance()
-            conn.send_bytes(pack(plant.measure()))
-    except (EOFError, BrokenPipeError, ConnectionResetError, OSError):
-        return   # the node went away
+            out.write(pack(plant.measure()))
+            out.flush()
+    except (BrokenPipeError, ConnectionResetError):
+        return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,152 @@
+"""Plant node in-process (own rclpy context and DDS domain, bounded waits).
+
+Bad parameters are rejected at construction with a message naming them (before the
+simulation process starts); a short run publishes every topic with one stamp per sample; a
+wrong-size torque command is rejected and counted while the node keeps publishing.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from flexobs_msgs.msg import CurvatureArray, FlexState
+from flexobs_plant.params import ParameterError
+from flexobs_plant.plant_node import PARAMS, PlantNode
+
+DOMAIN = 150 + os.getpid() % 50
+WAIT_S = 90.0   # generous: spawning the simulation process takes seconds on a loaded machine
+
+
+@pytest.fixture
+def ctx():
+    c = rclpy.Context()
+    rclpy.init(context=c, domain_id=DOMAIN)
+    yield c
+    rclpy.try_shutdown(context=c)
+
+
+def make(ctx, **params):
+    return PlantNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+@pytest.mark.parametrize("name, value", [
+    ("payload_factor", -1.0), ("payload_factor", math.nan), ("adc_bits", 2), ("input_mode", "magic"),
+    ("end_mode", "loop"), ("publish_rate", 300.0), ("integration_step", 0.5), ("seed", -3),
+    ("mechanism", "/nonexistent/mechanism.yaml"), ("duration", -1.0), ("payload_factor", "heavy"),
+])
+def test_bad_parameter_rejected_naming_it(ctx, name, value):
+    with pytest.raises(ParameterError) as e:
+        make(ctx, **{name: value})
+    assert f"'{name}'" in str(e.value)
+    assert e.value.name == name
+
+
+def test_bad_parameter_exits_non_zero_with_its_name():
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    r = subprocess.run([sys.executable, "-m", "flexobs_plant.plant_node", "--ros-args", "-p",
+                        "adc_range:=-5.0"], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 2, r.stderr
+    assert "adc_range" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_every_parameter_documented_in_the_shipped_yaml():
+    from pathlib import Path
+
+    import yaml
+    f = Path(__file__).resolve().parents[1] / "config" / "plant.yaml"
+    shipped = yaml.safe_load(f.read_text())["/**"]["ros__parameters"]
+    assert set(shipped) == {s.name for s in PARAMS}
+    for s in PARAMS:
+        assert shipped[s.name] == pytest.approx(s.default) if isinstance(s.default, float) \
+            else shipped[s.name] == s.default, s.name
+        assert s.description
+
+
+def test_run_publishes_every_topic_with_one_stamp_per_sample(ctx):
+    node = make(ctx, duration=0.4, wait_for_subscribers=1, wait_timeout=WAIT_S)
+    sub = rclpy.create_node("plant_test_sub", context=ctx)
+    be = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
+    rel = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
+    got = {t: [] for t in ("angles", "curv", "torque", "truth", "tip")}
+    sub.create_subscription(JointState, "/flexobs/joint_angles", got["angles"].append, be)
+    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", got["curv"].append, be)
+    sub.create_subscription(JointState, "/flexobs/measured_torques", got["torque"].append, be)
+    sub.create_subscription(FlexState, "/flexobs/truth", got["truth"].append, rel)
+    sub.create_subscription(PoseStamped, "/flexobs/truth/tip_pose", got["tip"].append, rel)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(sub)
+    node.start()
+    t0 = time.monotonic()
+    try:
+        while not node.finished.is_set() and time.monotonic() - t0 < WAIT_S:
+            ex.spin_once(timeout_sec=0.05)
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 1.0:
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        node.stop()
+        ex.shutdown()
+        sub.destroy_node()
+        node.destroy_node()
+    assert node.finished.is_set(), f"plant did not finish within {WAIT_S} s"
+    assert node.failed is None
+    n = 201   # samples 0..200 of 0.4 s at 500 Hz
+    assert node.n_published == n
+    stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
+    truth = [stamp(m) for m in got["truth"]]
+    assert len(truth) == n
+    assert all(b - a == 2_000_000 for a, b in zip(truth, truth[1:], strict=False))
+    for k in ("angles", "curv", "torque", "tip"):
+        s = [stamp(m) for m in got[k]]
+        assert len(s) >= 0.9 * n and set(s) <= set(truth), k
+    a, c, t, tr = got["angles"][0], got["curv"][0], got["torque"][0], got["truth"][0]
+    assert list(a.name) == ["q1", "q2", "q3"] and len(a.position) == 3
+    assert list(c.names) == ["gamma1", "gamma2", "gamma4"] and len(c.curvature) == 3
+    assert list(t.name) == ["T1", "T2", "T3"] and len(t.effort) == 3
+    assert tr.header.frame_id == "world" and len(tr.p) == len(tr.p_names) == 30
+    assert list(tr.q_names) == ["q1", "q2", "q3"] and len(tr.tip_elastic) == 2
+    # measured angles are the true ones + Table-3 noise
+    assert abs(a.position[0] - tr.q[0]) < 0.05
+
+
+def test_wrong_size_command_rejected_node_alive(ctx):
+    node = make(ctx, input_mode="external", wait_for_subscribers=0)
+    pubnode = rclpy.create_node("plant_test_cmd", context=ctx)
+    pub = pubnode.create_publisher(Float64MultiArray, "/flexobs/torque_commands", 10)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(pubnode)
+    node.start()
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < WAIT_S and not (node.commands_rejected >= 1
+                                                      and node.commands_accepted >= 1):
+            # one at a time: the command subscription keeps only the latest (depth 1)
+            for data in ([1.0, 2.0], [0.0, math.nan, 0.0]):
+                pub.publish(Float64MultiArray(data=data))
+                for _ in range(5):
+                    ex.spin_once(timeout_sec=0.02)
+        n0 = node.n_published
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 0.5:
+            ex.spin_once(timeout_sec=0.02)
+    finally:
+        node.stop()
+        ex.shutdown()
+        pubnode.destroy_node()
+        node.destroy_node()
+    assert node.commands_rejected >= 1 and node.commands_accepted >= 1
+    assert node.failed is None and node.n_published > n0 > 0   # still publishing

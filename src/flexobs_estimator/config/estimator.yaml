@@ -17,9 +17,9 @@
     # auto]
     predictor: "auto"
     # Q: model-error spectral density on the elastic accelerations [range 1e-20 .. 1e+06]
-    q_model: 1e-06
+    q_model: 1.0e-06
     # Q: same on the ERLS accelerations [(rad/s^2)^2 s] [range 1e-20 .. 1e+06]
-    q_model_rigid: 1e-06
+    q_model_rigid: 1.0e-06
     # R = diag((scale x Table-3 sigma)^2) [range 1e-06 .. 1e+06]
     sigma_scale_R: 1.0
     # initial std of q [rad] [range 1e-12 .. 10]

@@ -1,0 +1,208 @@
+"""Estimator node in-process (own rclpy context and DDS domain, parameter overrides, bounded
+waits): bad parameters rejected naming them; malformed measurements (wrong sizes, NaN,
+duplicate and out-of-order stamps) counted in the status and /diagnostics and skipped while
+the node keeps estimating; ~/reset re-initialises the filter.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from flexobs_estimator.estimator_node import PARAMS, EstimatorNode
+from flexobs_estimator.params import ParameterError
+from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
+
+DOMAIN = 100 + os.getpid() % 50
+WAIT_S = 60.0
+Q_STAR = [1.08, 2.64, 4.71]   # the six-bar's reference configuration [rad]
+T0 = 1_000_000_000_000        # 1000 s
+DT = 2_000_000
+
+
+@pytest.fixture
+def ctx():
+    c = rclpy.Context()
+    rclpy.init(context=c, domain_id=DOMAIN)
+    yield c
+    rclpy.try_shutdown(context=c)
+
+
+def make(ctx, **params):
+    return EstimatorNode(context=ctx,
+                         parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+@pytest.mark.parametrize("name, value", [
+    ("filter", "ukf"), ("predictor", "euler"), ("max_pending", 0), ("sample_dt", -2e-3),
+    ("gate", -1.0), ("q_model", math.inf), ("mechanism", "/nonexistent/six_bar.yaml"),
+    ("max_gap", 1e-4), ("n_substeps", "twenty"), ("diagnostics_period", 0.0),
+])
+def test_bad_parameter_rejected_naming_it(ctx, name, value):
+    with pytest.raises(ParameterError) as e:
+        make(ctx, **{name: value})
+    assert f"'{name}'" in str(e.value) and e.value.name == name
+
+
+def test_bad_parameter_exits_non_zero_with_its_name():
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    r = subprocess.run([sys.executable, "-m", "flexobs_estimator.estimator_node", "--ros-args",
+                        "-p", "filter:=kalman"], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 2, r.stderr
+    assert "'filter'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_shipped_yaml_documents_every_parameter():
+    import yaml
+    f = Path(__file__).resolve().parents[1] / "config" / "estimator.yaml"
+    shipped = yaml.safe_load(f.read_text())["/**"]["ros__parameters"]
+    assert set(shipped) == {s.name for s in PARAMS}
+    for s in PARAMS:
+        v = shipped[s.name]
+        assert (v == pytest.approx(s.default)) if isinstance(s.default, float) else v == s.default, s.name
+
+
+def test_params_helper_is_the_plant_copy():
+    here = Path(__file__).resolve().parents[1] / "flexobs_estimator" / "params.py"
+    plant = Path(__file__).resolve().parents[2] / "flexobs_plant" / "flexobs_plant" / "params.py"
+    assert here.read_text() == plant.read_text()
+
+
+class Rig:
+    """The estimator node + a test node publishing measurements and collecting outputs."""
+
+    def __init__(self, ctx, **params):
+        self.node = make(ctx, diagnostics_period=0.2, **params)
+        self.t = rclpy.create_node("estimator_test_rig", context=ctx)
+        be = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+        rel = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+        self.pa = self.t.create_publisher(JointState, "/flexobs/joint_angles", be)
+        self.pc = self.t.create_publisher(CurvatureArray, "/flexobs/curvatures", be)
+        self.pt = self.t.create_publisher(JointState, "/flexobs/measured_torques", be)
+        self.states, self.status, self.diag, self.joints, self.tips = [], [], [], [], []
+        self.t.create_subscription(FlexState, "/flexobs/state", self.states.append, rel)
+        self.t.create_subscription(EstimatorStatus, "/flexobs/estimator_status", self.status.append, rel)
+        self.t.create_subscription(JointState, "/flexobs/joint_states", self.joints.append, rel)
+        self.t.create_subscription(PoseWithCovarianceStamped, "/flexobs/tip_pose", self.tips.append, rel)
+        self.t.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 10)
+        self.reset = self.t.create_client(Trigger, "/flexobs_estimator/reset")
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.t)
+        self.node.start()
+        self.wait(lambda: self.pa.get_subscription_count() and self.pt.get_subscription_count()
+                  and self.pc.get_subscription_count(), "estimator subscriptions")
+
+    def spin(self, s=0.05):
+        t_end = time.monotonic() + s
+        while time.monotonic() < t_end:
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def wait(self, cond, what, timeout=WAIT_S):
+        t_end = time.monotonic() + timeout
+        while not cond():
+            assert time.monotonic() < t_end, f"timed out ({timeout} s) waiting for {what}"
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def send(self, k, angles=None, curv=None, torques=None, parts="act", stamp=None):
+        s = T0 + k * DT if stamp is None else stamp
+        sec, nsec = divmod(s, 10**9)
+        if "a" in parts:
+            m = JointState(name=["q1", "q2", "q3"], position=angles or Q_STAR)
+            m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+            self.pa.publish(m)
+        if "c" in parts:
+            m = CurvatureArray(names=["gamma1", "gamma2", "gamma4"], curvature=curv or [0.0] * 3)
+            m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+            self.pc.publish(m)
+        if "t" in parts:
+            m = JointState(name=["T1", "T2", "T3"], effort=torques or [0.0] * 3)
+            m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+            self.pt.publish(m)
+        self.spin(0.01)
+
+    def last_diag(self) -> dict:
+        d = self.diag[-1].status[0]
+        return {kv.key: kv.value for kv in d.values} | {"_level": d.level, "_message": d.message}
+
+    def close(self):
+        self.node.stop()
+        self.ex.shutdown()
+        self.t.destroy_node()
+        self.node.destroy_node()
+
+
+def test_malformed_measurements_counted_and_skipped_node_alive(ctx):
+    rig = Rig(ctx)
+    try:
+        for k in range(5):
+            rig.send(k)
+        rig.wait(lambda: len(rig.states) >= 5, "5 estimates")
+        bad_curv = [0.0, math.nan, 0.0]
+        rig.send(5, angles=[1.0, 2.0])                            # wrong size
+        rig.send(6, curv=bad_curv)                                # NaN
+        rig.send(7, torques=[0.0, 0.0, 0.0, 1.0])                 # wrong size
+        rig.send(3)                                               # out of order (late)
+        rig.send(4)                                               # duplicate of a filtered one
+        rig.send(8, parts="a")
+        rig.send(8, parts="a")                                    # duplicate part, pending stamp
+        rig.send(8, parts="ct")
+        for k in range(9, 14):
+            rig.send(k)
+        rig.wait(lambda: rig.states and rig.states[-1].header.stamp.nanosec == (T0 + 13 * DT) % 10**9,
+                 "the estimate of sample 13")
+        rig.spin(0.5)   # a diagnostics period
+        st = rig.status[-1]
+        d = rig.last_diag()
+        assert d["bad_size_parts"] == "2" and d["nonfinite_parts"] == "1"
+        assert d["late_parts"] == "6" and d["duplicate_parts"] == "1"
+        assert d["incomplete_dropped"] == "3"   # samples 5, 6, 7 never completed
+        assert d["samples_estimated"] == str(5 + 1 + 5) == str(len(rig.states))
+        assert st.rejected_stale == 7 and st.rejected_nan == 1 and st.incomplete_samples == 3
+        assert not st.diverged and st.filter_type == "reduced"
+        assert rig.node.pump.thread.is_alive()
+        # outputs are named and sized
+        s = rig.states[-1]
+        assert list(s.q_names) == ["q1", "q2", "q3"] and s.state_dim == 2 * len(s.p)
+        assert len(s.covariance) == s.state_dim ** 2 and s.header.frame_id == "world"
+        j = rig.joints[-1]
+        assert list(j.name) == ["q1", "q2", "q3"] and len(j.position) == len(j.velocity) == 3
+        assert abs(j.position[0] - Q_STAR[0]) < 0.05
+        tp = rig.tips[-1]
+        assert tp.pose.covariance[0] > 0 and tp.pose.covariance[7] > 0 and tp.pose.covariance[35] > 0
+    finally:
+        rig.close()
+
+
+def test_reset_service_reinitialises(ctx):
+    rig = Rig(ctx)
+    try:
+        for k in range(10):
+            rig.send(k)
+        rig.wait(lambda: len(rig.status) >= 10, "10 statuses")
+        assert rig.status[-1].updates == 9
+        rig.wait(lambda: rig.reset.service_is_ready(), "the ~/reset service")
+        fut = rig.reset.call_async(Trigger.Request())
+        rig.wait(fut.done, "the ~/reset response")
+        assert fut.result().success and "reset" in fut.result().message
+        n = len(rig.status)
+        rig.send(3)          # older than before the reset: accepted again
+        rig.send(4)
+        rig.wait(lambda: len(rig.status) >= n + 2, "estimates after the reset")
+        assert rig.status[n].updates == 0 and rig.status[n + 1].updates == 1
+        assert rig.status[n].rejected_stale == 0
+    finally:
+        rig.close()

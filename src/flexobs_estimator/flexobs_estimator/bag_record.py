@@ -18,8 +18,11 @@ then renamed to its final name.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -78,16 +81,19 @@ class Recorder:
         self._pending: list = []   # (received ns, n, stats, raw) not yet written
         self._seq = 0
         self.bag = AtomicBag(self.out, storage, compress)  # fails early on a bad output path
+        _raise_priority()
         self._own_context = context is None
         try:
-            if context is None:
-                from rclpy.signals import SignalHandlerOptions
+            # the DDS participant is made at init or at the first node: profile around both
+            with _fastdds_profile() if context is None else contextlib.nullcontext():
+                if context is None:
+                    from rclpy.signals import SignalHandlerOptions
 
-                context = rclpy.Context()
-                rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-            self.context = context
-            self.node = rclpy.create_node(node_name, context=context,
-                                          start_parameter_services=False)
+                    context = rclpy.Context()
+                    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+                self.context = context
+                self.node = rclpy.create_node(node_name, context=context,
+                                              start_parameter_services=False)
         except BaseException:
             self.bag.abort()
             raise
@@ -254,6 +260,74 @@ class Recorder:
 
     def request_stop(self, *_args) -> None:
         self._stop.set()
+
+
+# Fast DDS shared-memory transport with a deep port queue (default 512 descriptors, shared
+# by all of a participant's readers): a burst from a late publisher (e.g. 0.3 s of 5 topics at
+# 500 Hz) no longer overflows it while the recorder's threads wait for a core. Only for the
+# recorder's own participant, and only if the user has not set a Fast DDS profile file.
+_FASTDDS_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>flexobs_recorder_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>4194304</segment_size>
+      <port_queue_capacity>8192</port_queue_capacity>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>flexobs_recorder_udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="flexobs_recorder" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>flexobs_recorder_shm</transport_id>
+        <transport_id>flexobs_recorder_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
+
+
+@contextlib.contextmanager
+def _fastdds_profile():
+    keys = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+    if (any(os.environ.get(k) for k in keys)
+            or os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp"
+            or os.environ.get("FLEXOBS_RECORD_DDS_PROFILE", "1") == "0"):
+        yield
+        return
+    fd, path = tempfile.mkstemp(prefix="flexobs-recorder-", suffix=".xml")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(_FASTDDS_XML)
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = path
+        yield
+    finally:
+        os.environ.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+
+
+def _raise_priority(step: int = 10) -> None:
+    """Best-effort topics lose samples when the recorder's DDS threads are starved while the
+    publisher bursts (a late plant catching up): take the CPU first when data comes. The
+    recorder needs ~10 % of a core, so this costs the others little. Needs privileges (root
+    or CAP_SYS_NICE); otherwise it stays as it is. FLEXOBS_RECORD_NICE=0 disables it."""
+    try:
+        step = int(os.environ.get("FLEXOBS_RECORD_NICE", step))
+    except ValueError:
+        return
+    if step <= 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(-20, os.getpriority(os.PRIO_PROCESS, 0) - step))
+    except OSError:
+        pass
 
 
 def _sort_key(item):

@@ -30,11 +30,28 @@ INPUT_TOPICS = {
 }
 
 
+def default_params_file() -> Path | None:
+    """The estimator's shipped parameter file (what ``./flexobs demo`` starts the node with)."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        f = Path(get_package_share_directory("flexobs_estimator")) / "config" / "estimator.yaml"
+        if f.is_file():
+            return f
+    except Exception:  # noqa: BLE001 - not on the ament index
+        pass
+    f = Path(__file__).resolve().parents[1] / "config" / "estimator.yaml"
+    return f if f.is_file() else None
+
+
 def load_params(path: str | None) -> dict:
     """Estimator parameters from YAML: a flat mapping, or a ROS 2 params file
-    ``{<node or /**>: {ros__parameters: {...}}}`` (the first node entry is used)."""
+    ``{<node or /**>: {ros__parameters: {...}}}`` (the first node entry is used).
+    No file: the shipped config/estimator.yaml, as the demo uses."""
     if not path:
-        return {}
+        path = default_params_file()
+        if path is None:
+            return {}
     import yaml
 
     p = Path(path)

@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="bag directory to create (must not exist)")
     ree.add_argument("--params", metavar="FILE",
                      help="estimator parameters, YAML: a flat mapping or a ROS 2 params file "
-                          "(<node>: ros__parameters: ...)")
+                          "(<node>: ros__parameters: ...); default: the shipped "
+                          "config/estimator.yaml, as ./flexobs demo uses")
     ree.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
                      help="storage plugin of OUT (default: mcap)")
     ree.add_argument("--json", action="store_true", help="print a JSON summary on stdout")

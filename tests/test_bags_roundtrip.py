@@ -1,0 +1,240 @@
+"""Round trips through bags (issue 7 acceptance):
+
+1. record the demo (`./flexobs demo --record DIR`): every published sample is in the bag;
+2. re-estimate the bag offline: the estimates equal the live estimator's, stamp for stamp;
+3. play the sample bag (bags/) into a fresh estimator node at real speed: its outputs equal
+   the offline re-estimation of the same samples;
+4. re-estimation is deterministic.
+
+"Equal" is byte-identical CDR for /flexobs/state, /flexobs/joint_states and /flexobs/tip_pose,
+and field-identical EstimatorStatus except its wall-clock fields (step_time_ms, latency_ms).
+A live estimator on a busy machine can miss samples (best-effort sensor topics, bounded
+queues); it then filters a different sequence of samples than the offline run over the whole
+bag, and from the first missed sample on the estimates differ. So the live outputs are
+compared (a) with the whole-bag re-estimation up to the first sample the live node missed,
+and (b) all of them with the re-estimation of exactly the samples the live node estimated
+(the bag's measurements filtered to its output stamps): same samples -> same estimates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexobs_estimator import bag_common as bc
+from flexobs_estimator.bag_reestimate import INPUT_TOPICS, default_params_file, reestimate
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "bags" / "semicircle_3s"
+OUTPUTS = ("/flexobs/state", "/flexobs/joint_states", "/flexobs/tip_pose",
+           "/flexobs/estimator_status")
+WALL_CLOCK = {"step_time_ms", "latency_ms"}
+DROP_COUNTERS = {"incomplete_samples", "rejected_stale"}
+
+
+def _stamp(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def by_stamp(bag: Path, topics) -> dict[str, dict[int, tuple[bytes, object]]]:
+    store = bc.typestore()
+    out: dict = {t: {} for t in topics}
+    with bc.BagReader(bag) as reader:
+        for conn, _ts, raw in reader.messages([t for t in topics if t in reader.topics]):
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            out[conn.topic][_stamp(msg)] = (bytes(raw), msg)
+    return out
+
+
+def filtered_inputs(bag: Path, stamps: set[int], out: Path) -> Path:
+    """The bag's measurement messages whose stamp is in ``stamps`` (same log times, QoS)."""
+    store = bc.typestore()
+    with bc.BagReader(bag) as reader:
+        dst = bc.AtomicBag(out)
+        for t in INPUT_TOPICS:
+            dst.add_topic(t, reader.topics[t].msgtype, reader.offered_qos(t))
+        for conn, ts, raw in reader.messages(INPUT_TOPICS):
+            if _stamp(store.deserialize_cdr(raw, conn.msgtype)) in stamps:
+                dst.write(conn.topic, ts, bytes(raw))
+        return dst.close()
+
+
+def _fields(msg) -> dict:
+    return {n: getattr(msg, n) for n, _ in bc.typestore().fielddefs[msg.__msgtype__][1]}
+
+
+def _equal(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype.kind == "f" or b.dtype.kind == "f":
+        return a.shape == b.shape and bool(np.array_equal(a, b, equal_nan=True))
+    return bool(np.array_equal(a, b))
+
+
+def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
+    """Live vs offline outputs at ``stamps``: bytes for the estimates, fields for the status."""
+    for topic in OUTPUTS:
+        for s in stamps:
+            assert s in offline[topic], f"{topic}: no offline output at stamp {s}"
+            (lraw, lmsg), (oraw, omsg) = live[topic][s], offline[topic][s]
+            if topic != "/flexobs/estimator_status":
+                assert lraw == oraw, f"{topic} differs at stamp {s}:\n{lmsg}\n{omsg}"
+                continue
+            lf, of = _fields(lmsg), _fields(omsg)
+            for name in lf:
+                if name in WALL_CLOCK | set(ignore):
+                    continue
+                assert _equal(lf[name], of[name]), \
+                    f"status.{name} differs at stamp {s}: live {lf[name]} offline {of[name]}"
+
+
+def check_against_live(bag: Path, tmp: Path) -> dict:
+    """(a) + (b) of the module docstring for a bag holding measurements and live outputs."""
+    live = by_stamp(bag, OUTPUTS)
+    meas = by_stamp(bag, INPUT_TOPICS)
+    complete = sorted(set.intersection(*(set(v) for v in meas.values())))
+    # estimates whose four outputs are all in the bag (the last may be cut by the stop)
+    live_stamps = sorted(set.intersection(*(set(live[t]) for t in OUTPUTS)))
+    assert live_stamps, "the live estimator published nothing"
+    for topic in OUTPUTS:
+        assert len(live[topic]) - len(live_stamps) <= 1, f"{topic}: not one output per estimate"
+    assert set(live_stamps) <= set(complete), "live estimates of samples missing in the bag"
+    # (a) whole bag: equal up to the first sample the live node missed
+    whole = tmp / "whole"
+    summary = reestimate(bag, whole)
+    offline = by_stamp(whole, OUTPUTS)
+    assert sorted(offline["/flexobs/state"]) == complete
+    missed = [s for s in complete if s not in live["/flexobs/state"]]
+    prefix = [s for s in live_stamps if not missed or s < missed[0]]
+    assert_same_outputs(live, offline, prefix)
+    # (b) exactly the live node's samples: equal everywhere
+    same = filtered_inputs(bag, set(live_stamps), tmp / "same_in")
+    reestimate(same, tmp / "same_out")
+    offline_same = by_stamp(tmp / "same_out", OUTPUTS)
+    assert sorted(offline_same["/flexobs/state"]) == live_stamps
+    assert_same_outputs(live, offline_same, live_stamps, ignore=DROP_COUNTERS)
+    return {"samples": len(complete), "live": len(live_stamps), "prefix_equal": len(prefix),
+            "all_equal_same_samples": len(live_stamps), "speed_x_realtime":
+            summary["speed_x_realtime"]}
+
+
+def _domain() -> int:
+    return 100 + (os.getpid() + 53) % 100
+
+
+@pytest.fixture(scope="module")
+def demo_bag(tmp_path_factory):
+    """`./flexobs demo --duration 3 --record DIR`: the default 3 s semicircle, recorded."""
+    d = tmp_path_factory.mktemp("demo")
+    bag = d / "bag"
+    res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "3",
+                          "--record", str(bag), "--json", "--log-dir", str(d / "logs"),
+                          "--domain-id", str(_domain())],
+                         capture_output=True, text=True, timeout=600)
+    summary = json.loads(res.stdout) if res.stdout.strip().startswith("{") else {}
+    assert bag.is_dir(), f"demo exit {res.returncode}, no bag:\n{res.stderr[-3000:]}"
+    return bag, summary, res
+
+
+def test_demo_recording_is_complete(demo_bag):
+    bag, summary, res = demo_bag
+    meta = json.loads(
+        __import__("yaml").safe_load((bag / "metadata.yaml").read_text())
+        ["rosbag2_bagfile_information"]["custom_data"]["flexobs.recorder"])
+    assert meta["lost"] == 0, f"recorder saw gaps: {meta['topics']}"
+    with bc.BagReader(bag) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    # the plant publishes a sample's five topics one after the other: when it is stopped the
+    # last sample may be cut short (one topic more than the others)
+    n = counts["/flexobs/truth"]
+    for t in (*INPUT_TOPICS, "/flexobs/truth/tip_pose"):
+        assert abs(counts[t] - n) <= 1, counts
+    assert max(counts[t] for t in OUTPUTS) - min(counts[t] for t in OUTPUTS) <= 1, counts
+    if summary:
+        assert abs(n - summary["samples_published"]) <= 1, (counts, summary["samples_published"])
+        assert abs(counts["/flexobs/state"] - summary["samples_estimated"]) <= 1
+
+
+def test_reestimate_equals_live_demo(demo_bag, tmp_path):
+    bag, _summary, _res = demo_bag
+    result = check_against_live(bag, tmp_path)
+    print("demo vs re-estimation:", result)
+
+
+def test_reestimate_deterministic(tmp_path):
+    src = SAMPLE if SAMPLE.is_dir() else pytest.skip("no sample bag")
+    a = reestimate(src, tmp_path / "a")
+    b = reestimate(src, tmp_path / "b")
+    assert a["outputs"] == b["outputs"]
+
+    def msgs(p):
+        with bc.BagReader(p) as r:
+            return [(c.topic, ts, bytes(raw)) for c, ts, raw in r.messages()]
+
+    assert msgs(tmp_path / "a") == msgs(tmp_path / "b")
+
+
+def test_sample_bag(tmp_path):
+    """bags/: the default 3 s semicircle with measurements, truth and estimates; the live
+    estimates in it equal the re-estimation."""
+    if not SAMPLE.is_dir():
+        pytest.skip("no sample bag")
+    with bc.BagReader(SAMPLE) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        span = (reader.reader.end_time - reader.reader.start_time) / 1e9
+    assert set(counts) == {*INPUT_TOPICS, "/flexobs/truth", "/flexobs/truth/tip_pose", *OUTPUTS}
+    assert counts["/flexobs/truth"] == 1501 and 2.9 < span < 3.5
+    assert sum(p.stat().st_size for p in SAMPLE.iterdir()) < 6e6
+    check_against_live(SAMPLE, tmp_path)
+
+
+def test_play_into_estimator_node(tmp_path):
+    """Play the sample bag's measurements into a fresh estimator node at real speed."""
+    if not SAMPLE.is_dir():
+        pytest.skip("no sample bag")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(_domain() + 1), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    py = sys.executable
+    params = default_params_file()
+    reestimate(SAMPLE, tmp_path / "warm")   # numba caches compiled: the node starts warm
+    est = subprocess.Popen([py, "-m", "flexobs_estimator.estimator_node", "--ros-args",
+                            "--params-file", str(params)], env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    rec = subprocess.Popen([py, "-m", "flexobs_estimator.bagtools", "record", "-o",
+                            str(tmp_path / "live"), "--topics", *OUTPUTS], env=env,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(3.0)    # node up, recorder subscribed (the node's publishers exist at start)
+        play = subprocess.run([py, "-m", "flexobs_estimator.bagtools", "play", str(SAMPLE),
+                               "--topics", *INPUT_TOPICS, "--wait-for-subscribers", "60"],
+                              env=env, capture_output=True, text=True, timeout=120)
+        assert play.returncode == 0, play.stderr
+        time.sleep(1.5)
+    finally:
+        for p in (est, rec):
+            p.send_signal(signal.SIGINT)
+        est_out = est.communicate(timeout=30)[0]
+        _rec_out, rec_err = rec.communicate(timeout=30)
+    assert rec.returncode == 0, rec_err
+    # a bag of the measurements played + the node's outputs
+    merged = tmp_path / "merged"
+    dst = bc.AtomicBag(merged)
+    with bc.BagReader(SAMPLE) as a, bc.BagReader(tmp_path / "live") as b:
+        for t in INPUT_TOPICS:
+            dst.add_topic(t, a.topics[t].msgtype, a.offered_qos(t))
+        for t in OUTPUTS:
+            dst.add_topic(t, b.topics[t].msgtype, b.offered_qos(t))
+        items = [(ts, c.topic, bytes(r)) for c, ts, r in a.messages(INPUT_TOPICS)]
+        items += [(ts, c.topic, bytes(r)) for c, ts, r in b.messages()]
+    for ts, topic, raw in sorted(items):
+        dst.write(topic, ts, raw)
+    dst.close()
+    result = check_against_live(merged, tmp_path)
+    assert result["live"] > 0.5 * result["samples"], (result, est_out[-2000:])
+    print("play vs re-estimation:", result)

@@ -12,6 +12,13 @@ axes), M_G = sum_l theta_dot_l T_l^T W_l T_l (beam.gyro_matrix), C = alpha M + b
 -T on the reaction link's node).  Because every node of a link rotates with the link
 angle, M = T^T M_loc T with a *constant* block-diagonal M_loc; we rotate X instead
 (X_loc = T X), so no element matrix is rotated at run time.
+
+Backends (``FullModel(..., backend=...)``): ``"numpy"`` is the reference implementation
+below; ``"numba"`` evaluates ``matrices``/``accel`` (and the kinematics) with the kernels of
+``fast_kernels`` — the same equations, exploiting that M_loc, K_loc, W_loc, D_loc are
+banded and P is 0/1 — to round-off agreement.  Default ``None``: $FLEXOBS_BACKEND if set,
+else numba when importable.  The numba path reads M_loc, K_loc, W_loc, D_loc, P and A_act
+once at construction: after changing any of them in place call ``refresh()``.
 """
 from __future__ import annotations
 
@@ -19,6 +26,7 @@ import numpy as np
 from scipy import linalg as sla
 
 from . import beam
+from . import fast_kernels as fk
 from .kinematics import Kinematics, KinState
 from .mechanism import Mechanism, load_mechanism
 
@@ -33,7 +41,7 @@ class FullModel:
     """Eq. 2 of the paper for a Mechanism: matrices, accelerations, energy, modes, outputs."""
 
     def __init__(self, mech: Mechanism | str | None = None, payload_factor: float = 1.0,
-                 E_scale: float = 1.0, damping: bool = True):
+                 E_scale: float = 1.0, damping: bool = True, backend: str | None = None):
         if mech is None or isinstance(mech, str):
             mech = load_mechanism(mech)
         if not np.isfinite(payload_factor) or payload_factor < 0:
@@ -41,7 +49,8 @@ class FullModel:
         if not np.isfinite(E_scale) or E_scale <= 0:
             raise ValueError(f"E_scale must be positive, got {E_scale}")
         self.mech = mech
-        self.kin = Kinematics(mech)
+        self.kin = Kinematics(mech, backend=backend)
+        self.backend = self.kin.backend
         self.payload_factor = float(payload_factor)
         self.n_q, self.n_u = mech.n_q, mech.n_u
         self.n = self.n_q + self.n_u
@@ -96,6 +105,69 @@ class FullModel:
         self.tip_s = mech.links[self.tip_link].point_s[ts]
         self.tip_u = np.array([mech.udof(self.tip_node, 0), mech.udof(self.tip_node, 1)])
         self._curv = [self._curvature_stencil(s) for s in mech.sensors if s.type == "curvature"]
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Re-read M_loc, K_loc, W_loc, D_loc, P, A_act into the numba backend's structures."""
+        if self.backend != "numba":
+            self._pack = None
+            self.fast_newmark_step = None
+            return
+        mats = [np.ascontiguousarray(m, float) for m in (self.Mloc, self.Kloc, self.Wloc, self.Dloc)]
+        mask = np.zeros(mats[0].shape, bool)
+        for m in mats:
+            mask |= m != 0.0
+        rows, cols = np.nonzero(mask)              # row-major: a CSR pattern shared by all four
+        indptr = np.zeros(mask.shape[0] + 1, np.int64)
+        np.cumsum(np.bincount(rows, minlength=mask.shape[0]), out=indptr[1:])
+        indices = cols.astype(np.int64)
+        mdat, kdat, wdat, ddat = (np.ascontiguousarray(m[rows, cols]) for m in mats)
+        # T P as a column list: entry value = a cos(th) + b sin(th) + d of its node's link
+        P = np.asarray(self.P, float)
+        ptr, prow, pa, pb, pd = [0], [], [], [], []
+        for j in range(P.shape[1]):
+            acc: dict[int, list[float]] = {}
+            for d in np.nonzero(P[:, j])[0]:
+                pv = float(P[d, j])
+                nd, comp = divmod(int(d), 3)
+                if comp == 0:    # global x: link-axes x gets c, y gets -s
+                    parts = [(3 * nd, pv, 0.0, 0.0), (3 * nd + 1, 0.0, -pv, 0.0)]
+                elif comp == 1:  # global y: x gets s, y gets c
+                    parts = [(3 * nd, 0.0, pv, 0.0), (3 * nd + 1, pv, 0.0, 0.0)]
+                else:
+                    parts = [(3 * nd + 2, 0.0, 0.0, pv)]
+                for r, a, b, c in parts:
+                    e = acc.setdefault(r, [0.0, 0.0, 0.0])
+                    e[0] += a
+                    e[1] += b
+                    e[2] += c
+            for r in sorted(acc):
+                prow.append(r)
+                pa.append(acc[r][0])
+                pb.append(acc[r][1])
+                pd.append(acc[r][2])
+            ptr.append(len(prow))
+        # P_l^T A P_l = sum over CSR entries k = (r, c) and P_l entries e in row r, f in row c
+        # of v_e a_k v_f into the (n x n) output at flat index (n_q + col e) n + n_q + col f
+        ecol = np.repeat(np.arange(P.shape[1]), np.diff(ptr))
+        by_row: dict[int, list[int]] = {}
+        for e, r in enumerate(prow):
+            by_row.setdefault(r, []).append(e)
+        n, nq = self.n, self.n_q
+        tri = []
+        for r in range(mask.shape[0]):
+            for k in range(indptr[r], indptr[r + 1]):
+                for e in by_row.get(r, ()):
+                    for f in by_row.get(int(indices[k]), ()):
+                        tri.append(((nq + ecol[e]) * n + nq + ecol[f], e, f, k))
+        tri = np.array(sorted(tri), np.int64).reshape(-1, 4)
+        kin = self.kin
+        self._pack = fk.pack(
+            [kin._t_pair, kin._t_link, kin._drv_link, kin._drv_ref, kin.node_link,
+             indptr, indices, ptr, prow, *tri.T, [self.A_act.shape[1]]],
+            [kin._t_s, kin._t_sign, kin._const, kin.node_s,
+             mdat, kdat, wdat, ddat, pa, pb, pd, self.A_act])
+        self.fast_newmark_step = self._newmark_step_numba
 
     # ------------------------------------------------------------ helpers
     def rotate_rows(self, z: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -121,6 +193,8 @@ class FullModel:
     # ------------------------------------------------------------ eq. 2
     def matrices(self, q: np.ndarray, qd: np.ndarray):
         """M_bar(q), C_bar(q, q_dot), K_bar(q), F_bar(q) (n x n_act) of eq. 2."""
+        if self._pack is not None:
+            return self._matrices_numba(q, qd)
         st = self.kin.state(q)
         z = st.z
         X = np.hstack([st.S, self.P])
@@ -137,6 +211,8 @@ class FullModel:
 
     def accel(self, x: np.ndarray, xd: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """x_ddot from eq. 2: M_bar x_ddot = F_bar tau - C_bar x_dot - K_bar x."""
+        if self._pack is not None:
+            return self._accel_numba(x, xd, tau)
         q, qd, u, ud = x[: self.n_q], xd[: self.n_q], x[self.n_q:], xd[self.n_q:]
         st = self.kin.state(q)
         z = st.z
@@ -153,6 +229,69 @@ class FullModel:
         rhs[self.n_q:] -= Pl.T @ (self.Kloc @ ub)
         M_bar = Xl.T @ (self.Mloc @ Xl)
         return np.linalg.solve(M_bar, rhs)
+
+    # ------------------------------------------------------------ numba backend
+    def _vec(self, a, n: int, what: str) -> np.ndarray:
+        a = np.ascontiguousarray(a, float)
+        if a.shape != (n,):
+            raise ValueError(f"{what} must have shape ({n},), got {a.shape}")
+        return a
+
+    def _matrices_numba(self, q, qd):
+        kin = self.kin
+        q = np.asarray(q, float)
+        qd = self._vec(qd, self.n_q, "q_dot")
+        key = q.tobytes()
+        st = kin._last
+        if st is not None and key == kin._last_key:
+            return fk.model_matrices(st.z, st.Z, st.Phi_z, qd, *self._pack)
+        if q.shape != (self.n_q,):
+            raise ValueError(f"q must be {self.n_q} finite values, got {q!r}")
+        z, Pz, Z, S, status, res, qf, M, C, K, F = fk.state_matrices(
+            q, qd, kin._warm, kin._warm_piv, 1e-12, 30, *self._pack)
+        if status:
+            kin._raise(status, res, qf, q)
+        kin._store(q, key, z, Pz, Z, S)
+        return M, C, K, F
+
+    def _accel_numba(self, x, xd, tau):
+        kin = self.kin
+        x = self._vec(x, self.n, "x")
+        xd = self._vec(xd, self.n, "x_dot")
+        tau = self._vec(tau, self.A_act.shape[1], "tau")
+        q = x[: self.n_q]
+        key = q.tobytes()
+        st = kin._last
+        if st is not None and key == kin._last_key:
+            a, info = fk.model_accel(st.z, st.Z, st.Phi_z, x, xd, tau, *self._pack)
+        else:
+            z, Pz, Z, S, status, res, qf, a, info = fk.state_accel(
+                q, x, xd, tau, kin._warm, kin._warm_piv, 1e-12, 30, *self._pack)
+            if status:
+                kin._raise(status, res, qf, q)
+            kin._store(q, key, z, Pz, Z, S)
+        if info != 0:
+            raise np.linalg.LinAlgError("Singular matrix (M_bar)")
+        return a
+
+    def _newmark_step_numba(self, x, v, a, tau, h, beta, gamma, iters):
+        """One integrators.Newmark step in one kernel call (``fast_newmark_step``).
+
+        Same algorithm as Newmark's generic path (matrices at the prediction, one linear solve
+        per pass), but M + gamma h C + beta h^2 K is assembled directly from the nodal
+        matrices.  Returns (x, v, a, finite)."""
+        n = self.n
+        if x.shape != (n,) or v.shape != (n,) or a.shape != (n,):
+            raise ValueError(f"x, v, a must have shape ({n},)")
+        tau = self._vec(tau, self.A_act.shape[1], "tau")
+        kin = self.kin
+        x, v, a, status, res, qf, info = fk.newmark_step(
+            x, v, a, tau, h, beta, gamma, iters, kin._warm, kin._warm_piv, 1e-12, 30, *self._pack)
+        if status:
+            kin._raise(status, res, qf, qf)
+        if info == 1:
+            raise np.linalg.LinAlgError("Singular matrix (Newmark iteration matrix)")
+        return x, v, a, info == 0
 
     def rhs(self, t: float, y: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """State-space right-hand side, y = [x; x_dot]."""

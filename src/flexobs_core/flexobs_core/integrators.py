@@ -10,10 +10,18 @@
   matrices vary on the slow rigid-motion time scale), then one linear solve
   (M + gamma h C + beta h^2 K) a_{n+1} = F tau - C v~ - K x~  gives a_{n+1}.
   ``corrector_iterations`` re-evaluates the matrices at the new state (fixed point).
+
+Speed (the plant runs this in real time): a model may offer ``fast_newmark_step(x, v, a,
+tau, h, beta, gamma, iters) -> (x, v, a, finite)`` doing this same step in one call
+(FullModel with the numba backend: one kernel that assembles M + gamma h C + beta h^2 K
+directly from the nodal matrices).  Otherwise (numpy backend, other models) the step
+below runs with preallocated work vectors and a LAPACK dgesv solve.  The state arrays
+``x``, ``v``, ``a`` are fresh arrays after every step (safe to keep a reference).
 """
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv
 
 
 def rk4_step(f, t: float, y: np.ndarray, h: float, u) -> np.ndarray:
@@ -51,22 +59,39 @@ class Newmark:
             if tau0 is None else np.asarray(tau0, float)
         self.t = float(t0)
         self.a = model.accel(self.x, self.v, tau0)
+        self._fast = getattr(model, "fast_newmark_step", None)
+        self._buf = [np.empty(n) for _ in range(4)]  # x~, v~ and work for the generic step
 
     def step(self, tau: np.ndarray) -> None:
         """Advance one step h with the actuator torques tau held over the step."""
+        h, b, g = self.h, self.beta, self.gamma
+        if self._fast is not None:
+            x, v, a, ok = self._fast(self.x, self.v, self.a, tau, h, b, g, self.iters)
+        else:
+            x, v, a, ok = self._step_generic(np.asarray(tau, float))
+        if not ok:
+            raise FloatingPointError(f"integration diverged at t={self.t:.6f}")
+        self.x, self.v, self.a = x, v, a
+        self.t += h
+
+    def _step_generic(self, tau):
         h, b, g, nq = self.h, self.beta, self.gamma, self.nq
         x, v, a = self.x, self.v, self.a
-        x_t = x + h * v + (0.5 - b) * h * h * a      # parts of x_{n+1}, v_{n+1} known now
-        v_t = v + (1 - g) * h * a
-        x_p, v_p = x + h * v + 0.5 * h * h * a, v + h * a  # explicit prediction
+        x_t, v_t, x_p, v_p = self._buf   # parts of x_{n+1}, v_{n+1} known now; prediction
+        np.add(x, h * v, out=x_p)
+        np.add(x_p, (0.5 - b) * h * h * a, out=x_t)
+        np.add(x_p, 0.5 * h * h * a, out=x_p)
+        np.add(v, (1 - g) * h * a, out=v_t)
+        np.add(v, h * a, out=v_p)
+        cg, cb = g * h, b * h * h
         for _ in range(self.iters + 1):
             M, C, K, F = self.model.matrices(x_p[:nq], v_p[:nq])
-            A = M + g * h * C + b * h * h * K
+            A = M + cg * C + cb * K
             rhs = F @ tau - C @ v_t - K @ x_t
-            a_new = np.linalg.solve(A, rhs)
-            x_p = x_t + b * h * h * a_new
-            v_p = v_t + g * h * a_new
-        if not (np.all(np.isfinite(x_p)) and np.all(np.isfinite(v_p))):
-            raise FloatingPointError(f"integration diverged at t={self.t:.6f}")
-        self.x, self.v, self.a = x_p, v_p, a_new
-        self.t += h
+            _, _, a_new, info = _dgesv(A, rhs, overwrite_a=1, overwrite_b=1)
+            if info > 0:
+                raise np.linalg.LinAlgError("Singular matrix (Newmark iteration matrix)")
+            x_p = x_t + cb * a_new
+            v_p = v_t + cg * a_new
+        ok = bool(np.isfinite(x_p).all() and np.isfinite(v_p).all())
+        return x_p, v_p, a_new, ok

@@ -1,0 +1,197 @@
+"""The numba backend of the full model against the numpy reference (same results).
+
+Relative agreement is measured per matrix/vector: max |a - b| / max |a|.  The closure is
+solved to a residual of 1e-12 by both backends from different warm starts, so a few 1e-12
+is the floor; the acceptance bound is 1e-10 (trajectories 1e-9).
+"""
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from flexobs_core import fast_kernels as fk  # noqa: E402
+from flexobs_core.full_model import FullModel  # noqa: E402
+from flexobs_core.integrators import Newmark  # noqa: E402
+from flexobs_core.kinematics import Kinematics, KinematicsError  # noqa: E402
+from flexobs_core.mechanism import load_mechanism, mechanism_from_dict  # noqa: E402
+from flexobs_core.simulate import simulate_open_loop  # noqa: E402
+from flexobs_core.trajectory import ReferenceMotion  # noqa: E402
+
+TOL = 1e-10
+
+
+def rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    scale = np.max(np.abs(a))
+    return np.max(np.abs(a - b)) / (scale if scale > 0 else 1.0)
+
+
+def single_link_dict(n_el=6, L=0.5):
+    return {
+        "name": "single", "material": {"E": 69e9, "rho": 2700.0},
+        "points": {"O": [0, 0], "T": [L, 0]},
+        "links": [{"name": "b", "points": ["O", "T"], "elements": n_el, "diameter": 0.01}],
+        "joints": [{"point": "O", "links": ["b"], "ground": True}],
+        "coordinates": [{"name": "q", "link": "b", "point": "O"}],
+        "actuators": [{"name": "T", "link": "b", "point": "O"}],
+        "masses": [{"link": "b", "point": "O", "mass": 0.1, "inertia": 1e-3}],
+        "payload": {"link": "b", "point": "T", "mass": 0.2},
+        "tip": {"link": "b", "point": "T"},
+        "damping": {"type": "rayleigh", "zeta": 0.02, "f_low_hz": 10, "f_high_hz": 500},
+        "q_star": [0.3],
+    }
+
+
+@pytest.fixture(scope="module")
+def six_bar():
+    return FullModel(backend="numpy"), FullModel(backend="numba")
+
+
+@pytest.fixture(scope="module")
+def reference(six_bar):
+    return ReferenceMotion(six_bar[0], dt_grid=2e-2)
+
+
+def compare_models(fa, fb, samples):
+    """Every public eq. 2 quantity at (q, qd, u, ud, tau) samples: worst relative difference."""
+    worst = {}
+
+    def note(name, a, b):
+        worst[name] = max(worst.get(name, 0.0), rel(a, b))
+
+    for q, qd, u, ud, tau in samples:
+        for name, a, b in zip("MCKF", fa.matrices(q, qd), fb.matrices(q, qd), strict=True):
+            note(name, a, b)
+        x, xd = np.r_[q, u], np.r_[qd, ud]
+        note("accel", fa.accel(x, xd, tau), fb.accel(x, xd, tau))
+        sa, sb = fa.kin.state(q), fb.kin.state(q)
+        for name in ("z", "Z", "S", "Phi_z"):
+            note(name, getattr(sa, name), getattr(sb, name))
+        note("Sdot", fa.kin.Sdot(sa, qd), fb.kin.Sdot(sb, qd))
+        note("Sdot_qdot", fa.kin.Sdot_qdot(sa, qd), fb.kin.Sdot_qdot(sb, qd))
+        note("tip", fa.tip_position(x), fb.tip_position(x))
+        # cached state (second call at the same q) must give the same numbers
+        for name, a, b in zip("MCKF", fa.matrices(q, qd), fb.matrices(q, qd), strict=True):
+            note(name, a, b)
+    return worst
+
+
+def test_backends_agree_along_the_semicircle(six_bar, reference):
+    fa, fb = six_bar
+    rng = np.random.default_rng(3)
+    samples = []
+    for t in np.sort(rng.uniform(0.0, reference.duration, 12)):
+        q = reference.q(t)
+        qd = reference.qd(t) + 0.5 * rng.standard_normal(fa.n_q)
+        samples.append((q, qd, 2e-4 * rng.standard_normal(fa.n_u), 5e-2 * rng.standard_normal(fa.n_u),
+                        rng.standard_normal(fa.n_q)))
+    worst = compare_models(fa, fb, samples)
+    assert max(worst.values()) < TOL, worst
+
+
+def test_backends_agree_on_a_refined_mesh():
+    mech = load_mechanism(refine=2)
+    fa, fb = FullModel(mech, backend="numpy"), FullModel(mech, backend="numba")
+    assert fb.n_u > 27
+    rng = np.random.default_rng(4)
+    samples = [(mech.q_star + 0.05 * rng.standard_normal(fa.n_q), rng.standard_normal(fa.n_q),
+                1e-4 * rng.standard_normal(fa.n_u), 1e-2 * rng.standard_normal(fa.n_u),
+                rng.standard_normal(fa.n_q)) for _ in range(10)]
+    worst = compare_models(fa, fb, samples)
+    assert max(worst.values()) < TOL, worst
+
+
+def test_backends_agree_on_a_single_link():
+    mech = mechanism_from_dict(single_link_dict())
+    fa, fb = FullModel(mech, backend="numpy"), FullModel(mech, backend="numba")
+    rng = np.random.default_rng(5)
+    samples = [(rng.uniform(-3, 3, 1), rng.standard_normal(1), 1e-4 * rng.standard_normal(fa.n_u),
+                1e-2 * rng.standard_normal(fa.n_u), rng.standard_normal(1)) for _ in range(10)]
+    worst = compare_models(fa, fb, samples)
+    assert max(worst.values()) < TOL, worst
+    fqa, _ = fa.modes(clamped=True)
+    fqb, _ = fb.modes(clamped=True)
+    assert rel(fqa, fqb) < TOL
+
+
+def test_short_simulation_same_trajectory(six_bar, reference):
+    fa = FullModel(backend="numpy")
+    fb = FullModel(backend="numba")
+    ra = simulate_open_loop(fa, reference, t_end=0.05)
+    rb = simulate_open_loop(fb, reference, t_end=0.05)
+    assert ra.x.shape == rb.x.shape == (26, 30)
+    assert rel(ra.x, rb.x) < 1e-9 and rel(ra.v, rb.v) < 1e-9
+    assert rel(ra.x[:, 3:], rb.x[:, 3:]) < 1e-9          # the elastic part on its own scale
+    assert rel(ra.tip_elastic, rb.tip_elastic) < 1e-9
+    assert np.max(np.abs(ra.x[:, 3:])) > 1e-7           # something elastic actually happened
+
+
+def test_newmark_fast_path_matches_generic_with_corrector(reference):
+    fa, fb = FullModel(backend="numpy"), FullModel(backend="numba")
+    x0 = np.r_[reference.q(0.5), np.zeros(fa.n_u)]
+    v0 = np.r_[reference.qd(0.5), np.zeros(fa.n_u)]
+    ia = Newmark(fa, 1e-4, x0=x0, v0=v0, tau0=reference.torque(0.5), corrector_iterations=1)
+    ib = Newmark(fb, 1e-4, x0=x0, v0=v0, tau0=reference.torque(0.5), corrector_iterations=1)
+    assert ia._fast is None and ib._fast is not None
+    for k in range(200):
+        tau = reference.torque(0.5 + k * 1e-4)
+        ia.step(tau)
+        ib.step(tau)
+    assert rel(ia.x, ib.x) < 1e-9 and rel(ia.v, ib.v) < 1e-9 and rel(ia.a, ib.a) < 1e-8
+    assert ia.t == ib.t
+    x_keep = ib.x
+    ib.step(tau)
+    assert ib.x is not x_keep                            # fresh state arrays every step
+
+
+def test_large_jumps_and_explicit_guess_follow_the_same_branch(six_bar):
+    fa, fb = six_bar
+    q0 = fa.mech.q_star
+    for dq in ([0.45, 0.0, 0.0], [-0.3, 0.25, 0.1], [0.0, 0.0, 0.0]):
+        q = q0 + np.array(dq)
+        assert rel(fa.kin.state(q).z, fb.kin.state(q).z) < TOL
+        assert rel(fa.kin.solve(q), fb.kin.solve(q)) < TOL
+        z = fa.kin.solve(q)
+        assert rel(fa.kin.solve(q, z_guess=z + 1e-3), fb.kin.solve(q, z_guess=z + 1e-3)) < TOL
+
+
+def test_errors_are_the_same(six_bar):
+    fa, fb = six_bar
+    for fm in (fa, fb):
+        with pytest.raises(ValueError):
+            fm.kin.state(np.array([np.nan, 0.0, 0.0]))
+        with pytest.raises(ValueError):
+            fm.kin.state(np.zeros(2))
+        with pytest.raises(KinematicsError, match="did not converge"):
+            fm.kin.solve(fm.mech.q_star + 0.1, tol=1e-30, max_iter=3)
+        np.testing.assert_allclose(fm.kin.state(fm.mech.q_star + 0.1).z,  # usable after it
+                                   fa.kin.solve(fa.mech.q_star + 0.1), rtol=0, atol=1e-10)
+    with pytest.raises(ValueError):
+        fb.matrices(fb.mech.q_star, np.zeros(2))
+    with pytest.raises(ValueError):
+        fb.accel(np.zeros(30), np.zeros(30), np.zeros(2))
+
+
+def test_backend_selection(monkeypatch):
+    mech = mechanism_from_dict(single_link_dict(2))
+    assert FullModel(mech).backend == "numba"           # default when numba is importable
+    assert FullModel(mech, backend="numpy").backend == "numpy"
+    assert Kinematics(mech, backend="numpy").backend == "numpy"
+    monkeypatch.setenv("FLEXOBS_BACKEND", "numpy")
+    assert FullModel(mech).backend == "numpy"
+    assert FullModel(mech, backend="numba").backend == "numba"   # explicit wins
+    with pytest.raises(ValueError):
+        FullModel(mech, backend="fortran")
+    assert fk.resolve_backend("auto") == "numpy"
+
+
+def test_refresh_after_changing_the_nodal_matrices():
+    mech = mechanism_from_dict(single_link_dict())
+    fa, fb = FullModel(mech, backend="numpy"), FullModel(mech, backend="numba")
+    for fm in (fa, fb):
+        fm.Mloc = fm.Mloc * 1.1
+        fm.Dloc = fm.alpha * fm.Mloc + fm.beta * fm.Kloc
+        fm.refresh()
+    q, qd = np.array([0.4]), np.array([1.3])
+    for a, b in zip(fa.matrices(q, qd), fb.matrices(q, qd), strict=True):
+        assert rel(a, b) < TOL

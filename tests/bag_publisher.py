@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 
 import rclpy
@@ -56,6 +57,7 @@ def main() -> None:
     while time.monotonic() < deadline and not all(x.get_subscription_count() for x in waited):
         time.sleep(0.02)
     time.sleep(0.3)
+    print("publishing", file=sys.stderr, flush=True)   # bench/bench_bags.py waits for it
     counts = dict.fromkeys(pubs, 0)
     period = 1.0 / a.rate
     period_ns = int(round(period * 1e9))

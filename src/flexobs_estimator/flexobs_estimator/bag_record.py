@@ -62,7 +62,7 @@ class Recorder:
 
     def __init__(self, out: str | Path, topics: list[str] | None = None, storage: str = "mcap",
                  *, context=None, node_name: str = "flexobs_recorder",
-                 poll_period: float = 0.004, discovery_period: float = 0.1,
+                 poll_period: float = 0.01, discovery_period: float = 0.1,
                  depth: int = 1000, reserialize: bool = False, compress: bool = False,
                  log=None):
         import rclpy

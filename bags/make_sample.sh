@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Re-make bags/semicircle_3s: the default demo (3 s semicircle, 500 Hz) recorded by the
+# project's own tools: `./flexobs record --compress` (zstd mcap chunks) running beside
+# `./flexobs demo --duration 3` in a private ROS domain. Refuses to keep a recording in
+# which the recorder saw a gap, or the live estimator missed a sample (busy machine: retry).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+out=bags/semicircle_3s
+tmp="$(mktemp -d)"
+trap 'kill -INT "${rec:-}" 2>/dev/null || true; rm -rf "$tmp"' EXIT
+domain=$((150 + RANDOM % 50))
+./flexobs setup
+ROS_DOMAIN_ID=$domain ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
+rec=$!
+sleep 3   # the recorder is up before the plant's topics appear
+./flexobs demo --duration 3 --domain-id "$domain" --json >"$tmp/demo.json" || true   # judged below
+kill -INT "$rec"; wait "$rec"; rec=
+cat "$tmp/record.log" >&2
+./flexobs exec -- python - "$tmp/semicircle_3s" "$tmp/demo.json" <<'PY'
+import json, sys, yaml
+bag, demo = sys.argv[1], json.load(open(sys.argv[2]))
+meta = yaml.safe_load(open(f"{bag}/metadata.yaml"))["rosbag2_bagfile_information"]
+rec = json.loads(meta["custom_data"]["flexobs.recorder"])
+counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+print(json.dumps(counts, indent=1), file=sys.stderr)
+bad = []
+if rec["lost"]:
+    bad.append(f"recorder lost {rec['lost']} messages")
+if demo.get("dropped", 0) > 1:
+    bad.append(f"live estimator missed {demo['dropped']} samples")
+if bad:
+    sys.exit("not kept: " + "; ".join(bad) + " (busy machine? run again)")
+PY
+rm -rf "$out"
+mv "$tmp/semicircle_3s" "$out"
+du -sh "$out"

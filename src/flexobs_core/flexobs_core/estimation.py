@@ -31,6 +31,9 @@ the new sample (``stale_resets``); a diverged filter (non-finite state) is re-in
 next sample when ``reset_on_divergence`` (``divergences``); a run of late parts longer than
 ``time_jump_parts`` (time went backwards, e.g. a bag played again) resets (``time_jump_resets``).
 
+Latency.  A live caller may call :meth:`EstimatorCore.predict_ahead` after publishing the
+outputs of a sample: the next sample then needs only the correction (see the method).
+
 Outputs are plain dicts (numpy arrays inside), one per filtered sample:
 ``stamp_ns, t, initialized, accepted, reason, nis, innovation, step_ms, estimate`` where
 ``estimate`` is ``Observer.estimate()`` (p, p_dot, q, q_dot, tip_elastic,
@@ -162,7 +165,8 @@ def make_core_observer(cfg: EstimatorConfig) -> Observer:
 _COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
              "incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
              "bad_size_parts", "bad_name_parts", "bad_kind_parts", "initializations",
-             "stale_resets", "divergences", "time_jump_resets", "step_errors")
+             "stale_resets", "divergences", "time_jump_resets", "step_errors",
+             "ahead_predictions", "ahead_undone")
 _EKF_COUNTERS = ("n_update", "n_predict", "n_rejected_nan", "n_rejected_gated", "n_rejected_singular")
 
 
@@ -218,6 +222,7 @@ class EstimatorCore:
         self._held: np.ndarray | None = None
         self._need_init = True
         self._late_streak = 0
+        self._ahead = None   # (stamp predicted to, snapshot before the prediction)
 
     def _ekf_now(self) -> dict:
         return {k: int(getattr(self.obs.ekf, k, 0)) for k in _EKF_COUNTERS}
@@ -313,7 +318,16 @@ class EstimatorCore:
                 initialized = True
             else:
                 t = (stamp - self._t0_ns) * 1e-9
-                res = o.step(t, parts["angles"], parts["curvatures"], self._held)
+                ahead, self._ahead = self._ahead, None
+                if ahead is not None and ahead[0] == stamp:   # predicted already: correct only
+                    r = o.ekf.update(np.concatenate([parts["angles"], parts["curvatures"]]), o.g,
+                                     o.g_jac)
+                    res = {"accepted": bool(r), "reason": r.reason, "nis": float(r.nis)}
+                else:
+                    if ahead is not None:                      # another stamp: undo, then step
+                        self._restore(ahead[1])
+                        c["ahead_undone"] += 1
+                    res = o.step(t, parts["angles"], parts["curvatures"], self._held)
                 if res["reason"] == "stale":
                     c["stale_resets"] += 1
                     self._init_at(stamp, parts)
@@ -350,6 +364,50 @@ class EstimatorCore:
                 "nis": nis, "innovation": self._last_innovation.copy(), "step_ms": step_ms,
                 "estimate": est}
 
+    # ------------------------------------------------------------------ predict ahead
+    def predict_ahead(self) -> bool:
+        """Optional, between samples: run the prediction to the next nominal stamp (last +
+        ``sample_dt``) now, so that that sample only needs the correction: lower latency for a
+        live caller, who calls this after publishing the outputs of :meth:`add`.  This is
+        ``Observer.step`` split in two (same calls, same order: the torque low-pass,
+        ``predict``, then ``ekf.update``), so the outputs are bit-for-bit those without it.
+        A sample with another stamp (one was lost) first restores the filter state saved here
+        and steps as usual; the model's internal warm starts (loop-closure Newton) then differ,
+        so its outputs agree to the solver tolerance (~1e-10), not bit-for-bit.  The core's
+        tests check both against ``step``.  Returns True if a prediction was made."""
+        o = self.obs
+        if (self._need_init or self._ahead is not None or self._last_stamp is None
+                or self._held is None or not hasattr(o, "predict") or o.ekf.diverged):
+            return False
+        nxt = self._last_stamp + self._dt_ns
+        t = (nxt - self._t0_ns) * 1e-9
+        dt = t - o.t
+        if not (0 < dt <= o.cfg.max_gap):
+            return False
+        snap = (o.ekf._x.copy(), o.ekf._P.copy(), o.t, getattr(o, "_tau_f", None))
+        tau = np.asarray(self._held, float)
+        try:
+            fc = getattr(o.cfg, "torque_filter_hz", 0.0)
+            if fc > 0:
+                a = 1.0 - np.exp(-2 * np.pi * fc * dt)
+                o._tau_f = tau if o._tau_f is None else o._tau_f + a * (tau - o._tau_f)
+                tau = o._tau_f
+            o.predict(dt, tau)
+        except Exception as e:  # noqa: BLE001 - leave it to the regular step on the sample
+            self._restore(snap)
+            self.last_error = f"{type(e).__name__}: {e}"
+            return False
+        o.t = float(t)
+        self._ahead = (nxt, snap)
+        self.counters["ahead_predictions"] += 1
+        return True
+
+    def _restore(self, snap) -> None:
+        o = self.obs
+        o.ekf._x, o.ekf._P, o.t = snap[0], snap[1], snap[2]
+        if hasattr(o, "_tau_f"):
+            o._tau_f = snap[3]
+
     # ------------------------------------------------------------------ status
     @property
     def converged(self) -> bool:
@@ -374,7 +432,8 @@ class EstimatorCore:
         return {
             **self.counters,
             "pending": len(self._pending),
-            "updates": int(ekf_now["n_update"]), "predictions": int(ekf_now["n_predict"]),
+            "updates": int(ekf_now["n_update"]), "predictions": int(ekf_now["n_predict"]) - self.counters["ahead_undone"]
+            - (self._ahead is not None),
             "rejected_nan": int(ekf_now["n_rejected_nan"]),
             "rejected_gated": int(ekf_now["n_rejected_gated"]),
             "rejected_singular": int(ekf_now["n_rejected_singular"]),

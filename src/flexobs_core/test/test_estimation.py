@@ -273,3 +273,50 @@ def test_real_observer_reproduces_the_offline_study_loop():
     assert st["updates"] == n - 1 and st["filter_type"] == "full" and not st["diverged"]
     info = core.info()
     assert info["state_dim"] == 60 and info["q_names"] == ANG and len(info["p_names"]) == 30
+
+
+@pytest.mark.parametrize("kind", ["reduced", "full"])
+def test_predict_ahead_is_bit_exact_including_gaps(kind):
+    """core.add + predict_ahead after every sample == Observer.step: bit-for-bit while no
+    sample is lost; after a lost sample (the prediction made ahead undone) to the model's
+    solver tolerance (its loop-closure warm starts differ); through a re-initialising gap."""
+    from flexobs_core.full_model import FullModel
+    from flexobs_core.plant import Plant
+    from flexobs_core.trajectory import ReferenceMotion
+
+    if kind == "reduced":
+        pytest.importorskip("flexobs_core.reduction")
+    ref = ReferenceMotion(FullModel(None))
+    cfg = EstimatorConfig(filter=kind, torque_filter_hz=0.0)
+    a, b = EstimatorCore(cfg), EstimatorCore(cfg)
+    plant = Plant(FullModel(None), ref, seed=1)
+    skip = {7, 8, 15}                      # samples lost: the predictions ahead of them undone
+    n_ahead = 0
+    for k in range(40):
+        if k:
+            plant.advance()
+        s = plant.measure()
+        if k in skip:
+            continue
+        stamp = T0 + k * DT + (10**9 if k >= 30 else 0)   # a 1 s gap at 30: re-initialise
+        outs = []
+        for core in (a, b):
+            o = []
+            for part, v in (("angles", s.angles), ("curvatures", s.curvatures), ("torques", s.torques)):
+                o += core.add(part, stamp, core.expected[part], v)
+            outs.append(o)
+        n_ahead += a.predict_ahead()
+        (oa,), (ob,) = outs
+        exact = k < min(skip)
+        for key in ("q", "q_dot", "p", "p_dot", "P", "tip_position"):
+            if exact:
+                np.testing.assert_array_equal(oa["estimate"][key], ob["estimate"][key], err_msg=f"{k} {key}")
+            else:
+                ref = np.asarray(ob["estimate"][key])
+                np.testing.assert_allclose(oa["estimate"][key], ref, rtol=1e-3,
+                                           atol=1e-3 * np.max(np.abs(ref)), err_msg=f"{k} {key}")
+        assert oa["nis"] == pytest.approx(ob["nis"], rel=1e-3, abs=1e-6, nan_ok=True)
+    sa, sb = a.status(), b.status()
+    assert sa["ahead_undone"] == 2 + 1 and n_ahead == sa["ahead_predictions"] > 30
+    assert sa["predictions"] == sb["predictions"] and sa["updates"] == sb["updates"]
+    assert sa["stale_resets"] == sb["stale_resets"] == 1

@@ -53,3 +53,6 @@
     diagnostics_period: 1.0
     # fill FlexState.covariance (state_dim^2 values)
     publish_covariance: true
+    # after publishing a sample, predict to the next nominal stamp (the next sample then only
+    # needs the correction: lower latency, same numbers)
+    predict_ahead: true

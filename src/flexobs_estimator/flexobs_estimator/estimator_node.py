@@ -75,6 +75,8 @@ NODE_PARAMS = (
          "(absorbs bursts of a late plant)", 1, 1000),
     Spec("diagnostics_period", 1.0, "period of /diagnostics [s]", 0.05, 60.0),
     Spec("publish_covariance", True, "fill FlexState.covariance (state_dim^2 values)"),
+    Spec("predict_ahead", True, "after publishing a sample, predict to the next nominal stamp "
+         "(the next sample then only needs the correction: lower latency, same numbers)"),
 )
 PARAMS = CORE_PARAMS + NODE_PARAMS
 
@@ -142,8 +144,11 @@ class EstimatorNode(Node):
     def _on(self, kind, stamp, names, values) -> None:
         with self.lock:
             try:
-                for out in self.core.add(kind, _ns(stamp), names, values):
+                outs = self.core.add(kind, _ns(stamp), names, values)
+                for out in outs:
                     self._publish(out)
+                if outs and self.p["predict_ahead"]:
+                    self.core.predict_ahead()
             except Exception as e:  # noqa: BLE001 - e.g. publishing while shutting down
                 if self.context.ok():
                     self.get_logger().error(f"output failed: {type(e).__name__}: {e}",

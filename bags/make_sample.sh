@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Re-make bags/semicircle_3s: the default demo (3 s semicircle, 500 Hz) recorded by the
 # project's own tools: `./flexobs record --compress` (zstd mcap chunks) running beside
-# `./flexobs demo --duration 3` in a private ROS domain. Refuses to keep a recording in
-# which the recorder saw a gap, or the live estimator missed a sample (busy machine: retry).
+# `./flexobs demo` in a private ROS domain; the plant's `duration: 3.0` (simulated time) makes
+# it exactly 1501 samples whatever the machine's load. Refuses to keep a recording in which
+# the recorder saw a gap or a sample is incomplete; with ALLOW_MISSED=0 also one in which the
+# live estimator missed samples (a busy machine: it cannot keep up with 500 Hz; retry).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 out=bags/semicircle_3s
@@ -13,11 +15,13 @@ domain=$((150 + RANDOM % 50))
 ROS_DOMAIN_ID=$domain ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
 rec=$!
 sleep 3   # the recorder is up before the plant's topics appear
-./flexobs demo --duration 3 --domain-id "$domain" --json >"$tmp/demo.json" || true   # judged below
+sed 's/^\( *duration:\).*/\1 3.0/' src/flexobs_plant/config/plant.yaml >"$tmp/plant.yaml"
+./flexobs demo --duration 15 --plant-params "$tmp/plant.yaml" --domain-id "$domain" --json \
+  >"$tmp/demo.json" || true   # judged below
 kill -INT "$rec"; wait "$rec"; rec=
 cat "$tmp/record.log" >&2
 ./flexobs exec -- python - "$tmp/semicircle_3s" "$tmp/demo.json" <<'PY'
-import json, sys, yaml
+import json, os, sys, yaml
 bag, demo = sys.argv[1], json.load(open(sys.argv[2]))
 meta = yaml.safe_load(open(f"{bag}/metadata.yaml"))["rosbag2_bagfile_information"]
 rec = json.loads(meta["custom_data"]["flexobs.recorder"])
@@ -26,8 +30,14 @@ print(json.dumps(counts, indent=1), file=sys.stderr)
 bad = []
 if rec["lost"]:
     bad.append(f"recorder lost {rec['lost']} messages")
-if demo.get("dropped", 0) > 1:
-    bad.append(f"live estimator missed {demo['dropped']} samples")
+meas = ("/flexobs/joint_angles", "/flexobs/curvatures", "/flexobs/measured_torques",
+        "/flexobs/truth", "/flexobs/truth/tip_pose")
+if any(counts.get(t) != 1501 for t in meas):
+    bad.append("not 1501 samples on every plant topic")
+missed = 1501 - counts.get("/flexobs/state", 0)
+print(f"live estimator: {counts.get('/flexobs/state', 0)} of 1501 samples", file=sys.stderr)
+if missed and os.environ.get("ALLOW_MISSED", "1") == "0":
+    bad.append(f"live estimator missed {missed} samples")
 if bad:
     sys.exit("not kept: " + "; ".join(bad) + " (busy machine? run again)")
 PY

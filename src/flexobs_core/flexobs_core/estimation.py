@@ -364,6 +364,24 @@ class EstimatorCore:
                 "nis": nis, "innovation": self._last_innovation.copy(), "step_ms": step_ms,
                 "estimate": est}
 
+    def warm_up(self) -> float:
+        """For live callers, once before the first sample: run one reset + step + estimate on
+        a copy of the observer, so that one-time costs (numba compilation or cache loading)
+        are not paid on the first live sample.  No effect on this core's outputs.  Returns
+        the seconds it took."""
+        import copy
+        t0 = time.perf_counter()
+        try:
+            o = copy.deepcopy(self.obs)
+            q0 = np.asarray(o.full.mech.q_star, float)
+            o.reset(0.0, q0)
+            o.step(self.cfg.sample_dt, q0[o.angle_idx], np.zeros(len(o.curv_names)),
+                   np.zeros(len(o.torque_names)))
+            o.estimate()
+        except Exception as e:  # noqa: BLE001 - a warm-up failure is not fatal
+            self.last_error = f"warm-up: {type(e).__name__}: {e}"
+        return time.perf_counter() - t0
+
     # ------------------------------------------------------------------ predict ahead
     def predict_ahead(self) -> bool:
         """Optional, between samples: run the prediction to the next nominal stamp (last +

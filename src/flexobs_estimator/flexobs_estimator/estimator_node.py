@@ -97,6 +97,7 @@ class EstimatorNode(Node):
             self.core = EstimatorCore(EstimatorConfig(**{s.name: p[s.name] for s in CORE_PARAMS}))
         except ConfigError as e:
             raise ParameterError(e.name, str(e).split(": ", 1)[-1]) from None
+        warm = self.core.warm_up()
         info = self.core.info()
         self.info = info
         self.joint_names = info["q_names"]
@@ -131,7 +132,7 @@ class EstimatorNode(Node):
         self.get_logger().info(
             f"estimator ready: filter {info['filter_type']} ({info['predictor']}), state dim "
             f"{info['state_dim']}, inputs {info['angle_names']} {info['curvature_names']} "
-            f"{info['torque_names']}")
+            f"{info['torque_names']} (warm-up {warm:.1f} s)")
 
     # ------------------------------------------------------------------ inputs
     def start(self) -> None:

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import rclpy
@@ -227,14 +228,15 @@ class PlantNode(Node):
     def _loop(self) -> None:
         period, stdin = self.period_ns, self._proc.stdin
         n_stop = int(round(self.p["duration"] * self.p["publish_rate"])) if self.p["duration"] > 0 else -1
-        if not self.external:   # let the worker fill (part of) its lead: bounded wait
-            time.sleep(min(2.0, self.p["lead"] * period * 1e-9))
+        buf = deque()
+        if not self.external:   # the worker's lead, computed before the clock starts
+            buf.extend(self._read_sample() for _ in range(self.p["lead"] + 1))
         start_ros = self.get_clock().now().nanoseconds
         start_mono = time.monotonic_ns()
         self.start_stamp_ns = start_ros
         k = 0
         while not self._stop.is_set():
-            s = self._read_sample()
+            s = buf.popleft() if buf else self._read_sample()
             due = start_mono + k * period
             wait = due - time.monotonic_ns()
             if wait > 0:

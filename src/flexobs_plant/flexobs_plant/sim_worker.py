@@ -70,6 +70,17 @@ def _read_exact(f, n: int) -> bytes | None:
     return buf
 
 
+def _warm_up(plant) -> None:
+    """One sample on a copy: one-time costs (numba compilation, caches) before the clock runs."""
+    import copy
+    try:
+        p = copy.deepcopy(plant)
+        p.advance()
+        p.measure()
+    except Exception:  # noqa: BLE001 - not fatal; the real plant reports real errors
+        pass
+
+
 def main(argv=None) -> int:
     import json
     import sys
@@ -82,6 +93,7 @@ def main(argv=None) -> int:
         out.write((json.dumps({"error": f"{type(e).__name__}: {e}"}) + "\n").encode())
         out.flush()
         return 1
+    _warm_up(plant)
     s = plant.measure()
     sizes = {"t": 1, "angles": s.angles.size, "curvatures": s.curvatures.size,
              "torques": s.torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,

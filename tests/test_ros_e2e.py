@@ -1,0 +1,124 @@
+"""End to end: plant + estimator as processes over DDS, through the bringup (./flexobs demo).
+
+One run of >= 5 s of plant samples: plant topics at >= 475 Hz, the estimator outputs >= 95 %
+of the samples, joint-angle RMS errors against /flexobs/truth below Table 3's sigma (the
+study's bound), both nodes exit 0 after SIGINT with no traceback in their logs, no process
+left behind.  A second run is interrupted with SIGINT (Ctrl-C) while running: exit 130, no
+orphans.  Each run uses its own DDS domain, so concurrent runs on the machine do not mix.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from flexobs_core.sensors import TABLE3_SIGMA
+
+PLANT_TOPICS = ("/flexobs/joint_angles", "/flexobs/curvatures", "/flexobs/measured_torques",
+                "/flexobs/truth", "/flexobs/truth/tip_pose")
+OUT_TOPICS = ("/flexobs/state", "/flexobs/joint_states", "/flexobs/tip_pose",
+              "/flexobs/estimator_status")
+STARTUP_S = 240.0   # model construction (numba caches cold on a fresh clone) on a loaded machine
+
+
+def _domain(k: int) -> int:
+    return 200 + (os.getpid() * 3 + k) % 30
+
+
+def _pgroup_members(pgids: set[int]) -> list[str]:
+    left = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) in pgids and fields[0] != "Z":
+                left.append(d)
+    return left
+
+
+def _child_pids(stderr: str) -> set[int]:
+    return {int(p) for p in re.findall(r"\(pid (\d+)\)", stderr)}
+
+
+def test_demo_end_to_end(tmp_path):
+    cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "6", "--json",
+           "--domain-id", str(_domain(0)), "--log-dir", str(tmp_path / "logs"),
+           "--startup-timeout", str(STARTUP_S)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=STARTUP_S + 120)
+    assert r.stdout.strip(), f"no JSON (exit {r.returncode}); stderr:\n{r.stderr}"
+    res = json.loads(r.stdout)
+    summary = r.stderr[-4000:]
+    assert not _pgroup_members(_child_pids(r.stderr)), "processes left behind"
+    for n, d in res["nodes"].items():
+        assert d["exit_code"] == 0 and not d["died_early"], f"{n}: {d}\n{summary}"
+        assert not d["tracebacks"], f"{n}: {d['tracebacks']}"
+    assert res["duration_s"] >= 5.0
+    for t in PLANT_TOPICS:
+        assert res["rates_hz"][t] >= 475.0, f"{t} at {res['rates_hz'][t]:.1f} Hz\n{summary}"
+    assert res["samples_published"] >= 0.95 * 500 * res["duration_s"]
+    assert res["samples_estimated"] >= 0.95 * res["samples_published"], summary
+    for t in OUT_TOPICS:
+        assert res["rates_hz"][t] >= 0.95 * 475.0, f"{t} at {res['rates_hz'][t]:.1f} Hz\n{summary}"
+    for q in ("q1", "q2", "q3"):
+        assert res["rms_error"][q] < TABLE3_SIGMA[q], f"{q}: {res['rms_error']}"
+    assert res["converged"] and not res["diverged"]
+    assert r.returncode == 0, f"exit {r.returncode}: {res['errors']}\n{summary}"
+
+
+def test_demo_ctrl_c_stops_everything(tmp_path):
+    cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "600",
+           "--domain-id", str(_domain(1)), "--log-dir", str(tmp_path / "logs"),
+           "--startup-timeout", str(STARTUP_S)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = ""
+    try:
+        t_end = time.monotonic() + STARTUP_S + 30
+        while time.monotonic() < t_end:
+            line = p.stderr.readline()
+            if not line:
+                break
+            err += line
+            if "running" in line:
+                break
+        assert "running" in err, f"bringup never ran; exit {p.poll()}\n{err}"
+        time.sleep(1.0)
+        p.send_signal(signal.SIGINT)
+        out, rest = p.communicate(timeout=60)
+        err += rest
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, f"exit {p.returncode}\n{err}"
+    assert "interrupted" in out + err
+    assert not _pgroup_members(_child_pids(err)), "processes left behind"
+    for log in (tmp_path / "logs").glob("*.log"):
+        assert "Traceback" not in log.read_text(), log
+
+
+def test_record_without_bagtools_says_not_available(monkeypatch, capsys):
+    import importlib.util
+
+    from flexobs_estimator import bringup
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name.endswith("bagtools") else real(name, *a))
+    assert bringup.main(["--record", "/tmp/nowhere", "--duration", "1"]) == 2
+    assert "recording not available" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["--duration", "0"], ["--payload-factor", "-1"]])
+def test_bad_arguments(argv, capsys):
+    from flexobs_estimator import bringup
+    with pytest.raises(SystemExit) as e:
+        bringup.main(argv)
+    assert e.value.code == 2

@@ -299,6 +299,8 @@ def main(argv=None) -> int:
         a.log_dir = base / "demo" / time.strftime("%Y%m%d-%H%M%S")
     a.log_dir.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        env.setdefault(v, "1")   # small matrices: BLAS threads only compete for the 2 cores
     if a.domain_id is not None:
         env["ROS_DOMAIN_ID"] = str(a.domain_id)
         os.environ["ROS_DOMAIN_ID"] = str(a.domain_id)

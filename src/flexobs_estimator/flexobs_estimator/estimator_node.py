@@ -284,6 +284,14 @@ class EstimatorNode(Node):
         self.pub_diag.publish(arr)
 
 
+def _final_log(node, text: str) -> None:
+    """Log at exit: through rclpy while the context lives, else plainly (no rosout then)."""
+    if node.context.ok():
+        node.get_logger().info(text)
+    else:
+        print(f"[INFO] [{node.get_name()}]: {text}", file=sys.stderr, flush=True)
+
+
 def main(args=None) -> int:
     rclpy.init(args=args)
     node = None
@@ -304,7 +312,7 @@ def main(args=None) -> int:
         if node is not None:
             node.stop()
             s = node.core.status()
-            node.get_logger().info(
+            _final_log(node,
                 f"estimated {s['samples_estimated']} samples; incomplete dropped "
                 f"{s['incomplete_dropped']}, late {s['late_parts']}, duplicate {s['duplicate_parts']}, "
                 f"bad {s['bad_size_parts'] + s['nonfinite_parts'] + s['bad_name_parts']}; step "

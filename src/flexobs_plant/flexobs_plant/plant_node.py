@@ -324,7 +324,10 @@ def main(args=None) -> int:
     finally:
         if node is not None:
             node.stop()
-            node.get_logger().info(node.summary())
+            if node.context.ok():
+                node.get_logger().info(node.summary())
+            else:   # after Ctrl-C the context is gone: no rosout
+                print(f"[INFO] [{node.get_name()}]: {node.summary()}", file=sys.stderr, flush=True)
             node.destroy_node()
         rclpy.try_shutdown()
     return rc

@@ -32,6 +32,18 @@ motion per unit p, W(q) = T(q) X(q) H(q) (X = [S, P]), is written on a constant 
 The Guyan matrix is exact: B(q) comes from the condensed boundary stiffness
 K_g(q) = sum_l Tb_l^T S_l Tb_l (size: boundary dofs, 11 for the six-bar) and
 M~ = c^T (Basis^T M_loc Basis) c etc. with precomputed K x K products.
+
+Backends: ``"numpy"`` (the reference, above) and ``"numba"`` (default when installed,
+``reduction_kernels``; same results to round-off).  C~ is exactly linear in q_dot,
+C~ = C_0(q) + sum_j q_dot_j C_j(q): the numba path caches (LRU, ``cache_size`` entries) the
+q-dependent M~, K~, F~, C_j per q, so calls that change only q_dot (the EKF's finite
+differences) cost a few microseconds.  Returned arrays are fresh copies.
+
+Sizes and stability (six-bar, defaults): automatic IMR selection keeps 2 interior modes
+(r = 10; the paper's r = 13 is ``n_interior=5``); the reduced model's highest natural
+frequency is 324 Hz (r = 10) / 1652 Hz (r = 13) at q*, far below the 4.4 kHz RK4 limit at
+0.1 ms: the Guyan constraint modes of these masters are not stiff.  ``max_frequency_hz``
+and ``rk4_max_step`` report it for any configuration.
 """
 from __future__ import annotations
 
@@ -275,7 +287,8 @@ class ReducedModel:
         self.xm, self.xs = self.part.x_master, self.part.x_slave
         self.m, self.s = self.part.m, self.part.s
         self.closure = LinkClosure(self.mech, full.kin.z_ref)
-        self._cache: OrderedDict = OrderedDict()
+        self._cache: OrderedDict = OrderedDict()      # numpy path: q -> core dict
+        self._nb_cache: OrderedDict = OrderedDict()   # numba path: q -> (M, C basis, K, F)
         self._cache_size = int(cache_size)
 
         # ---- q*: full matrices, Guyan, interior modes, ranking
@@ -495,15 +508,15 @@ class ReducedModel:
         self._curv_loc = _curvature_rows(full)
 
     def _link_blocks(self):
-        """Per link l: rows of its nodes and its basis columns [G_l, N_l, Eb_l, EPhi, JG_l]."""
+        """Per link l: rows of its nodes, its basis columns [G_l, N_l, Eb_l, EPhi] and J G_l."""
         L, ne = self.n_links, self.n_eta
         oN, oE, oP = self._o
         for li in range(L):
             b0, b1 = self._nb_off[li], self._nb_off[li + 1]
             rows = np.concatenate([np.arange(3 * nd, 3 * nd + 3) for nd in self.mech.links[li].nodes])
             cols = np.r_[3 * li + np.arange(3), oN + np.arange(b0, b1), oE + np.arange(b0, b1),
-                         oP + np.arange(ne), 3 * L + 3 * li + np.arange(3)].astype(int)
-            yield li, rows, cols
+                         oP + np.arange(ne)].astype(int)
+            yield li, rows, cols, (3 * L + 3 * li + np.arange(3)).astype(int)
 
     def _setup_numba(self) -> None:
         """Flat constant arrays of the numba kernels (reduction_kernels)."""
@@ -511,21 +524,30 @@ class ReducedModel:
         if not np.allclose(full.Dloc, full.alpha * full.Mloc + full.beta * full.Kloc, rtol=1e-12,
                            atol=0.0):
             raise ReductionError("backend 'numba' needs Rayleigh damping D = alpha M + beta K")
-        Mh, Kh, Wh, Ah, Ck = [], [], [], [], []
-        ko, ka, kc = [0], [0], [0]
+        Mh, Kh, Wh, MJ, MG, Ah, Ck, MWK = [], [], [], [], [], [], [], []
+        nact = full.A_act.shape[1]
         ns = self._curv_loc.shape[0]
-        for _, rows, cols in self._link_blocks():
+        off = [[0, 0, 0, 0, 0]]
+        for _, rows, cols, jg in self._link_blocks():
             Bx = self.Basis[np.ix_(rows, cols)]
-            blk = np.ix_(rows, rows)
-            Mh.append(Bx.T @ full.Mloc[blk] @ Bx)
-            Kh.append(Bx.T @ full.Kloc[blk] @ Bx)
-            Wh.append(Bx.T @ full.Wloc[blk] @ Bx)
+            Mr = full.Mloc[np.ix_(rows, rows)]
+            # K, W and the curvature rows act on the elastic motion only (c_el): their rigid
+            # (G) columns are zeroed (K and C_kappa annihilate rigid motion up to round-off)
+            Mh.append(Bx.T @ Mr @ Bx)
+            Kh.append(Bx.T @ full.Kloc[np.ix_(rows, rows)] @ Bx)
+            Kh[-1][:3] = 0.0
+            Kh[-1][:, :3] = 0.0
+            Wh.append(Bx.T @ full.Wloc[np.ix_(rows, rows)] @ Bx)
+            Wh[-1][:, :3] = 0.0
+            MJ.append(Bx.T @ Mr @ self.Basis[np.ix_(rows, jg)])
+            MG.append(np.ascontiguousarray(Mh[-1][:, :3]))
             Ah.append(Bx.T @ full.A_act[rows])
             Ck.append(self._curv_loc[:, rows] @ Bx)
+            Ck[-1][:, :3] = 0.0
+            MWK.append(np.hstack([Mh[-1], Wh[-1], Kh[-1]]))
             k = len(cols)
-            ko.append(ko[-1] + k * k)
-            ka.append(ka[-1] + k * full.A_act.shape[1])
-            kc.append(kc[-1] + ns * k)
+            o = off[-1]
+            off.append([o[0] + k * k, o[1] + 3 * k, o[2] + nact * k, o[3] + ns * k, o[4] + 3 * k * k])
         jp = self._jp
         ne = self.n_eta
         PJx = self.Phi[jp[:, 2]] if len(jp) else np.zeros((0, ne))
@@ -534,29 +556,25 @@ class ReducedModel:
         def cat(xs):
             return np.concatenate([x.ravel() for x in xs]) if xs else np.zeros(0)
 
-        ffields = [None] * 14
-        ffields[rk.F_TS], ffields[rk.F_TG] = cl.ts, cl.tg
-        ffields[rk.F_CONST], ffields[rk.F_J0] = cl.const, cl.J0
-        ffields[rk.F_SB], ffields[rk.F_THS] = self._Sb, self.theta_star
-        ffields[rk.F_PJX], ffields[rk.F_PJY] = PJx, PJy
-        ffields[rk.F_MH], ffields[rk.F_KH] = cat(Mh), cat(Kh)
-        ffields[rk.F_AB] = np.array([full.alpha, full.beta])
-        ffields[rk.F_WH], ffields[rk.F_AH], ffields[rk.F_CK] = cat(Wh), cat(Ah), cat(Ck)
+        ff = [None] * rk.N_FFIELDS
+        ff[rk.F_TS], ff[rk.F_TG], ff[rk.F_CONST], ff[rk.F_J0] = cl.ts, cl.tg, cl.const, cl.J0
+        ff[rk.F_SB], ff[rk.F_THS], ff[rk.F_PJX], ff[rk.F_PJY] = self._Sb, self.theta_star, PJx, PJy
+        ff[rk.F_AB] = np.array([full.alpha, full.beta])
+        ff[rk.F_MH], ff[rk.F_KH], ff[rk.F_WH], ff[rk.F_MJ] = cat(Mh), cat(Kh), cat(Wh), cat(MJ)
+        ff[rk.F_AH], ff[rk.F_CK], ff[rk.F_MWK], ff[rk.F_MG] = cat(Ah), cat(Ck), cat(MWK), cat(MG)
         tr, tc, tl, tk = self._tb
-        ifields = [None] * 13
-        ifields[rk.I_TL], ifields[rk.I_TP] = cl.tl, cl.tp
-        ifields[rk.I_DRV], ifields[rk.I_REF] = cl.drv, cl.ref
-        ifields[rk.I_NBOFF] = self._nb_off
-        ifields[rk.I_TBR], ifields[rk.I_TBC], ifields[rk.I_TBL], ifields[rk.I_TBK] = tr, tc, tl, tk
-        ifields[rk.I_JP] = jp
-        ifields[rk.I_KO], ifields[rk.I_KA], ifields[rk.I_KC] = np.array(ko), np.array(ka), np.array(kc)
-        self._ff, self._fo = rk.pack(ffields, np.float64)
-        self._fi, self._io = rk.pack(ifields, np.int64)
+        fi = [None] * rk.N_IFIELDS
+        fi[rk.I_TL], fi[rk.I_TP], fi[rk.I_DRV], fi[rk.I_REF] = cl.tl, cl.tp, cl.drv, cl.ref
+        fi[rk.I_NBOFF] = self._nb_off
+        fi[rk.I_TBR], fi[rk.I_TBC], fi[rk.I_TBL], fi[rk.I_TBK] = tr, tc, tl, tk
+        fi[rk.I_JP], fi[rk.I_BLINK], fi[rk.I_OFF] = jp, self._b_link, np.array(off)
+        self._ff, self._fo = rk.pack(ff, np.float64)
+        self._fi, self._io = rk.pack(fi, np.int64)
         dims = np.zeros(rk.N_DIMS, np.int64)
         dims[rk.D_L], dims[rk.D_NQ], dims[rk.D_NMU] = self.n_links, self.n_q, len(self.master_u)
         dims[rk.D_NE], dims[rk.D_NG], dims[rk.D_NJ], dims[rk.D_NB] = ne, self.n_g, self.n_J, self.n_b
         dims[rk.D_NP], dims[rk.D_NZ], dims[rk.D_NT] = cl.n_pairs, cl.n_z, len(cl.tl)
-        dims[rk.D_NTB], dims[rk.D_NJP], dims[rk.D_NACT] = len(tr), len(jp), full.A_act.shape[1]
+        dims[rk.D_NTB], dims[rk.D_NJP], dims[rk.D_NACT] = len(tr), len(jp), nact
         dims[rk.D_NS] = ns
         self._dims = dims
         nz, nq = cl.n_z, self.n_q
@@ -564,19 +582,35 @@ class ReducedModel:
         self._st[:nz] = cl.z0
         self._st[nz:nz + nq] = cl.q0
         self._nb_args = (self._st, self._ff, self._fo, self._fi, self._io, self._dims)
-        self._ck_dummy = np.zeros((0, 0))
 
-    def _nb_eval(self, q, qd, flags, ns=0):
+    def _nb_eval(self, q, flags, ns=0):
         r, nact = self.r, self.full.A_act.shape[1]
         M = np.empty((r, r))
-        C = np.empty((r, r))
+        Cb = np.empty((self.n_q + 1, r, r))
         K = np.empty((r, r))
         F = np.empty((r, nact))
         CK = np.empty((ns, r))
-        st = rk.evaluate(q, qd, flags, *self._nb_args, M, C, K, F, CK)
+        st = rk.evaluate(q, flags, *self._nb_args, M, Cb, K, F, CK)
         if st != rk.OK:
             raise ReductionError(f"loop closure did not converge at q={q}")
-        return M, C, K, F, CK
+        return M, Cb, K, F, CK
+
+    def _nb_matrices(self, q, qd):
+        """numba path of matrices(): the q-dependent part cached (LRU), C~ linear in q_dot."""
+        key = q.tobytes()
+        cache = self._nb_cache
+        hit = cache.get(key)
+        if hit is None:
+            hit = self._nb_eval(q, rk.WANT_MF | rk.WANT_K | rk.WANT_C)[:4]
+            cache[key] = hit
+            if len(cache) > self._cache_size:
+                cache.popitem(last=False)
+        else:
+            cache.move_to_end(key)
+        M, Cb, K, F = hit
+        C = np.empty((self.r, self.r))
+        rk.combine(Cb, qd, C)
+        return M.copy(), C, K.copy(), F.copy()
 
     # ------------------------------------------------------------------ fast core
     def _core(self, q: np.ndarray) -> dict:
@@ -727,8 +761,7 @@ class ReducedModel:
         if self.method == "constant":
             return self.matrices_reference(q, qd)
         if self.backend == "numba":
-            M, C, K, F, _ = self._nb_eval(q, qd, rk.WANT_MF | rk.WANT_K | rk.WANT_C)
-            return M, C, K, F
+            return self._nb_matrices(q, qd)
         core = self._core(q)
         return core["M"].copy(), self._Ct_fast(core, qd), core["K"].copy(), core["F"].copy()
 
@@ -747,6 +780,16 @@ class ReducedModel:
     def rhs(self, t: float, z: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Eq. 9: z = [p; p_dot] (2r) -> z_dot."""
         r = self.r
+        if self.backend == "numba" and self.method != "constant":
+            out = np.empty(2 * r)
+            out[:r] = z[r:]
+            if type(z) is not np.ndarray or z.dtype != np.float64:
+                z = np.asarray(z, float)
+            if type(tau) is not np.ndarray or tau.dtype != np.float64:
+                tau = np.asarray(tau, float)
+            if rk.accel(z[:r], z[r:], tau, *self._nb_args, out[r:]) != rk.OK:
+                raise ReductionError(f"loop closure did not converge at q={z[: self.n_q]}")
+            return out
         return np.concatenate([z[r:], self.accel(z[:r], z[r:], tau)])
 
     # ------------------------------------------------------------------ outputs, modes
@@ -756,7 +799,7 @@ class ReducedModel:
         if self.method == "constant":
             return self.full.curvature_matrix(q) @ self._H_const[self.n_q:]
         if self.backend == "numba":
-            return self._nb_eval(q, np.zeros(self.n_q), rk.WANT_CK, self._curv_loc.shape[0])[4]
+            return self._nb_eval(q, rk.WANT_CK, self._curv_loc.shape[0])[4]
         return self.Ckhat @ self._core(q)["c_el"]
 
     def tip_elastic(self, p: np.ndarray) -> np.ndarray:
@@ -834,6 +877,7 @@ def accuracy_report(full: FullModel, reduced: ReducedModel | None = None, band_h
     star = {meth: imr.summarize(models[meth].table_star if meth != "constant"
                                 else reduced.table_star) for meth in methods}
     fmax = reduced.max_frequency_hz()
+    fmax_path = max(reduced.max_frequency_hz(q) for q in Q)
     rep = {
         "mechanism": full.mech.name,
         "q_star": reduced.q_star.tolist(),
@@ -847,9 +891,10 @@ def accuracy_report(full: FullModel, reduced: ReducedModel | None = None, band_h
         "selection_met": bool(reduced.selection_met),
         "thresholds": {"nco_min": reduced.nco_min, "eps_max_percent": reduced.eps_max},
         "max_frequency_hz": fmax,
-        "rk4": {"h": 1e-4, "omega_h": 2 * np.pi * fmax * 1e-4, "limit": RK4_LIMIT,
-                "stable": bool(2 * np.pi * fmax * 1e-4 <= RK4_LIMIT),
-                "h_max": reduced.rk4_max_step()},
+        "max_frequency_path_hz": fmax_path,
+        "rk4": {"h": 1e-4, "omega_h": 2 * np.pi * max(fmax, fmax_path) * 1e-4, "limit": RK4_LIMIT,
+                "stable": bool(2 * np.pi * max(fmax, fmax_path) * 1e-4 <= RK4_LIMIT),
+                "h_max": RK4_LIMIT / (2 * np.pi * max(fmax, fmax_path))},
         "table": table,
         "ranking": [{"mode": int(k), "f_hz": float(reduced.interior_hz[k]),
                      "score": float(reduced.scores[k])} for k in reduced.ranking],
@@ -926,6 +971,15 @@ def integrate_reduced(model: ReducedModel, torque, t_end: float, q0: np.ndarray,
     n_s = int(round(t_end / sample_dt)) + 1
     y = np.zeros(2 * model.r)
     y[: model.n_q] = q0
+    if model.backend == "numba" and model.method != "constant":
+        n_steps = (n_s - 1) * ratio
+        taus = np.array([np.asarray(torque((k + 0.5) * h), float) for k in range(n_steps)])
+        taus = taus.reshape(n_steps, -1)
+        out = np.zeros((n_s, 2 * model.r))
+        got = rk.rk4_run(y, taus, float(h), ratio, *model._nb_args, out)
+        if got != n_s or not np.all(np.isfinite(out)):
+            raise FloatingPointError("reduced model integration failed (diverged or closure)")
+        return np.arange(n_s) * sample_dt, out[:, : model.r], out[:, model.r:]
     T, Ps, Pd = [], [], []
     t = 0.0
     for k in range(n_s):
@@ -1032,7 +1086,8 @@ def format_report(rep: dict) -> str:
         L.append(f"  {k + 1:2d}{mark} interior mode {r['mode']:2d} {r['f_hz']:9.2f} Hz  "
                  f"score {r['score']:.3e}")
     rk = rep["rk4"]
-    L += ["", f"highest reduced natural frequency: {rep['max_frequency_hz']:.1f} Hz "
+    L += ["", f"highest reduced natural frequency: {rep['max_frequency_hz']:.1f} Hz at q*, "
+          f"{rep['max_frequency_path_hz']:.1f} Hz along the path "
           f"(RK4 at h = 0.1 ms: omega h = {rk['omega_h']:.3f}, limit {rk['limit']:.3f}: "
           f"{'stable' if rk['stable'] else 'UNSTABLE'}; max stable h = {1e3 * rk['h_max']:.3f} ms)",
           "", f"along the semicircle ({len(rep['path_detail']['t'])} configurations):",

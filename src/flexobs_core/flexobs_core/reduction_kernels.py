@@ -1,20 +1,24 @@
 """Numba kernels of the reduced model: ``ReducedModel(backend="numba")`` (reduction.py).
 
 The same mathematics as the numpy path of ``ReducedModel`` (results agree to round-off,
-test_reduction.py), as loops over the per-link structure:
+test_reduction.py), organised for small dense BLAS products:
 
-- loop closure: Newton on Phi(z, q) = 0 (kinematics.py equations), warm-started from the
-  last solution by z + Z dq, with sub-steps of at most 0.2 rad;
+- loop closure: Newton on Phi(z, q) = 0 (the equations of kinematics.py), warm-started from
+  the last solution by z + Z dq, with sub-steps of at most 0.2 rad; one LU of Phi_z at the
+  solution serves Z = dz/dq and the convective terms;
 - the boundary rotation Tb(q) as an entry list (<= 2 nonzeros per row), the condensed
-  boundary stiffness K_g = Tb^T S_b Tb, the junction Guyan solve;
-- per link l the coefficient c_l(q) of W = Basis_l c_l has a fixed sparsity (rigid rows:
-  q columns; boundary-shape rows: master columns; boundary-unit rows: eta columns;
-  mode rows: identity on eta), so c_l^T A_l c_l is formed from the nonzero rows only.
+  boundary stiffness K_g = Tb^T S_b Tb and the junction Guyan solve B_J = -K_JJ^-1 K_Jm;
+- per link l the constant basis [G | N | E | Phi] (k_l = 3 + 2 nb_l + n_eta columns) with
+  constant link matrices M_l, K_l, W_l; the link's coefficients are Y_l (rigid, q columns)
+  and a dense k_l x (r - n_q) block c_l (bG on N rows, bP on E rows, I on Phi rows), and
+  M~ += [Y_l; c_l]^T M_l [Y_l; c_l] etc. are np.dot (BLAS) products;
+- J G (the turned rigid modes of T S_dot) enters only through M_l's coupling to them (MJ).
 
 All constants live in two flat arrays (floats ``ff``, ints ``fi``) with offset tables
-(``fo``, ``io``) and a ``dims`` vector: one call carries few arguments (numba's dispatch
-cost grows with the argument count).  Every kernel is ``@njit(cache=True)``.  Without numba
-the module imports (``HAVE_NUMBA`` False) and ReducedModel uses numpy.
+(``fo``, ``io``) and a ``dims`` vector: a call carries few arguments (numba's dispatch cost
+grows with their count).  Every kernel is ``@njit(cache=True)``; compiled once per machine
+into __pycache__.  Without numba the module imports (``HAVE_NUMBA`` False) and
+ReducedModel uses its numpy path.
 """
 from __future__ import annotations
 
@@ -41,11 +45,13 @@ except ImportError:  # pragma: no cover
  D_NS) = range(14)
 N_DIMS = 14
 # float fields
-(F_TS, F_TG, F_CONST, F_J0, F_SB, F_THS, F_PJX, F_PJY, F_MH, F_KH, F_AB, F_WH, F_AH,
- F_CK) = range(14)
-# int fields
-(I_TL, I_TP, I_DRV, I_REF, I_NBOFF, I_TBR, I_TBC, I_TBL, I_TBK, I_JP, I_KO, I_KA,
- I_KC) = range(13)
+(F_TS, F_TG, F_CONST, F_J0, F_SB, F_THS, F_PJX, F_PJY, F_AB, F_MH, F_KH, F_WH, F_MJ, F_AH,
+ F_CK, F_MWK, F_MG) = range(17)
+N_FFIELDS = 17
+# int fields: OFF = per-link offsets (L+1) x 5 into MH/KH/WH, MJ/MG, AH, CK, MWK = [M | W | K]
+(I_TL, I_TP, I_DRV, I_REF, I_NBOFF, I_TBR, I_TBC, I_TBL, I_TBK, I_JP, I_BLINK,
+ I_OFF) = range(12)
+N_IFIELDS = 12
 # flags of evaluate()
 WANT_MF, WANT_K, WANT_C, WANT_CK = 1, 2, 4, 8
 OK, NOT_CONVERGED = 0, 1
@@ -59,19 +65,11 @@ def pack(fields: list[np.ndarray], dtype) -> tuple[np.ndarray, np.ndarray]:
     return (np.concatenate(flat) if flat else np.zeros(0, dtype)), off
 
 
-# ---------------------------------------------------------------------- small dense solve
+# ---------------------------------------------------------------------- small dense algebra
 @njit_fm
-def solve(A, B):
-    """X = A^{-1} B (B: n x k) by Gaussian elimination with partial pivoting.
-
-    For the tiny systems here (n <= ~20) this is several times faster than numba's LAPACK
-    binding (which copies, checks and allocates work space).  A singular pivot gives inf/nan,
-    which the callers' finiteness checks catch.
-    """
-    n = A.shape[0]
-    a = A.copy()
-    x = B.copy()
-    k = x.shape[1]
+def lu_factor(a, piv):
+    """In-place LU with partial pivoting of a small matrix (a = P L U)."""
+    n = a.shape[0]
     for c in range(n):
         p = c
         amax = abs(a[c, c])
@@ -79,37 +77,90 @@ def solve(A, B):
             if abs(a[i, c]) > amax:
                 amax = abs(a[i, c])
                 p = i
+        piv[c] = p
         if p != c:
             for j in range(n):
                 t = a[c, j]
                 a[c, j] = a[p, j]
                 a[p, j] = t
+        d = 1.0 / a[c, c]
+        for i in range(c + 1, n):
+            a[i, c] *= d
+            f = a[i, c]
+            if f != 0.0:
+                for j in range(c + 1, n):
+                    a[i, j] -= f * a[c, j]
+
+
+@njit_fm
+def lu_solve(a, piv, x):
+    """Solve in place a_LU X = x (x: n x k) with the factors of lu_factor."""
+    n, k = x.shape
+    for c in range(n):
+        p = piv[c]
+        if p != c:
             for j in range(k):
                 t = x[c, j]
                 x[c, j] = x[p, j]
                 x[p, j] = t
-        d = 1.0 / a[c, c]
+    for c in range(n):
         for i in range(c + 1, n):
-            f = a[i, c] * d
+            f = a[i, c]
             if f != 0.0:
-                for j in range(c + 1, n):
-                    a[i, j] -= f * a[c, j]
                 for j in range(k):
                     x[i, j] -= f * x[c, j]
     for c in range(n - 1, -1, -1):
         d = 1.0 / a[c, c]
         for j in range(k):
-            s = x[c, j]
-            for i in range(c + 1, n):
-                s -= a[c, i] * x[i, j]
-            x[c, j] = s * d
-    return x
+            x[c, j] *= d
+        for i in range(c):
+            f = a[i, c]
+            if f != 0.0:
+                for j in range(k):
+                    x[i, j] -= f * x[c, j]
 
 
 @njit
-def solve1(A, b):
-    """solve() for a vector right-hand side."""
-    return solve(A, np.ascontiguousarray(b).reshape((b.shape[0], 1)))[:, 0]
+def solve(A, B):
+    """X = A^{-1} B (B: n x k) for small A (copies; see lu_factor)."""
+    a = A.copy()
+    piv = np.empty(a.shape[0], np.int64)
+    lu_factor(a, piv)
+    x = B.copy()
+    lu_solve(a, piv, x)
+    return x
+
+
+@njit_fm
+def spd_solve(A, b):
+    """x = A^{-1} b for a symmetric positive definite A (Cholesky); LU if a pivot is <= 0."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s <= 0.0:
+            return solve(A, b.reshape((n, 1)).copy())[:, 0]
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    y = b.copy()
+    for i in range(n):
+        t = y[i]
+        for k in range(i):
+            t -= L[i, k] * y[k]
+        y[i] = t / L[i, i]
+    for i in range(n - 1, -1, -1):
+        t = y[i]
+        for k in range(i + 1, n):
+            t -= L[k, i] * y[k]
+        y[i] = t / L[i, i]
+    return y
 
 
 # ---------------------------------------------------------------------- closure
@@ -150,8 +201,9 @@ def _jacobian(z, tl, tp, ts, tg, J0, J):
 
 
 @njit
-def closure(q, st, ff, fo, fi, io, dims, z, Z, J):
-    """Solve Phi(z, q) = 0 warm-started from st = [z, q, Z, valid]; fills z, Z, J = Phi_z."""
+def closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv):
+    """Solve Phi(z, q) = 0 warm-started from st = [z, q, Z, valid]; fills z, Z and the LU
+    factors (LU, piv) of Phi_z at the solution."""
     nz, nq, npair = dims[D_NZ], dims[D_NQ], dims[D_NP]
     ts = ff[fo[F_TS]:fo[F_TS + 1]]
     tg = ff[fo[F_TG]:fo[F_TG + 1]]
@@ -172,10 +224,6 @@ def closure(q, st, ff, fo, fi, io, dims, z, Z, J):
     nsub = max(1, int(math.ceil(dmax / 0.2)))
     q0 = ql.copy()
     qk = np.empty(nq)
-    E = np.zeros((nz, nq))
-    for k in range(nq):
-        E[2 * npair + k, k] = 1.0
-    status = OK
     for sstep in range(1, nsub + 1):
         for k in range(nq):
             qk[k] = q0[k] + (q[k] - q0[k]) * sstep / nsub
@@ -190,31 +238,37 @@ def closure(q, st, ff, fo, fi, io, dims, z, Z, J):
             if _residual(z, qk, tl, tp, ts, tg, const, drv, ref, npair, nq, r) < 1e-12:
                 conv = True
                 break
-            _jacobian(z, tl, tp, ts, tg, J0, J)
-            dz = solve1(J, r)
+            _jacobian(z, tl, tp, ts, tg, J0, LU)
+            lu_factor(LU, piv)
+            rr = r.reshape((nz, 1))
+            lu_solve(LU, piv, rr)
             for i in range(nz):
-                z[i] -= dz[i]
+                z[i] -= r[i]
         if not conv:
             if _residual(z, qk, tl, tp, ts, tg, const, drv, ref, npair, nq, r) >= 1e-9:
-                status = NOT_CONVERGED
-                break
-        _jacobian(z, tl, tp, ts, tg, J0, J)
-        Zk = solve(J, E)
+                return NOT_CONVERGED
+        _jacobian(z, tl, tp, ts, tg, J0, LU)
+        lu_factor(LU, piv)
+        for i in range(nz):
+            for k in range(nq):
+                Z[i, k] = 0.0
+        for k in range(nq):
+            Z[2 * npair + k, k] = 1.0
+        lu_solve(LU, piv, Z)
         for i in range(nz):
             zl[i] = z[i]
             for k in range(nq):
-                Zl[i, k] = Zk[i, k]
-                Z[i, k] = Zk[i, k]
+                Zl[i, k] = Z[i, k]
         for k in range(nq):
             ql[k] = qk[k]
         valid = True
         st[nz + nq + nz * nq] = 1.0
-    return status
+    return OK
 
 
 @njit
-def convective(z, J, za, zb, ff, fo, fi, io, dims):
-    """Phi_z^{-1} c(za, zb) for columns za, zb (n_z x k)."""
+def convective(z, LU, piv, za, zb, ff, fo, fi, io, dims):
+    """Phi_z^{-1} c(za, zb) for columns za, zb (n_z x k): z_qq[a, b]."""
     nz = dims[D_NZ]
     ts = ff[fo[F_TS]:fo[F_TS + 1]]
     tg = ff[fo[F_TG]:fo[F_TG + 1]]
@@ -232,7 +286,8 @@ def convective(z, J, za, zb, ff, fo, fi, io, dims):
             w = za[3 * l + 2, j] * zb[3 * l + 2, j]
             c[2 * p, j] += a * w
             c[2 * p + 1, j] += b * w
-    return solve(J, c)
+    lu_solve(LU, piv, c)
+    return c
 
 
 # ---------------------------------------------------------------------- boundary
@@ -251,24 +306,18 @@ def boundary(th, ff, fo, fi, io, dims, bG, bP):
     tlk = fi[io[I_TBL]:io[I_TBL + 1]]
     tk = fi[io[I_TBK]:io[I_TBK + 1]]
     jp = fi[io[I_JP]:io[I_JP + 1]].reshape((njp, 5))
+    blink = fi[io[I_BLINK]:io[I_BLINK + 1]]
     nt = tr.shape[0]
+    L = th.shape[0]
+    cs = np.empty((L, 4))
+    for l in range(L):
+        cs[l, 0] = math.cos(th[l])
+        cs[l, 1] = math.sin(th[l])
+        cs[l, 2] = -cs[l, 1]
+        cs[l, 3] = 1.0
     val = np.empty(nt)
     for e in range(nt):
-        kd = tk[e]
-        a = th[tlk[e]]
-        if kd == 0:
-            val[e] = math.cos(a)
-        elif kd == 1:
-            val[e] = math.sin(a)
-        elif kd == 2:
-            val[e] = -math.sin(a)
-        else:
-            val[e] = 1.0
-    # link of each boundary row
-    blink = np.empty(nb, np.int64)
-    for l in range(nboff.shape[0] - 1):
-        for a in range(nboff[l], nboff[l + 1]):
-            blink[a] = l
+        val[e] = cs[tlk[e], tk[e]]
     gG = np.zeros((ng, nmu))
     for i in range(nmu):
         gG[i, i] = 1.0
@@ -285,19 +334,18 @@ def boundary(th, ff, fo, fi, io, dims, bG, bP):
             for j in range(ng):
                 Kg[i, j] += val[e] * T1[tr[e], j]
         KJJ = Kg[nmu:, nmu:].copy()
-        KJm = np.empty((nj, nmu))
+        BJ = np.empty((nj, nmu))
         for i in range(nj):
             for j in range(nmu):
-                KJm[i, j] = -Kg[nmu + i, j]
-        BJ = solve(KJJ, KJm)
+                BJ[i, j] = -Kg[nmu + i, j]
+        piv = np.empty(nj, np.int64)
+        lu_factor(KJJ, piv)
+        lu_solve(KJJ, piv, BJ)
         for i in range(nj):
             for j in range(nmu):
                 gG[nmu + i, j] = BJ[i, j]
-    for i in range(nb):
-        for j in range(nmu):
-            bG[i, j] = 0.0
-        for j in range(ne):
-            bP[i, j] = 0.0
+    bG[:, :] = 0.0
+    bP[:, :] = 0.0
     for e in range(nt):
         for j in range(nmu):
             bG[tr[e], j] += val[e] * gG[tc[e], j]
@@ -316,113 +364,7 @@ def boundary(th, ff, fo, fi, io, dims, bG, bP):
     return gG
 
 
-# ---------------------------------------------------------------------- sparse c products
-# Per-link basis layout (k = 3 + 2 nb + ne + 3 columns, kp = k - 3 without J G):
-#   [G (3) | N (nb) | E (nb) | Phi (ne) | J G (3)]
-# coefficient c_l (k x r): G rows: Y_l on the q columns; N rows: bG_l on the master columns;
-# E rows: bP_l on the eta columns; Phi rows: identity on the eta columns; J G rows: 0.
-@njit_fm
-def _cT_A(A, kcols, Yl, bGl, bPl, nq, nmu, ne, nb, U, with_q):
-    """U[:, :kcols] = c_l^T A[:, :kcols] (r x kcols), from the nonzero rows of c_l only."""
-    m = nq + nmu
-    r = m + ne
-    for i in range(r):
-        for col in range(kcols):
-            U[i, col] = 0.0
-    if with_q:
-        for j in range(nq):
-            for a in range(3):
-                v = Yl[a, j]
-                for col in range(kcols):
-                    U[j, col] += v * A[a, col]
-    for j in range(nmu):
-        for b in range(nb):
-            v = bGl[b, j]
-            if v != 0.0:
-                for col in range(kcols):
-                    U[nq + j, col] += v * A[3 + b, col]
-    for j in range(ne):
-        ph = 3 + 2 * nb + j
-        for col in range(kcols):
-            U[m + j, col] = A[ph, col]
-        for b in range(nb):
-            v = bPl[b, j]
-            if v != 0.0:
-                for col in range(kcols):
-                    U[m + j, col] += v * A[3 + nb + b, col]
-
-
-@njit_fm
-def _U_c(U, Yl, bGl, bPl, nq, nmu, ne, nb, out, with_q, sym, row0):
-    """out[i, j] += (U c_l)[i, j] for rows i >= row0 (j >= i if sym); q columns if with_q."""
-    m = nq + nmu
-    for i in range(row0, U.shape[0]):
-        if with_q:
-            for j in range(i if sym else 0, nq):
-                s = 0.0
-                for a in range(3):
-                    s += U[i, a] * Yl[a, j]
-                out[i, j] += s
-        for j in range(max(i - nq, 0) if sym else 0, nmu):
-            s = 0.0
-            for b in range(nb):
-                s += U[i, 3 + b] * bGl[b, j]
-            out[i, nq + j] += s
-        for j in range(max(i - m, 0) if sym else 0, ne):
-            s = U[i, 3 + 2 * nb + j]
-            for b in range(nb):
-                s += U[i, 3 + nb + b] * bPl[b, j]
-            out[i, m + j] += s
-
-
-@njit_fm
-def _c_v_el(bGl, bPl, nq, nmu, ne, nb, p, v):
-    """v = c_el p (kp): basis coefficients of the elastic part of the motion p."""
-    m = nq + nmu
-    for a in range(3):
-        v[a] = 0.0
-    for b in range(nb):
-        s = 0.0
-        for j in range(nmu):
-            s += bGl[b, j] * p[nq + j]
-        v[3 + b] = s
-        s = 0.0
-        for j in range(ne):
-            s += bPl[b, j] * p[m + j]
-        v[3 + nb + b] = s
-    for j in range(ne):
-        v[3 + 2 * nb + j] = p[m + j]
-
-
-@njit_fm
-def _cT_w(Yl, bGl, bPl, nq, nmu, ne, nb, w, out):
-    """out += c_l^T w (w on the first kp basis rows)."""
-    m = nq + nmu
-    for j in range(nq):
-        s = 0.0
-        for a in range(3):
-            s += Yl[a, j] * w[a]
-        out[j] += s
-    for j in range(nmu):
-        s = 0.0
-        for b in range(nb):
-            s += bGl[b, j] * w[3 + b]
-        out[nq + j] += s
-    for j in range(ne):
-        s = w[3 + 2 * nb + j]
-        for b in range(nb):
-            s += bPl[b, j] * w[3 + nb + b]
-        out[m + j] += s
-
-
-@njit
-def _mirror(A):
-    n = A.shape[0]
-    for i in range(n):
-        for j in range(i):
-            A[i, j] = A[j, i]
-
-
+# ---------------------------------------------------------------------- per link
 @njit
 def _rigid(z, Z, Y, L, nq):
     for l in range(L):
@@ -448,9 +390,9 @@ def _rigid_dot(z, Y, Zd, thd, Yd, L, nq):
 
 
 @njit
-def _kinematic_state(q, st, ff, fo, fi, io, dims, z, Z, J, th, Y, bG, bP):
+def _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP):
     L, nq = dims[D_L], dims[D_NQ]
-    status = closure(q, st, ff, fo, fi, io, dims, z, Z, J)
+    status = closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv)
     if status != OK:
         return status
     for l in range(L):
@@ -460,106 +402,171 @@ def _kinematic_state(q, st, ff, fo, fi, io, dims, z, Z, J, th, Y, bG, bP):
     return OK
 
 
+@njit
+def _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c):
+    """The link's dense coefficient c_l (kp x r): Y_l on the G rows (q columns), bG on the
+    N rows (master columns), bP on the E rows and I on the Phi rows (eta columns)."""
+    m = nq + nmu
+    c[:, :] = 0.0
+    for g in range(3):
+        for j in range(nq):
+            c[g, j] = Y[3 * l + g, j]
+    for b in range(nbl):
+        for j in range(nmu):
+            c[3 + b, nq + j] = bG[b0 + b, j]
+        for j in range(ne):
+            c[3 + nbl + b, m + j] = bP[b0 + b, j]
+    for j in range(ne):
+        c[3 + 2 * nbl + j, m + j] = 1.0
+
+
+@njit
+def _view(ff, fo, field, off, n, m):
+    o = fo[field] + off
+    return ff[o:o + n * m].reshape((n, m))
+
+
+@njit_fm
+def _add(A, B):
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            A[i, j] += B[i, j]
+
+
 # ---------------------------------------------------------------------- matrices
 @njit
-def evaluate(q, qd, flags, st, ff, fo, fi, io, dims, M, C, K, F, CK):
-    """Reduced matrices at (q, q_dot) into M, C, K, F (and CK = curvature rows) per flags."""
+def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
+    """Reduced matrices at q into M, K, F, the curvature rows CK, and (WANT_C) the damping /
+    Coriolis matrix in its exact linear form C~(q, q_dot) = Cb[0] + sum_j q_dot_j Cb[1 + j].
+
+    Per link (kp basis columns, c = c_l dense kp x r): M~ += c^T M_l c, K~ += c^T K_l c,
+    F~ += c^T A_l, C_kappa += Ck_l c, and d C~ / d q_dot_j += 2 (d theta_dot_l/d q_dot_j)
+    c^T W_l c + c^T (M_G dY_dot/dq_dot_j + M_J (d theta_dot_l/d q_dot_j) Y_l) on the q
+    columns (K_l, W_l, Ck_l have their rigid columns zeroed: they act on c_el)."""
     L, nq, nmu, ne = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE]
     nb, nz, nact, ns = dims[D_NB], dims[D_NZ], dims[D_NACT], dims[D_NS]
-    m = nq + nmu
-    r = m + ne
+    r = nq + nmu + ne
     alpha = ff[fo[F_AB]]
     beta = ff[fo[F_AB] + 1]
     z = np.empty(nz)
     Z = np.empty((nz, nq))
-    J = np.empty((nz, nz))
+    LU = np.empty((nz, nz))
+    piv = np.empty(nz, np.int64)
     th = np.empty(L)
     Y = np.empty((3 * L, nq))
     bG = np.empty((nb, nmu))
     bP = np.empty((nb, ne))
-    status = _kinematic_state(q, st, ff, fo, fi, io, dims, z, Z, J, th, Y, bG, bP)
+    status = _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
     if status != OK:
         return status
-    want_mf = (flags & WANT_MF) != 0
-    want_k = (flags & WANT_K) != 0
     want_c = (flags & WANT_C) != 0
+    want_mf = (flags & WANT_MF) != 0 or want_c
+    want_k = (flags & WANT_K) != 0 or want_c
     want_ck = (flags & WANT_CK) != 0
-    thd = np.zeros(L)
-    Yd = np.zeros((3 * L, nq))
+    nqq = nq * nq
+    Yd = np.zeros((3 * L, nqq))       # [dY_dot/dq_dot_j]_j
     if want_c:
-        zd = Z @ qd
-        for l in range(L):
-            thd[l] = zd[3 * l + 2]
-        zb = np.empty((nz, nq))
-        for i in range(nz):
-            for j in range(nq):
-                zb[i, j] = zd[i]
-        Zd = convective(z, J, Z, zb, ff, fo, fi, io, dims)
-        _rigid_dot(z, Y, Zd, thd, Yd, L, nq)
-        C[:, :] = 0.0
-    if want_mf or want_c:
+        ZA = np.empty((nz, nqq))
+        ZB = np.empty((nz, nqq))
+        for j in range(nq):
+            for i in range(nq):
+                for a in range(nz):
+                    ZA[a, j * nq + i] = Z[a, i]
+                    ZB[a, j * nq + i] = Z[a, j]
+        Zd = convective(z, LU, piv, ZA, ZB, ff, fo, fi, io, dims)
+        thj = np.empty(L)
+        Ydj = np.empty((3 * L, nq))
+        for j in range(nq):
+            for l in range(L):
+                thj[l] = Z[3 * l + 2, j]
+            _rigid_dot(z, Y, Zd[:, j * nq:(j + 1) * nq].copy(), thj, Ydj, L, nq)
+            for a in range(3 * L):
+                for i in range(nq):
+                    Yd[a, j * nq + i] = Ydj[a, i]
+        Cb[:, :, :] = 0.0
+    if want_mf:
         M[:, :] = 0.0
         F[:, :] = 0.0
-    if want_k or want_c:
+    if want_k:
         K[:, :] = 0.0
     if want_ck:
         CK[:, :] = 0.0
     nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
-    ko = fi[io[I_KO]:io[I_KO + 1]]
-    ka = fi[io[I_KA]:io[I_KA + 1]]
-    kc = fi[io[I_KC]:io[I_KC + 1]]
-    kmax = 0
+    off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
+    A1 = np.empty((3, nqq))
+    A2 = np.empty((3, nqq))
     for l in range(L):
-        kmax = max(kmax, 6 + 2 * (nboff[l + 1] - nboff[l]) + ne)
-    UM = np.empty((r, kmax))
-    UK = np.empty((r, kmax))
-    UW = np.empty((r, kmax))
-    UF = np.empty((r, nact))
-    for l in range(L):
-        b0, b1 = nboff[l], nboff[l + 1]
-        nbl = b1 - b0
+        b0 = nboff[l]
+        nbl = nboff[l + 1] - b0
         kp = 3 + 2 * nbl + ne
-        k = kp + 3
-        Yl = Y[3 * l:3 * l + 3]
-        bGl = bG[b0:b1]
-        bPl = bP[b0:b1]
-        if want_mf or want_c:
-            Mh = ff[fo[F_MH] + ko[l]:fo[F_MH] + ko[l] + k * k].reshape((k, k))
-            _cT_A(Mh, k if want_c else kp, Yl, bGl, bPl, nq, nmu, ne, nbl, UM, True)
-            _U_c(UM, Yl, bGl, bPl, nq, nmu, ne, nbl, M, True, True, 0)
-            Ah = ff[fo[F_AH] + ka[l]:fo[F_AH] + ka[l] + k * nact].reshape((k, nact))
-            _cT_A(Ah, nact, Yl, bGl, bPl, nq, nmu, ne, nbl, UF, True)
-            for i in range(r):
-                for j in range(nact):
-                    F[i, j] += UF[i, j]
-        if want_k or want_c:
-            Kh = ff[fo[F_KH] + ko[l]:fo[F_KH] + ko[l] + k * k].reshape((k, k))
-            _cT_A(Kh, kp, Yl, bGl, bPl, nq, nmu, ne, nbl, UK, False)
-            _U_c(UK, Yl, bGl, bPl, nq, nmu, ne, nbl, K, False, True, nq)
+        c = np.empty((kp, r))
+        _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c)
+        cT = c.T
+        if want_mf:
+            Mh = _view(ff, fo, F_MH, off[l, 0], kp, kp)
+            _add(M, np.dot(cT, np.dot(Mh, c)))
+            Ah = _view(ff, fo, F_AH, off[l, 2], kp, nact)
+            _add(F, np.dot(cT, Ah))
+        if want_k:
+            Kh = _view(ff, fo, F_KH, off[l, 0], kp, kp)
+            _add(K, np.dot(cT, np.dot(Kh, c)))
         if want_c:
-            # q columns: U_M (G Yd + theta_dot J G Y)
-            for i in range(r):
+            Wh = _view(ff, fo, F_WH, off[l, 0], kp, kp)
+            CW = np.dot(cT, np.dot(Wh, c))
+            MJ = _view(ff, fo, F_MJ, off[l, 1], kp, 3)
+            MG = _view(ff, fo, F_MG, off[l, 1], kp, 3)
+            for g in range(3):
                 for j in range(nq):
-                    s = 0.0
-                    for a in range(3):
-                        s += UM[i, a] * Yd[3 * l + a, j] + UM[i, kp + a] * thd[l] * Y[3 * l + a, j]
-                    C[i, j] += s
-            # elastic columns: c^T (2 theta_dot W + alpha M + beta K) c_el
-            Wh = ff[fo[F_WH] + ko[l]:fo[F_WH] + ko[l] + k * k].reshape((k, k))
-            _cT_A(Wh, kp, Yl, bGl, bPl, nq, nmu, ne, nbl, UW, True)
-            w2 = 2.0 * thd[l]
-            for i in range(r):
-                for col in range(kp):
-                    UW[i, col] = w2 * UW[i, col] + alpha * UM[i, col] + beta * UK[i, col]
-            _U_c(UW, Yl, bGl, bPl, nq, nmu, ne, nbl, C, False, False, 0)
+                    d = Z[3 * l + 2, j]
+                    for i in range(nq):
+                        A1[g, j * nq + i] = d * Y[3 * l + g, i]
+                        A2[g, j * nq + i] = Yd[3 * l + g, j * nq + i]
+            SX = np.dot(cT, np.dot(MJ, A1) + np.dot(MG, A2))     # r x nq*nq
+            for j in range(nq):
+                w2 = 2.0 * Z[3 * l + 2, j]
+                Cj = Cb[1 + j]
+                for a in range(r):
+                    for i in range(nq):
+                        Cj[a, i] += SX[a, j * nq + i]
+                    for i in range(nq, r):
+                        Cj[a, i] += w2 * CW[a, i]
         if want_ck:
-            Ck = ff[fo[F_CK] + kc[l]:fo[F_CK] + kc[l] + ns * k].reshape((ns, k))
-            _U_c(Ck, Yl, bGl, bPl, nq, nmu, ne, nbl, CK, False, False, 0)
-    if want_mf or want_c:
-        _mirror(M)
-    if want_k or want_c:
-        _mirror(K)
+            Ck = _view(ff, fo, F_CK, off[l, 3], ns, kp)
+            _add(CK, np.dot(Ck, c))
+    if want_c:
+        for a in range(r):
+            for i in range(nq, r):
+                Cb[0, a, i] = alpha * M[a, i] + beta * K[a, i]
     return OK
+
+
+@njit
+def combine(Cb, qd, C):
+    """C = Cb[0] + sum_j qd_j Cb[1 + j]."""
+    n = C.shape[0]
+    m = C.shape[1]
+    for i in range(n):
+        for k in range(m):
+            s = Cb[0, i, k]
+            for j in range(qd.shape[0]):
+                s += qd[j] * Cb[1 + j, i, k]
+            C[i, k] = s
+
+
+@njit_fm
+def _forces(MWK, u3, Ah, tau, MJ, s0, s1, s2, w):
+    """w = A_l tau - [M_l | W_l | K_l] u3 - MJ_l s (the link's nodal forces, basis coordinates)."""
+    kp = w.shape[0]
+    n3 = MWK.shape[1]
+    for a in range(kp):
+        acc = 0.0
+        for col in range(Ah.shape[1]):
+            acc += Ah[a, col] * tau[col]
+        acc -= MJ[a, 0] * s0 + MJ[a, 1] * s1 + MJ[a, 2] * s2
+        t = 0.0
+        for b in range(n3):
+            t += MWK[a, b] * u3[b]
+        w[a] = acc - t
 
 
 @njit
@@ -567,95 +574,94 @@ def accel(p, pd, tau, st, ff, fo, fi, io, dims, out):
     """p_ddot of eq. 9 into out: M~ p_ddot = F~ tau - C~ p_dot - K~ p (vector forms)."""
     L, nq, nmu, ne = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE]
     nb, nz, nact = dims[D_NB], dims[D_NZ], dims[D_NACT]
-    m = nq + nmu
-    r = m + ne
+    r = nq + nmu + ne
     alpha = ff[fo[F_AB]]
     beta = ff[fo[F_AB] + 1]
     q = p[:nq].copy()
-    qd = pd[:nq].copy()
     z = np.empty(nz)
     Z = np.empty((nz, nq))
-    J = np.empty((nz, nz))
+    LU = np.empty((nz, nz))
+    piv = np.empty(nz, np.int64)
     th = np.empty(L)
     Y = np.empty((3 * L, nq))
     bG = np.empty((nb, nmu))
     bP = np.empty((nb, ne))
-    status = _kinematic_state(q, st, ff, fo, fi, io, dims, z, Z, J, th, Y, bG, bP)
+    status = _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
     if status != OK:
         return status
     # convective: T S_dot q_dot needs z_qq[zd, zd]
-    zd = Z @ qd
-    za = np.empty((nz, 1))
+    za = np.zeros((nz, 1))
     for i in range(nz):
-        za[i, 0] = zd[i]
-    zc = convective(z, J, za, za, ff, fo, fi, io, dims)
+        s = 0.0
+        for j in range(nq):
+            s += Z[i, j] * pd[j]
+        za[i, 0] = s
+    zc = convective(z, LU, piv, za, za, ff, fo, fi, io, dims)
     nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
-    ko = fi[io[I_KO]:io[I_KO + 1]]
-    ka = fi[io[I_KA]:io[I_KA + 1]]
+    off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
     kmax = 0
     for l in range(L):
-        kmax = max(kmax, 6 + 2 * (nboff[l + 1] - nboff[l]) + ne)
+        kmax = max(kmax, 3 + 2 * (nboff[l + 1] - nboff[l]) + ne)
     M = np.zeros((r, r))
     f = np.zeros(r)
-    U = np.empty((r, kmax))
-    vp = np.empty(kmax)
-    vd = np.empty(kmax)
-    w = np.empty(kmax)
+    wk = np.empty(kmax * r + 6 * kmax)
     for l in range(L):
-        b0, b1 = nboff[l], nboff[l + 1]
-        nbl = b1 - b0
+        b0 = nboff[l]
+        nbl = nboff[l + 1] - b0
         kp = 3 + 2 * nbl + ne
-        k = kp + 3
-        Yl = Y[3 * l:3 * l + 3]
-        bGl = bG[b0:b1]
-        bPl = bP[b0:b1]
-        o = ko[l]
-        Mh = ff[fo[F_MH] + o:fo[F_MH] + o + k * k].reshape((k, k))
-        Kh = ff[fo[F_KH] + o:fo[F_KH] + o + k * k].reshape((k, k))
-        Wh = ff[fo[F_WH] + o:fo[F_WH] + o + k * k].reshape((k, k))
-        Ah = ff[fo[F_AH] + ka[l]:fo[F_AH] + ka[l] + k * nact].reshape((k, nact))
-        _cT_A(Mh, kp, Yl, bGl, bPl, nq, nmu, ne, nbl, U, True)
-        _U_c(U, Yl, bGl, bPl, nq, nmu, ne, nbl, M, True, True, 0)
-        thd = zd[3 * l + 2]
-        _c_v_el(bGl, bPl, nq, nmu, ne, nbl, p, vp)
-        _c_v_el(bGl, bPl, nq, nmu, ne, nbl, pd, vd)
-        # T S_dot q_dot in basis coordinates: G rows and J G rows
-        c = math.cos(th[l])
-        s = math.sin(th[l])
+        c = wk[0:kp * r].reshape((kp, r))
+        o = kmax * r
+        vd = wk[o:o + kp]
+        u3 = wk[o + kmax:o + kmax + 3 * kp]
+        w = wk[o + 4 * kmax:o + 4 * kmax + kp]
+        _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c)
+        Mh = _view(ff, fo, F_MH, off[l, 0], kp, kp)
+        MJ = _view(ff, fo, F_MJ, off[l, 1], kp, 3)
+        Ah = _view(ff, fo, F_AH, off[l, 2], kp, nact)
+        MWK = _view(ff, fo, F_MWK, off[l, 4], kp, 3 * kp)
+        _add(M, np.dot(c.T, np.dot(Mh, c)))
+        # motion of the link in basis coordinates: u3 = [T S_dot q_dot + alpha v_el_dot;
+        # 2 theta_dot v_el_dot; v + beta v_el_dot] (W, K have zero rigid columns)
+        for a in range(kp):
+            s1 = 0.0
+            s2 = 0.0
+            for j in range(r):
+                s1 += c[a, j] * p[j]
+                s2 += c[a, j] * pd[j]
+            u3[2 * kp + a] = s1
+            vd[a] = s2
+        y0, y1, y2 = vd[0], vd[1], vd[2]         # Y_l q_dot (rigid rows)
+        vd[0] = 0.0
+        vd[1] = 0.0
+        vd[2] = 0.0
+        thd = za[3 * l + 2, 0]
+        cth = math.cos(th[l])
+        sth = math.sin(th[l])
         zx, zy = zc[3 * l, 0], zc[3 * l + 1, 0]
-        y0 = 0.0
-        y1 = 0.0
-        y2 = 0.0
-        for j in range(nq):
-            y0 += Yl[0, j] * qd[j]
-            y1 += Yl[1, j] * qd[j]
-            y2 += Yl[2, j] * qd[j]
-        s0 = thd * y1 + c * zx + s * zy
-        s1 = -thd * y0 - s * zx + c * zy
-        s2 = zc[3 * l + 2, 0]
-        j0, j1, j2 = thd * y0, thd * y1, thd * y2
         w2 = 2.0 * thd
         for a in range(kp):
-            acc = 0.0
-            for col in range(nact):
-                acc += Ah[a, col] * tau[col]
-            acc -= (Mh[a, 0] * s0 + Mh[a, 1] * s1 + Mh[a, 2] * s2
-                    + Mh[a, kp] * j0 + Mh[a, kp + 1] * j1 + Mh[a, kp + 2] * j2)
-            for b in range(3, kp):
-                acc -= ((alpha * Mh[a, b] + w2 * Wh[a, b]) * vd[b]
-                        + Kh[a, b] * (vp[b] + beta * vd[b]))
-            w[a] = acc
-        _cT_w(Yl, bGl, bPl, nq, nmu, ne, nbl, w, f)
-    _mirror(M)
-    sol = solve1(M, f)
+            u3[a] = alpha * vd[a]
+            u3[kp + a] = w2 * vd[a]
+            u3[2 * kp + a] += beta * vd[a]
+        u3[0] += thd * y1 + cth * zx + sth * zy
+        u3[1] += -thd * y0 - sth * zx + cth * zy
+        u3[2] += zc[3 * l + 2, 0]
+        _forces(MWK, u3, Ah, tau, MJ, thd * y0, thd * y1, thd * y2, w)
+        for j in range(r):
+            s = 0.0
+            for a in range(kp):
+                s += c[a, j] * w[a]
+            f[j] += s
+    sol = spd_solve(M, f)
     for i in range(r):
         out[i] = sol[i]
     return OK
 
 
 @njit
-def rk4_run(y0, taus, h, n_steps, sample_every, st, ff, fo, fi, io, dims, out):
-    """RK4 of eq. 9 over n_steps with tau held per step (taus: n_steps x n_act); samples into out."""
+def rk4_run(y0, taus, h, sample_every, st, ff, fo, fi, io, dims, out):
+    """RK4 of eq. 9, tau held per step (taus: n_steps x n_act); every sample_every steps the
+    state is stored in out (row 0 = y0).  Returns the number of rows written (< 0: failure)."""
     r = y0.shape[0] // 2
     y = y0.copy()
     a = np.empty(r)
@@ -663,30 +669,26 @@ def rk4_run(y0, taus, h, n_steps, sample_every, st, ff, fo, fi, io, dims, out):
     k2 = np.empty(2 * r)
     k3 = np.empty(2 * r)
     k4 = np.empty(2 * r)
-    yt = np.empty(2 * r)
     isamp = 0
-    for i in range(out.shape[1]):
-        out[0, i] = y[i]
-    for n in range(n_steps):
+    out[0] = y
+    for n in range(taus.shape[0]):
         tau = taus[n]
         for stage in range(4):
             if stage == 0:
-                yt[:] = y
+                yt = y.copy()
             elif stage == 1:
-                yt[:] = y + 0.5 * h * k1
+                yt = y + 0.5 * h * k1
             elif stage == 2:
-                yt[:] = y + 0.5 * h * k2
+                yt = y + 0.5 * h * k2
             else:
-                yt[:] = y + h * k3
-            status = accel(yt[:r], yt[r:], tau, st, ff, fo, fi, io, dims, a)
-            if status != OK:
+                yt = y + h * k3
+            if accel(yt[:r], yt[r:], tau, st, ff, fo, fi, io, dims, a) != OK:
                 return -1 - n
             kk = k1 if stage == 0 else (k2 if stage == 1 else (k3 if stage == 2 else k4))
             kk[:r] = yt[r:]
             kk[r:] = a
         y += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        if (n + 1) % sample_every == 0:
+        if (n + 1) % sample_every == 0 and isamp + 1 < out.shape[0]:
             isamp += 1
-            for i in range(out.shape[1]):
-                out[isamp, i] = y[i]
+            out[isamp] = y
     return isamp + 1

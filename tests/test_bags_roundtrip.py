@@ -188,9 +188,9 @@ def test_sample_bag(tmp_path):
         pytest.skip("no sample bag")
     with bc.BagReader(SAMPLE) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
-        span = (reader.reader.end_time - reader.reader.start_time) / 1e9
     assert set(counts) == {*INPUT_TOPICS, "/flexobs/truth", "/flexobs/truth/tip_pose", *OUTPUTS}
-    assert counts["/flexobs/truth"] == 1501 and 2.9 < span < 3.5
+    truth = sorted(by_stamp(SAMPLE, ["/flexobs/truth"])["/flexobs/truth"])
+    assert len(truth) == 1501 and truth[-1] - truth[0] == 3_000_000_000   # 3 s at 500 Hz
     assert sum(p.stat().st_size for p in SAMPLE.iterdir()) < 6e6
     check_against_live(SAMPLE, tmp_path)
 

@@ -32,11 +32,15 @@ try:  # pragma: no cover - exercised by the environment, not by a test
 
     HAVE_NUMBA = True
     njit = numba.njit(cache=True, nogil=True)
+    # internal kernels (called from numba code only): no CPython wrapper to compile
+    njit_internal = numba.njit(cache=True, nogil=True, no_cpython_wrapper=True)
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
     def njit(f):
         return f
+
+    njit_internal = njit
 
 # status codes of the closure kernels
 OK, NOT_CONVERGED, SINGULAR, INVALID = 0, 1, 2, 3
@@ -174,14 +178,14 @@ def pack(ints: list, floats: list) -> tuple:
     return cat_i, cat_f, ioff, foff
 
 
-@njit
+@njit_internal
 def _kin(pi, pf, oi, of):
     """(t_pair, t_link, t_s, t_sign, const, drv_link, drv_ref, node_link, node_s)."""
     return (pi[oi[0]:oi[1]], pi[oi[1]:oi[2]], pf[of[0]:of[1]], pf[of[1]:of[2]],
             pf[of[2]:of[3]], pi[oi[2]:oi[3]], pi[oi[3]:oi[4]], pi[oi[4]:oi[5]], pf[of[3]:of[4]])
 
 
-@njit
+@njit_internal
 def _mod(pi, pf, oi, of):
     """(indptr, indices, mdat, kdat, wdat, ddat, pl_ptr, pl_row, pl_a, pl_b, pl_d,
     (tri_o, tri_e, tri_f, tri_k), A_act)."""
@@ -199,14 +203,14 @@ def _mod(pi, pf, oi, of):
 
 
 # ---------------------------------------------------------------------- closure
-@njit
+@njit_internal
 def _trig(z, cz, sz):
     for ln in range(cz.shape[0]):
         cz[ln] = math.cos(z[3 * ln + 2])
         sz[ln] = math.sin(z[3 * ln + 2])
 
 
-@njit
+@njit_internal
 def _residual(z, q, tp, tl, ts, tg, const, dl, dr, cz, sz, r):
     """Phi(z, q) into r (same rows as Kinematics.residual); cz, sz = cos, sin of link angles."""
     n2 = const.shape[0]
@@ -225,7 +229,7 @@ def _residual(z, q, tp, tl, ts, tg, const, dl, dr, cz, sz, r):
         r[n2 + k] = v - q[k]
 
 
-@njit
+@njit_internal
 def _jacobian(tp, tl, ts, tg, n2, dl, dr, cz, sz, J):
     """Phi_z into J (n_z x n_z); cz, sz = cos, sin of the link angles."""
     J[:, :] = 0.0
@@ -242,7 +246,7 @@ def _jacobian(tp, tl, ts, tg, n2, dl, dr, cz, sz, J):
             J[n2 + k, 3 * dr[k] + 2] = -1.0
 
 
-@njit
+@njit_internal
 def _maxabs(r):
     m = 0.0
     for i in range(r.shape[0]):
@@ -252,7 +256,7 @@ def _maxabs(r):
     return m
 
 
-@njit
+@njit_internal
 def _newton(q, z, tol, max_iter, tp, tl, ts, tg, const, dl, dr, r, J, piv, cz, sz):
     """Newton on Phi(z, q) = 0 in place from z; returns (status, max |residual|)."""
     n = z.shape[0]
@@ -282,7 +286,7 @@ def _newton(q, z, tol, max_iter, tp, tl, ts, tg, const, dl, dr, r, J, piv, cz, s
 # flag 1: Z and LU belong to (q, z).  Then a step to a nearby q starts from the first-order
 # prediction z + Z dq and iterates with the stored LU (chord Newton: converges to the same
 # tolerance as Newton, typically in 1-2 cheap iterations), falling back to Newton.
-@njit
+@njit_internal
 def _warm_views(W, nq, nz):
     o = 1
     wq = W[o:o + nq]
@@ -299,7 +303,7 @@ def warm_size(nq: int, nz: int) -> int:
     return 1 + nq + nz + nz * nq + nz * nz
 
 
-@njit
+@njit_internal
 def _solve(q, W, WP, z_guess, use_guess, tol, max_iter, tp, tl, ts, tg, const, dl, dr):
     """Kinematics.solve: from the warm start W (sub-steps of <= 0.2 rad, as the numpy path)
     or from z_guess.  Returns (z, status, residual, q where it stopped)."""
@@ -355,7 +359,7 @@ def _solve(q, W, WP, z_guess, use_guess, tol, max_iter, tp, tl, ts, tg, const, d
     return z, OK, res, qk
 
 
-@njit
+@njit_internal
 def _first_order(z, nq, tp, tl, ts, tg, n2, dl, dr, node_link, node_s):
     """Phi_z, its LU, Z = Phi_z^{-1} E and S = D Z (global axes)."""
     n = z.shape[0]
@@ -385,7 +389,7 @@ def _first_order(z, nq, tp, tl, ts, tg, n2, dl, dr, node_link, node_s):
     return Phi, LU, piv, Z, S, info
 
 
-@njit
+@njit_internal
 def _state(q, W, WP, z_guess, use_guess, tol, max_iter, kin):
     """Closure + first order; on success the warm start W, WP is updated in place."""
     tp, tl, ts, tg, const, dl, dr, node_link, node_s = kin
@@ -435,19 +439,18 @@ def kin_state(q, W, WP, z_guess, use_guess, tol, max_iter, pi, pf, oi, of):
 
 
 # ---------------------------------------------------------------------- second order
-@njit
-def _gamma_cols(z, Za, zb, tp, tl, ts, tg, LU, piv):
+@njit_internal
+def _gamma_cols(z, Za, zb, tp, tl, ts, tg, LU, piv, cl, sl):
     """Convective link accelerations, transposed: out[i] = Phi_z^{-1} c(Za[:, i], zb)
-    (Za: n_z x m; out: m x n_z), with the LU of Phi_z."""
+    (Za: n_z x m; out: m x n_z), with the LU of Phi_z; cl, sl: cos, sin of the link angles."""
     n = z.shape[0]
     m = Za.shape[1]
     c = np.zeros((m, n))
     for t in range(tp.shape[0]):
         ln = tl[t]
         p = tp[t]
-        th = z[3 * ln + 2]
-        fx = tg[t] * ts[t] * math.cos(th)
-        fy = tg[t] * ts[t] * math.sin(th)
+        fx = tg[t] * ts[t] * cl[ln]
+        fy = tg[t] * ts[t] * sl[ln]
         wb = zb[3 * ln + 2]
         for i in range(m):
             w = Za[3 * ln + 2, i] * wb
@@ -458,7 +461,7 @@ def _gamma_cols(z, Za, zb, tp, tl, ts, tg, LU, piv):
     return c
 
 
-@njit
+@njit_internal
 def _matmul(A, B):
     out = np.zeros((A.shape[0], B.shape[1]))
     for r in range(A.shape[0]):
@@ -469,7 +472,7 @@ def _matmul(A, B):
     return out
 
 
-@njit
+@njit_internal
 def _matvec(A, x):
     out = np.zeros(A.shape[0])
     for r in range(A.shape[0]):
@@ -490,15 +493,15 @@ def gamma_b_global(z, Phi, Z, a, qd, pi, pf, oi, of):
     LU = Phi.copy()
     piv = np.empty(n, np.int64)
     lu_factor(LU, piv)
-    zc = _gamma_cols(z, Za, zb, tp, tl, ts, tg, LU, piv)
+    cl, sl = _link_trig(z)
+    zc = _gamma_cols(z, Za, zb, tp, tl, ts, tg, LU, piv, cl, sl)
     N = node_link.shape[0]
     m = a.shape[1]
     out = np.empty((3 * N, m))
     for nd in range(N):
         ln = node_link[nd]
-        th = z[3 * ln + 2]
         sn = node_s[nd]
-        c, s = math.cos(th), math.sin(th)
+        c, s = cl[ln], sl[ln]
         for i in range(m):
             w = Za[3 * ln + 2, i] * zb[3 * ln + 2]
             zt = zc[i, 3 * ln + 2]
@@ -515,7 +518,7 @@ def gamma_b_global(z, Phi, Z, a, qd, pi, pf, oi, of):
 #                              with value a cos + b sin + d of that row's link angle
 #   tri_o, tri_e, tri_f, tri_k P_l^T A P_l as a sum of triplets: flat[tri_o] of the n x n
 #                              output += v[tri_e] data[tri_k] v[tri_f]  (v: P_l entry values)
-@njit
+@njit_internal
 def _link_trig(z):
     L = z.shape[0] // 3
     cl = np.empty(L)
@@ -526,7 +529,7 @@ def _link_trig(z):
     return cl, sl
 
 
-@njit
+@njit_internal
 def _s_loc(Z, cl, sl, node_link, node_s):
     """T S (3N x n_q), formed in link axes directly."""
     nq = Z.shape[1]
@@ -544,7 +547,7 @@ def _s_loc(Z, cl, sl, node_link, node_s):
     return Sl
 
 
-@njit
+@njit_internal
 def _pl_values(cl, sl, node_link, pl_row, pl_a, pl_b, pl_d):
     plv = np.empty(pl_row.shape[0])
     for e in range(pl_row.shape[0]):
@@ -553,7 +556,7 @@ def _pl_values(cl, sl, node_link, pl_row, pl_a, pl_b, pl_d):
     return plv
 
 
-@njit
+@njit_internal
 def _csr_right(indptr, indices, data, S):
     """A S (R x m) for A in CSR."""
     R = indptr.shape[0] - 1
@@ -569,7 +572,7 @@ def _csr_right(indptr, indices, data, S):
     return Y
 
 
-@njit
+@njit_internal
 def _csr_left(indptr, indices, data, S):
     """S^T A (m x R) for A in CSR."""
     R = indptr.shape[0] - 1
@@ -585,7 +588,7 @@ def _csr_left(indptr, indices, data, S):
     return Y
 
 
-@njit
+@njit_internal
 def _dense_tn(S, Y, out, r0, c0):
     """out[r0:, c0:] = S^T Y."""
     R = S.shape[0]
@@ -597,7 +600,7 @@ def _dense_tn(S, Y, out, r0, c0):
             out[r0 + i, c0 + k] = s
 
 
-@njit
+@njit_internal
 def _pl_t_rows(pl_ptr, pl_row, plv, Y, out, r0, c0):
     """out[r0 + j, c0 + i] = (P_l^T Y)[j, i]."""
     m = Y.shape[1]
@@ -609,7 +612,7 @@ def _pl_t_rows(pl_ptr, pl_row, plv, Y, out, r0, c0):
             out[r0 + j, c0 + i] = s
 
 
-@njit
+@njit_internal
 def _pl_cols(pl_ptr, pl_row, plv, SA, out, r0, c0):
     """out[r0 + i, c0 + j] = (SA P_l)[i, j]."""
     for j in range(pl_ptr.shape[0] - 1):
@@ -620,7 +623,7 @@ def _pl_cols(pl_ptr, pl_row, plv, SA, out, r0, c0):
             out[r0 + i, c0 + j] = s
 
 
-@njit
+@njit_internal
 def _pl_vec(pl_ptr, pl_row, plv, u, R):
     """P_l u (3N)."""
     out = np.zeros(R)
@@ -631,7 +634,7 @@ def _pl_vec(pl_ptr, pl_row, plv, u, R):
     return out
 
 
-@njit
+@njit_internal
 def _triplets(tri, plv, data, out):
     """out += P_l^T A P_l in the u block (out: n x n C-contiguous; flat triplet indices)."""
     to, te, tf, tk = tri
@@ -640,7 +643,7 @@ def _triplets(tri, plv, data, out):
         flat[to[t]] += plv[te[t]] * data[tk[t]] * plv[tf[t]]
 
 
-@njit
+@njit_internal
 def _triplets3(tri, plv, d1, d2, d3, o1, o2, o3):
     """_triplets for three data arrays and outputs in one pass."""
     to, te, tf, tk = tri
@@ -656,7 +659,7 @@ def _triplets3(tri, plv, d1, d2, d3, o1, o2, o3):
         f3[o] += p * d3[k]
 
 
-@njit
+@njit_internal
 def _sdot_loc(zc, Za, zb, cl, sl, node_link, node_s):
     """Gamma(Za[:, i], zb) at the nodes in link axes (3N x m), from zc[i] = Phi_z^{-1} c_i."""
     N = node_link.shape[0]
@@ -676,7 +679,7 @@ def _sdot_loc(zc, Za, zb, cl, sl, node_link, node_s):
     return Sd
 
 
-@njit
+@njit_internal
 def _gdat(zd, node_link, indptr, wdat, ddat):
     """CSR data of G = 2 diag(theta_dot of each row's link) W_loc + D_loc."""
     g = np.empty(wdat.shape[0])
@@ -687,7 +690,7 @@ def _gdat(zd, node_link, indptr, wdat, ddat):
     return g
 
 
-@njit
+@njit_internal
 def _matrices(z, Z, LU, piv, qd, kin, mod):
     """(M_bar, C_bar, K_bar, F_bar) of eq. 2:
         M_bar = X_l^T M X_l,  C_bar = X_l^T [M Sd_l, G P_l],  K_bar = diag(0, P_l^T K P_l),
@@ -711,7 +714,7 @@ def _matrices(z, Z, LU, piv, qd, kin, mod):
     _dense_tn(Sl, Ys, M, 0, 0)
     _pl_cols(pl_ptr, pl_row, plv, SA, M, 0, nq)
     _pl_t_rows(pl_ptr, pl_row, plv, Ys, M, nq, 0)
-    zc = _gamma_cols(z, Z, zd, tp, tl, ts, tg, LU, piv)
+    zc = _gamma_cols(z, Z, zd, tp, tl, ts, tg, LU, piv, cl, sl)
     Sd = _sdot_loc(zc, Z, zd, cl, sl, node_link, node_s)
     Ysd = _csr_right(indptr, indices, mdat, Sd)    # M Sd_l
     _dense_tn(Sl, Ysd, C, 0, 0)
@@ -726,7 +729,7 @@ def _matrices(z, Z, LU, piv, qd, kin, mod):
     return M, C, K, F
 
 
-@njit
+@njit_internal
 def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b):
     """A = M_bar + cg C_bar + cb K_bar and b = F_bar tau - C_bar v~ - K_bar x~ at (z, qd),
     assembled directly from the nodal matrices (never forming M_bar, C_bar, K_bar):
@@ -745,7 +748,7 @@ def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b):
     Sl = _s_loc(Z, cl, sl, node_link, node_s)
     plv = _pl_values(cl, sl, node_link, pl_row, pl_a, pl_b, pl_d)
     zd = _matvec(Z, qd)
-    zc = _gamma_cols(z, Z, zd, tp, tl, ts, tg, LU, piv)
+    zc = _gamma_cols(z, Z, zd, tp, tl, ts, tg, LU, piv, cl, sl)
     Sd = _sdot_loc(zc, Z, zd, cl, sl, node_link, node_s)
     Sc = np.empty((R, nq))
     sv = np.empty(R)
@@ -802,7 +805,7 @@ def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b):
         b[nq + jj] = s
 
 
-@njit
+@njit_internal
 def _csr_vec(indptr, indices, data, x, y):
     """y += A @ x for A in CSR."""
     R = indptr.shape[0] - 1
@@ -813,7 +816,7 @@ def _csr_vec(indptr, indices, data, x, y):
         y[r] += s
 
 
-@njit
+@njit_internal
 def _accel(z, Z, LU, piv, x, xd, tau, kin, mod):
     """x_ddot = M_bar^{-1} (F_bar tau - C_bar x_dot - K_bar x), without forming C_bar, K_bar."""
     tp, tl, ts, tg, const, dl, dr, node_link, node_s = kin
@@ -832,7 +835,7 @@ def _accel(z, Z, LU, piv, x, xd, tau, kin, mod):
     zd = _matvec(Z, xd[:nq])
     # S_dot q_dot in link axes: Gamma(q_dot, q_dot)
     zd2 = zd.reshape((nz, 1))
-    zc = _gamma_cols(z, zd2, zd, tp, tl, ts, tg, LU, piv)
+    zc = _gamma_cols(z, zd2, zd, tp, tl, ts, tg, LU, piv, cl, sl)
     sdq = _sdot_loc(zc, zd2, zd, cl, sl, node_link, node_s)[:, 0].copy()
     # nodal = M sdq + 2 thr (W udb) + D udb - A tau
     nodal = np.zeros(R)
@@ -893,32 +896,6 @@ def model_accel(z, Z, Phi, x, xd, tau, pi, pf, oi, of):
     return _accel(z, Z, LU, piv, x, xd, tau, _kin(pi, pf, oi, of), _mod(pi, pf, oi, of))
 
 
-@njit
-def state_matrices(q, qd, W, WP, tol, max_iter, pi, pf, oi, of):
-    """Kinematics.state(q) + FullModel.matrices(q, qd) in one call:
-    (z, Phi_z, Z, S, status, residual, q_failed, M, C, K, F)."""
-    kin = _kin(pi, pf, oi, of)
-    z, Phi, LU, piv, Z, S, st, res, qf = _state(q, W, WP, q, False, tol, max_iter, kin)
-    if st != OK:
-        n = q.shape[0] + oi[8] - oi[7] - 1   # n_q + n_u (pl_ptr, segment 7, has n_u + 1)
-        e = np.zeros((n, n))
-        return z, Phi, Z, S, st, res, qf, e, e.copy(), e.copy(), np.zeros((n, 1))
-    M, C, K, F = _matrices(z, Z, LU, piv, qd, kin, _mod(pi, pf, oi, of))
-    return z, Phi, Z, S, st, res, qf, M, C, K, F
-
-
-@njit
-def state_accel(q, x, xd, tau, W, WP, tol, max_iter, pi, pf, oi, of):
-    """Kinematics.state(q) + FullModel.accel in one call:
-    (z, Phi_z, Z, S, status, residual, q_failed, x_ddot, info)."""
-    kin = _kin(pi, pf, oi, of)
-    z, Phi, LU, piv, Z, S, st, res, qf = _state(q, W, WP, q, False, tol, max_iter, kin)
-    if st != OK:
-        return z, Phi, Z, S, st, res, qf, np.zeros(x.shape[0]), 0
-    a, info = _accel(z, Z, LU, piv, x, xd, tau, kin, _mod(pi, pf, oi, of))
-    return z, Phi, Z, S, st, res, qf, a, info
-
-
 # ---------------------------------------------------------------------- Newmark
 @njit
 def newmark_step(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, pi, pf, oi, of):
@@ -970,3 +947,40 @@ def newmark_step(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, pi, 
         if not (math.isfinite(x_p[i]) and math.isfinite(v_p[i])):
             return x_p, v_p, a_new, OK, res, qf, 2
     return x_p, v_p, a_new, OK, res, qf, 0
+
+
+# ---------------------------------------------------------------------- warm-up
+def warmup(mechanism=None) -> float:
+    """Compile (first run on a machine) or load from the cache every kernel the full model
+    uses, so that a real-time loop never pays it; returns the seconds it took.  The plant
+    node can call this at start-up; ``python -m flexobs_core.fast_kernels`` does it from a
+    shell (e.g. in a setup step)."""
+    import time
+
+    from .full_model import FullModel
+    from .integrators import Newmark
+
+    t0 = time.perf_counter()
+    fm = FullModel(mechanism, backend="numba")
+    q = np.array(fm.mech.q_star, float)
+    qd = np.full(fm.n_q, 0.1)
+    x = np.r_[q, np.zeros(fm.n_u)]
+    xd = np.r_[qd, np.zeros(fm.n_u)]
+    tau = np.zeros(fm.A_act.shape[1])
+    fm.matrices(q, qd)
+    fm.matrices(q, qd)                    # cached-state path
+    fm.accel(x + 1e-9, xd, tau)
+    fm.accel(x + 1e-9, xd, tau)
+    st = fm.kin.state(q + 1e-9)
+    fm.kin.Sdot(st, qd)
+    fm.kin.Sdot_qdot(st, qd)
+    fm.kin.solve(q)
+    fm.kin.solve(q, z_guess=st.z)
+    Newmark(fm, 1e-4, x0=x, v0=xd, tau0=tau).step(tau)
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    if not HAVE_NUMBA:
+        raise SystemExit("numba is not installed: nothing to compile (numpy backend)")
+    print(f"flexobs_core.fast_kernels: kernels ready in {warmup():.2f} s")

@@ -238,38 +238,15 @@ class FullModel:
         return a
 
     def _matrices_numba(self, q, qd):
-        kin = self.kin
-        q = np.asarray(q, float)
-        qd = self._vec(qd, self.n_q, "q_dot")
-        key = q.tobytes()
-        st = kin._last
-        if st is not None and key == kin._last_key:
-            return fk.model_matrices(st.z, st.Z, st.Phi_z, qd, *self._pack)
-        if q.shape != (self.n_q,):
-            raise ValueError(f"q must be {self.n_q} finite values, got {q!r}")
-        z, Pz, Z, S, status, res, qf, M, C, K, F = fk.state_matrices(
-            q, qd, kin._warm, kin._warm_piv, 1e-12, 30, *self._pack)
-        if status:
-            kin._raise(status, res, qf, q)
-        kin._store(q, key, z, Pz, Z, S)
-        return M, C, K, F
+        st = self.kin.state(q)            # cached for a repeated q (numba closure kernel)
+        return fk.model_matrices(st.z, st.Z, st.Phi_z, self._vec(qd, self.n_q, "q_dot"),
+                                 *self._pack)
 
     def _accel_numba(self, x, xd, tau):
-        kin = self.kin
         x = self._vec(x, self.n, "x")
-        xd = self._vec(xd, self.n, "x_dot")
-        tau = self._vec(tau, self.A_act.shape[1], "tau")
-        q = x[: self.n_q]
-        key = q.tobytes()
-        st = kin._last
-        if st is not None and key == kin._last_key:
-            a, info = fk.model_accel(st.z, st.Z, st.Phi_z, x, xd, tau, *self._pack)
-        else:
-            z, Pz, Z, S, status, res, qf, a, info = fk.state_accel(
-                q, x, xd, tau, kin._warm, kin._warm_piv, 1e-12, 30, *self._pack)
-            if status:
-                kin._raise(status, res, qf, q)
-            kin._store(q, key, z, Pz, Z, S)
+        st = self.kin.state(x[: self.n_q])
+        a, info = fk.model_accel(st.z, st.Z, st.Phi_z, x, self._vec(xd, self.n, "x_dot"),
+                                 self._vec(tau, self.A_act.shape[1], "tau"), *self._pack)
         if info != 0:
             raise np.linalg.LinAlgError("Singular matrix (M_bar)")
         return a

@@ -205,12 +205,6 @@ class Kinematics:
             raise KinematicsError(f"loop closure: singular closure Jacobian Phi_z at q={qf}")
         raise KinematicsError(f"loop closure did not converge at q={qf} (residual {res:.2e})")
 
-    def _store(self, q, key, z, Pz, Z, S) -> KinState:
-        """Cache a state computed by a fused kernel (which has updated the warm start)."""
-        st = KinState(q.copy(), z, Z, S, Pz, 0.0)
-        self._last, self._last_key = st, key
-        return st
-
     # ------------------------------------------------------------ first order
     def state(self, q: np.ndarray, z_guess: np.ndarray | None = None) -> KinState:
         """Kinematic state at q: z, Z = dz/dq, S = db/dq (cached for repeated q)."""

@@ -1025,19 +1025,16 @@ def add_reduce_parser(subparsers, common=None) -> argparse.ArgumentParser:
     return p
 
 
-def _user_error():
-    try:
-        from .cli import UserError
-    except ImportError:  # pragma: no cover
-        return ReductionError
-    return UserError
-
-
 def cmd_reduce(args) -> int:
-    """``./flexobs reduce``: Table 2 at q*, ranking, sizes, path summary (human or --json)."""
+    """``./flexobs reduce``: Table 2 at q*, ranking, sizes, path summary (human or --json).
+
+    Bad input: one line ``flexobs reduce: error: ...`` on stderr, exit code 2 (printed here
+    rather than raised as cli.UserError: under ``python -m flexobs_core.cli`` the cli module
+    runs as __main__ and a UserError imported from flexobs_core.cli is another class)."""
+    import sys
+
     from .indices import PartitionError
     from .mechanism import MechanismError, load_mechanism
-    UserError = _user_error()
     png = Path(args.out) / "reduction_path.png" if args.out else None
     try:
         mech = load_mechanism(args.mechanism)
@@ -1051,7 +1048,8 @@ def cmd_reduce(args) -> int:
                            band_hz=args.band, nco_min=args.nco_min, eps_max=args.eps_max)
         rep = accuracy_report(full, red, band_hz=args.band, n_path=args.path_points, png=png)
     except (MechanismError, ReductionError, PartitionError) as exc:
-        raise UserError(str(exc)) from None
+        print(f"flexobs reduce: error: {exc}", file=sys.stderr)
+        return 2
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -1100,16 +1098,11 @@ def format_report(rep: dict) -> str:
 
 def main(argv=None) -> int:
     """Stand-alone entry (``python -m flexobs_core.reduction reduce ...``); ./flexobs uses cli.py."""
-    import sys
     ap = argparse.ArgumentParser(prog="flexobs")
     sub = ap.add_subparsers(dest="cmd", required=True)
     add_reduce_parser(sub)
     args = ap.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except _user_error() as exc:
-        print(f"flexobs reduce: error: {exc}", file=sys.stderr)
-        return 2
+    return int(args.func(args) or 0)
 
 
 if __name__ == "__main__":

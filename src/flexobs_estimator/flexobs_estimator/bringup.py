@@ -75,10 +75,27 @@ def _config(pkg: str, name: str) -> Path:
     return src / "config" / name
 
 
+_NICE = {"value": 0}
+
+
 def _child_setup():  # runs in the child between fork and exec: no Python-level locks
     os.setsid()
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if _NICE["value"]:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, _NICE["value"])
+
+
+def _raise_priority(nice: int) -> bool:
+    """Run this process (and so the children) at ``nice``; False if not permitted."""
+    if not nice:
+        return True
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        return True
+    except OSError:
+        return False
 
 
 class Proc:
@@ -280,6 +297,10 @@ def main(argv=None) -> int:
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="seconds to wait for the first estimate (default 180)")
     ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor")
+    ap.add_argument("--nice", type=int, default=-10,
+                    help="CPU priority (nice) of the nodes and the monitor, as a real-time setup "
+                    "would give them on a shared machine (default -10; 0 = unchanged; needs "
+                    "CAP_SYS_NICE, else ignored with a warning)")
     a = ap.parse_args(argv)
     if not (a.duration > 0 and math.isfinite(a.duration)):
         ap.error("--duration must be > 0")
@@ -305,6 +326,11 @@ def main(argv=None) -> int:
         env["ROS_DOMAIN_ID"] = str(a.domain_id)
         os.environ["ROS_DOMAIN_ID"] = str(a.domain_id)
 
+    if not (-20 <= a.nice <= 19):
+        ap.error("--nice must be in -20..19")
+    if a.nice and not _raise_priority(a.nice):
+        print(f"flexobs demo: warning: cannot set nice {a.nice} (no permission): running at "
+              "normal priority", file=sys.stderr)
     stop = {"sig": None}
 
     def on_signal(sig, _frame):

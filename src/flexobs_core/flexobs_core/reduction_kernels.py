@@ -31,14 +31,16 @@ try:  # pragma: no cover - depends on the environment
 
     HAVE_NUMBA = True
     njit = numba.njit(cache=True, nogil=True)
-    njit_fm = numba.njit(cache=True, nogil=True, fastmath=True)
+    # internal kernels (called from numba code only): no CPython wrapper to compile
+    njit_in = numba.njit(cache=True, nogil=True, no_cpython_wrapper=True)
+    njit_fm = numba.njit(cache=True, nogil=True, fastmath=True, no_cpython_wrapper=True)
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
     def njit(f):
         return f
 
-    njit_fm = njit
+    njit_in = njit_fm = njit
 
 # dims
 (D_L, D_NQ, D_NMU, D_NE, D_NG, D_NJ, D_NB, D_NP, D_NZ, D_NT, D_NTB, D_NJP, D_NACT,
@@ -120,7 +122,7 @@ def lu_solve(a, piv, x):
                     x[i, j] -= f * x[c, j]
 
 
-@njit
+@njit_in
 def solve(A, B):
     """X = A^{-1} B (B: n x k) for small A (copies; see lu_factor)."""
     a = A.copy()
@@ -164,7 +166,7 @@ def spd_solve(A, b):
 
 
 # ---------------------------------------------------------------------- closure
-@njit
+@njit_in
 def _residual(z, q, tl, tp, ts, tg, const, drv, ref, npair, nq, r):
     for i in range(r.shape[0]):
         r[i] = 0.0
@@ -189,7 +191,7 @@ def _residual(z, q, tl, tp, ts, tg, const, drv, ref, npair, nq, r):
     return rmax
 
 
-@njit
+@njit_in
 def _jacobian(z, tl, tp, ts, tg, J0, J):
     J[:, :] = J0
     for t in range(tl.shape[0]):
@@ -200,7 +202,7 @@ def _jacobian(z, tl, tp, ts, tg, J0, J):
         J[2 * p + 1, 3 * l + 2] += tg[t] * ts[t] * math.cos(th)
 
 
-@njit
+@njit_in
 def closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv):
     """Solve Phi(z, q) = 0 warm-started from st = [z, q, Z, valid]; fills z, Z and the LU
     factors (LU, piv) of Phi_z at the solution."""
@@ -266,7 +268,7 @@ def closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv):
     return OK
 
 
-@njit
+@njit_in
 def convective(z, LU, piv, za, zb, ff, fo, fi, io, dims):
     """Phi_z^{-1} c(za, zb) for columns za, zb (n_z x k): z_qq[a, b]."""
     nz = dims[D_NZ]
@@ -291,7 +293,7 @@ def convective(z, LU, piv, za, zb, ff, fo, fi, io, dims):
 
 
 # ---------------------------------------------------------------------- boundary
-@njit
+@njit_in
 def boundary(th, ff, fo, fi, io, dims, bG, bP):
     """Tb(q) applied to the Guyan boundary values gG = [I; B_J] and to Psi_J: fills bG, bP."""
     nmu, ne, ng, nj, nb = dims[D_NMU], dims[D_NE], dims[D_NG], dims[D_NJ], dims[D_NB]
@@ -365,7 +367,7 @@ def boundary(th, ff, fo, fi, io, dims, bG, bP):
 
 
 # ---------------------------------------------------------------------- per link
-@njit
+@njit_in
 def _rigid(z, Z, Y, L, nq):
     for l in range(L):
         c = math.cos(z[3 * l + 2])
@@ -377,7 +379,7 @@ def _rigid(z, Z, Y, L, nq):
             Y[3 * l + 2, j] = Z[3 * l + 2, j]
 
 
-@njit
+@njit_in
 def _rigid_dot(z, Y, Zd, thd, Yd, L, nq):
     for l in range(L):
         c = math.cos(z[3 * l + 2])
@@ -389,7 +391,7 @@ def _rigid_dot(z, Y, Zd, thd, Yd, L, nq):
             Yd[3 * l + 2, j] = Zd[3 * l + 2, j]
 
 
-@njit
+@njit_in
 def _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP):
     L, nq = dims[D_L], dims[D_NQ]
     status = closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv)
@@ -402,7 +404,7 @@ def _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP):
     return OK
 
 
-@njit
+@njit_in
 def _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c):
     """The link's dense coefficient c_l (kp x r): Y_l on the G rows (q columns), bG on the
     N rows (master columns), bP on the E rows and I on the Phi rows (eta columns)."""
@@ -420,7 +422,7 @@ def _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c):
         c[3 + 2 * nbl + j, m + j] = 1.0
 
 
-@njit
+@njit_in
 def _view(ff, fo, field, off, n, m):
     o = fo[field] + off
     return ff[o:o + n * m].reshape((n, m))

@@ -148,4 +148,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the package's module, not this __main__ copy: subcommand modules import UserError
+    # from flexobs_core.cli, and main() must catch that very class
+    from flexobs_core.cli import main as _main
+    sys.exit(_main())

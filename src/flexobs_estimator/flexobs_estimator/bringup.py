@@ -75,6 +75,48 @@ def _config(pkg: str, name: str) -> Path:
     return src / "config" / name
 
 
+# Fast DDS shared-memory transport with a deep port queue for the receiving participants (the
+# estimator, the monitor): the default 512 descriptors, shared by all readers of a participant,
+# overflow when a late plant catches up in a burst (the bag recorder does the same).
+_FASTDDS_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>flexobs_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>4194304</segment_size>
+      <port_queue_capacity>8192</port_queue_capacity>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>flexobs_udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="flexobs_deep_shm" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>flexobs_shm</transport_id>
+        <transport_id>flexobs_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
+_PROFILE_KEYS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def _dds_profile(log_dir: Path) -> str | None:
+    """Path of the deep-queue profile (written into the log dir), unless the user has a profile
+    or another RMW."""
+    if any(os.environ.get(k) for k in _PROFILE_KEYS) or \
+            os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return None
+    f = log_dir / "fastdds_deep_shm.xml"
+    f.write_text(_FASTDDS_XML)
+    return str(f)
+
+
 _NICE = {"value": 0}
 
 
@@ -83,8 +125,12 @@ def _child_setup():  # runs in the child between fork and exec: no Python-level 
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     if _NICE["value"]:
+        # each node is its own session, so its own scheduler autogroup (Linux
+        # sched_autogroup): there a process's nice only ranks it inside the group; the
+        # group's own nice ranks it against the other sessions on the machine
         with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, 0, _NICE["value"])
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(_NICE["value"]))
 
 
 def _raise_priority(nice: int) -> bool:
@@ -328,6 +374,7 @@ def main(argv=None) -> int:
 
     if not (-20 <= a.nice <= 19):
         ap.error("--nice must be in -20..19")
+    _NICE["value"] = a.nice   # children: their autogroup's nice (and this process's, inherited)
     if a.nice and not _raise_priority(a.nice):
         print(f"flexobs demo: warning: cannot set nice {a.nice} (no permission): running at "
               "normal priority", file=sys.stderr)
@@ -338,6 +385,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
+    profile = _dds_profile(a.log_dir)
+    est_env = dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=profile) if profile else env
     py = sys.executable
     n_subs = 2 + (1 if a.record else 0)
     est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args", "--params-file", str(est_yaml)]
@@ -356,13 +405,15 @@ def main(argv=None) -> int:
     ctx = None
     try:
         # children first (fork before this process has DDS threads), then the monitor
-        procs["estimator"] = Proc("estimator", est_cmd, a.log_dir, env)
+        procs["estimator"] = Proc("estimator", est_cmd, a.log_dir, est_env)
         if a.record:
             procs["recorder"] = Proc("recorder", [py, "-m", "flexobs_estimator.bagtools", "record",
                                                   "-o", str(a.record)], a.log_dir, env)
         procs["plant"] = Proc("plant", plant_cmd, a.log_dir, env)
         print("flexobs demo: started " + ", ".join(f"{n} (pid {p.p.pid})" for n, p in procs.items())
               + f"; logs in {a.log_dir}", file=sys.stderr, flush=True)
+        if profile:
+            os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile   # the monitor's participant
         import rclpy as _rclpy
         from rclpy.signals import SignalHandlerOptions
         rclpy = _rclpy

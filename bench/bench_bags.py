@@ -2,7 +2,7 @@
 
 1. Re-estimation of the sample bag (bags/semicircle_3s; else --bag): wall time of the
    estimation loop against the bag's time span (targets >= 10x real time), split into the
-   estimator core (EstimatorCore.add) and everything else (bag reading, rclpy decoding, the
+   estimator core (EstimatorCore.add + predict_ahead) and everything else (bag reading, rclpy decoding, the
    node's message building, CDR encoding, writing); the estimator's construction is reported
    apart (it is paid once).
 2. Recording at 500 Hz on all nine /flexobs topics (plant + estimator, tests/bag_publisher.py
@@ -37,16 +37,23 @@ def bench_reestimate(bag: Path, repeats: int) -> dict:
     from flexobs_estimator.bag_reestimate import reestimate
 
     core_s = [0.0]
-    orig = estimation.EstimatorCore.add
+    originals = {}
+    # the estimator's filter work: the update (add) and, with the node's predict_ahead, the
+    # prediction it runs right after publishing (both are what the live node runs too)
+    for name in ("add", "predict_ahead"):
+        orig = getattr(estimation.EstimatorCore, name, None)
+        if orig is None:
+            continue
+        originals[name] = orig
 
-    def timed(self, *a, **k):
-        t = time.perf_counter()
-        try:
-            return orig(self, *a, **k)
-        finally:
-            core_s[0] += time.perf_counter() - t
+        def timed(self, *a, _orig=orig, **k):
+            t = time.perf_counter()
+            try:
+                return _orig(self, *a, **k)
+            finally:
+                core_s[0] += time.perf_counter() - t
 
-    estimation.EstimatorCore.add = timed
+        setattr(estimation.EstimatorCore, name, timed)
     runs = []
     try:
         with tempfile.TemporaryDirectory() as d:
@@ -58,7 +65,8 @@ def bench_reestimate(bag: Path, repeats: int) -> dict:
                              "input_messages": s["input_messages"],
                              "output_messages": sum(s["outputs"].values())})
     finally:
-        estimation.EstimatorCore.add = orig
+        for name, orig in originals.items():
+            setattr(estimation.EstimatorCore, name, orig)
     best = min(runs, key=lambda r: r["loop_s"])
     n = best["samples"]
     res = {

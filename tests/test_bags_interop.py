@@ -94,6 +94,8 @@ def test_cdr_fixes_agree(typename):
         long_seen |= len(quirky) - len(raw) > 3
         assert bc.canonical_cdr(quirky, typename) == raw   # re-serialisation
         assert bc.serialize_rclpy(msg, typename) == raw    # field by field
+        assert bc.normalize_cdr(quirky, typename) == raw   # cut + zeroed padding
+        assert bc.serialize_rclpy_fast(msg, typename) == raw
         assert bc.ros_typename(msg) == typename
         assert bc.cdr_end(quirky, typename) == len(raw)    # size walker
         cut = bc.strict_cdr(quirky, typename)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 
-from .bag_common import BagError, ros_typename, serialize_rclpy
+from .bag_common import BagError, ros_typename, serialize_rclpy_fast
 
 # Publications of the node that are not per-sample estimator outputs.
 NOT_OUTPUTS = {"/diagnostics", "/rosout", "/parameter_events"}
@@ -90,7 +90,7 @@ class OfflineEstimator:
         def publish(msg):
             for name in zero:
                 setattr(msg, name, 0.0)
-            sink.append((topic, serialize_rclpy(msg, typename)))
+            sink.append((topic, serialize_rclpy_fast(msg, typename)))
 
         return publish
 

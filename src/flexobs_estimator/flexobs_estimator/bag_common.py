@@ -14,10 +14,15 @@ carries such bytes: every message is written in rosbags' canonical CDR, either
   encoded again by the typestore. This also checks that the bytes match the declared type;
 - or converted field by field (:func:`rclpy_to_rosbags`, :func:`serialize_rclpy`): an rclpy
   message object is walked along the typestore's field definitions into a rosbags message
-  object, then encoded by the typestore.
+  object, then encoded by the typestore;
+- or normalised (:func:`normalize_cdr`, :func:`serialize_rclpy_fast`, what re-estimation
+  writes): a CDR structure walker generated per type from the typestore cuts the trailing
+  bytes and zeroes the padding of rclpy's buffer. The recorder uses the cut alone
+  (:func:`strict_cdr`): DDS payloads carry no garbage padding, and it costs ~2-4 us.
 
-Both give byte-identical output (tests/test_bags_interop.py). rclpy decodes rosbags' bytes
-as they are, so bags play back to rclpy nodes unchanged.
+All give bytes that rosbags' strict deserializer accepts, and the first three byte-identical
+output (tests/test_bags_interop.py, on random messages of every type the tools write).
+rclpy decodes rosbags' bytes as they are, so bags play back to rclpy nodes unchanged.
 """
 
 from __future__ import annotations
@@ -140,26 +145,35 @@ _SIZES = {"bool": 1, "byte": 1, "char": 1, "octet": 1, "int8": 1, "uint8": 1, "i
           "float64": 8}
 
 
-def _align_line(ind: str, size: int) -> list[str]:
-    return [f"{ind}p = (p + {size - 1}) & -{size}"] if size > 1 else []
+def _align_lines(ind: str, size: int, zero: bool) -> list[str]:
+    if size <= 1:
+        return []
+    if not zero:
+        return [f"{ind}p = (p + {size - 1}) & -{size}"]
+    return [f"{ind}q = (p + {size - 1}) & -{size}",
+            f"{ind}if q != p:",
+            f"{ind}  b[p:q] = Z[:q - p]",
+            f"{ind}  p = q"]
 
 
 @functools.lru_cache(maxsize=None)
-def _walker(typename: str, endian: str):
+def _walker(typename: str, endian: str, zero: bool = False):
+    """walk(b, p) -> end of the message starting at p of payload b; with ``zero``, b is a
+    bytearray whose padding bytes are set to 0 on the way (rosbags writes zero padding)."""
     store = typestore()
     fmt = "<I" if endian == "le" else ">I"
     lines = ["def walk(b, p):"]
-    env: dict = {"U32": struct.Struct(fmt).unpack_from}
+    env: dict = {"U32": struct.Struct(fmt).unpack_from, "Z": bytes(8)}
     subs = {}
 
     def sub(name: str) -> str:
         if name not in subs:
             subs[name] = f"w{len(subs)}"
-            env[subs[name]] = _walker(name, endian)
+            env[subs[name]] = _walker(name, endian, zero)
         return subs[name]
 
     def string(ind: str) -> list[str]:
-        return [f"{ind}p = (p + 3) & -4", f"{ind}p += 4 + U32(b, p)[0]"]
+        return _align_lines(ind, 4, zero) + [f"{ind}p += 4 + U32(b, p)[0]"]
 
     def elem(ind: str, node) -> list[str]:
         nodetype, detail = node
@@ -171,7 +185,7 @@ def _walker(typename: str, endian: str):
                 raise NotImplementedError("wstring")
             return string(ind)
         size = _SIZES[typ]
-        return _align_line(ind, size) + [f"{ind}p += {size}"]
+        return _align_lines(ind, size, zero) + [f"{ind}p += {size}"]
 
     _, fields = store.fielddefs[typename]
     for _name, (nodetype, detail) in fields:
@@ -183,19 +197,29 @@ def _walker(typename: str, endian: str):
         if nodetype == Nodetype.ARRAY:
             if prim:
                 size = _SIZES[inner[1][0]]
-                lines += _align_line("  ", size) + [f"  p += {size * length}"]
+                lines += _align_lines("  ", size, zero) + [f"  p += {size * length}"]
             else:
                 lines += [f"  for _ in range({length}):"] + elem("    ", inner)
         else:  # SEQUENCE
-            lines += ["  p = (p + 3) & -4", "  n = U32(b, p)[0]", "  p += 4"]
+            lines += _align_lines("  ", 4, zero) + ["  n = U32(b, p)[0]", "  p += 4"]
             if prim:
                 size = _SIZES[inner[1][0]]
-                lines += ["  if n:"] + _align_line("    ", size) + [f"    p += n * {size}"]
+                lines += ["  if n:"] + _align_lines("    ", size, zero) + [f"    p += n * {size}"]
             else:
                 lines += ["  for _ in range(n):"] + elem("    ", inner)
     lines.append("  return p")
     exec(compile("\n".join(lines), f"<cdr walker {typename}>", "exec"), env)  # noqa: S102
     return env["walk"]
+
+
+def normalize_cdr(raw: bytes, typename: str) -> bytes:
+    """``raw`` as rosbags would encode the same message: trailing bytes cut, padding bytes
+    zeroed. For rclpy's serialize_message output this gives rosbags' canonical bytes at a
+    fraction of the cost of a decode + encode (tests/test_bags_interop.py checks equality)."""
+    end = cdr_end(raw, typename)
+    buf = bytearray(raw[:end])
+    _walker(typename, "le" if buf[1] else "be", True)(memoryview(buf)[4:], 0)
+    return bytes(buf)
 
 
 def cdr_end(raw: bytes | memoryview, typename: str) -> int:
@@ -293,6 +317,14 @@ def serialize_rclpy(msg, typename: str | None = None) -> bytes:
     """Canonical CDR bytes of an rclpy message (field-by-field conversion, rosbags encoder)."""
     typename = typename or ros_typename(msg)
     return bytes(typestore().serialize_cdr(_converter(typename)(msg), typename))
+
+
+def serialize_rclpy_fast(msg, typename: str | None = None) -> bytes:
+    """The same bytes as :func:`serialize_rclpy`, ~4x faster: rclpy's C serializer, then
+    :func:`normalize_cdr` (tail cut, padding zeroed)."""
+    import rclpy.serialization
+
+    return normalize_cdr(rclpy.serialization.serialize_message(msg), typename or ros_typename(msg))
 
 
 # --- QoS --------------------------------------------------------------------------------------

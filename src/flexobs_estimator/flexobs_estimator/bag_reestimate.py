@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import sys
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ from pathlib import Path
 from .bag_codec import OfflineEstimator
 from .bag_common import AtomicBag, BagError, BagReader, cdr_end, qos_from_rclpy
 
+_STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
 INPUT_TOPICS = {
     "/flexobs/joint_angles": "sensor_msgs/msg/JointState",
     "/flexobs/curvatures": "flexobs_msgs/msg/CurvatureArray",
@@ -102,9 +104,13 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                 t_loop = time.perf_counter()
                 for conn, ts, raw in reader.messages(INPUT_TOPICS):
                     n_in += 1
-                    if t_first is None:
-                        t_first = ts
-                    t_last = ts
+                    # the bag's time span from the header stamps (all three types start with
+                    # a std_msgs/Header): log times stretch when the publisher ran late
+                    if len(raw) >= 12:
+                        sec, nsec = _STAMP_LE.unpack_from(raw, 4) if raw[1] else _STAMP_BE.unpack_from(raw, 4)
+                        stamp = sec * 1_000_000_000 + nsec
+                        t_first = stamp if t_first is None else min(t_first, stamp)
+                        t_last = stamp if t_last is None else max(t_last, stamp)
                     # rclpy's decoder accepts some garbage: check the CDR structure first
                     try:
                         cdr_end(raw, INPUT_TOPICS[conn.topic])
@@ -129,7 +135,8 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
     return {
         "input": str(bag), "output": str(out), "input_messages": n_in, "outputs": n_out,
         "samples_estimated": int(status.get("samples_estimated", 0)),
-        "bag_span_s": span, "wall_s": wall, "setup_s": t_setup, "loop_s": loop_s,
+        "bag_span_s": span,   # header stamps of the measurements, last - first
+        "wall_s": wall, "setup_s": t_setup, "loop_s": loop_s,
         # speed of the estimation itself (the estimator's construction, ~1 s, excluded)
         "speed_x_realtime": (span / loop_s) if loop_s > 0 and span > 0 else math.nan,
         "status": {k: v for k, v in status.items() if not k.startswith("step_ms")},

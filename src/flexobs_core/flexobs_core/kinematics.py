@@ -92,6 +92,12 @@ class Kinematics:
         for i, lk in enumerate(mech.links):
             z0[3 * i: 3 * i + 2] = mech.points[lk.points[0]]
             z0[3 * i + 2] = lk.angle0
+        # the points give angles in (-pi, pi]; put each absolutely driven link's angle on the
+        # 2 pi branch nearest q* so the first solve does not walk the long way round
+        for k, c in enumerate(mech.coordinates):
+            if c.relative_to is None:
+                i = mech.link_index(c.link)
+                z0[3 * i + 2] += 2 * np.pi * np.round((mech.q_star[k] - z0[3 * i + 2]) / (2 * np.pi))
         self.z_ref = z0
         self._last: KinState | None = None
         self._last_key: bytes | None = None

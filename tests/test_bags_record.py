@@ -252,3 +252,29 @@ def test_play_clock_and_offset(recorded, domain):
     assert len(lst.clock) >= 30     # 100 Hz over ~0.5 s of playback
     assert lst.clock == sorted(lst.clock)
     assert start + 0.95e9 <= lst.clock[0] <= start + 1.2e9
+
+
+def test_play_loop_until_sigint(recorded, domain):
+    topics = {"/flexobs/joint_angles": "sensor_msgs/msg/JointState"}
+    lst = _Listener(domain, topics)
+    try:
+        play = _Tool("play", str(recorded["bag"]), "--topics", "/flexobs/joint_angles",
+                     "--rate", "4", "--loop", "--wait-for-subscribers", "20", "--json",
+                     env=_env(domain))
+        t_end = time.monotonic() + 60
+        while len(lst.got["/flexobs/joint_angles"]) < 2 * N + 50 and time.monotonic() < t_end:
+            lst.ex.spin_once(timeout_sec=0.01)
+        rc, out, err = play.finish(sigint=True)
+    finally:
+        lst.close()
+    assert rc == 0, err
+    summary = json.loads(out)
+    assert summary["loops"] >= 3 and summary["published"]["/flexobs/joint_angles"] > 2 * N
+
+
+def test_door_help():
+    """The tools through ./flexobs (the dispatch table), not only python -m."""
+    for sub in ("record", "play", "reestimate"):
+        r = subprocess.run([str(HERE.parent / "flexobs"), sub, "--help"], capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0 and f"flexobs {sub}" in r.stdout, r.stderr

@@ -264,10 +264,15 @@ def test_play_loop_until_sigint(recorded, domain):
         t_end = time.monotonic() + 60
         while len(lst.got["/flexobs/joint_angles"]) < 2 * N + 50 and time.monotonic() < t_end:
             lst.ex.spin_once(timeout_sec=0.01)
+        # the player publishes with the recorded (plant's) QoS: best effort
+        from rclpy.qos import ReliabilityPolicy
+
+        infos = lst.node.get_publishers_info_by_topic("/flexobs/joint_angles")
         rc, out, err = play.finish(sigint=True)
     finally:
         lst.close()
     assert rc == 0, err
+    assert [i.qos_profile.reliability for i in infos] == [ReliabilityPolicy.BEST_EFFORT]
     summary = json.loads(out)
     assert summary["loops"] >= 3 and summary["published"]["/flexobs/joint_angles"] > 2 * N
 

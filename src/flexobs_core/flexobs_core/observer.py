@@ -118,6 +118,7 @@ class Observer:
         self.ekf = ExtendedKalmanFilter(self.nz, self.ny, q_mode="discrete", R=self.R,
                                         gate_threshold=cfg.gate)
         self.t = None
+        self._curv_key, self._curv_val = None, None
         self.n_stale = 0
         self.n_out_of_order = 0
 
@@ -151,25 +152,46 @@ class Observer:
         A[r:, r:] = -Minv[:, r:2 * r]
         return A, Minv[:, 2 * r:]
 
-    def jacobian(self, z, tau, A_lin=None):
-        """A = df/dz: frozen-matrix part + finite differences on the q, q_dot columns.
+    def jacobian(self, z, tau, A_lin=None, f0=None):
+        """A = df/dz (eq. 12): exact frozen-matrix part, plus the 2 n_q columns through which
+        the matrices depend on the state.
 
-        f is linear in the other coordinates at frozen matrices, so only the 2 n_q columns
-        through which M~, C~, K~, F~ depend on the state need differences (forward, step
-        1e-7: the columns' curvature is on the rigid-motion scale)."""
+        f is linear in p, p_dot at frozen (q, q_dot).  q_dot enters C~ linearly (S_dot and M_G
+        are linear in q_dot), so column q_dot_k is exact:
+        -M~^-1 [(C~(q_dot + e_k) - C~(q_dot)) p_dot + C~ e_k] (the K p, F tau terms do not
+        depend on q_dot).  The q columns use forward differences (step 1e-7: their curvature
+        is on the rigid-motion scale)."""
+        r, nq = self.r, self.n_q
         A = self._linear(z, tau)[0] if A_lin is None else A_lin.copy()
-        f0 = self.f(z, tau)
-        for c in list(range(self.n_q)) + list(range(self.r, self.r + self.n_q)):
-            e = 1e-7 * max(1.0, abs(z[c]))
+        if f0 is None:
+            f0 = self.f(z, tau)
+        q, qd, pd = z[:nq], z[r:r + nq], z[r:]
+        M, C, _, _ = self.model.matrices(q, qd)
+        rhs = np.empty((r, nq))
+        for k in range(nq):
+            e = np.zeros(nq)
+            e[k] = 1.0
+            Ck = self.model.matrices(q, qd + e)[1] - C
+            rhs[:, k] = Ck @ pd
+        A[r:, r:r + nq] -= np.linalg.solve(M, rhs)
+        for c in range(nq):
+            h = 1e-7 * max(1.0, abs(z[c]))
             zp = z.copy()
-            zp[c] += e
-            A[:, c] = (self.f(zp, tau) - f0) / e
+            zp[c] += h
+            A[:, c] = (self.f(zp, tau) - f0) / h
         return A
+
+    def _curv(self, q):
+        """curvature_matrix(q), memoised on the last q (g and its Jacobian share it)."""
+        key = q.tobytes()
+        if key != self._curv_key:
+            self._curv_key, self._curv_val = key, self.model.curvature_matrix(q)
+        return self._curv_val
 
     def g(self, z):
         p = z[: self.r]
         q = p[: self.n_q]
-        return np.concatenate([q[self.angle_idx], self.model.curvature_matrix(q) @ p])
+        return np.concatenate([q[self.angle_idx], self._curv(q) @ p])
 
     def g_jac(self, z):
         p = z[: self.r]
@@ -177,7 +199,7 @@ class Observer:
         D = np.zeros((self.ny, self.nz))
         na = len(self.angle_idx)
         D[np.arange(na), self.angle_idx] = 1.0
-        D[na:, : self.r] = self.model.curvature_matrix(q)
+        D[na:, : self.r] = self._curv(q)
         for c in range(self.n_q):
             e = 1e-6
             pp, pm = p.copy(), p.copy()
@@ -191,7 +213,9 @@ class Observer:
     def predict(self, dt: float, tau) -> None:
         z = self.ekf.x
         A_lin, MF = self._linear(z, tau)
-        A = self.jacobian(z, tau, A_lin)
+        f0 = A_lin @ z
+        f0[self.r:] += MF @ tau
+        A = self.jacobian(z, tau, A_lin, f0)
         nz, r = self.nz, self.r
         if self.predictor == "rk4":
             n, h = int(round(dt / self.h)), self.h
@@ -202,7 +226,7 @@ class Observer:
             z_new = (np.linalg.matrix_power(_rk4_poly(Aa * h), n) @ np.r_[z, 1.0])[:nz]
             Phi = np.linalg.matrix_power(_rk4_poly(A * h), n)
         else:
-            fz = self.f(z, tau)
+            fz = f0
             Aa = np.zeros((nz + 1, nz + 1))
             Aa[:nz, :nz], Aa[:nz, nz] = A, fz
             E = expm(Aa * dt)

@@ -1,0 +1,1 @@
+"""flexobs_controller: example controller on the flexobs estimate (issue 9)."""

@@ -1,0 +1,267 @@
+"""Controller node: closes the loop on the estimate (issue 9).
+
+A thin ROS adapter of :class:`flexobs_core.control.TrackingController` (rigid computed-torque
+feedforward of the semicircle + joint PD on the estimated ERLS coordinates + tip-deflection
+compensation + active damping of the estimated tip elastic velocity, saturation).
+
+  /flexobs/joint_states    sensor_msgs/JointState       (sub) estimated q (position) [rad],
+                           q_dot (velocity) [rad/s], by joint name
+  /flexobs/state           flexobs_msgs/FlexState       (sub) tip_elastic [m],
+                           tip_elastic_velocity [m/s] (global frame)
+  /flexobs/torque_commands std_msgs/Float64MultiArray   (pub) one torque per actuator [N m],
+                           in the mechanism's actuator order (T1, T2, T3), layout empty:
+                           ros2_control forward_command_controller convention; NaN = no command
+
+A command is computed when both estimates of one stamp have arrived (the estimator publishes
+them together).  Trajectory time is the estimate stamp minus the stamp of the first estimate
+(or ``start_delay`` later).  Stale estimates: a watchdog timer (``watchdog_period``) publishes
+NaN for every actuator whenever the newest estimate was received more than ``stale_timeout``
+ago (wall clock), or its stamp is older than that on the node's clock (``check_stamp_age``),
+and keeps doing so until fresh estimates arrive (the controller's filters restart then).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from flexobs_msgs.msg import FlexState
+
+from .params import ParameterError, Spec, declare_all
+
+IN_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
+CMD_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
+
+_G = None
+
+
+def _defaults():
+    global _G
+    if _G is None:
+        from flexobs_core.control import ControllerGains
+        _G = ControllerGains()
+    return _G
+
+
+def _specs():
+    g = _defaults()
+    return (
+        Spec("mechanism", "", "mechanism YAML of the controller's model; empty = packaged six-bar"),
+        Spec("motion_duration", 1.0, "duration of the semicircle to track [s] (the plant's "
+             "reference motion_duration in open loop)", 0.1, 3600.0),
+        Spec("motion_radius", 0.15, "radius of the semicircle of the tip [m]", 1e-3, 1.0),
+        Spec("kp", [float(v) for v in g.kp], "joint stiffness per ERLS coordinate [N m/rad]"),
+        Spec("kd", [float(v) for v in g.kd], "joint damping per ERLS coordinate [N m s/rad]"),
+        Spec("d_el", [float(v) for v in g.d_el], "damping of the tip elastic velocity, x and y "
+             "[N s/m]"),
+        Spec("damping_sign", float(g.damping_sign), "sign of the elastic damping torque J^T D v "
+             "(+1: push the hubs with the tip's elastic velocity, see flexobs_core.control)",
+             choices=(1.0, -1.0)),
+        Spec("k_comp", float(g.k_comp), "tip-deflection compensation gain (0 = off, 1 = full)",
+             0.0, 1.5),
+        Spec("comp_cutoff_hz", float(g.comp_cutoff_hz), "low-pass of the estimated tip deflection "
+             "for the compensation [Hz]; 0 = off", 0.0, 1e4),
+        Spec("qd_cutoff_hz", float(g.qd_cutoff_hz), "low-pass of the estimated joint rates in the "
+             "D term [Hz]; 0 = off", 0.0, 1e4),
+        Spec("vel_cutoff_hz", float(g.vel_cutoff_hz), "low-pass of the estimated tip elastic "
+             "velocity in the damping term [Hz]; 0 = off", 0.0, 1e4),
+        Spec("vel_highpass_hz", float(g.vel_highpass_hz), "high-pass of the estimated tip elastic "
+             "velocity in the damping term (only the vibration, not the slow bending) [Hz]; 0 = off",
+             0.0, 1e4),
+        Spec("tau_max", [float(v) for v in g.tau_max], "saturation per actuator [N m]"),
+        Spec("feedforward", bool(g.feedforward), "add the rigid computed torques of the semicircle"),
+        Spec("target", g.target, "joint target: 'rigid' (inverse kinematics of the path) or "
+             "'nominal' (the model's flexible response to the feedforward, tip error corrected)",
+             choices=("rigid", "nominal")),
+        Spec("nominal_h", float(g.nominal_h), "integration step of the nominal response [s]",
+             1e-6, 1e-2),
+        Spec("nominal_settle", float(g.nominal_settle), "nominal response simulated past the "
+             "motion [s]", 0.0, 60.0),
+        Spec("nominal_cutoff_hz", float(g.nominal_cutoff_hz), "zero-phase low-pass of the nominal "
+             "target [Hz]; 0 = off", 0.0, 1e3),
+        Spec("stale_timeout", 0.05, "estimates older than this [s] stop the commands (NaN)",
+             1e-3, 60.0),
+        Spec("watchdog_period", 0.01, "period of the staleness check and of the NaN commands "
+             "while stale [s]", 1e-3, 10.0),
+        Spec("check_stamp_age", True, "also treat estimates whose stamp is older than "
+             "stale_timeout on this node's clock as stale"),
+        Spec("start_delay", 0.0, "the motion starts this long after the first estimate's stamp "
+             "[s]", 0.0, 3600.0),
+    )
+
+
+class ControllerNode(Node):
+    """See the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("flexobs_controller", **kwargs)
+        self.p = p = declare_all(self, _specs())
+        from flexobs_core.control import ControllerGains, TrackingController
+        from flexobs_core.full_model import FullModel
+        from flexobs_core.trajectory import ReferenceMotion
+        try:
+            model = FullModel(p["mechanism"] or None)
+        except (OSError, ValueError) as e:
+            raise ParameterError("mechanism", f"cannot load {p['mechanism'] or 'six-bar'!r}: {e}") from e
+        n = model.n_q
+        for name, size in (("kp", n), ("kd", n), ("tau_max", n), ("d_el", 2)):
+            v = p[name]
+            if len(v) != size or not all(math.isfinite(x) and x >= 0 for x in v):
+                raise ParameterError(name, f"must be {size} finite values >= 0, got {list(v)}")
+        if not all(x > 0 for x in p["tau_max"]):
+            raise ParameterError("tau_max", "must be > 0")
+        gains = ControllerGains(**{k: (list(p[k]) if isinstance(p[k], (list, tuple)) else p[k])
+                                   for k in ControllerGains().to_dict() if k in p})
+        try:
+            gains.validate(n)
+        except ValueError as e:
+            raise ParameterError(str(e).split("'")[1] if "'" in str(e) else "kp", str(e)) from None
+        self.q_names = list(model.mech.q_names)
+        self.actuators = [a.name for a in model.mech.actuators]
+        self.n_act = len(self.actuators)
+        ref = ReferenceMotion(model, radius=p["motion_radius"], duration=p["motion_duration"])
+        self.ctl = TrackingController(model, ref, gains)
+        self.lock = threading.Lock()
+        self._js: dict[int, tuple] = {}       # stamp_ns -> (q, q_dot)
+        self._fs: dict[int, tuple] = {}       # stamp_ns -> (tip_elastic, tip_elastic_velocity)
+        self.t0_ns: int | None = None
+        self.last_rx = None                   # monotonic time of the newest estimate
+        self.last_stamp_ns = None
+        self.stale = True
+        self.n_commands = 0
+        self.n_nan_commands = 0
+        self.n_stale_events = 0
+        self.n_bad = 0
+        self.pub = self.create_publisher(Float64MultiArray, "/flexobs/torque_commands", CMD_QOS)
+        self.create_subscription(JointState, "/flexobs/joint_states", self._on_joints, IN_QOS)
+        self.create_subscription(FlexState, "/flexobs/state", self._on_state, IN_QOS)
+        self.create_timer(p["watchdog_period"], self._watchdog)
+        self.get_logger().info(
+            f"controller ready: {self.n_act} actuators {self.actuators}, semicircle "
+            f"{p['motion_duration']:g} s, kp {list(p['kp'])}, kd {list(p['kd'])}, d_el {list(p['d_el'])}, "
+            f"k_comp {p['k_comp']:g}, target {p['target']}, tau_max {list(p['tau_max'])}, "
+            f"stale timeout {p['stale_timeout']:g} s")
+
+    # ------------------------------------------------------------------ inputs
+    def _on_joints(self, msg: JointState) -> None:
+        try:
+            idx = [list(msg.name).index(n) for n in self.q_names]
+            q = np.array([msg.position[i] for i in idx], float)
+            qd = np.array([msg.velocity[i] for i in idx], float)
+        except (ValueError, IndexError):
+            self.n_bad += 1
+            self.get_logger().error(f"/flexobs/joint_states: need position and velocity of "
+                                    f"{self.q_names}, got names {list(msg.name)}",
+                                    throttle_duration_sec=1.0)
+            return
+        self._pair("js", _ns(msg.header.stamp), (q, qd))
+
+    def _on_state(self, msg: FlexState) -> None:
+        if len(msg.tip_elastic) != 2 or len(msg.tip_elastic_velocity) != 2:
+            self.n_bad += 1
+            self.get_logger().error("/flexobs/state: tip_elastic and tip_elastic_velocity must have "
+                                    "2 values (x, y)", throttle_duration_sec=1.0)
+            return
+        self._pair("fs", _ns(msg.header.stamp),
+                   (np.array(msg.tip_elastic, float), np.array(msg.tip_elastic_velocity, float)))
+
+    def _pair(self, kind: str, stamp: int, value: tuple) -> None:
+        with self.lock:
+            mine, other = (self._js, self._fs) if kind == "js" else (self._fs, self._js)
+            if self.last_stamp_ns is not None and stamp <= self.last_stamp_ns:
+                return                                   # old or duplicate
+            mine[stamp] = value
+            if stamp not in other:
+                for d in (self._js, self._fs):           # bounded: drop the oldest unmatched
+                    while len(d) > 20:
+                        d.pop(min(d))
+                return
+            (q, qd), (u, v) = (self._js.pop(stamp), self._fs.pop(stamp))
+            for d in (self._js, self._fs):
+                for s in [s for s in d if s < stamp]:
+                    del d[s]
+            if self._too_old(stamp):
+                return
+            self.last_rx, self.last_stamp_ns = time.monotonic(), stamp
+            if self.t0_ns is None:
+                self.t0_ns = stamp + int(round(self.p["start_delay"] * 1e9))
+            if self.stale:
+                self.ctl.reset()
+                if self.n_commands:
+                    self.get_logger().info("estimates fresh again: commanding")
+                self.stale = False
+            t = (stamp - self.t0_ns) * 1e-9
+            tau = self.ctl.torque(max(t, 0.0), q, qd, v, u) if t >= 0 else np.full(self.n_act, np.nan)
+            self._publish(tau)
+
+    def _too_old(self, stamp: int) -> bool:
+        if not self.p["check_stamp_age"]:
+            return False
+        return (self.get_clock().now().nanoseconds - stamp) * 1e-9 > self.p["stale_timeout"]
+
+    # ------------------------------------------------------------------ outputs
+    def _publish(self, tau) -> None:
+        m = Float64MultiArray()
+        m.data = [float(x) for x in tau]
+        self.pub.publish(m)
+        self.n_commands += 1
+        if not np.all(np.isfinite(tau)):
+            self.n_nan_commands += 1
+
+    def _watchdog(self) -> None:
+        with self.lock:
+            now = time.monotonic()
+            fresh = (self.last_rx is not None and now - self.last_rx <= self.p["stale_timeout"]
+                     and not self._too_old(self.last_stamp_ns))
+            if fresh:
+                return
+            if not self.stale:
+                self.stale = True
+                self.n_stale_events += 1
+                self.get_logger().warning(
+                    f"estimates stale (none newer than {self.p['stale_timeout']:g} s): "
+                    "stopped commanding (NaN)")
+            if self.last_rx is not None:                 # never commanded: stay silent
+                self._publish(np.full(self.n_act, np.nan))
+
+    def summary(self) -> str:
+        return (f"commands {self.n_commands} (NaN {self.n_nan_commands}), stale events "
+                f"{self.n_stale_events}, saturated {self.ctl.n_saturated}, bad inputs {self.n_bad}")
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    rc = 0
+    try:
+        node = ControllerNode()
+        rclpy.spin(node)
+    except ParameterError as e:
+        get_logger("flexobs_controller").fatal(str(e))
+        rc = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.get_logger().info(node.summary())
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""Controller node in-process (own rclpy context and DDS domain, bounded waits).
+
+Fresh estimates -> finite torque commands (3 values, forward-command convention); the
+estimator stops -> the node publishes NaN for every actuator within ``stale_timeout`` (+ one
+watchdog period); fresh estimates again -> finite commands again.  Bad parameters are
+rejected naming them; every parameter is documented in the shipped YAML.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from flexobs_controller.controller_node import ControllerNode, _specs
+from flexobs_controller.params import ParameterError
+from flexobs_msgs.msg import FlexState
+
+DOMAIN = 100 + os.getpid() % 50
+Q0 = None
+
+
+@pytest.fixture
+def ctx():
+    c = rclpy.Context()
+    rclpy.init(context=c, domain_id=DOMAIN)
+    yield c
+    rclpy.try_shutdown(context=c)
+
+
+def make(ctx, **params):
+    params.setdefault("target", "rigid")   # the nominal target simulates the model (slow)
+    return ControllerNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+class Rig:
+    """The controller + a node playing the estimator, collecting the commands."""
+
+    def __init__(self, ctx, **params):
+        self.node = make(ctx, **params)
+        self.t = rclpy.create_node("controller_test_rig", context=ctx)
+        self.pub_js = self.t.create_publisher(JointState, "/flexobs/joint_states", 10)
+        self.pub_fs = self.t.create_publisher(FlexState, "/flexobs/state", 10)
+        self.cmds: list[tuple[float, list]] = []
+        self.t.create_subscription(Float64MultiArray, "/flexobs/torque_commands",
+                                   lambda m: self.cmds.append((time.monotonic(), list(m.data))), 100)
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.t)
+        self.q0 = self.node.ctl.ref.q(0.0)
+
+    def wait_matched(self, timeout=20.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.ex.spin_once(timeout_sec=0.01)
+            if (self.pub_js.get_subscription_count() and self.pub_fs.get_subscription_count()
+                    and self.node.pub.get_subscription_count()):
+                return
+        raise AssertionError("no DDS match within the timeout")
+
+    def publish_estimate(self):
+        stamp = self.t.get_clock().now().to_msg()
+        js = JointState()
+        js.header.stamp = stamp
+        js.name = ["q1", "q2", "q3"]
+        js.position = [float(x) for x in self.q0]
+        js.velocity = [0.0, 0.0, 0.0]
+        fs = FlexState()
+        fs.header.stamp = stamp
+        fs.tip_names = ["tip_x", "tip_y"]
+        fs.tip_elastic = [0.0, 0.0]
+        fs.tip_elastic_velocity = [0.0, 0.0]
+        self.pub_js.publish(js)
+        self.pub_fs.publish(fs)
+
+    def spin_for(self, seconds, publish_every=None):
+        end = time.monotonic() + seconds
+        nxt = time.monotonic()
+        while time.monotonic() < end:
+            if publish_every is not None and time.monotonic() >= nxt:
+                self.publish_estimate()
+                nxt += publish_every
+            self.ex.spin_once(timeout_sec=0.001)
+
+    def close(self):
+        self.ex.shutdown()
+        self.node.destroy_node()
+        self.t.destroy_node()
+
+
+def test_stale_estimates_stop_the_commands_within_the_timeout(ctx):
+    timeout, period = 0.1, 0.01
+    rig = Rig(ctx, stale_timeout=timeout, watchdog_period=period, motion_duration=1.0)
+    try:
+        rig.wait_matched()
+        rig.spin_for(0.5, publish_every=0.002)          # the estimator runs
+        fresh = [d for _, d in rig.cmds]
+        assert len(fresh) > 20, "no commands while estimates were fresh"
+        assert all(len(d) == 3 and all(math.isfinite(x) for x in d) for d in fresh[-10:])
+        t_stop = time.monotonic()                        # the estimator stops
+        n0 = len(rig.cmds)
+        rig.spin_for(timeout + 0.4)
+        after = rig.cmds[n0:]
+        nan = [(t, d) for t, d in after if len(d) == 3 and all(math.isnan(x) for x in d)]
+        assert nan, f"no NaN command after the estimates stopped: {after[:3]}"
+        # within the timeout, plus one watchdog period and DDS/executor slack
+        assert nan[0][0] - t_stop <= timeout + period + 0.05, nan[0][0] - t_stop
+        assert not [d for t, d in after if t > nan[0][0] and any(math.isfinite(x) for x in d)]
+        assert rig.node.n_stale_events == 1
+        rig.spin_for(0.3, publish_every=0.002)           # it comes back
+        assert all(math.isfinite(x) for x in rig.cmds[-1][1])
+    finally:
+        rig.close()
+
+
+def test_silent_before_the_first_estimate(ctx):
+    rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01)
+    try:
+        rig.wait_matched()
+        rig.spin_for(0.3)
+        assert rig.cmds == []      # never commanded: nothing to stop
+    finally:
+        rig.close()
+
+
+def test_old_stamps_are_stale(ctx):
+    rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01)
+    try:
+        rig.wait_matched()
+        clock = rig.t.get_clock()
+        for _ in range(50):        # estimates stamped 1 s in the past: never used
+            old = clock.now().nanoseconds - 1_000_000_000
+            js = JointState()
+            js.header.stamp.sec, js.header.stamp.nanosec = divmod(old, 1_000_000_000)
+            js.name, js.position, js.velocity = ["q1", "q2", "q3"], list(map(float, rig.q0)), [0.0] * 3
+            fs = FlexState()
+            fs.header.stamp = js.header.stamp
+            fs.tip_elastic, fs.tip_elastic_velocity = [0.0, 0.0], [0.0, 0.0]
+            rig.pub_js.publish(js)
+            rig.pub_fs.publish(fs)
+            rig.spin_for(0.002)
+        rig.spin_for(0.1)
+        assert not [d for _, d in rig.cmds if any(math.isfinite(x) for x in d)]
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("name, value", [
+    ("kp", [1.0, 2.0]), ("kd", [1.0, -1.0, 0.0]), ("tau_max", [1.0, 0.0, 1.0]), ("d_el", [1.0]),
+    ("stale_timeout", 0.0), ("damping_sign", 0.5), ("target", "magic"), ("k_comp", 3.0),
+    ("mechanism", "/nonexistent/mechanism.yaml"), ("motion_duration", -1.0),
+])
+def test_bad_parameter_rejected_naming_it(ctx, name, value):
+    with pytest.raises(ParameterError) as e:
+        make(ctx, **{name: value})
+    assert f"'{name}'" in str(e.value)
+
+
+def test_every_parameter_documented_in_the_shipped_yaml():
+    import yaml
+    f = Path(__file__).resolve().parents[1] / "config" / "controller.yaml"
+    shipped = yaml.safe_load(f.read_text())["/**"]["ros__parameters"]
+    specs = _specs()
+    assert set(shipped) - {"motion_duration"} <= {s.name for s in specs}
+    for s in specs:
+        assert s.description
+        if s.name in shipped and s.name != "motion_duration":
+            v = shipped[s.name]
+            assert (v == pytest.approx(s.default)) if isinstance(s.default, (float, list)) \
+                else v == s.default, s.name
+
+
+def test_params_helper_is_the_plant_copy():
+    here = Path(__file__).resolve().parents[1] / "flexobs_controller" / "params.py"
+    plant = Path(__file__).resolve().parents[2] / "flexobs_plant" / "flexobs_plant" / "params.py"
+    assert here.read_text() == plant.read_text()

@@ -3,8 +3,8 @@
 # project's own tools: `./flexobs record --compress` (zstd mcap chunks) running beside
 # `./flexobs demo` in a private ROS domain; the plant's `duration: 3.0` (simulated time) makes
 # it exactly 1501 samples whatever the machine's load. Refuses to keep a recording in which
-# the recorder saw a gap or a sample is incomplete; with ALLOW_MISSED=0 also one in which the
-# live estimator missed samples (a busy machine: it cannot keep up with 500 Hz; retry).
+# the recorder saw a gap or a sample is incomplete, and one in which the live estimator missed
+# more than MAX_MISSED samples (default: any number; a busy machine cannot keep up with 500 Hz).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 out=bags/semicircle_3s
@@ -36,7 +36,7 @@ if any(counts.get(t) != 1501 for t in meas):
     bad.append("not 1501 samples on every plant topic")
 missed = 1501 - counts.get("/flexobs/state", 0)
 print(f"live estimator: {counts.get('/flexobs/state', 0)} of 1501 samples", file=sys.stderr)
-if missed and os.environ.get("ALLOW_MISSED", "1") == "0":
+if missed > int(os.environ.get("MAX_MISSED", "1501")):
     bad.append(f"live estimator missed {missed} samples")
 if bad:
     sys.exit("not kept: " + "; ".join(bad) + " (busy machine? run again)")

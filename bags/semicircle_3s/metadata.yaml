@@ -2,35 +2,35 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    flexobs.recorder: '{"bag": "/tmp/tmp.fpmWevN3Yv/semicircle_3s", "duration_s":
-      19.959434244, "lost": 0, "messages": 10581, "topics": {"/flexobs/curvatures":
+    flexobs.recorder: '{"bag": "/tmp/tmp.iLtA8c5UpF/semicircle_3s", "duration_s":
+      10.766607921, "lost": 0, "messages": 13509, "topics": {"/flexobs/curvatures":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/CurvatureArray"},
-      "/flexobs/estimator_status": {"lost": 0, "publishers": 1, "recorded": 769, "type":
-      "flexobs_msgs/msg/EstimatorStatus"}, "/flexobs/joint_angles": {"lost": 0, "publishers":
-      1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"}, "/flexobs/joint_states":
-      {"lost": 0, "publishers": 1, "recorded": 769, "type": "sensor_msgs/msg/JointState"},
-      "/flexobs/measured_torques": {"lost": 0, "publishers": 1, "recorded": 1501,
-      "type": "sensor_msgs/msg/JointState"}, "/flexobs/state": {"lost": 0, "publishers":
-      1, "recorded": 769, "type": "flexobs_msgs/msg/FlexState"}, "/flexobs/tip_pose":
-      {"lost": 0, "publishers": 1, "recorded": 769, "type": "geometry_msgs/msg/PoseWithCovarianceStamped"},
-      "/flexobs/truth": {"lost": 0, "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"},
-      "/flexobs/truth/tip_pose": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
-      "geometry_msgs/msg/PoseStamped"}}}'
+      "/flexobs/estimator_status": {"lost": 0, "publishers": 1, "recorded": 1501,
+      "type": "flexobs_msgs/msg/EstimatorStatus"}, "/flexobs/joint_angles": {"lost":
+      0, "publishers": 1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"},
+      "/flexobs/joint_states": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
+      "sensor_msgs/msg/JointState"}, "/flexobs/measured_torques": {"lost": 0, "publishers":
+      1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"}, "/flexobs/state":
+      {"lost": 0, "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"},
+      "/flexobs/tip_pose": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
+      "geometry_msgs/msg/PoseWithCovarianceStamped"}, "/flexobs/truth": {"lost": 0,
+      "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"}, "/flexobs/truth/tip_pose":
+      {"lost": 0, "publishers": 1, "recorded": 1501, "type": "geometry_msgs/msg/PoseStamped"}}}'
   duration:
-    nanoseconds: 4268568724
+    nanoseconds: 3418035882
   files:
   - duration:
-      nanoseconds: 4268568724
-    message_count: 10581
+      nanoseconds: 3418035882
+    message_count: 13509
     path: semicircle_3s.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797224285469773377
-  message_count: 10581
+      nanoseconds_since_epoch: 1797224770179142590
+  message_count: 13509
   relative_file_paths:
   - semicircle_3s.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797224285469773377
+    nanoseconds_since_epoch: 1797224770179142590
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1501
@@ -148,7 +148,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/PoseStamped
       type_description_hash: 
         RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8
-  - message_count: 769
+  - message_count: 1501
     topic_metadata:
       name: /flexobs/estimator_status
       offered_qos_profiles:
@@ -171,7 +171,7 @@ rosbag2_bagfile_information:
       type: flexobs_msgs/msg/EstimatorStatus
       type_description_hash: 
         RIHS01_f63a91ef0e2a891e3437368d46780ea38be2655a9deaa39a34c654500c8113da
-  - message_count: 769
+  - message_count: 1501
     topic_metadata:
       name: /flexobs/joint_states
       offered_qos_profiles:
@@ -194,7 +194,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 769
+  - message_count: 1501
     topic_metadata:
       name: /flexobs/state
       offered_qos_profiles:
@@ -217,7 +217,7 @@ rosbag2_bagfile_information:
       type: flexobs_msgs/msg/FlexState
       type_description_hash: 
         RIHS01_da498196592c8804f924563054650f867159e05c4e122f487d2859e4f8d86172
-  - message_count: 769
+  - message_count: 1501
     topic_metadata:
       name: /flexobs/tip_pose
       offered_qos_profiles:

@@ -35,7 +35,9 @@ Latency.  A live caller may call :meth:`EstimatorCore.predict_ahead` after publi
 outputs of a sample: the next sample then needs only the correction (see the method).
 
 Outputs are plain dicts (numpy arrays inside), one per filtered sample:
-``stamp_ns, t, initialized, accepted, reason, nis, innovation, step_ms, estimate`` where
+``stamp_ns, t, initialized, accepted, reason, nis, innovation, step_ms, correction_ms,
+estimate`` (``step_ms``: predict + update of the sample, wall clock; ``correction_ms``: the
+part done on its arrival, less than ``step_ms`` after a :meth:`predict_ahead`) where
 ``estimate`` is ``Observer.estimate()`` (p, p_dot, q, q_dot, tip_elastic,
 tip_elastic_velocity, tip_position, tip_position_cov, tip_yaw, P, tip_cov).  Everything but
 ``step_ms`` (wall-clock timing) is a deterministic function of the input sequence.
@@ -88,7 +90,7 @@ class EstimatorConfig:
     gate: float = 0.0                  # NIS gate (chi-square); 0 = off
     max_gap: float = _OC.max_gap       # [s] longer gap between samples: re-initialise
     torque_filter_hz: float = getattr(_OC, "torque_filter_hz", 0.0)  # torque low-pass, 0 = off
-    max_pending: int = 8               # incomplete samples kept waiting for their parts
+    max_pending: int = 16              # incomplete samples kept waiting for their parts
     reset_on_divergence: bool = True
     time_jump_parts: int = 30          # consecutive late parts that mean "time went back"
     converged_window: int = 250        # accepted updates in the convergence NIS window
@@ -312,6 +314,7 @@ class EstimatorCore:
         t_start = time.perf_counter()
         res = {"accepted": False, "reason": "initialized", "nis": math.nan}
         initialized = False
+        ahead_ms = 0.0
         try:
             if self._need_init:
                 self._init_at(stamp, parts)
@@ -320,6 +323,7 @@ class EstimatorCore:
                 t = (stamp - self._t0_ns) * 1e-9
                 ahead, self._ahead = self._ahead, None
                 if ahead is not None and ahead[0] == stamp:   # predicted already: correct only
+                    ahead_ms = ahead[2]
                     r = o.ekf.update(np.concatenate([parts["angles"], parts["curvatures"]]), o.g,
                                      o.g_jac)
                     res = {"accepted": bool(r), "reason": r.reason, "nis": float(r.nis)}
@@ -345,7 +349,8 @@ class EstimatorCore:
             self._last_stamp = stamp
             self._held = parts["torques"]
             return None
-        step_ms = 1e3 * (time.perf_counter() - t_start)
+        correction_ms = 1e3 * (time.perf_counter() - t_start)
+        step_ms = correction_ms + ahead_ms   # the whole predict + update of this sample
         self._last_stamp = stamp
         self._held = parts["torques"]
         self._step_ms.append(step_ms)
@@ -362,7 +367,7 @@ class EstimatorCore:
         return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": initialized,
                 "accepted": bool(res.get("accepted")), "reason": str(res.get("reason", "")),
                 "nis": nis, "innovation": self._last_innovation.copy(), "step_ms": step_ms,
-                "estimate": est}
+                "correction_ms": correction_ms, "estimate": est}
 
     def warm_up(self) -> float:
         """For live callers, once before the first sample: run one reset + step + estimate on
@@ -402,6 +407,7 @@ class EstimatorCore:
         dt = t - o.t
         if not (0 < dt <= o.cfg.max_gap):
             return False
+        t_start = time.perf_counter()
         snap = (o.ekf._x.copy(), o.ekf._P.copy(), o.t, getattr(o, "_tau_f", None))
         tau = np.asarray(self._held, float)
         try:
@@ -416,7 +422,7 @@ class EstimatorCore:
             self.last_error = f"{type(e).__name__}: {e}"
             return False
         o.t = float(t)
-        self._ahead = (nxt, snap)
+        self._ahead = (nxt, snap, 1e3 * (time.perf_counter() - t_start))
         self.counters["ahead_predictions"] += 1
         return True
 

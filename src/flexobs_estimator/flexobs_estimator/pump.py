@@ -5,7 +5,7 @@ The rclpy executor rebuilds its wait set in Python and takes one message per wak
 :class:`SubscriptionPump` serves only the subscriptions created through it: they are
 ordinary rclpy subscriptions (in the graph, remappable, with their QoS) in a callback group
 the executor never runs, and the pump waits on them with one reused rcl wait set and drains
-every ready one before waiting again.  Everything else of the node (services, timers,
+the ready ones, one message of each in turn, before waiting again.  Everything else of the node (services, timers,
 parameters) stays with the executor, in another thread: callbacks of both must share state
 under a lock.
 
@@ -63,13 +63,17 @@ class SubscriptionPump:
             ready = ws.get_ready_entities("subscription")
             if not ready:
                 continue
-            for h, mtype, raw, cb in handles:
-                if h.pointer in ready:
-                    while True:
-                        got = h.take_message(mtype, raw)
-                        if got is None:
-                            break
-                        cb(got[0])
+            # round robin, one message per subscription per turn: streams that belong together
+            # (one sample on three topics) stay in step even when a backlog has built up
+            turn = [x for x in handles if x[0].pointer in ready]
+            while turn:
+                nxt = []
+                for x in turn:
+                    got = x[0].take_message(x[1], x[2])
+                    if got is not None:
+                        x[3](got[0])
+                        nxt.append(x)
+                turn = nxt
 
     def start(self) -> threading.Thread:
         self.thread = threading.Thread(target=self._run, name="subscription_pump", daemon=True)

@@ -28,7 +28,7 @@ def main():
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--json", "--duration", str(a.duration),
-               "--payload-factor", str(a.payload_factor), "--domain-id", str(230 + os.getpid() % 20),
+               "--payload-factor", str(a.payload_factor), "--domain-id", str(201 + os.getpid() % 30),
                "--log-dir", tmp]
         t0 = time.time()
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.duration + 600)

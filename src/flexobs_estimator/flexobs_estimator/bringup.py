@@ -372,6 +372,8 @@ def main(argv=None) -> int:
         env["ROS_DOMAIN_ID"] = str(a.domain_id)
         os.environ["ROS_DOMAIN_ID"] = str(a.domain_id)
 
+    if a.domain_id is not None and not (0 <= a.domain_id <= 232):
+        ap.error("--domain-id must be in 0..232 (Fast DDS port range)")
     if not (-20 <= a.nice <= 19):
         ap.error("--nice must be in -20..19")
     _NICE["value"] = a.nice   # children: their autogroup's nice (and this process's, inherited)

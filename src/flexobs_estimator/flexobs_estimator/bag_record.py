@@ -18,6 +18,7 @@ then renamed to its final name.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import os
 import signal
@@ -142,42 +143,40 @@ class Recorder:
     # -- the loop ----------------------------------------------------------------------------
     def _take_all(self) -> None:
         pending = self._pending
+        append = pending.append
+        n = self._seq
         for _topic, sub, stats in self._subs:
             if sub is None:
                 continue
             handle = sub.handle
+            take = handle.take_message
             msg_type = sub.msg_type
+            track = stats.publishers == 1
             with handle:
                 while True:
-                    got = handle.take_message(msg_type, True)
+                    got = take(msg_type, True)
                     if got is None:
                         break
                     raw, info = got
-                    ts = info.get("received_timestamp") or time.time_ns()
-                    seq = info.get("publication_sequence_number")
-                    if seq is not None and stats.publishers == 1:
-                        if stats.last_seq is not None and seq > stats.last_seq + 1:
-                            stats.lost += seq - stats.last_seq - 1
-                        stats.last_seq = seq
+                    if track:
+                        seq = info.get("publication_sequence_number")
+                        if seq is not None:
+                            last = stats.last_seq
+                            if last is not None and seq > last + 1:
+                                stats.lost += seq - last - 1
+                            stats.last_seq = seq
                     stats.received += 1
-                    self._seq += 1
-                    pending.append((ts, self._seq, stats, raw))
+                    n += 1
+                    append((info.get("received_timestamp") or time.time_ns(), n, stats, raw))
+        self._seq = n
 
     def _flush(self, before_ns: int | None) -> None:
         """Write the pending samples received before ``before_ns`` (all if None), in order."""
         pending = self._pending
         if not pending:
             return
-        pending.sort(key=_sort_key)
-        if before_ns is None:
-            cut = len(pending)
-        else:
-            cut = 0
-            for cut, item in enumerate(pending):  # noqa: B007
-                if item[0] >= before_ns:
-                    break
-            else:
-                cut = len(pending)
+        pending.sort()   # (received ns, arrival number, ...): the number is unique
+        cut = len(pending) if before_ns is None else bisect.bisect_left(pending, (before_ns,))
         write = self.bag.write
         fix = canonical_cdr if self.reserialize else strict_cdr
         for ts, _n, stats, raw in pending[:cut]:
@@ -328,10 +327,6 @@ def _raise_priority(step: int = 10) -> None:
         os.setpriority(os.PRIO_PROCESS, 0, max(-20, os.getpriority(os.PRIO_PROCESS, 0) - step))
     except OSError:
         pass
-
-
-def _sort_key(item):
-    return item[0], item[1]
 
 
 def _yamlish(summary: dict) -> str:

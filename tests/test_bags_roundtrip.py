@@ -4,7 +4,8 @@
 2. re-estimate the bag offline: the estimates equal the live estimator's, stamp for stamp;
 3. play the sample bag (bags/) into a fresh estimator node at real speed: its outputs equal
    the offline re-estimation of the same samples;
-4. re-estimation is deterministic.
+4. re-estimation is deterministic, and the same whether the node's callbacks get rclpy
+   messages or rosbags-decoded ones (the default: cheaper, same field values).
 
 "Equal" is byte-identical CDR for /flexobs/state, /flexobs/joint_states and /flexobs/tip_pose,
 and field-identical EstimatorStatus except its wall-clock fields (step_time_ms, latency_ms).
@@ -171,7 +172,7 @@ def test_reestimate_equals_live_demo(demo_bag, tmp_path):
 def test_reestimate_deterministic(tmp_path):
     src = SAMPLE if SAMPLE.is_dir() else pytest.skip("no sample bag")
     a = reestimate(src, tmp_path / "a")
-    b = reestimate(src, tmp_path / "b")
+    b = reestimate(src, tmp_path / "b", rclpy_decode=True)   # inputs as rclpy messages
     assert a["outputs"] == b["outputs"]
 
     def msgs(p):

@@ -1,8 +1,8 @@
 """Re-estimate a bag offline: the estimator core run directly on the bag's measurements.
 
 No DDS, no clock: the bag's three measurement topics are read in log-time order, each message
-is decoded by rclpy (rosbags' CDR is what rclpy reads) and handed to the *live estimator
-node's own* subscription callback; what the node publishes is captured and written
+is decoded (rosbags' decoder; rclpy's with ``rclpy_decode``: same field values) and handed to
+the *live estimator node's own* subscription callback; what the node publishes is captured and written
 (canonical CDR) into a new bag (see bag_codec.OfflineEstimator). The same samples therefore
 give the same estimates as the live node; the only fields that differ are wall-clock ones
 (EstimatorStatus.step_time_ms and latency_ms), written as 0 offline so that re-estimation is
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from .bag_codec import OfflineEstimator
-from .bag_common import AtomicBag, BagError, BagReader, cdr_end, qos_from_rclpy
+from .bag_common import AtomicBag, BagError, BagReader, cdr_end, decode_cdr, qos_from_rclpy
 
 _STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
 INPUT_TOPICS = {
@@ -75,7 +75,7 @@ def load_params(path: str | None) -> dict:
 
 
 def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
-               storage: str = "mcap") -> dict:
+               storage: str = "mcap", rclpy_decode: bool = False) -> dict:
     """Run the estimator node's code over ``bag``'s measurements, write its outputs to ``out``."""
     import rclpy.serialization as rser
 
@@ -93,6 +93,15 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                                f"bagtools expects {sorted(INPUT_TOPICS)}")
             classes = {t: cls for t, (_tn, cls) in est.inputs.items()}
             raw_topics = {t: est.wants_raw(t) for t in est.inputs}
+            if rclpy_decode:
+                def decode(raw, topic):
+                    return rser.deserialize_message(bytes(raw), classes[topic])
+            else:
+                # rosbags' generated decoder: the same field values as rclpy's message (the
+                # node's callbacks read header.stamp and the name/value arrays), ~7x cheaper
+                # than building rclpy messages; the round-trip tests check the outputs equal
+                def decode(raw, topic):
+                    return decode_cdr(raw, INPUT_TOPICS[topic])
             t_setup = time.perf_counter() - t_wall
             writer = AtomicBag(out, storage)
             try:
@@ -115,7 +124,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                     try:
                         cdr_end(raw, INPUT_TOPICS[conn.topic])
                         msg = (bytes(raw) if raw_topics[conn.topic]
-                               else rser.deserialize_message(bytes(raw), classes[conn.topic]))
+                               else decode(raw, conn.topic))
                     except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
                         raise BagError(f"bag {bag}: corrupt message #{n_in} on {conn.topic} "
                                        f"({' '.join(str(exc).split())[:120]})") from None

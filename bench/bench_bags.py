@@ -164,6 +164,11 @@ def main() -> int:
     out["machine"]["load_avg_at_end"] = os.getloadavg()
     dst = ROOT / "bench" / "results" / "bags.json"
     dst.parent.mkdir(parents=True, exist_ok=True)
+    if (a.skip_record or a.skip_reestimate) and dst.is_file():   # keep the other part's result
+        old = json.loads(dst.read_text())
+        for key in ("reestimate", "record", "record_reserialize"):
+            if key not in out and key in old:
+                out[key] = old[key]
     dst.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {dst.relative_to(ROOT)}")
     return 0

@@ -135,7 +135,9 @@ def bench_record(seconds: float, extra: list[str]) -> dict:
            "window_s": span, "cpu_percent_of_one_core": total,
            "cpu_percent_by_thread": {k: round(v, 2) for k, v in threads.items() if v > 0.05},
            "published": sum(published.values()), "recorded": summary["messages"],
-           "lost": summary["lost"], "options": extra, "target_percent": 15.0}
+           "lost": summary["lost"],
+           "lost_by_topic": {t: v["lost"] for t, v in summary["topics"].items() if v["lost"]},
+           "options": extra, "target_percent": 15.0}
     print(f"recording {len(published)} topics at 500 Hz ({res['messages_per_s']} msg/s)"
           f"{' ' + ' '.join(extra) if extra else ''}: {total:.1f} % of one core; published "
           f"{res['published']}, recorded {res['recorded']}, lost {res['lost']}")

@@ -332,8 +332,9 @@ def _print_summary(res: dict, out) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="flexobs demo", description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="seconds of plant samples (default 10)")
-    ap.add_argument("--payload-factor", type=float, default=1.0,
-                    help="payload mass factor of the plant (model mismatch; default 1)")
+    ap.add_argument("--payload-factor", type=float, default=None,
+                    help="payload mass factor of the plant (model mismatch; default: the plant "
+                    "parameter file's, 1)")
     ap.add_argument("--record", metavar="DIR", help="also record the topics to a bag in DIR")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     ap.add_argument("--filter", choices=("reduced", "full"), help="override the estimator's filter")
@@ -350,7 +351,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if not (a.duration > 0 and math.isfinite(a.duration)):
         ap.error("--duration must be > 0")
-    if not (a.payload_factor >= 0 and math.isfinite(a.payload_factor)):
+    if a.payload_factor is not None and not (a.payload_factor >= 0 and math.isfinite(a.payload_factor)):
         ap.error("--payload-factor must be >= 0")
     if a.record and importlib.util.find_spec("flexobs_estimator.bagtools") is None:
         print("flexobs demo: recording not available (flexobs_estimator.bagtools missing)",
@@ -395,7 +396,7 @@ def main(argv=None) -> int:
     if a.filter:
         est_cmd += ["-p", f"filter:={a.filter}"]
     plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(plant_yaml),
-                 "-p", f"payload_factor:={float(a.payload_factor)}",
+                 *(["-p", f"payload_factor:={float(a.payload_factor)}"] if a.payload_factor is not None else []),
                  "-p", f"wait_for_subscribers:={n_subs}",
                  "-p", f"wait_timeout:={float(a.startup_timeout)}"]
     procs: dict[str, Proc] = {}
@@ -480,7 +481,7 @@ def main(argv=None) -> int:
                 node.destroy_node()
             rclpy.try_shutdown(context=ctx)
 
-    res: dict = {"duration_s": 0.0, "payload_factor": a.payload_factor}
+    res: dict = {"duration_s": 0.0, "payload_factor": 1.0 if a.payload_factor is None else a.payload_factor}
     if t_first is not None:
         res.update(analyse(mon, (first_ns, last_ns)))
         res["duration_s"] = (last_ns - first_ns) * 1e-9

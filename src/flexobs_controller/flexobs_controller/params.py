@@ -67,7 +67,7 @@ def declare_all(node, specs) -> dict:
 
 
 def _short(e: Exception, s: Spec) -> str:
-    text = str(e)
-    if s.lo is not None or s.hi is not None:
+    text = " ".join(str(e).split())
+    if (s.lo is not None or s.hi is not None) and "range" not in text:
         text += f" (allowed range [{s.lo}, {s.hi}])"
     return text

@@ -258,7 +258,7 @@ def analyse(mon: Monitor, t_window: tuple[int, int]) -> dict:
     converged = False
     for arr in mon.diag:
         for d in arr.status:
-            if d.name.startswith("flexobs_estimator"):
+            if d.name.endswith(": filter"):
                 diag = {kv.key: kv.value for kv in d.values}
                 converged |= diag.get("ever_converged") == "true"
     pct = lambda a, q: float(np.nanpercentile(a, q)) if np.isfinite(a).any() else math.nan  # noqa: E731

@@ -246,7 +246,7 @@ class EstimatorNode(Node):
                  "bad_size_parts", "bad_name_parts", "divergences", "step_errors", "stale_resets")
         new = {k: s[k] - self._last_counts.get(k, 0) for k in watch}
         self._last_counts = {k: s[k] for k in watch}
-        d = DiagnosticStatus(name="flexobs_estimator: filter", hardware_id=self.info["filter_type"])
+        d = DiagnosticStatus(name=f"{self.get_name()}: filter", hardware_id=self.info["filter_type"])
         if s["diverged"] or new["divergences"] or new["step_errors"]:
             d.level, d.message = DiagnosticStatus.ERROR, "diverged" if s["diverged"] or new["divergences"] \
                 else f"filter step errors: {s['last_error']}"

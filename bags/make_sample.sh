@@ -12,7 +12,9 @@ tmp="$(mktemp -d)"
 trap 'kill -INT "${rec:-}" 2>/dev/null || true; rm -rf "$tmp"' EXIT
 domain=$((150 + RANDOM % 50))
 ./flexobs setup
-ROS_DOMAIN_ID=$domain ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
+# own session (setsid): the recorder then raises its scheduler group's priority, as the demo
+# does for its nodes
+ROS_DOMAIN_ID=$domain setsid ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
 rec=$!
 sleep 3   # the recorder is up before the plant's topics appear
 sed 's/^\( *duration:\).*/\1 3.0/' src/flexobs_plant/config/plant.yaml >"$tmp/plant.yaml"

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import os
+import random
+import re
 import signal
 import subprocess
 import sys
@@ -97,7 +99,12 @@ def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
 
 
 def check_against_live(bag: Path, tmp: Path) -> dict:
-    """(a) + (b) of the module docstring for a bag holding measurements and live outputs."""
+    """(a) + (b) of the module docstring for a bag holding measurements and live outputs.
+
+    Should the recorder itself have missed samples the live node estimated (a starved
+    recorder on a saturated machine; test_demo_recording_is_complete fails then), the
+    comparisons stop at the first such sample: from there the bag no longer holds the live
+    node's input sequence."""
     live = by_stamp(bag, OUTPUTS)
     meas = by_stamp(bag, INPUT_TOPICS)
     complete = sorted(set.intersection(*(set(v) for v in meas.values())))
@@ -106,41 +113,64 @@ def check_against_live(bag: Path, tmp: Path) -> dict:
     assert live_stamps, "the live estimator published nothing"
     for topic in OUTPUTS:
         assert len(live[topic]) - len(live_stamps) <= 1, f"{topic}: not one output per estimate"
-    assert set(live_stamps) <= set(complete), "live estimates of samples missing in the bag"
+    unusable = sorted(set(live_stamps) - set(complete))
+    horizon = unusable[0] if unusable else None
+    usable = [s for s in live_stamps if horizon is None or s < horizon]
+    assert usable, "no live estimate whose sample is in the bag"
     # (a) whole bag: equal up to the first sample the live node missed
     whole = tmp / "whole"
     summary = reestimate(bag, whole)
     offline = by_stamp(whole, OUTPUTS)
     assert sorted(offline["/flexobs/state"]) == complete
     missed = [s for s in complete if s not in live["/flexobs/state"]]
-    prefix = [s for s in live_stamps if not missed or s < missed[0]]
+    prefix = [s for s in usable if not missed or s < missed[0]]
     assert_same_outputs(live, offline, prefix)
     # (b) exactly the live node's samples: equal everywhere
-    same = filtered_inputs(bag, set(live_stamps), tmp / "same_in")
+    same = filtered_inputs(bag, set(usable), tmp / "same_in")
     reestimate(same, tmp / "same_out")
     offline_same = by_stamp(tmp / "same_out", OUTPUTS)
-    assert sorted(offline_same["/flexobs/state"]) == live_stamps
-    assert_same_outputs(live, offline_same, live_stamps, ignore=DROP_COUNTERS)
+    assert sorted(offline_same["/flexobs/state"]) == usable
+    assert_same_outputs(live, offline_same, usable, ignore=DROP_COUNTERS)
     return {"samples": len(complete), "live": len(live_stamps), "prefix_equal": len(prefix),
-            "all_equal_same_samples": len(live_stamps), "speed_x_realtime":
-            summary["speed_x_realtime"]}
+            "all_equal_same_samples": len(usable), "live_not_in_bag": len(unusable),
+            "speed_x_realtime": summary["speed_x_realtime"]}
 
 
 def _domain() -> int:
-    return 100 + (os.getpid() + 53) % 100
+    """A random ROS domain in 200..229 (+1 used too): other suites here use 0..199."""
+    return random.SystemRandom().randint(200, 229)
 
 
 @pytest.fixture(scope="module")
 def demo_bag(tmp_path_factory):
-    """`./flexobs demo --duration 3 --record DIR`: the default 3 s semicircle, recorded."""
+    """The default 3 s semicircle demo (plant duration 3.0 s simulated: 1501 samples), recorded
+    by `./flexobs record` started before `./flexobs demo` (as bags/make_sample.sh does), so
+    that it subscribes every topic as it appears, before the plant's clock starts."""
     d = tmp_path_factory.mktemp("demo")
     bag = d / "bag"
-    res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "3",
-                          "--record", str(bag), "--json", "--log-dir", str(d / "logs"),
-                          "--domain-id", str(_domain())],
-                         capture_output=True, text=True, timeout=600)
+    domain = _domain()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    plant_yaml = d / "plant.yaml"
+    src = ROOT / "src" / "flexobs_plant" / "config" / "plant.yaml"
+    plant_yaml.write_text("\n".join(
+        "    duration: 3.0" if line.strip().startswith("duration:") else line
+        for line in src.read_text().splitlines()) + "\n")
+    # its own session: the recorder then raises its scheduler group's priority as the bringup
+    # does for the nodes (else a saturated machine starves it: see bag_record._raise_priority)
+    rec = subprocess.Popen([sys.executable, "-m", "flexobs_estimator.bagtools", "record", "-o",
+                            str(bag), "--json"], env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(2.0)
+        res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "15",
+                              "--plant-params", str(plant_yaml), "--json",
+                              "--log-dir", str(d / "logs"), "--domain-id", str(domain)],
+                             capture_output=True, text=True, timeout=600, env=env)
+    finally:
+        rec.send_signal(signal.SIGINT)
+        rec_out, rec_err = rec.communicate(timeout=60)
     summary = json.loads(res.stdout) if res.stdout.strip().startswith("{") else {}
-    assert bag.is_dir(), f"demo exit {res.returncode}, no bag:\n{res.stderr[-3000:]}"
+    assert rec.returncode == 0 and bag.is_dir(), f"recorder exit {rec.returncode}:\n{rec_err}"
     return bag, summary, res
 
 
@@ -152,15 +182,39 @@ def test_demo_recording_is_complete(demo_bag):
     assert meta["lost"] == 0, f"recorder saw gaps: {meta['topics']}"
     with bc.BagReader(bag) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
-    # the plant publishes a sample's five topics one after the other: when it is stopped the
-    # last sample may be cut short (one topic more than the others)
-    n = counts["/flexobs/truth"]
-    for t in (*INPUT_TOPICS, "/flexobs/truth/tip_pose"):
-        assert abs(counts[t] - n) <= 1, counts
-    assert max(counts[t] for t in OUTPUTS) - min(counts[t] for t in OUTPUTS) <= 1, counts
-    if summary:
-        assert abs(n - summary["samples_published"]) <= 1, (counts, summary["samples_published"])
-        assert abs(counts["/flexobs/state"] - summary["samples_estimated"]) <= 1
+    for t in (*INPUT_TOPICS, "/flexobs/truth", "/flexobs/truth/tip_pose"):
+        assert counts[t] == 1501, counts   # every sample the plant published
+    # every estimate the live node published (one per estimated sample, four topics)
+    assert len({counts[t] for t in OUTPUTS}) == 1, counts
+    log = (bag.parent / "logs" / "estimator.log").read_text(errors="replace")
+    m = re.search(r"estimated (\d+) samples", log)
+    if m:   # the estimator's own count, at its shutdown
+        assert counts["/flexobs/state"] == int(m.group(1)), (counts, m.group(0))
+
+
+def test_demo_record_option(tmp_path):
+    """`./flexobs demo --record DIR` (the bringup starts the recorder): a complete, readable bag
+    of the plant's topics. (The estimator's first outputs can be missed: the plant starts once
+    the recorder matched the *measurement* topics, possibly before the estimator's writers
+    matched the recorder's readers.)"""
+    bag = tmp_path / "bag"
+    res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "2",
+                          "--record", str(bag), "--json", "--log-dir", str(tmp_path / "logs"),
+                          "--domain-id", str(_domain())],
+                         capture_output=True, text=True, timeout=600)
+    assert bag.is_dir(), f"demo exit {res.returncode}, no bag:\n{res.stderr[-3000:]}"
+    meta = __import__("yaml").safe_load((bag / "metadata.yaml").read_text())
+    rec = json.loads(meta["rosbag2_bagfile_information"]["custom_data"]["flexobs.recorder"])
+    assert rec["lost"] == 0, rec
+    with bc.BagReader(bag) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        n = counts["/flexobs/truth"]
+        assert n > 500 and set(counts) >= {*INPUT_TOPICS, *OUTPUTS}
+        for t in INPUT_TOPICS:
+            assert abs(counts[t] - n) <= 1, counts   # the last sample may be cut by the stop
+        store = bc.typestore()
+        for conn, _ts, raw in reader.messages():
+            store.deserialize_cdr(raw, conn.msgtype)
 
 
 def test_reestimate_equals_live_demo(demo_bag, tmp_path):

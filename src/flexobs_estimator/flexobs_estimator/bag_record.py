@@ -313,10 +313,11 @@ def _fastdds_profile():
 
 
 def _raise_priority(step: int = 10) -> None:
-    """Best-effort topics lose samples when the recorder's DDS threads are starved while the
-    publisher bursts (a late plant catching up): take the CPU first when data comes. The
-    recorder needs ~10 % of a core, so this costs the others little. Needs privileges (root
-    or CAP_SYS_NICE); otherwise it stays as it is. FLEXOBS_RECORD_NICE=0 disables it."""
+    """A starved recorder loses samples, best-effort and reliable alike (a stalled reader
+    holds the publisher's shared-memory buffers, which the publisher then reuses): take the
+    CPU first when data comes. The recorder needs ~10 % of a core, so this costs the others
+    little. Needs privileges (root or CAP_SYS_NICE); otherwise it stays as it is.
+    FLEXOBS_RECORD_NICE=0 disables it."""
     try:
         step = int(os.environ.get("FLEXOBS_RECORD_NICE", step))
     except ValueError:
@@ -324,9 +325,19 @@ def _raise_priority(step: int = 10) -> None:
     if step <= 0:
         return
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, max(-20, os.getpriority(os.PRIO_PROCESS, 0) - step))
+        nice = max(-20, os.getpriority(os.PRIO_PROCESS, 0) - step)
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
     except OSError:
-        pass
+        return
+    # With Linux's scheduler autogroups a process's nice ranks it only inside its session's
+    # group; the group's nice ranks it against other sessions (e.g. the demo's nodes, which
+    # the bringup runs at group nice -10). A recorder that leads its own session (the
+    # bringup's, or `setsid ./flexobs record ...`) sets its group's nice too; one started
+    # inside a terminal's session leaves that session alone.
+    if os.getsid(0) == os.getpid():
+        with contextlib.suppress(OSError):
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
 
 
 def _yamlish(summary: dict) -> str:

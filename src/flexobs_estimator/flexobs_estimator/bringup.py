@@ -507,6 +507,12 @@ def main(argv=None) -> int:
             errors.append("the estimator never converged")
         if res["diverged"]:
             errors.append("the estimator diverged")
+    # the nodes' own counts (whole run, from their exit lines): a cross-check of the monitor's
+    import re
+    for n, pat, key in (("plant", r"published (\d+) samples", "plant_reported_published"),
+                        ("estimator", r"estimated (\d+) samples", "estimator_reported_estimated")):
+        m = re.findall(pat, procs[n].text()) if n in procs else []
+        res[key] = int(m[-1]) if m else None
     res["errors"] = errors
     res["log_dir"] = str(a.log_dir)
     if a.json:

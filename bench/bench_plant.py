@@ -7,7 +7,8 @@ For both backends of FullModel (numpy reference, numba) it measures, on the semi
   call (the states of a 0.1 ms trajectory: the closure warm-starts as in use), best of repeats;
 - us per ``Newmark.step`` and the real-time factor of the plant loop: 1 s of the semicircle
   (10 000 steps of 0.1 ms, torques held over each 2 ms sample as the 500 Hz plant node does),
-  with per-step and per-sample (20 steps) latency percentiles (jitter);
+  with per-step and per-sample (20 steps) latency percentiles (jitter), once with 20
+  ``Newmark.step`` calls per sample and once with ``Newmark.advance(tau, 20)``;
   "rtf" is simulated time / wall time; "rtf_cpu" uses the process CPU time instead (the
   same run without the time other jobs on a shared machine took the core away);
 - the RTF of ``simulate_open_loop`` (which also evaluates the torque spline every step);
@@ -101,8 +102,9 @@ def per_call(backend, ref, n, repeats):
     return out
 
 
-def plant_run(backend, ref, seconds):
-    """The plant loop: Newmark at 0.1 ms, torque held over each 2 ms sample (as the node does)."""
+def plant_run(backend, ref, seconds, advance=False):
+    """The plant loop: Newmark at 0.1 ms, torque held over each 2 ms sample (as the node does):
+    20 calls of Newmark.step, or one Newmark.advance(tau, 20) (same numbers) per sample."""
     model = FullModel(backend=backend)
     x0 = np.zeros(model.n)
     x0[: model.n_q] = ref.q(0.0)
@@ -118,18 +120,21 @@ def plant_run(backend, ref, seconds):
     for s in range(n_samples):
         ts = pc()
         tau = ref.torque(s * SAMPLE)
-        for _ in range(ratio):
-            t0 = pc()
-            integ.step(tau)
-            steps[k] = pc() - t0
-            k += 1
+        if advance:
+            integ.advance(tau, ratio)
+        else:
+            for _ in range(ratio):
+                t0 = pc()
+                integ.step(tau)
+                steps[k] = pc() - t0
+                k += 1
         samples[s] = pc() - ts
     wall = pc() - t_start
     cpu = time.process_time() - c_start
     tip_err = float(np.linalg.norm(model.tip_position(integ.x) - ref.tip(integ.t)))
     return {"sim_seconds": seconds, "wall_s": wall, "cpu_s": cpu, "rtf": seconds / wall,
-            "rtf_cpu": seconds / cpu,
-            "step_us": _pcts(1e6 * steps), "sample_us": _pcts(1e6 * samples),
+            "rtf_cpu": seconds / cpu, "loop": "advance" if advance else "step",
+            "step_us": None if advance else _pcts(1e6 * steps), "sample_us": _pcts(1e6 * samples),
             "final_tip_error_m": tip_err}
 
 
@@ -210,6 +215,10 @@ def main():
         r["plant_rtf_runs"] = [x["rtf"] for x in runs]
         r["plant_rtf_median"] = float(np.median(r["plant_rtf_runs"]))
         r["simulate_open_loop_rtf"] = simulate_rtf(be, ref, secs)
+        if fast:
+            runs = [plant_run(be, ref, secs, advance=True) for _ in range(3)]
+            r["plant_advance"] = max(runs, key=lambda x: x["rtf"])
+            r["plant_advance_rtf_runs"] = [x["rtf"] for x in runs]
         res["backends"][be] = r
         print(f"[{be}] best (median) us per call: matrices {r['matrices_us']:.1f} "
               f"({r['matrices_us_median']:.1f})  accel {r['accel_us']:.1f} ({r['accel_us_median']:.1f})  "
@@ -219,6 +228,12 @@ def main():
               f"{best['step_us']['max']:.0f} us  2 ms sample p99/max "
               f"{best['sample_us']['p99']:.0f}/{best['sample_us']['max']:.0f} us  "
               f"simulate_open_loop RTF {r['simulate_open_loop_rtf']:.2f}", flush=True)
+        if fast:
+            pa = r["plant_advance"]
+            print(f"[{be}] plant with Newmark.advance(tau, 20): RTF {pa['rtf']:.2f} "
+                  f"(cpu {pa['rtf_cpu']:.2f})  2 ms sample p50/p99/max "
+                  f"{pa['sample_us']['p50']:.0f}/{pa['sample_us']['p99']:.0f}/"
+                  f"{pa['sample_us']['max']:.0f} us", flush=True)
     if fk.HAVE_NUMBA and not args.no_compile:
         print("[numba] first-call latency (fresh processes) ...", flush=True)
         res["numba_first_call"] = fc = first_call_latency()
@@ -235,6 +250,7 @@ def main():
         "numba": getattr(sys.modules.get("numba"), "__version__", None),
         "machine": platform.machine(), "processor": _cpu_model(), "cpus": os.cpu_count(),
         "loadavg_before": load0, "loadavg_after": os.getloadavg(),
+        "calibration_ns_per_dependent_fma": _calibration(),
         "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                     "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")},
         "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
@@ -244,6 +260,31 @@ def main():
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {args.out}")
+
+
+def _calibration():
+    """ns per dependent multiply-add in a numba loop (~0.57 on this machine kind when idle):
+    how much of the core the run got, for reading the numbers of a shared machine."""
+    if not fk.HAVE_NUMBA:
+        return None
+    import numba
+
+    @numba.njit
+    def chain(a, b, n):
+        s = 0.0
+        for _ in range(n):
+            for i in range(a.shape[0]):
+                s += a[i] * b[i]
+        return s
+
+    a = np.random.default_rng(0).random(1000)
+    chain(a, a, 1)
+    best = np.inf
+    for _ in range(20):
+        t0 = time.perf_counter()
+        chain(a, a, 200)
+        best = min(best, (time.perf_counter() - t0) / 2e5 * 1e9)
+    return best
 
 
 def _cpu_model():

@@ -897,19 +897,10 @@ def model_accel(z, Z, Phi, x, xd, tau, pi, pf, oi, of):
 
 
 # ---------------------------------------------------------------------- Newmark
-@njit
-def newmark_step(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, pi, pf, oi, of):
-    """One step of integrators.Newmark for the full model, in one call.
-
-    x~ = x + h v + (1/2 - beta) h^2 a,  v~ = v + (1 - gamma) h a; prediction
-    x_p = x + h v + h^2/2 a, v_p = v + h a; then (1 + iters) times: matrices at (x_p, v_p),
-    (M + gamma h C + beta h^2 K) a' = F tau - C v~ - K x~,  x_p = x~ + beta h^2 a',
-    v_p = v~ + gamma h a'.  Returns (x', v', a', status, residual, q_failed, info) with
-    info 0 ok, 1 singular iteration matrix, 2 non-finite state; updates the warm start."""
-    kin = _kin(pi, pf, oi, of)
-    mod = _mod(pi, pf, oi, of)
+@njit_internal
+def _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, kin, mod, A, pivn,
+                 nq):
     n = x.shape[0]
-    nq = oi[3] - oi[2]
     c1 = (0.5 - beta) * h * h
     c2 = (1 - gamma) * h
     c3 = 0.5 * h * h
@@ -924,8 +915,6 @@ def newmark_step(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, pi, 
         v_t[i] = v[i] + c2 * a[i]
         x_p[i] = x[i] + h * v[i] + c3 * a[i]
         v_p[i] = v[i] + h * a[i]
-    A = np.empty((n, n))
-    pivn = np.empty(n, np.int64)
     a_new = np.zeros(n)
     res = 0.0
     qf = x_p[:nq].copy()
@@ -947,6 +936,35 @@ def newmark_step(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, pi, 
         if not (math.isfinite(x_p[i]) and math.isfinite(v_p[i])):
             return x_p, v_p, a_new, OK, res, qf, 2
     return x_p, v_p, a_new, OK, res, qf, 0
+
+
+@njit
+def newmark_steps(x, v, a, tau, h, beta, gamma, iters, n_steps, W, WP, tol, max_iter,
+                  pi, pf, oi, of):
+    """n_steps steps of integrators.Newmark for the full model (tau held), in one call.
+
+    Each step: x~ = x + h v + (1/2 - beta) h^2 a, v~ = v + (1 - gamma) h a; prediction
+    x_p = x + h v + h^2/2 a, v_p = v + h a; then (1 + iters) times: matrices at (x_p, v_p),
+    (M + gamma h C + beta h^2 K) a' = F tau - C v~ - K x~,  x_p = x~ + beta h^2 a',
+    v_p = v~ + gamma h a'.  Returns (x, v, a, done, status, residual, q_failed, info): the
+    state after the `done` steps that succeeded; if done < n_steps the next one failed with
+    status (closure) or info 1 (singular iteration matrix) / 2 (non-finite state).
+    Updates the closure warm start W, WP."""
+    kin = _kin(pi, pf, oi, of)
+    mod = _mod(pi, pf, oi, of)
+    n = x.shape[0]
+    nq = oi[3] - oi[2]
+    A = np.empty((n, n))
+    pivn = np.empty(n, np.int64)
+    res = 0.0
+    qf = x[:nq].copy()
+    for k in range(n_steps):
+        x1, v1, a1, st, res, qf, info = _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP,
+                                                     tol, max_iter, kin, mod, A, pivn, nq)
+        if st != OK or info != 0:
+            return x, v, a, k, st, res, qf, info
+        x, v, a = x1, v1, a1
+    return x, v, a, n_steps, OK, res, qf, 0
 
 
 # ---------------------------------------------------------------------- warm-up
@@ -976,7 +994,9 @@ def warmup(mechanism=None) -> float:
     fm.kin.Sdot_qdot(st, qd)
     fm.kin.solve(q)
     fm.kin.solve(q, z_guess=st.z)
-    Newmark(fm, 1e-4, x0=x, v0=xd, tau0=tau).step(tau)
+    integ = Newmark(fm, 1e-4, x0=x, v0=xd, tau0=tau)
+    integ.step(tau)
+    integ.advance(tau, 2)
     return time.perf_counter() - t0
 
 

@@ -27,7 +27,7 @@ from scipy import linalg as sla
 
 from . import beam
 from . import fast_kernels as fk
-from .kinematics import Kinematics, KinState
+from .kinematics import Kinematics, KinematicsError, KinState
 from .mechanism import Mechanism, load_mechanism
 
 
@@ -251,24 +251,32 @@ class FullModel:
             raise np.linalg.LinAlgError("Singular matrix (M_bar)")
         return a
 
-    def _newmark_step_numba(self, x, v, a, tau, h, beta, gamma, iters):
-        """One integrators.Newmark step in one kernel call (``fast_newmark_step``).
-
-        Same algorithm as Newmark's generic path (matrices at the prediction, one linear solve
-        per pass), but M + gamma h C + beta h^2 K is assembled directly from the nodal
-        matrices.  Returns (x, v, a, finite)."""
+    def _newmark_step_numba(self, x, v, a, tau, h, beta, gamma, iters, n_steps=1):
+        """``n_steps`` integrators.Newmark steps (tau held) in one kernel call
+        (``fast_newmark_step``).  Same algorithm as Newmark's generic path (matrices at the
+        prediction, one linear solve per pass), but M + gamma h C + beta h^2 K is assembled
+        directly from the nodal matrices.  Returns (x, v, a, steps_done, error): the state
+        after the steps that succeeded; error None, or the exception the next step raised."""
         n = self.n
         if x.shape != (n,) or v.shape != (n,) or a.shape != (n,):
             raise ValueError(f"x, v, a must have shape ({n},)")
         tau = self._vec(tau, self.A_act.shape[1], "tau")
         kin = self.kin
-        x, v, a, status, res, qf, info = fk.newmark_step(
-            x, v, a, tau, h, beta, gamma, iters, kin._warm, kin._warm_piv, 1e-12, 30, *self._pack)
-        if status:
-            kin._raise(status, res, qf, qf)
-        if info == 1:
-            raise np.linalg.LinAlgError("Singular matrix (Newmark iteration matrix)")
-        return x, v, a, info == 0
+        x, v, a, done, status, res, qf, info = fk.newmark_steps(
+            x, v, a, tau, h, beta, gamma, iters, n_steps, kin._warm, kin._warm_piv, 1e-12, 30,
+            *self._pack)
+        err = None
+        if done < n_steps:
+            if status:
+                try:
+                    kin._raise(status, res, qf, qf)
+                except (KinematicsError, ValueError) as e:
+                    err = e
+            elif info == 1:
+                err = np.linalg.LinAlgError("Singular matrix (Newmark iteration matrix)")
+            else:
+                err = FloatingPointError("integration diverged")
+        return x, v, a, done, err
 
     def rhs(self, t: float, y: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """State-space right-hand side, y = [x; x_dot]."""

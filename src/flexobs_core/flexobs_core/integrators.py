@@ -12,11 +12,14 @@
   ``corrector_iterations`` re-evaluates the matrices at the new state (fixed point).
 
 Speed (the plant runs this in real time): a model may offer ``fast_newmark_step(x, v, a,
-tau, h, beta, gamma, iters) -> (x, v, a, finite)`` doing this same step in one call
-(FullModel with the numba backend: one kernel that assembles M + gamma h C + beta h^2 K
-directly from the nodal matrices).  Otherwise (numpy backend, other models) the step
-below runs with preallocated work vectors and a LAPACK dgesv solve.  The state arrays
-``x``, ``v``, ``a`` are fresh arrays after every step (safe to keep a reference).
+tau, h, beta, gamma, iters, n_steps) -> (x, v, a, steps_done, error)`` doing these same
+steps in one call (FullModel with the numba backend: one kernel that assembles
+M + gamma h C + beta h^2 K directly from the nodal matrices).  Otherwise (numpy backend,
+other models) the step below runs with preallocated work vectors and a LAPACK dgesv
+solve.  ``advance(tau, n)`` = n calls of ``step(tau)`` (same numbers), in one kernel call
+when the model has the fast path: a 500 Hz plant holding the torque over 20 steps of
+0.1 ms pays the Python overhead once per sample.  The state arrays ``x``, ``v``, ``a``
+are fresh arrays after every step (safe to keep a reference).
 """
 from __future__ import annotations
 
@@ -64,15 +67,34 @@ class Newmark:
 
     def step(self, tau: np.ndarray) -> None:
         """Advance one step h with the actuator torques tau held over the step."""
+        self.advance(tau, 1)
+
+    def advance(self, tau: np.ndarray, n_steps: int) -> None:
+        """n_steps steps of h with tau held (the same numbers as n_steps calls of step).
+
+        On a failure the state is the one after the steps that succeeded and the error is
+        raised (FloatingPointError for a diverged step)."""
         h, b, g = self.h, self.beta, self.gamma
+        n_steps = int(n_steps)
         if self._fast is not None:
-            x, v, a, ok = self._fast(self.x, self.v, self.a, tau, h, b, g, self.iters)
-        else:
-            x, v, a, ok = self._step_generic(np.asarray(tau, float))
-        if not ok:
-            raise FloatingPointError(f"integration diverged at t={self.t:.6f}")
-        self.x, self.v, self.a = x, v, a
-        self.t += h
+            x, v, a, done, err = self._fast(self.x, self.v, self.a, tau, h, b, g, self.iters,
+                                            n_steps)
+            if done:
+                self.x, self.v, self.a = x, v, a
+            for _ in range(done):
+                self.t += h
+            if err is not None:
+                if isinstance(err, FloatingPointError):
+                    raise FloatingPointError(f"integration diverged at t={self.t:.6f}")
+                raise err
+            return
+        tau = np.asarray(tau, float)
+        for _ in range(n_steps):
+            x, v, a, ok = self._step_generic(tau)
+            if not ok:
+                raise FloatingPointError(f"integration diverged at t={self.t:.6f}")
+            self.x, self.v, self.a = x, v, a
+            self.t += h
 
     def _step_generic(self, tau):
         h, b, g, nq = self.h, self.beta, self.gamma, self.nq

@@ -195,3 +195,26 @@ def test_refresh_after_changing_the_nodal_matrices():
     q, qd = np.array([0.4]), np.array([1.3])
     for a, b in zip(fa.matrices(q, qd), fb.matrices(q, qd), strict=True):
         assert rel(a, b) < TOL
+
+
+def test_advance_equals_repeated_steps_and_failures_keep_the_last_good_state(reference):
+    for backend in ("numpy", "numba"):
+        fm = FullModel(backend=backend)
+        x0 = np.r_[reference.q(1.0), np.zeros(fm.n_u)]
+        v0 = np.r_[reference.qd(1.0), np.zeros(fm.n_u)]
+        tau = reference.torque(1.0)
+        i1 = Newmark(fm, 1e-4, x0=x0, v0=v0, tau0=tau)
+        i2 = Newmark(FullModel(backend=backend), 1e-4, x0=x0, v0=v0, tau0=tau)
+        for _ in range(20):
+            i1.step(tau)
+        i2.advance(tau, 20)
+        assert i1.t == i2.t
+        np.testing.assert_array_equal(i1.x, i2.x)
+        np.testing.assert_array_equal(i1.v, i2.v)
+        x_before, t_before = i2.x.copy(), i2.t
+        with pytest.raises(FloatingPointError, match="diverged"):
+            i2.advance(np.array([np.nan, 0.0, 0.0]), 5)
+        np.testing.assert_array_equal(i2.x, x_before)
+        assert i2.t == t_before
+        i2.advance(tau, 1)                                # still usable
+        assert np.all(np.isfinite(i2.x))

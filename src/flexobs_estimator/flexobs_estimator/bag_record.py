@@ -10,7 +10,7 @@ How it stays cheap and loses nothing:
 - each sample's CDR structure is walked (bag_common.strict_cdr, ~2-4 us) to check it holds
   a whole message of its type and to cut trailing bytes that rosbags' strict reader rejects;
   ``reserialize=True`` (``--reserialize``) instead decodes and re-encodes every sample with
-  rosbags (canonical bytes, zeroed padding; ~10x the CPU);
+  rosbags (canonical bytes, zeroed padding; ~1.5-2x the recorder's CPU);
 - the DDS publication sequence numbers count samples lost on the way (reported; 0 expected).
 SIGINT/SIGTERM stop the loop, the remaining queue is taken and the bag is closed and only
 then renamed to its final name.

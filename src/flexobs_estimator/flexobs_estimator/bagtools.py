@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="zstd-compress the mcap chunks (about half the size for flexobs data)")
     rec.add_argument("--reserialize", action="store_true",
                      help="decode and re-encode every message with rosbags (canonical bytes, "
-                          "zeroed padding; ~10x the CPU). Default: check each message's CDR "
+                          "zeroed padding; about 1.5-2x the recorder's CPU). Default: check each "
+                          "message's CDR "
                           "structure and cut trailing bytes strict readers reject")
     rec.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 

@@ -8,6 +8,7 @@ Bags are small synthetic ones written with the project's own writer (bag_common.
 from __future__ import annotations
 
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -28,7 +29,7 @@ MEAS = {
 
 def run(*args, timeout=120, env=None):
     env = dict(os.environ if env is None else env)
-    env.setdefault("ROS_DOMAIN_ID", str(100 + (os.getpid() + 11) % 100))
+    env.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(200, 230)))
     res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bagtools", *map(str, args)],
                          capture_output=True, text=True, timeout=timeout, env=env)
     return res.returncode, res.stdout, res.stderr

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -31,13 +32,18 @@ N = 1000          # ticks at 500 Hz: 2 s, 9 topics
 RATE = 500.0
 
 
+def free_domain() -> int:
+    """A random ROS domain in 200..230: other test suites on this machine use 0..199."""
+    return random.SystemRandom().randint(200, 230)
+
+
 def _env(domain: int) -> dict:
     return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
 
 
 @pytest.fixture
 def domain():
-    return 100 + (os.getpid() + int(time.time() * 1000)) % 100
+    return free_domain()
 
 
 class _Tool:
@@ -85,7 +91,7 @@ def _publish(env, n=N, outputs=True, wait_for=None, timeout=120):
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """One recording of the nine topics, shared by the checks below and the play tests."""
-    domain = 100 + (os.getpid() + 37) % 100
+    domain = free_domain()
     env = _env(domain)
     out = tmp_path_factory.mktemp("rec") / "bag"
     rec = _Tool("record", "-o", str(out), "--json", env=env)

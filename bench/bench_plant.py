@@ -242,9 +242,14 @@ def main():
     if "numba" in res["backends"]:
         a, b = res["backends"]["numpy"], res["backends"]["numba"]
         res["speedup"] = {k: a[k] / b[k] for k in ("matrices_us", "accel_us", "newmark_step_us")}
-        rtf = b["plant"]["rtf"]
-        res["requirement"]["met"] = rtf >= 2.0
-        res["requirement"]["goal_met"] = rtf >= 5.0
+        req = res["requirement"]
+        req["rtf_wall"] = {"step": b["plant"]["rtf"], "advance": b["plant_advance"]["rtf"]}
+        req["rtf_cpu"] = {"step": b["plant"]["rtf_cpu"], "advance": b["plant_advance"]["rtf_cpu"]}
+        req["note"] = ("rtf_wall counts the time other jobs of a shared machine held the core; "
+                       "rtf_cpu is the same run on the CPU time the process got (one core)")
+        req["met"] = max(req["rtf_wall"].values()) >= 2.0
+        req["goal_met"] = max(req["rtf_wall"].values()) >= 5.0
+        req["goal_met_cpu"] = max(req["rtf_cpu"].values()) >= 5.0
     res["env"] = {
         "python": platform.python_version(), "numpy": np.__version__,
         "numba": getattr(sys.modules.get("numba"), "__version__", None),

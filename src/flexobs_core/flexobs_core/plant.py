@@ -129,7 +129,5 @@ class Plant:
 
     def advance(self) -> None:
         """Integrate one sample period with the torque held (ZOH) from the current sample."""
-        tau = self._torque(self.t)
-        for _ in range(self.ratio):
-            self.integ.step(tau)
+        self.integ.advance(self._torque(self.t), self.ratio)  # = ratio step() calls, one kernel call
         self.k += 1

@@ -166,7 +166,8 @@ def make_core_observer(cfg: EstimatorConfig) -> Observer:
 
 _COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
              "incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
-             "bad_size_parts", "bad_name_parts", "bad_kind_parts", "initializations",
+             "bad_size_parts", "bad_name_parts", "bad_kind_parts", "undecodable_parts",
+             "initializations",
              "stale_resets", "divergences", "time_jump_resets", "step_errors",
              "ahead_predictions", "ahead_undone")
 _EKF_COUNTERS = ("n_update", "n_predict", "n_rejected_nan", "n_rejected_gated", "n_rejected_singular")
@@ -282,6 +283,11 @@ class EstimatorCore:
         c["samples_complete"] += 1
         out = self._filter(stamp, parts)
         return [out] if out is not None else []
+
+    def reject(self, kind: str) -> None:
+        """Count a part that could not even be decoded (e.g. corrupt bytes): ``undecodable_parts``."""
+        self.counters["parts_received"] += 1
+        self.counters["undecodable_parts"] += 1
 
     def _expire(self, newest: int) -> None:
         c = self.counters

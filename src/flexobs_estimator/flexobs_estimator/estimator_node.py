@@ -35,6 +35,7 @@ from std_srvs.srv import Trigger
 from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 
+from .cdr import CdrError, StampedArrays
 from .params import ParameterError, Spec, declare_all
 from .pump import SubscriptionPump
 
@@ -83,10 +84,6 @@ PARAMS = CORE_PARAMS + NODE_PARAMS
 OUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=50)
 
 
-def _ns(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
 class EstimatorNode(Node):
     """See the module docstring."""
 
@@ -112,15 +109,13 @@ class EstimatorNode(Node):
         # per-message overhead is too large at 1500 msg/s); services and timers by the executor
         self.lock = threading.Lock()
         self.pump = SubscriptionPump(self)
-        self.pump.create_subscription(JointState, "/flexobs/joint_angles",
-                                      lambda m: self._on("angles", m.header.stamp, m.name, m.position),
-                                      sensor_qos)
-        self.pump.create_subscription(CurvatureArray, "/flexobs/curvatures",
-                                      lambda m: self._on("curvatures", m.header.stamp, m.names,
-                                                         m.curvature), sensor_qos)
-        self.pump.create_subscription(JointState, "/flexobs/measured_torques",
-                                      lambda m: self._on("torques", m.header.stamp, m.name, m.effort),
-                                      sensor_qos)
+        # taken raw and read by cdr.py (cheaper than building rclpy messages)
+        for kind, mtype, topic, parser, field in (
+                ("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0),
+                ("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0),
+                ("torques", JointState, "/flexobs/measured_torques", StampedArrays(3), 2)):
+            self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
+                                          sensor_qos, raw=True)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(p["diagnostics_period"], self._publish_diagnostics)
         self._lat_window: deque[float] = deque(maxlen=5000)   # since the last diagnostics
@@ -142,10 +137,21 @@ class EstimatorNode(Node):
     def stop(self) -> None:
         self.pump.stop()
 
-    def _on(self, kind, stamp, names, values) -> None:
+    def _raw_callback(self, kind, parser, field):
+        def cb(data: bytes) -> None:
+            try:
+                stamp, names, arrays = parser.parse(data)
+            except CdrError:
+                with self.lock:
+                    self.core.reject(kind)
+                return
+            self._on(kind, stamp, names, arrays[field])
+        return cb
+
+    def _on(self, kind, stamp_ns: int, names, values) -> None:
         with self.lock:
             try:
-                outs = self.core.add(kind, _ns(stamp), names, values)
+                outs = self.core.add(kind, stamp_ns, names, values)
                 for out in outs:
                     self._publish(out)
                 if outs and self.p["predict_ahead"]:
@@ -243,7 +249,8 @@ class EstimatorNode(Node):
             self._lat_window.clear()
             self._n_out_window, self._t_window = 0, now
         watch = ("incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
-                 "bad_size_parts", "bad_name_parts", "divergences", "step_errors", "stale_resets")
+                 "bad_size_parts", "bad_name_parts", "undecodable_parts", "divergences", "step_errors",
+                 "stale_resets")
         new = {k: s[k] - self._last_counts.get(k, 0) for k in watch}
         self._last_counts = {k: s[k] for k in watch}
         d = DiagnosticStatus(name=f"{self.get_name()}: filter", hardware_id=self.info["filter_type"])
@@ -273,7 +280,7 @@ class EstimatorNode(Node):
                   "filter_type": s["filter_type"]}
         for k in ("samples_estimated", "samples_complete", "parts_received", "incomplete_dropped",
                   "late_parts", "duplicate_parts", "nonfinite_parts", "bad_size_parts",
-                  "bad_name_parts", "bad_kind_parts", "updates", "rejected_nan", "rejected_gated",
+                  "bad_name_parts", "bad_kind_parts", "undecodable_parts", "updates", "rejected_nan", "rejected_gated",
                   "rejected_singular", "initializations", "stale_resets", "divergences",
                   "time_jump_resets", "step_errors", "resets", "pending"):
             values[k] = str(s[k])

@@ -1,6 +1,6 @@
 """Estimator node in-process (own rclpy context and DDS domain, parameter overrides, bounded
 waits): bad parameters rejected naming them; malformed measurements (wrong sizes, NaN,
-duplicate and out-of-order stamps) counted in the status and /diagnostics and skipped while
+duplicate and out-of-order stamps, undecodable bytes) counted in the status and /diagnostics and skipped while
 the node keeps estimating; ~/reset re-initialises the filter.
 """
 from __future__ import annotations
@@ -160,6 +160,7 @@ def test_malformed_measurements_counted_and_skipped_node_alive(ctx):
         rig.send(8, parts="a")
         rig.send(8, parts="a")                                    # duplicate part, pending stamp
         rig.send(8, parts="ct")
+        rig.pa.publish(b"\x00\x01\x00\x00" + b"\x07" * 9)         # not even CDR
         for k in range(9, 14):
             rig.send(k)
         rig.wait(lambda: rig.states and rig.states[-1].header.stamp.nanosec == (T0 + 13 * DT) % 10**9,
@@ -170,6 +171,7 @@ def test_malformed_measurements_counted_and_skipped_node_alive(ctx):
         assert d["bad_size_parts"] == "2" and d["nonfinite_parts"] == "1"
         assert d["late_parts"] == "6" and d["duplicate_parts"] == "1"
         assert d["incomplete_dropped"] == "3"   # samples 5, 6, 7 never completed
+        assert d["undecodable_parts"] == "1"
         assert d["samples_estimated"] == str(5 + 1 + 5) == str(len(rig.states))
         assert st.rejected_stale == 7 and st.rejected_nan == 1 and st.incomplete_samples == 3
         assert not st.diverged and st.filter_type == "reduced"

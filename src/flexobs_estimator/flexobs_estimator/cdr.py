@@ -1,0 +1,99 @@
+"""Reading the estimator's input messages straight from their CDR bytes.
+
+The estimator takes its 1500 messages/s raw (``raw=True`` subscriptions) and reads the few
+fields it needs here: an rclpy message object costs ~40 us more per message than this parser
+(measured here: ~95 vs ~55 us per message through the pump).  Plain CDR as rmw_fastrtps
+writes it: a 4-byte encapsulation header (byte 1: 1 = little endian), then the fields, each
+aligned to its size relative to the end of that header.
+
+- ``std_msgs/Header``: int32 sec, uint32 nanosec, string frame_id;
+- ``sensor_msgs/JointState``: Header, string[] name, float64[] position, velocity, effort;
+- ``flexobs_msgs/CurvatureArray``: Header, string[] names, float64[] curvature.
+
+Anything that does not parse raises :class:`CdrError` (the node counts it and goes on).
+"""
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+_U32 = struct.Struct("<I")
+_I32U32 = struct.Struct("<iI")
+
+
+class CdrError(ValueError):
+    pass
+
+
+class StampedArrays:
+    """Parser of ``Header, string[], float64[] x n_arrays`` messages; caches decoded names."""
+
+    def __init__(self, n_arrays: int):
+        self.n_arrays = n_arrays
+        self._names_key: bytes | None = None
+        self._names: list[str] = []
+
+    def parse(self, buf: bytes) -> tuple[int, list[str], list[np.ndarray]]:
+        """(stamp in ns, names, the float64 arrays) of one message."""
+        n = len(buf)
+        if n < 16 or buf[0] != 0 or buf[1] != 1:
+            raise CdrError("not a little-endian plain CDR message")
+        sec, nsec = _I32U32.unpack_from(buf, 4)
+        off = _skip_string(buf, 8)                     # body offsets; frame_id at 8
+        off = _align4(off)
+        if 4 + off + 4 > n:
+            raise CdrError("truncated names")
+        (count,) = _U32.unpack_from(buf, 4 + off)
+        if count > n:
+            raise CdrError("bad names count")
+        start = off
+        off += 4
+        for _ in range(count):
+            off = _skip_string(buf, _align4(off))
+        key = bytes(buf[4 + start:4 + off])
+        if key != self._names_key:
+            self._names = _decode_strings(buf, start, count)
+            self._names_key = key
+        arrays = []
+        for _ in range(self.n_arrays):
+            off = _align4(off)
+            if 4 + off + 4 > n:
+                raise CdrError("truncated array")
+            (m,) = _U32.unpack_from(buf, 4 + off)
+            off += 4
+            if m:
+                off = (off + 7) & ~7
+                end = off + 8 * m
+                if 4 + end > n:
+                    raise CdrError("truncated array")
+                arrays.append(np.frombuffer(buf, dtype="<f8", count=m, offset=4 + off))
+                off = end
+            else:
+                arrays.append(np.zeros(0))
+        return sec * 1_000_000_000 + nsec, self._names, arrays
+
+
+def _skip_string(buf: bytes, off: int) -> int:
+    if 4 + off + 4 > len(buf):
+        raise CdrError("truncated string")
+    (ln,) = _U32.unpack_from(buf, 4 + off)
+    end = off + 4 + ln
+    if 4 + end > len(buf):
+        raise CdrError("truncated string")
+    return end
+
+
+def _align4(off: int) -> int:
+    return (off + 3) & ~3
+
+
+def _decode_strings(buf: bytes, off: int, count: int) -> list[str]:
+    out = []
+    off += 4
+    for _ in range(count):
+        off = _align4(off)
+        (ln,) = _U32.unpack_from(buf, 4 + off)
+        out.append(bytes(buf[4 + off + 4:4 + off + 4 + ln]).rstrip(b"\0").decode("utf-8", "replace"))
+        off += 4 + ln
+    return out

@@ -1,0 +1,46 @@
+"""cdr.StampedArrays reads what rclpy serialises (every alignment case) and rejects garbage."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+
+from flexobs_estimator.cdr import CdrError, StampedArrays
+from flexobs_msgs.msg import CurvatureArray
+
+
+@pytest.mark.parametrize("frame", ["", "w", "ab", "abc", "abcd", "paper-six-bar"])
+@pytest.mark.parametrize("names", [[], ["q1"], ["q1", "q22", "q333"], ["a" * 7, "", "é"]])
+def test_joint_state_all_alignments(frame, names):
+    n = len(names)
+    m = JointState(name=names, position=[0.5 * i + 0.1 for i in range(n)],
+                   effort=[-1.0 * i for i in range(n)])
+    m.header.frame_id = frame
+    m.header.stamp.sec, m.header.stamp.nanosec = 1_797_000_000, 999_999_999
+    stamp, got_names, (pos, vel, eff) = StampedArrays(3).parse(serialize_message(m))
+    assert stamp == 1_797_000_000_999_999_999
+    assert got_names == names
+    np.testing.assert_array_equal(pos, m.position)
+    assert vel.size == 0
+    np.testing.assert_array_equal(eff, m.effort)
+
+
+def test_curvature_array_and_name_cache():
+    p = StampedArrays(1)
+    for k in range(3):
+        m = CurvatureArray(names=["gamma1", "gamma2", "gamma4"], curvature=[1e-3 * k, -2e-3, 3e-5])
+        m.header.frame_id = "paper-six-bar"
+        m.header.stamp.sec = -5 + k   # before the epoch too
+        stamp, names, (c,) = p.parse(serialize_message(m))
+        assert stamp == (-5 + k) * 10**9 and names == ["gamma1", "gamma2", "gamma4"]
+        np.testing.assert_array_equal(c, m.curvature)
+
+
+def test_garbage_rejected():
+    good = serialize_message(JointState(name=["q1", "q2"], position=[1.0, 2.0]))
+    p = StampedArrays(3)
+    for bad in (b"", b"\x00\x01\x00\x00", good[:20], good[:-20], b"\x00\x00" + good[2:],
+                good[:12] + b"\xff\xff\xff\x7f" + good[16:]):
+        with pytest.raises(CdrError):
+            p.parse(bad)

@@ -330,7 +330,15 @@ def _print_summary(res: dict, out) -> None:
 
 
 def main(argv=None) -> int:
+    # issue 9: `demo --closed-loop` is the controller package's closed-loop demo
+    args = sys.argv[1:] if argv is None else list(argv)
+    if "--closed-loop" in args:
+        from flexobs_controller.closed_loop_demo import main as closed_loop_main
+        return closed_loop_main([x for x in args if x != "--closed-loop"])
     ap = argparse.ArgumentParser(prog="flexobs demo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--closed-loop", action="store_true",
+                    help="plant + estimator + controller, then open loop: see "
+                    "flexobs_controller.closed_loop_demo (its own options)")
     ap.add_argument("--duration", type=float, default=10.0, help="seconds of plant samples (default 10)")
     ap.add_argument("--payload-factor", type=float, default=None,
                     help="payload mass factor of the plant (model mismatch; default: the plant "

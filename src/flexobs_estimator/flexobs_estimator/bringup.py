@@ -35,6 +35,7 @@ import struct
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,7 @@ KEEP = ("/flexobs/truth", "/flexobs/truth/tip_pose", "/flexobs/state", "/flexobs
         "/flexobs/estimator_status")   # kept as bytes, decoded after the run
 
 _PR_SET_PDEATHSIG = 1
+EVAL_KEEP_S = 300.0   # RMS errors and latency are over at most the last 5 minutes
 
 
 def _msg_type(path: str):
@@ -190,7 +192,8 @@ class Monitor:
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         self.node = node
         self.recv: dict[str, list] = {t: [] for t in TOPICS}
-        self.raw: dict[str, list] = {t: [] for t in KEEP}
+        # raw messages for the evaluation, decoded after the run: the last EVAL_KEEP_S seconds
+        self.raw: dict[str, deque] = {t: deque(maxlen=int(EVAL_KEEP_S * 500)) for t in KEEP}
         self.diag: list = []
         from .pump import SubscriptionPump
         self.pump = SubscriptionPump(node)

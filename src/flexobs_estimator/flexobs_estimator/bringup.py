@@ -256,7 +256,7 @@ def analyse(mon: Monitor, t_window: tuple[int, int]) -> dict:
     rlat = np.array([(t - s) * 1e-6 for s, t in rstate.items()]) if rstate else np.array([math.nan])
     step = np.array([m.step_time_ms for m in status]) if status else np.array([math.nan])
     pub = set(truth) | {s for s, _ in mon.recv["/flexobs/joint_angles"]}
-    estimated = set(est) & pub
+    estimated = {s for s, _ in mon.recv["/flexobs/state"]} & pub
     diag = {}
     converged = False
     for arr in mon.diag:

@@ -255,7 +255,7 @@ def analyse(mon: Monitor, t_window: tuple[int, int]) -> dict:
     rstate = {s: t for s, t in mon.recv["/flexobs/state"]}
     rlat = np.array([(t - s) * 1e-6 for s, t in rstate.items()]) if rstate else np.array([math.nan])
     step = np.array([m.step_time_ms for m in status]) if status else np.array([math.nan])
-    pub = set(truth) | {s for s, _ in mon.recv["/flexobs/joint_angles"]}
+    pub = {s for t in ("/flexobs/truth", "/flexobs/joint_angles") for s, _ in mon.recv[t]}
     estimated = {s for s, _ in mon.recv["/flexobs/state"]} & pub
     diag = {}
     converged = False

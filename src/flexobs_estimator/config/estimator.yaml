@@ -48,7 +48,7 @@
     frame_id: "world"
     # keep-last depth of the best-effort measurement subscriptions (absorbs bursts of a late
     # plant) [range 1 .. 1000]
-    sensor_qos_depth: 200
+    sensor_qos_depth: 500
     # period of /diagnostics [s] [range 0.05 .. 60]
     diagnostics_period: 1.0
     # fill FlexState.covariance (state_dim^2 values)

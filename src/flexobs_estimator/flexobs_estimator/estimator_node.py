@@ -72,7 +72,7 @@ CORE_PARAMS = (
 )
 NODE_PARAMS = (
     Spec("frame_id", "world", "fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose"),
-    Spec("sensor_qos_depth", 200, "keep-last depth of the best-effort measurement subscriptions "
+    Spec("sensor_qos_depth", 500, "keep-last depth of the best-effort measurement subscriptions "
          "(absorbs bursts of a late plant)", 1, 1000),
     Spec("diagnostics_period", 1.0, "period of /diagnostics [s]", 0.05, 60.0),
     Spec("publish_covariance", True, "fill FlexState.covariance (state_dim^2 values)"),

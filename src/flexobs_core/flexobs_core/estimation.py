@@ -90,7 +90,9 @@ class EstimatorConfig:
     gate: float = 0.0                  # NIS gate (chi-square); 0 = off
     max_gap: float = _OC.max_gap       # [s] longer gap between samples: re-initialise
     torque_filter_hz: float = getattr(_OC, "torque_filter_hz", 0.0)  # torque low-pass, 0 = off
-    max_pending: int = 16              # incomplete samples kept waiting for their parts
+    max_pending: int = 250             # incomplete samples kept waiting for their parts (0.5 s:
+    #                                    delivery of the three topics can be skewed that much
+    #                                    on a loaded machine)
     reset_on_divergence: bool = True
     time_jump_parts: int = 30          # consecutive late parts that mean "time went back"
     converged_window: int = 250        # accepted updates in the convergence NIS window

@@ -35,7 +35,7 @@
     # low-pass of the measured torques [Hz]; 0 = off (paper) [range 0 .. 10000]
     torque_filter_hz: 0.0
     # incomplete samples kept waiting for their parts [range 1 .. 1000]
-    max_pending: 16
+    max_pending: 250
     # re-initialise after a divergence
     reset_on_divergence: true
     # consecutive late parts taken as time going back (reset) [range 1 .. 100000]

@@ -12,9 +12,9 @@
     # radius of the semicircle of the tip [m] [range 0.001 .. 1]
     motion_radius: 0.15
     # joint stiffness per ERLS coordinate [N m/rad]
-    kp: [50.0, 50.0, 0.5]
+    kp: [20.0, 20.0, 0.5]
     # joint damping per ERLS coordinate [N m s/rad]
-    kd: [5.0, 5.0, 0.05]
+    kd: [2.0, 2.0, 0.05]
     # damping of the tip elastic velocity, x and y [N s/m]
     d_el: [0.0, 0.0]
     # sign of the elastic damping torque J^T D v (+1: push the hubs with the tip's elastic
@@ -33,24 +33,56 @@
     # high-pass of the estimated tip elastic velocity in the damping term (only the vibration, not
     # the slow bending) [Hz]; 0 = off [range 0 .. 10000]
     vel_highpass_hz: 5.0
+    # per joint: two first-order low-passes on its D torque (keeps the loop latency from pumping
+    # the 40-160 Hz modes through the hubs) [Hz]; 0 = off (q3: its light link needs the phase)
+    d_cutoff_hz: [0.0, 0.0, 0.0]
+    # active damping of the estimated first elastic mode: modal force -g eta_dot [1/s] (adds a
+    # damping ratio g / 2 omega); 0 = off [range 0 .. 10000]
+    modal_gain: 15.0
+    # elastic mode damped by modal_gain (1 = the lowest) [range 1 .. 100]
+    modal_mode: 1
+    # PD on the rigid-mode coordinates of the estimated reduced state (M_qq^-1 M_q. p: no elastic
+    # mode in them, so the PD cannot pump one over the loop latency) instead of the ERLS q
+    rigid_filter: true
+    # period at which the plant latches commands [s] (the estimator's sample_dt) [range 0.0001 ..
+    # 1]
+    sample_period: 0.002
+    # evaluate the law for the sample at which the command will act (next sample boundary after
+    # now + command_transit, at most max_latency_samples): trajectory time advanced, estimate
+    # extrapolated, modal oscillation phase-advanced
+    latency_compensation: true
+    # expected time from publishing a command to the plant having it [s] [range 0 .. 1]
+    command_transit: 0.0005
+    # the estimator's parameter file: the controller builds the same observer (nominal estimate,
+    # modal damping); empty = the estimator's defaults
+    estimator_params_file: ""
     # saturation per actuator [N m]
     tau_max: [5.0, 5.0, 0.5]
     # add the rigid computed torques of the semicircle
     feedforward: true
     # joint target: 'rigid' (inverse kinematics of the path) or 'nominal' (the model's flexible
     # response to the feedforward, tip error corrected) [rigid | nominal]
-    target: "rigid"
+    target: "nominal"
     # integration step of the nominal response [s] [range 1e-06 .. 0.01]
     nominal_h: 0.0001
     # nominal response simulated past the motion [s] [range 0 .. 60]
     nominal_settle: 1.0
     # zero-phase low-pass of the nominal target [Hz]; 0 = off [range 0 .. 1000]
     nominal_cutoff_hz: 5.0
+    # feed the nominal target's tip-error correction forward (rigid torques of the joint shift)
+    nominal_ff: true
+    # add the estimator's own (noise-free) error along the plan to the target
+    nominal_estimate: false
     # estimates older than this [s] stop the commands (NaN) [range 0.001 .. 60]
     stale_timeout: 0.05
     # period of the staleness check and of the NaN commands while stale [s] [range 0.001 .. 10]
     watchdog_period: 0.01
     # also treat estimates whose stamp is older than stale_timeout on this node's clock as stale
-    check_stamp_age: true
+    # (off: a simulated plant that falls behind the wall clock stamps its samples late; staleness
+    # is by receive time)
+    check_stamp_age: false
+    # latency compensation never assumes more than this many samples (a plant behind the wall
+    # clock makes stamp ages meaningless) [range 1 .. 100]
+    max_latency_samples: 3
     # the motion starts this long after the first estimate's stamp [s] [range 0 .. 3600]
     start_delay: 0.0

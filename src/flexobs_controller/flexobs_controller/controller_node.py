@@ -25,6 +25,7 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import rclpy
@@ -78,6 +79,24 @@ def _specs():
         Spec("vel_highpass_hz", float(g.vel_highpass_hz), "high-pass of the estimated tip elastic "
              "velocity in the damping term (only the vibration, not the slow bending) [Hz]; 0 = off",
              0.0, 1e4),
+        Spec("d_cutoff_hz", [float(v) for v in g.d_cutoff_hz], "per joint: two first-order "
+             "low-passes on its D torque (keeps the loop latency from pumping the 40-160 Hz modes "
+             "through the hubs) [Hz]; 0 = off (q3: its light link needs the phase)"),
+        Spec("modal_gain", float(g.modal_gain), "active damping of the estimated first elastic mode: "
+             "modal force -g eta_dot [1/s] (adds a damping ratio g / 2 omega); 0 = off", 0.0, 1e4),
+        Spec("modal_mode", int(g.modal_mode), "elastic mode damped by modal_gain (1 = the lowest)", 1, 100),
+        Spec("rigid_filter", bool(g.rigid_filter), "PD on the rigid-mode coordinates of the estimated "
+             "reduced state (M_qq^-1 M_q. p: no elastic mode in them, so the PD cannot pump one over "
+             "the loop latency) instead of the ERLS q"),
+        Spec("sample_period", float(g.sample_dt), "period at which the plant latches commands [s] "
+             "(the estimator's sample_dt)", 1e-4, 1.0),
+        Spec("latency_compensation", True, "evaluate the law for the sample at which the command "
+             "will act (next sample boundary after now + command_transit, at most max_latency_samples): "
+             "trajectory time advanced, estimate extrapolated, modal oscillation phase-advanced"),
+        Spec("command_transit", 5e-4, "expected time from publishing a command to the plant having "
+             "it [s]", 0.0, 1.0),
+        Spec("estimator_params_file", "", "the estimator's parameter file: the controller builds the "
+             "same observer (nominal estimate, modal damping); empty = the estimator's defaults"),
         Spec("tau_max", [float(v) for v in g.tau_max], "saturation per actuator [N m]"),
         Spec("feedforward", bool(g.feedforward), "add the rigid computed torques of the semicircle"),
         Spec("target", g.target, "joint target: 'rigid' (inverse kinematics of the path) or "
@@ -89,12 +108,19 @@ def _specs():
              "motion [s]", 0.0, 60.0),
         Spec("nominal_cutoff_hz", float(g.nominal_cutoff_hz), "zero-phase low-pass of the nominal "
              "target [Hz]; 0 = off", 0.0, 1e3),
+        Spec("nominal_ff", bool(g.nominal_ff), "feed the nominal target's tip-error correction forward "
+             "(rigid torques of the joint shift)"),
+        Spec("nominal_estimate", bool(g.nominal_estimate), "add the estimator's own (noise-free) error "
+             "along the plan to the target"),
         Spec("stale_timeout", 0.05, "estimates older than this [s] stop the commands (NaN)",
              1e-3, 60.0),
         Spec("watchdog_period", 0.01, "period of the staleness check and of the NaN commands "
              "while stale [s]", 1e-3, 10.0),
-        Spec("check_stamp_age", True, "also treat estimates whose stamp is older than "
-             "stale_timeout on this node's clock as stale"),
+        Spec("check_stamp_age", False, "also treat estimates whose stamp is older than "
+             "stale_timeout on this node's clock as stale (off: a simulated plant that falls "
+             "behind the wall clock stamps its samples late; staleness is by receive time)"),
+        Spec("max_latency_samples", 3, "latency compensation never assumes more than this many "
+             "samples (a plant behind the wall clock makes stamp ages meaningless)", 1, 100),
         Spec("start_delay", 0.0, "the motion starts this long after the first estimate's stamp "
              "[s]", 0.0, 3600.0),
     )
@@ -114,14 +140,15 @@ class ControllerNode(Node):
         except (OSError, ValueError) as e:
             raise ParameterError("mechanism", f"cannot load {p['mechanism'] or 'six-bar'!r}: {e}") from e
         n = model.n_q
-        for name, size in (("kp", n), ("kd", n), ("tau_max", n), ("d_el", 2)):
+        for name, size in (("kp", n), ("kd", n), ("tau_max", n), ("d_el", 2), ("d_cutoff_hz", n)):
             v = p[name]
             if len(v) != size or not all(math.isfinite(x) and x >= 0 for x in v):
                 raise ParameterError(name, f"must be {size} finite values >= 0, got {list(v)}")
         if not all(x > 0 for x in p["tau_max"]):
             raise ParameterError("tau_max", "must be > 0")
         gains = ControllerGains(**{k: (list(p[k]) if isinstance(p[k], (list, tuple)) else p[k])
-                                   for k in ControllerGains().to_dict() if k in p})
+                                   for k in ControllerGains().to_dict() if k in p},
+                                sample_dt=p["sample_period"])
         try:
             gains.validate(n)
         except ValueError as e:
@@ -130,7 +157,12 @@ class ControllerNode(Node):
         self.actuators = [a.name for a in model.mech.actuators]
         self.n_act = len(self.actuators)
         ref = ReferenceMotion(model, radius=p["motion_radius"], duration=p["motion_duration"])
-        self.ctl = TrackingController(model, ref, gains)
+        observer = None
+        if (gains.target == "nominal" and gains.nominal_estimate) or gains.modal_gain > 0 or gains.rigid_filter:
+            observer = self._observer(p["estimator_params_file"], p["mechanism"])
+        self.ctl = TrackingController(model, ref, gains, observer=observer,
+                                      modal_model=observer.model if observer is not None else None)
+        self.n_p = observer.model.r if observer is not None else None
         self.lock = threading.Lock()
         self._js: dict[int, tuple] = {}       # stamp_ns -> (q, q_dot)
         self._fs: dict[int, tuple] = {}       # stamp_ns -> (tip_elastic, tip_elastic_velocity)
@@ -142,15 +174,49 @@ class ControllerNode(Node):
         self.n_nan_commands = 0
         self.n_stale_events = 0
         self.n_bad = 0
+        self.n_too_old = 0
+        self.ages_ms: deque = deque(maxlen=100000)   # estimate age at pairing [ms]
+        self.aheads_ms: deque = deque(maxlen=100000)  # latency compensated [ms]
         self.pub = self.create_publisher(Float64MultiArray, "/flexobs/torque_commands", CMD_QOS)
-        self.create_subscription(JointState, "/flexobs/joint_states", self._on_joints, IN_QOS)
-        self.create_subscription(FlexState, "/flexobs/state", self._on_state, IN_QOS)
+        # the two 500 Hz inputs through a take loop of their own (the rclpy executor costs
+        # ~0.2 ms per message); the watchdog timer stays with the executor
+        from flexobs_estimator.pump import SubscriptionPump
+        self.pump = SubscriptionPump(self)
+        self.pump.create_subscription(JointState, "/flexobs/joint_states", self._on_joints, IN_QOS)
+        self.pump.create_subscription(FlexState, "/flexobs/state", self._on_state, IN_QOS)
+        self.pump.start()
         self.create_timer(p["watchdog_period"], self._watchdog)
         self.get_logger().info(
             f"controller ready: {self.n_act} actuators {self.actuators}, semicircle "
             f"{p['motion_duration']:g} s, kp {list(p['kp'])}, kd {list(p['kd'])}, d_el {list(p['d_el'])}, "
             f"k_comp {p['k_comp']:g}, target {p['target']}, tau_max {list(p['tau_max'])}, "
             f"stale timeout {p['stale_timeout']:g} s")
+
+    @staticmethod
+    def _observer(path: str, mechanism: str):
+        """The estimator's observer, from its parameter file (same reduced model, same tuning)."""
+        from dataclasses import fields
+
+        from flexobs_core.estimation import ConfigError, EstimatorConfig, make_core_observer
+        values: dict = {}
+        if path:
+            import yaml
+            try:
+                doc = yaml.safe_load(open(path).read()) or {}
+            except (OSError, yaml.YAMLError) as e:
+                raise ParameterError("estimator_params_file", f"cannot read {path!r}: {e}") from e
+            for v in doc.values():
+                if isinstance(v, dict):
+                    values.update(v.get("ros__parameters", {}) or {})
+        known = {f.name for f in fields(EstimatorConfig)}
+        values = {k: v for k, v in values.items() if k in known}
+        values.setdefault("mechanism", mechanism)
+        try:
+            cfg = EstimatorConfig.from_dict(values)
+            cfg.validate()
+            return make_core_observer(cfg)
+        except (ConfigError, ValueError) as e:
+            raise ParameterError("estimator_params_file", str(e)) from e
 
     # ------------------------------------------------------------------ inputs
     def _on_joints(self, msg: JointState) -> None:
@@ -172,8 +238,17 @@ class ControllerNode(Node):
             self.get_logger().error("/flexobs/state: tip_elastic and tip_elastic_velocity must have "
                                     "2 values (x, y)", throttle_duration_sec=1.0)
             return
+        pp = None
+        if self.n_p is not None:
+            if len(msg.p) != self.n_p or len(msg.p_dot) != self.n_p:
+                self.n_bad += 1
+                self.get_logger().error(f"/flexobs/state: p has {len(msg.p)} values, the controller's "
+                                        f"reduced model {self.n_p}: is estimator_params_file the "
+                                        "estimator's?", throttle_duration_sec=1.0)
+                return
+            pp = (np.array(msg.p, float), np.array(msg.p_dot, float))
         self._pair("fs", _ns(msg.header.stamp),
-                   (np.array(msg.tip_elastic, float), np.array(msg.tip_elastic_velocity, float)))
+                   (np.array(msg.tip_elastic, float), np.array(msg.tip_elastic_velocity, float), pp))
 
     def _pair(self, kind: str, stamp: int, value: tuple) -> None:
         with self.lock:
@@ -186,11 +261,14 @@ class ControllerNode(Node):
                     while len(d) > 20:
                         d.pop(min(d))
                 return
-            (q, qd), (u, v) = (self._js.pop(stamp), self._fs.pop(stamp))
+            (q, qd), (u, v, pp) = (self._js.pop(stamp), self._fs.pop(stamp))
             for d in (self._js, self._fs):
                 for s in [s for s in d if s < stamp]:
                     del d[s]
+            age = (self.get_clock().now().nanoseconds - stamp) * 1e-6
+            self.ages_ms.append(age)
             if self._too_old(stamp):
+                self.n_too_old += 1
                 return
             self.last_rx, self.last_stamp_ns = time.monotonic(), stamp
             if self.t0_ns is None:
@@ -201,8 +279,20 @@ class ControllerNode(Node):
                     self.get_logger().info("estimates fresh again: commanding")
                 self.stale = False
             t = (stamp - self.t0_ns) * 1e-9
-            tau = self.ctl.torque(max(t, 0.0), q, qd, v, u) if t >= 0 else np.full(self.n_act, np.nan)
+            ahead = self._ahead(stamp) if self.p["latency_compensation"] else 0.0
+            self.aheads_ms.append(ahead * 1e3)
+            if t + ahead < 0:
+                tau = np.full(self.n_act, np.nan)
+            else:
+                tau = self.ctl.torque(t, q, qd, v, u, *(pp or (None, None)), ahead=ahead)
             self._publish(tau)
+
+    def _ahead(self, stamp: int) -> float:
+        """Stamp -> start of the sample over which this command will act: the plant latches
+        the newest command when it publishes a sample (stamps stamp + k T)."""
+        T = self.p["sample_period"]
+        lag = (self.get_clock().now().nanoseconds - stamp) * 1e-9 + self.p["command_transit"]
+        return T * min(max(1, math.ceil(lag / T - 1e-9)), self.p["max_latency_samples"])
 
     def _too_old(self, stamp: int) -> bool:
         if not self.p["check_stamp_age"]:
@@ -234,9 +324,25 @@ class ControllerNode(Node):
             if self.last_rx is not None:                 # never commanded: stay silent
                 self._publish(np.full(self.n_act, np.nan))
 
+    def destroy_node(self):
+        pump = getattr(self, "pump", None)
+        if pump is not None:
+            pump.stop()
+        return super().destroy_node()
+
     def summary(self) -> str:
+        a = np.array(self.ages_ms) if self.ages_ms else np.array([np.nan])
         return (f"commands {self.n_commands} (NaN {self.n_nan_commands}), stale events "
-                f"{self.n_stale_events}, saturated {self.ctl.n_saturated}, bad inputs {self.n_bad}")
+                f"{self.n_stale_events}, estimates too old {self.n_too_old}, saturated "
+                f"{self.ctl.n_saturated}, bad inputs {self.n_bad}; estimate age at use [ms]: median "
+                f"{np.nanmedian(a):.2f} p99 {np.nanpercentile(a, 99):.2f} max {np.nanmax(a):.2f}; "
+                f"compensated latency [ms]: {self._hist()}")
+
+    def _hist(self) -> str:
+        if not self.aheads_ms:
+            return "-"
+        v, c = np.unique(np.round(np.array(self.aheads_ms), 1), return_counts=True)
+        return ", ".join(f"{x:g} x{n}" for x, n in zip(v, c, strict=True))
 
 
 def _ns(stamp) -> int:

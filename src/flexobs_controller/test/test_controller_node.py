@@ -37,6 +37,8 @@ def ctx():
 
 def make(ctx, **params):
     params.setdefault("target", "rigid")   # the nominal target simulates the model (slow)
+    params.setdefault("modal_gain", 0.0)   # modal damping and the rigid-mode PD need the reduced
+    params.setdefault("rigid_filter", False)   # state in the messages (and the reduced model)
     return ControllerNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
 
@@ -65,7 +67,7 @@ class Rig:
                 return
         raise AssertionError("no DDS match within the timeout")
 
-    def publish_estimate(self):
+    def publish_estimate(self, p=None):
         stamp = self.t.get_clock().now().to_msg()
         js = JointState()
         js.header.stamp = stamp
@@ -77,15 +79,17 @@ class Rig:
         fs.tip_names = ["tip_x", "tip_y"]
         fs.tip_elastic = [0.0, 0.0]
         fs.tip_elastic_velocity = [0.0, 0.0]
+        if p is not None:
+            fs.p, fs.p_dot = [float(x) for x in p], [0.0] * len(p)
         self.pub_js.publish(js)
         self.pub_fs.publish(fs)
 
-    def spin_for(self, seconds, publish_every=None):
+    def spin_for(self, seconds, publish_every=None, p=None):
         end = time.monotonic() + seconds
         nxt = time.monotonic()
         while time.monotonic() < end:
             if publish_every is not None and time.monotonic() >= nxt:
-                self.publish_estimate()
+                self.publish_estimate(p)
                 nxt += publish_every
             self.ex.spin_once(timeout_sec=0.001)
 
@@ -131,7 +135,7 @@ def test_silent_before_the_first_estimate(ctx):
 
 
 def test_old_stamps_are_stale(ctx):
-    rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01)
+    rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01, check_stamp_age=True)
     try:
         rig.wait_matched()
         clock = rig.t.get_clock()
@@ -148,6 +152,25 @@ def test_old_stamps_are_stale(ctx):
             rig.spin_for(0.002)
         rig.spin_for(0.1)
         assert not [d for _, d in rig.cmds if any(math.isfinite(x) for x in d)]
+    finally:
+        rig.close()
+
+
+def test_modal_damping_and_rigid_pd_use_the_reduced_state(ctx):
+    rig = Rig(ctx, modal_gain=30.0, rigid_filter=True, stale_timeout=0.2)
+    try:
+        r = rig.node.n_p
+        assert r and r > 3
+        p = [float(x) for x in rig.q0] + [0.0] * (r - 3)
+        rig.wait_matched()
+        rig.spin_for(0.3, publish_every=0.002)          # no p in the state: rejected, counted
+        assert rig.node.n_bad > 0
+        assert not [d for _, d in rig.cmds if any(math.isfinite(x) for x in d)]
+        rig.spin_for(0.3, publish_every=0.002, p=p)
+        fin = [d for _, d in rig.cmds if all(math.isfinite(x) for x in d)]
+        assert len(fin) > 20
+        tau_max = rig.node.p["tau_max"]
+        assert all(abs(x) <= m + 1e-12 for d in fin for x, m in zip(d, tau_max, strict=True))
     finally:
         rig.close()
 

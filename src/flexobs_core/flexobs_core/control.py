@@ -1,31 +1,32 @@
-"""Tracking controller on the estimate (issue 9): rigid computed-torque feedforward, joint PD
-on the estimated ERLS coordinates, tip-deflection compensation and active damping of the
-estimated tip elastic velocity.
+"""Tracking controller on the estimate (issue 9), built to run over a ROS loop (2-6 ms of
+latency between a sample and the command that answers it).
 
-    q_c   = q_d(t) + k_comp J_task(q_d)^-1 [-LP(u^_tip); 0]         (tip-deflection compensation)
-    tau   = tau_ff(t) + Kp (q_c - q^) + Kd (q_d_dot - LP(q^_dot)) + s_el J_tip(q^)^T D_el LP(u^_tip_dot)
+    tau = tau_ff(t+D) + tau_corr(t+D)                                (feedforward, model-based)
+        + Kp (q_t(t+D) - q_r) + Kd (q_t_dot(t+D) - q_r_dot)          (PD on rigid-mode coords)
+        - g W b^T / (b W b^T) (eta_dot - eta_dot_plan)(t+D)          (modal damping, mode 1)
+        [+ k_comp deflection shift of q_t, + s_el J_tip^T D_el BP(u^_tip_dot): off by default]
 
-- ``tau_ff``: the semicircle's rigid computed torques (``ReferenceMotion.torque``), what the
-  plant applies open loop.
-- ``J_tip`` = d tip / d q (2 x n_q); ``J_task`` stacks it with the row of the held coordinate
-  (q3: link 5 keeps its orientation), so ``J_task^-1 [du; 0]`` is the joint shift that moves the
-  rigid tip by du without turning link 5.  With k_comp = 1 the *absolute* tip (rigid + elastic)
-  follows the path; LP (``comp_cutoff_hz``) keeps only the quasi-static deflection (the
-  vibration is the damping term's job: feeding it into the position loop is tip feedback
-  through a flexible link, which is non-collocated).
-- Elastic damping: the motors act at the hubs, the vibration is at the tip.  Far above the
-  position loop's bandwidth (here ~1-3 Hz against a 13 Hz first mode) a hub behaves as an
-  inertia, and the torque that *removes* energy from the first mode pushes the hub *with* the
-  tip's elastic velocity (its reaction on the link then opposes the deflection rate):
-  ``s_el = +1``.  ``s_el = -1`` (a Cartesian damper on the tip, J^T(-D v)) is right only for a
-  stiff servo; at this mode/bandwidth ratio it pumps energy into the mode (it diverged).
-- LP: first-order low-pass filters (``*_cutoff_hz``, 0 = off) on the noisy estimates before
-  they reach the motors; the estimator's q^_dot and u^_tip_dot carry broadband noise from the
-  Table 3 torque noise on its inputs.  The damping term also high-passes u^_tip_dot
-  (``vel_highpass_hz``): during the motion the tip's elastic velocity is mostly the slow,
-  quasi-static bending under the inertial load (1-3 Hz), which is the natural response, not
-  vibration; damping it drags the tip off the path.  HP 5 Hz + LP 30 Hz pass the 13 Hz first
-  mode with a net phase shift near zero.
+- ``tau_ff``: the rigid computed torques of the semicircle (what the plant applies open loop);
+  D: the latency (``ahead``), the law is evaluated for the sample its command will act on,
+  the estimate extrapolated (at 1 m/s of tip speed an uncompensated 2 ms is 2 mm of lag).
+- Target (``target="nominal"``, :class:`NominalTarget`): under ``tau_ff`` the flexible
+  mechanism's joints lead the rigid reference by milliradians while the links bend, and the
+  absolute tip stays close to the path; a PD on the rigid q_d(t) fights that and drags the tip
+  by the elastic lag (1-2 mm at 1 s).  The target is the model's own noise-free response,
+  shifted by its predicted tip error (``tau_corr`` feeds that shift forward).
+- PD on the *rigid-mode coordinates* of the estimated reduced state, q_r = M~_qq^-1 M~_q. p
+  (``rigid_filter``): no elastic mode appears in them, so the PD cannot pump one through the
+  latency.  A PD on the ERLS q does: with 2 ms of delay its D term destabilises the
+  125-160 Hz modes (the hub moves with them; kd 1 N m s/rad is enough), with 4-6 ms its P
+  term the 43 Hz one, and low-passed enough to be stable it no longer damps the 13 Hz mode.
+- Active damping (:class:`ModalDamper`): modal filter of the estimated reduced state on the
+  first elastic mode (13.2 Hz), modal force -g (eta_dot - planned), phase-advanced by the
+  latency; heavy joints do the work (W = their rigid inertias).  g = 15 adds a damping ratio of
+  ~0.09 (linear analysis: 0.14-0.16 at delay 1-3 samples with the PD).
+- Tip damping through J_tip^T (``d_el``) is kept as an option but off: the tip velocity is
+  non-collocated with the hubs; at useful gains (>= 20 N s/m) it destabilises the 40-140 Hz
+  modes with either sign, and high-passed (``vel_highpass_hz``: the 1-3 Hz bending during the
+  motion is not vibration) at low gains it did nothing measurable.
 
 Saturation per motor (``tau_max``); NaN in -> NaN out (no command, forward-command style).
 ROS-free: the controller node (``flexobs_controller.controller_node``) only adapts topics.
@@ -39,14 +40,15 @@ import numpy as np
 from .full_model import FullModel
 from .trajectory import ReferenceMotion, tip_jacobian
 
-_LISTS = {"kp": "n_q", "kd": "n_q", "tau_max": "n_q", "d_el": 2}
-_SCALARS = ("k_comp", "comp_cutoff_hz", "qd_cutoff_hz", "vel_cutoff_hz", "vel_highpass_hz", "nominal_cutoff_hz")
+_LISTS = {"kp": "n_q", "kd": "n_q", "tau_max": "n_q", "d_el": 2, "d_cutoff_hz": "n_q"}
+_SCALARS = ("k_comp", "comp_cutoff_hz", "qd_cutoff_hz", "vel_cutoff_hz", "vel_highpass_hz", "nominal_cutoff_hz",
+            "modal_gain", "sample_dt")
 
 
 @dataclass
 class ControllerGains:
-    kp: list = field(default_factory=lambda: [50.0, 50.0, 0.5])     # N m / rad
-    kd: list = field(default_factory=lambda: [5.0, 5.0, 0.05])      # N m s / rad
+    kp: list = field(default_factory=lambda: [20.0, 20.0, 0.5])    # N m / rad
+    kd: list = field(default_factory=lambda: [2.0, 2.0, 0.05])     # N m s / rad
     d_el: list = field(default_factory=lambda: [0.0, 0.0])          # N s / m on the tip elastic velocity
     damping_sign: float = 1.0                                        # s_el (see module docstring)
     k_comp: float = 0.0                                              # tip-deflection compensation, 0..1
@@ -54,13 +56,19 @@ class ControllerGains:
     qd_cutoff_hz: float = 0.0                                        # LP of q^_dot in the D term, 0 = off
     vel_cutoff_hz: float = 30.0                                      # LP of u^_tip_dot in the damping term
     vel_highpass_hz: float = 5.0                                     # HP of u^_tip_dot: only the vibration
+    d_cutoff_hz: list = field(default_factory=lambda: [0.0, 0.0, 0.0])   # 2 x first-order LP of each D torque, 0 = off
+    modal_gain: float = 15.0                                         # modal damping g [1/s] (adds zeta = g / 2 w)
+    modal_mode: int = 1                                              # which elastic mode (1 = the lowest)
+    rigid_filter: bool = True                                        # PD on the rigid-mode coordinates of p
+    nominal_ff: bool = True                                          # feedforward of the nominal target's correction
+    sample_dt: float = 2e-3                                          # command hold (ZOH) period [s]
     tau_max: list = field(default_factory=lambda: [5.0, 5.0, 0.5])  # N m saturation
     feedforward: bool = True
-    target: str = "rigid"                                            # "rigid" | "nominal" (see NominalTarget)
+    target: str = "nominal"                                          # "rigid" | "nominal" (see NominalTarget)
     nominal_h: float = 1e-4                                          # integration step of the nominal response [s]
     nominal_settle: float = 1.0                                      # nominal response simulated past the motion [s]
     nominal_cutoff_hz: float = 5.0                                   # LP of the nominal tip-error correction
-    nominal_estimate: bool = True                                    # target in the estimate's terms (needs an observer)
+    nominal_estimate: bool = False                                   # add the estimator's own bias along the plan
 
     def validate(self, n_q: int) -> None:
         for name, n in _LISTS.items():
@@ -74,6 +82,10 @@ class ControllerGains:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"gain '{name}' must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.modal_mode, int) and self.modal_mode >= 1):
+            raise ValueError(f"'modal_mode' must be an integer >= 1, got {self.modal_mode!r}")
+        if self.sample_dt <= 0:
+            raise ValueError("'sample_dt' must be > 0")
         if self.k_comp > 1.5:
             raise ValueError(f"gain 'k_comp' must be in [0, 1.5], got {self.k_comp!r}")
         if self.target not in ("rigid", "nominal"):
@@ -90,20 +102,85 @@ class ControllerGains:
 class _LowPass:
     """First-order low-pass y' = (x - y) 2 pi fc, exact discretisation for the actual dt."""
 
-    def __init__(self, cutoff_hz: float):
-        self.fc, self.y = float(cutoff_hz), None
+    def __init__(self, cutoff_hz):
+        self.fc, self.y = np.asarray(cutoff_hz, float), None   # scalar or one per channel
 
     def __call__(self, x, dt: float):
         x = np.asarray(x, float)
-        if self.fc <= 0 or self.y is None or dt <= 0:
+        if np.all(self.fc <= 0) or self.y is None or dt <= 0:
             self.y = x.copy()
             return self.y
-        a = 1.0 - np.exp(-2 * np.pi * self.fc * min(dt, 0.1))
+        a = np.where(self.fc > 0, 1.0 - np.exp(-2 * np.pi * np.maximum(self.fc, 0) * min(dt, 0.1)), 1.0)
         self.y = self.y + a * (x - self.y)
         return self.y
 
     def reset(self):
         self.y = None
+
+
+class ModalDamper:
+    """Active damping of one elastic mode from the estimated reduced state (modal filter).
+
+    At the estimated configuration the free modes of the estimator's reduced model (K~, M~)
+    are computed; the mass-normalised shape phi of the chosen elastic mode gives its modal
+    coordinate and rate, eta = phi^T M~ p and eta_dot = phi^T M~ p_dot (the rigid directions
+    drop out: phi is M~-orthogonal to them), and its actuator participation b = phi^T F~.
+    The torque  tau = -g W b^T / (b W b^T) eta_dot(t + latency)  is a modal force -g eta_dot
+    on that mode (added damping ratio g / 2 omega) and none on the others' rates: no
+    spillover into modes the estimate does not resolve; W = diag of the joints' rigid
+    inertias shares the work so that light joints are not swung by it.  The latency (the command acts one or
+    more samples after the estimate's stamp) is compensated by advancing the lightly damped
+    oscillation: eta_dot(t + D) = eta_dot cos(w D) - w eta sin(w D).  The joint PD cannot
+    do this job over the ROS loop: with 2-6 ms of latency its D term pumps the 125-160 Hz
+    modes and, filtered enough to stay stable, it no longer damps the 13 Hz one.
+    """
+
+    def __init__(self, model, gain: float, mode: int = 1, weighted: bool = True):
+        self.model, self.gain, self.mode, self.weighted = model, float(gain), int(mode), weighted
+        self.r, self.n_q = model.r, model.n_q
+        self._q = None
+
+    def _shape(self, q, qd):
+        from scipy.linalg import eigh
+        if self._q is not None and np.max(np.abs(q - self._q)) < 1e-3:
+            return self._cache
+        M, _, K, F = self.model.matrices(q, qd)
+        w2, V = eigh(K, M)
+        k = self.n_q + self.mode - 1          # the first n_q are the rigid (zero) modes
+        phi = V[:, k]
+        b = phi @ F
+        # least-effort split weighted by each joint's rigid inertia: the heavy hubs do the work
+        # (an even split puts most of it on motor 3, whose link is ~100 x lighter, and swings it)
+        W = np.diag(M)[: self.n_q] if self.weighted else np.ones(self.n_q)
+        alloc = W * b / float(b @ (W * b))
+        self._q, self._cache = q.copy(), (phi @ M, float(np.sqrt(max(w2[k], 0.0))), alloc)
+        return self._cache
+
+    def rigid_coordinates(self, q, qd, p, p_dot):
+        """Rigid-mode coordinates of the reduced state: q_r = M~_qq^-1 M~_q. p (and rates).
+
+        The elastic modes are M~-orthogonal to the rigid directions, so q_r carries none of
+        their motion: a PD on it cannot pump them whatever the latency (a PD on the ERLS q
+        does: the hubs move with every mode)."""
+        M, _, _, _ = self.model.matrices(np.asarray(q, float), np.asarray(qd, float))
+        nq = self.n_q
+        A = np.linalg.solve(M[:nq, :nq], M[:nq, :])
+        return A @ p, A @ p_dot
+
+    def modal_state(self, q, qd, p, p_dot):
+        row, w, b = self._shape(np.asarray(q, float), np.asarray(qd, float))
+        return float(row @ p), float(row @ p_dot), w, b
+
+    def torque(self, q, qd, p, p_dot, ahead: float, planned=(0.0, 0.0)) -> np.ndarray:
+        """``planned``: (eta, eta_dot) the motion itself should have (not damped)."""
+        eta, eta_d, w, alloc = self.modal_state(q, qd, p, p_dot)
+        eta, eta_d = eta - planned[0], eta_d - planned[1]
+        eta_d = eta_d * np.cos(w * ahead) - w * eta * np.sin(w * ahead)
+        return -self.gain * alloc * eta_d
+
+
+def q_nom_lp(q_nom, lp):
+    return lp(q_nom)
 
 
 class NominalTarget:
@@ -127,14 +204,14 @@ class NominalTarget:
 
     def __init__(self, model: FullModel, ref: ReferenceMotion, settle: float = 1.0, h: float = 1e-4,
                  cutoff_hz: float = 5.0, sample_dt: float = 2e-3, hold: int | None = None,
-                 observer=None):
+                 observer=None, modal: ModalDamper | None = None, estimate_bias: bool = True):
         from scipy.interpolate import CubicSpline
         from scipy.signal import butter, filtfilt
 
         from .plant import Plant
         plant = Plant(model, ref, sample_dt=sample_dt, h=h, noise=False, input_mode="reference")
         n = int(round((ref.duration + settle) / sample_dt)) + 1
-        T, Q, QD, TIP, U, QE, QDE = [], [], [], [], [], [], []
+        T, Q, QD, TIP, U, QE, QDE, OFF, ETA, ROFF = [], [], [], [], [], [], [], [], [], []
         held = None
         for k in range(n):
             if k:
@@ -148,9 +225,14 @@ class NominalTarget:
                 e = observer.estimate()
                 QE.append(e["q"])
                 QDE.append(e["q_dot"])
+                if modal is not None:   # what the estimate's modal filter sees along the plan
+                    ETA.append(modal.modal_state(e["q"], e["q_dot"], e["p"], e["p_dot"])[:2])
+                    ROFF.append(modal.rigid_coordinates(e["q"], e["q_dot"], e["p"], e["p_dot"])[0] - e["q"])
             T.append(s.t)
             Q.append(s.x[: model.n_q])
             QD.append(s.v[: model.n_q])
+            Mk = model.matrices(s.x[: model.n_q], s.v[: model.n_q])[0]
+            OFF.append(np.linalg.solve(Mk[: model.n_q, : model.n_q], Mk[: model.n_q, model.n_q:] @ s.x[model.n_q:]))
             TIP.append(s.tip)
             U.append(s.tip_elastic)
             held = s.torques
@@ -165,8 +247,9 @@ class NominalTarget:
         # the estimator's own error along this motion (noise-free measurements): its
         # systematic part (reduced-model lag in the fast motion) is in the estimate the
         # controller will see, so the target is expressed in the estimate's terms
-        bias = np.zeros_like(q_nom) if observer is None else np.array(QE) - q_nom
-        bias_d = np.zeros_like(q_nom) if observer is None else np.array(QDE) - qd_nom
+        use_bias = observer is not None and estimate_bias
+        bias = np.array(QE) - q_nom if use_bias else np.zeros_like(q_nom)
+        bias_d = np.array(QDE) - qd_nom if use_bias else np.zeros_like(q_nom)
         self.bias = bias
         b, a = butter(2, cutoff_hz / (0.5 / sample_dt)) if cutoff_hz > 0 else (None, None)
         pad = min(60, n - 1)
@@ -182,8 +265,29 @@ class NominalTarget:
         self._sq = CubicSpline(t, q_t)
         self._sqd_true = CubicSpline(t, self.q_target_true).derivative()
         self._sbd = CubicSpline(t, lp(bias_d))
+        # the rigid-mode coordinates of the nominal response exceed its ERLS q by
+        # M_qq^-1 M_qu u (the bending's share of the momentum): the target in those terms
+        self.rigid_off = lp(np.array(ROFF) if ROFF else np.array(OFF))
+        # the planned (slow) part of the damped mode's motion: the bending under the inertial
+        # load is mostly that mode's shape; the damper acts on the rest (the vibration)
+        self.eta_plan = lp(np.array(ETA)) if ETA else np.zeros((n, 2))
+        self._seta = CubicSpline(t, self.eta_plan)
+        self._soff = CubicSpline(t, self.rigid_off)
+        self._soffd = self._soff.derivative()
         self._su = CubicSpline(t, u_f)
         self.t_end = float(t[-1])
+        # feedforward of the correction: the rigid torques that move the joints by
+        # dq = q_t - q_nom on top of the nominal response (the PD alone realises a 1-3 Hz
+        # correction late); M~ of the rigid q rows at the nominal configuration
+        dq = CubicSpline(t, self.q_target_true - q_nom_lp(q_nom, lp))
+        dqd, dqdd = dq.derivative(), dq.derivative(2)
+        nq = model.n_q
+        tau_c = np.empty_like(q_nom)
+        for k in range(n):
+            Mk, Ck, _, Fk = model.matrices(q_nom[k], qd_nom[k])
+            tau_c[k] = np.linalg.solve(Fk[:nq], Mk[:nq, :nq] @ dqdd(t[k]) + Ck[:nq, :nq] @ dqd(t[k]))
+        self.tau_correction = tau_c
+        self._stau = CubicSpline(t, tau_c)
 
     def q(self, t: float) -> np.ndarray:
         return self._sq(min(max(t, 0.0), self.t_end))
@@ -197,15 +301,27 @@ class NominalTarget:
     def tip_elastic(self, t: float) -> np.ndarray:
         return self._su(min(max(t, 0.0), self.t_end))
 
+    def eta(self, t: float) -> np.ndarray:
+        """Planned (eta, eta_dot) of the damped mode (zero-phase low-passed: no ringing)."""
+        return self._seta(min(max(t, 0.0), self.t_end))
+
+    def torque_correction(self, t: float) -> np.ndarray:
+        return self._stau(t) if 0.0 <= t <= self.t_end else np.zeros(self.q_nom.shape[1])
+
+    def rigid_offset(self, t: float):
+        tt = min(max(t, 0.0), self.t_end)
+        return self._soff(tt), (self._soffd(tt) if 0.0 <= t <= self.t_end else np.zeros(self.rigid_off.shape[1]))
+
 
 class TrackingController:
     """tau(t, estimate) for the semicircle reference (see module docstring).  Stateful (its
     low-pass filters); ``reset()`` before a new run or after a gap in the estimates."""
 
     def __init__(self, model: FullModel, ref: ReferenceMotion, gains: ControllerGains | None = None,
-                 observer=None):
+                 observer=None, modal_model=None):
         """``observer``: an observer configured as the estimator that feeds this controller
-        (``target="nominal"`` with ``nominal_estimate``: run once along the nominal response)."""
+        (``target="nominal"`` with ``nominal_estimate``: run once along the nominal response).
+        ``modal_model``: the estimator's reduced model (its p coordinates), for modal damping."""
         self.model, self.ref = model, ref
         self.gains = gains or ControllerGains()
         self.gains.validate(model.n_q)
@@ -214,11 +330,13 @@ class TrackingController:
         self.d_el, self.tau_max = np.asarray(g.d_el, float), np.asarray(g.tau_max, float)
         self.n_saturated = 0
         self.hold = ref.hold
+        self.modal = ModalDamper(modal_model, g.modal_gain, g.modal_mode) if modal_model is not None else None
         self.nominal = None
         if g.target == "nominal":
             self.nominal = NominalTarget(model, ref, settle=g.nominal_settle, h=g.nominal_h,
-                                         cutoff_hz=g.nominal_cutoff_hz,
-                                         observer=observer if g.nominal_estimate else None)
+                                         cutoff_hz=g.nominal_cutoff_hz, observer=observer,
+                                         modal=self.modal if observer is not None else None,
+                                         estimate_bias=g.nominal_estimate)
         self.reset()
 
     def reset(self) -> None:
@@ -226,6 +344,8 @@ class TrackingController:
         self._lp_u, self._lp_qd, self._lp_v = (_LowPass(g.comp_cutoff_hz), _LowPass(g.qd_cutoff_hz),
                                                _LowPass(g.vel_cutoff_hz))
         self._hp_v = _LowPass(g.vel_highpass_hz)   # its output is subtracted: a high-pass
+        self._d_f = np.asarray(g.d_cutoff_hz, float) > 0
+        self._lp_d1, self._lp_d2 = _LowPass(g.d_cutoff_hz), _LowPass(g.d_cutoff_hz)
         self._t = None
 
     def target(self, t: float, u_tip_filtered=None) -> tuple[np.ndarray, np.ndarray]:
@@ -245,29 +365,60 @@ class TrackingController:
             qc = qc + np.linalg.solve(Jt, np.r_[-self.gains.k_comp * du, 0.0])
         return qc, qcd
 
-    def torque(self, t: float, q, q_dot, tip_elastic_velocity, tip_elastic=None) -> np.ndarray:
+    def torque(self, t: float, q, q_dot, tip_elastic_velocity, tip_elastic=None, p=None, p_dot=None,
+               ahead: float = 0.0) -> np.ndarray:
+        """Command for the estimate of time ``t``, to be applied from ``t + ahead`` for one
+        sample (``ahead``: the loop's latency; 0 offline).  ``p``, ``p_dot``: the estimator's
+        reduced state (modal damping; ignored if None or without ``modal_model``)."""
         n = self.model.n_q
         q, qd = np.asarray(q, float), np.asarray(q_dot, float)
         v_el = np.asarray(tip_elastic_velocity, float)
         u_el = np.zeros(2) if tip_elastic is None else np.asarray(tip_elastic, float)
         if not (q.shape == (n,) and qd.shape == (n,) and v_el.shape == (2,) and u_el.shape == (2,)
                 and np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(v_el))
-                and np.all(np.isfinite(u_el)) and np.isfinite(t)):
+                and np.all(np.isfinite(u_el)) and np.isfinite(t) and np.isfinite(ahead) and ahead >= 0):
             return np.full(n, np.nan)  # no command (forward-command convention)
-        dt = 0.0 if self._t is None else t - self._t
-        self._t = t
+        modal = None
+        if (self.modal is not None and (self.gains.modal_gain > 0 or self.gains.rigid_filter)
+                and p is not None and p_dot is not None):
+            p, p_dot = np.asarray(p, float), np.asarray(p_dot, float)
+            if not (p.shape == (self.modal.r,) and p_dot.shape == p.shape
+                    and np.all(np.isfinite(p)) and np.all(np.isfinite(p_dot))):
+                return np.full(n, np.nan)
+            modal = (p, p_dot)
         g = self.gains
+        # act for the time the command will hold: trajectory at t + ahead, state extrapolated
+        ta = t + ahead
+        q = q + ahead * qd
+        u_el = u_el + ahead * v_el
+        dt = 0.0 if self._t is None else ta - self._t
+        self._t = ta
         u_f = self._lp_u(u_el, dt)
         qd_f = self._lp_qd(qd, dt)
         v_f = self._lp_v(v_el, dt)
         if g.vel_highpass_hz > 0:
             v_f = v_f - self._hp_v(v_f, dt)
-        tau = self.ref.torque(t) if g.feedforward else np.zeros(n)
-        q_c, qd_c = self.target(t, u_f if tip_elastic is not None else None)
-        tau = tau + self.kp * (q_c - q) + self.kd * (qd_c - qd_f)
+        tau = self.ref.torque(ta) if g.feedforward else np.zeros(n)
+        if g.feedforward and g.nominal_ff and self.nominal is not None:
+            tau = tau + self.nominal.torque_correction(ta)
+        q_c, qd_c = self.target(ta, u_f if tip_elastic is not None else None)
+        q_fb = q
+        if modal is not None and g.rigid_filter:
+            q_r, qd_r = self.modal.rigid_coordinates(modal[0][:n], modal[1][:n], *modal)
+            q_fb, qd_f = q_r + ahead * qd_r, qd_r
+            if self.nominal is not None:
+                off, off_d = self.nominal.rigid_offset(ta)
+                q_c, qd_c = q_c + off, qd_c + off_d
+        fd = self.kd * (qd_c - qd_f)
+        if self._d_f.any():
+            fd = np.where(self._d_f, self._lp_d2(self._lp_d1(fd, dt), dt), fd)
+        tau = tau + self.kp * (q_c - q_fb) + fd
         if np.any(self.d_el > 0):
             _, J = tip_jacobian(self.model, q)
             tau = tau + g.damping_sign * (J.T @ (self.d_el * v_f))
+        if modal is not None and g.modal_gain > 0:
+            plan = self.nominal.eta(ta) if self.nominal is not None else (0.0, 0.0)
+            tau = tau + self.modal.torque(q, qd, *modal, ahead + 0.5 * g.sample_dt, plan)
         sat = np.abs(tau) > self.tau_max
         self.n_saturated += int(np.any(sat))
         return np.clip(tau, -self.tau_max, self.tau_max)
@@ -275,14 +426,19 @@ class TrackingController:
 
 def closed_loop_run(controller: TrackingController | None, observer, truth: FullModel, duration: float,
                     settle: float = 1.0, seed: int = 0, closed: bool = True,
-                    ref: ReferenceMotion | None = None, delay: int = 0) -> dict:
+                    ref: ReferenceMotion | None = None, delay: int = 0,
+                    compensate_delay: bool = True) -> dict:
     """Plant + observer (+ controller) at the sample rate; open loop if closed=False.
 
     Each sample: measure, observer update (with the torques measured over the last interval),
     controller on the new estimate, command held over the next interval (one sample of
     latency); ``delay`` more samples of it model the ROS loop (the plant node latches the
     newest command when it publishes a sample, i.e. the one computed from the previous
-    sample's estimate: ``delay=1``).  Metrics over [0, duration + settle]:
+    sample's estimate: ``delay=1``, more when the loop takes longer than a sample).  With
+    ``compensate_delay`` the law is evaluated for the time its command will act: trajectory
+    time + delay, estimate extrapolated linearly (the controller node does the same from its
+    clock): at 1 m/s of tip speed an uncompensated 2 ms is 2 mm of lag.
+    Metrics over [0, duration + settle]:
     ``tip_tracking_rms_m`` (|tip - path| RMS, truth) and ``tip_residual_vibration_rms_m``
     (tip elastic displacement RMS, mean removed, over the last second).
     """
@@ -306,7 +462,10 @@ def closed_loop_run(controller: TrackingController | None, observer, truth: Full
             observer.step(s.t, s.angles, s.curvatures, held)
         e = observer.estimate()
         if closed:
-            pending.append(controller.torque(s.t, e["q"], e["q_dot"], e["tip_elastic_velocity"], e["tip_elastic"]))
+            # the command is applied ``delay`` samples later: evaluate the law for then
+            ahead = delay * plant.sample_dt if compensate_delay else 0.0
+            pending.append(controller.torque(s.t, e["q"], e["q_dot"], e["tip_elastic_velocity"], e["tip_elastic"],
+                                             e["p"], e["p_dot"], ahead=ahead))
             plant.command(pending.pop(0) if len(pending) > delay else np.full(truth.n_q, np.nan))
             held = plant.measure().torques
         else:

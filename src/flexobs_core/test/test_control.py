@@ -37,12 +37,12 @@ def ref(model):
                                 {"nominal_h": 0.0}])
 def test_bad_gains_rejected_naming_them(model, ref, kw):
     with pytest.raises(ValueError) as e:
-        TrackingController(model, ref, ControllerGains(**kw))
+        TrackingController(model, ref, ControllerGains(**{"target": "rigid", **kw}))
     assert f"'{next(iter(kw))}'" in str(e.value)
 
 
 def test_nan_or_malformed_estimate_gives_no_command(model, ref):
-    c = TrackingController(model, ref)
+    c = TrackingController(model, ref, ControllerGains(target="rigid"))
     q = ref.q(0.1)
     z3, z2 = np.zeros(3), np.zeros(2)
     for args in ((q * np.nan, z3, z2), (q, z3, [np.nan, 0.0]), (q[:2], z3, z2), (q, z3, np.zeros(3))):
@@ -52,20 +52,20 @@ def test_nan_or_malformed_estimate_gives_no_command(model, ref):
 
 
 def test_on_the_reference_the_command_is_the_feedforward(model, ref):
-    c = TrackingController(model, ref, ControllerGains(d_el=[0.0, 0.0]))
+    c = TrackingController(model, ref, ControllerGains(d_el=[0.0, 0.0], target="rigid"))
     for t in (0.0, 0.3, 0.7):
         np.testing.assert_allclose(c.torque(t, ref.q(t), ref.qd(t), np.zeros(2)), ref.torque(t), atol=1e-9)
 
 
 def test_saturation_and_count(model, ref):
-    c = TrackingController(model, ref, ControllerGains(tau_max=[0.1, 0.1, 0.01]))
+    c = TrackingController(model, ref, ControllerGains(tau_max=[0.1, 0.1, 0.01], target="rigid"))
     tau = c.torque(0.0, ref.q(0.0) + 0.5, np.zeros(3), np.zeros(2))
     np.testing.assert_allclose(np.abs(tau), [0.1, 0.1, 0.01])
     assert c.n_saturated == 1
 
 
 def test_pd_pushes_back_and_damping_sign(model, ref):
-    g = ControllerGains(kp=[10.0, 10.0, 1.0], kd=[0, 0, 0], d_el=[0.0, 0.0], feedforward=False)
+    g = ControllerGains(kp=[10.0, 10.0, 1.0], kd=[0, 0, 0], d_el=[0.0, 0.0], feedforward=False, target="rigid")
     c = TrackingController(model, ref, g)
     dq = np.array([1e-3, -2e-3, 1e-3])
     np.testing.assert_allclose(c.torque(0.0, ref.q(0.0) + dq, np.zeros(3), np.zeros(2)), -np.asarray(g.kp) * dq, atol=1e-12)
@@ -75,7 +75,8 @@ def test_pd_pushes_back_and_damping_sign(model, ref):
     for sign in (1.0, -1.0):
         c = TrackingController(model, ref, ControllerGains(kp=[0, 0, 0], kd=[0, 0, 0], d_el=[10.0, 10.0],
                                                            damping_sign=sign, vel_highpass_hz=0.0,
-                                                           vel_cutoff_hz=0.0, feedforward=False))
+                                                           vel_cutoff_hz=0.0, feedforward=False,
+                                                           target="rigid"))
         out[sign] = c.torque(0.0, ref.q(0.0), np.zeros(3), v)
     from flexobs_core.trajectory import tip_jacobian
     _, J = tip_jacobian(model, ref.q(0.0))
@@ -96,13 +97,14 @@ def test_filters():
     model = FullModel()
     ref = ReferenceMotion(model, duration=1.0, dt_grid=2e-3)
     c = TrackingController(model, ref, ControllerGains(kp=[0, 0, 0], kd=[0, 0, 0], d_el=[10.0, 10.0],
-                                                       feedforward=False, vel_highpass_hz=5.0))
+                                                       feedforward=False, vel_highpass_hz=5.0,
+                                                       target="rigid"))
     taus = [c.torque(k * 2e-3, ref.q(0.0), np.zeros(3), np.array([1e-3, 0.0])) for k in range(500)]
     assert np.abs(taus[0]).max() == 0.0 and np.abs(taus[-1]).max() < 1e-6 * 10
 
 
 def test_deflection_compensation_moves_the_rigid_tip_by_minus_u(model, ref):
-    c = TrackingController(model, ref, ControllerGains(k_comp=1.0))
+    c = TrackingController(model, ref, ControllerGains(k_comp=1.0, target="rigid"))
     u = np.array([2e-4, -1e-4])
     t = 0.4
     qc, _ = c.target(t, u)
@@ -143,6 +145,36 @@ def test_nominal_target_follows_the_flexible_response_and_corrects_its_tip(model
     np.testing.assert_allclose(n.qd(10.0), 0.0, atol=1e-6)
 
 
+def test_modal_damper_acts_on_its_mode_only():
+    from scipy.linalg import eigh
+
+    from flexobs_core.control import ModalDamper
+    from flexobs_core.study import make_observer
+    red = make_observer("reduced").model
+    q = np.array(red.full.mech.q_star)
+    M, _, K, F = red.matrices(q, np.zeros(3))
+    w2, V = eigh(K, M)
+    md = ModalDamper(red, gain=30.0)
+    nq = red.n_q
+    phi1, phi2 = V[:, nq], V[:, nq + 1]
+    assert np.sqrt(w2[nq]) / (2 * np.pi) == pytest.approx(13.2, abs=0.3)
+    z = np.zeros(red.r)
+    p_rigid = np.r_[q, np.zeros(red.r - nq)]
+    tau1 = md.torque(q, np.zeros(3), p_rigid, 1e-3 * phi1, ahead=0.0)
+    # modal force -g eta_dot on mode 1, none on mode 2
+    assert phi1 @ F @ tau1 == pytest.approx(-30.0 * 1e-3, rel=1e-6)
+    assert np.all(np.abs(md.torque(q, np.zeros(3), p_rigid, 1e-3 * phi2, ahead=0.0)) < 1e-9)
+    # rigid motion (rates of q) is not vibration
+    rig = np.r_[np.ones(nq), np.zeros(red.r - nq)]
+    assert np.all(np.abs(md.torque(q, np.zeros(3), p_rigid, rig, ahead=0.0)) < 1e-9)
+    # latency: a quarter period ahead the rate is -w eta (a mode at its extreme now moves back)
+    w = np.sqrt(w2[nq])
+    tau_q = md.torque(q, np.zeros(3), p_rigid + 1e-6 * phi1, z, ahead=0.25 * 2 * np.pi / w)
+    assert phi1 @ F @ tau_q == pytest.approx(30.0 * w * 1e-6, rel=1e-6)
+    # the heavy joints do the work
+    assert np.abs(tau1[2]) < np.abs(tau1[0])
+
+
 @pytest.mark.slow
 def test_closed_loop_acceptance_offline():
     """Issue 9 acceptance, offline: the 1 s semicircle, seed 0, one sample of ROS latency."""
@@ -150,8 +182,9 @@ def test_closed_loop_acceptance_offline():
     from flexobs_core.study import make_observer
     model = FullModel()
     ref = ReferenceMotion(model, duration=1.0)
-    ctl = TrackingController(model, ref, ControllerGains(target="nominal"), observer=make_observer("reduced"))
-    closed = closed_loop_run(ctl, make_observer("reduced"), FullModel(), 1.0, settle=1.0, seed=0, delay=1)
+    obs = make_observer("reduced")
+    ctl = TrackingController(model, ref, ControllerGains(), observer=make_observer("reduced"), modal_model=obs.model)
+    closed = closed_loop_run(ctl, obs, FullModel(), 1.0, settle=1.0, seed=0, delay=1)
     open_ = closed_loop_run(None, make_observer("reduced"), FullModel(), 1.0, settle=1.0, seed=0,
                             closed=False, ref=ref)
     print({k: (open_[k], closed[k]) for k in ("tip_tracking_rms_m", "tip_residual_vibration_rms_m")})

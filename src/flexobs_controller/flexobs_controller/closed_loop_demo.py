@@ -1,0 +1,383 @@
+"""Closed-loop demo (``./flexobs demo --closed-loop``): plant + estimator + controller over ROS 2,
+then the same motion open loop (plant + estimator), and both reported.
+
+Closed loop: the plant runs with ``input_mode: external`` (torques from
+/flexobs/torque_commands), the estimator filters its measurements, the controller
+(:mod:`flexobs_controller.controller_node`) commands the motors from the estimate.  Open loop:
+the plant applies the rigid computed torques of the same semicircle itself
+(``input_mode: reference``).  Each run lasts ``--motion`` + ``--settle`` seconds of plant
+samples (the plant stops itself); the plant's clock starts only once the estimator, the
+controller (closed loop) and this monitor are up.  Metrics from the plant's ground truth
+(/flexobs/truth, /flexobs/truth/tip_pose) against the path, as
+:func:`flexobs_core.control.tracking_metrics`:
+
+- ``tip_tracking_rms_m``: RMS of |tip - path(t)| over the run;
+- ``tip_residual_vibration_rms_m``: RMS of the tip elastic displacement (mean removed) over the
+  last second (the settle time after the motion).
+
+Output: a summary (or ``--json``: keys ``open_loop``, ``closed_loop`` each with those two and
+more, ``residual_reduction_percent``, ``tracking_ratio``, ``png``), a PNG of both runs.
+Exit status 0 if both runs completed (whatever the numbers), 1 if a node failed, 2 on bad
+arguments, 130 on Ctrl-C.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+# the live demo's process tools and real-time set-up (nice, DDS queues) are the bringup's
+from flexobs_estimator.bringup import _NICE, Proc, _config, _dds_profile, _raise_priority  # noqa: E402
+
+
+def _tracebacks(text: str) -> list[str]:
+    lines = text.splitlines()
+    return [" | ".join(lines[i:i + 6]) for i, ln in enumerate(lines) if ln.startswith("Traceback")]
+
+
+class Recorder:
+    """Monitor: truth, tip pose, estimates and commands, taken raw by a subscription pump
+    (the rclpy executor cannot keep up with 500 Hz x several topics here) and decoded after."""
+
+    TOPICS = {"/flexobs/truth": "flexobs_msgs.msg.FlexState",
+              "/flexobs/truth/tip_pose": "geometry_msgs.msg.PoseStamped",
+              "/flexobs/state": "flexobs_msgs.msg.FlexState"}
+
+    def __init__(self, node):
+        import importlib
+
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Float64MultiArray
+
+        from flexobs_estimator.pump import SubscriptionPump
+        self.node = node
+        self._types = {t: getattr(importlib.import_module(p.rsplit(".", 1)[0]), p.rsplit(".", 1)[1])
+                       for t, p in self.TOPICS.items()}
+        rel = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+        self.raw: dict[str, list] = {t: [] for t in self.TOPICS}
+        self.cmds: list[tuple[int, bytes]] = []
+        self.pump = SubscriptionPump(node)
+        for t, ty in self._types.items():
+            self.pump.create_subscription(ty, t, self.raw[t].append, rel, raw=True)
+        self.pump.create_subscription(Float64MultiArray, "/flexobs/torque_commands",
+                                      lambda b: self.cmds.append((time.monotonic_ns(), b)), rel, raw=True)
+        self._measurement_subs = False
+
+    def subscribe_measurements(self):
+        """Counted by the plant's wait_for_subscribers: subscribe when the rest is ready.
+        (Raw, no-op callbacks in the executor's group: they only need to exist.)"""
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+
+        from flexobs_msgs.msg import CurvatureArray
+        be = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+        for t, ty in (("/flexobs/joint_angles", JointState), ("/flexobs/curvatures", CurvatureArray),
+                      ("/flexobs/measured_torques", JointState)):
+            # in the pump's group (never executed) but not pumped: they only need to exist
+            self.node.create_subscription(ty, t, lambda b: None, be, raw=True,
+                                          callback_group=self.pump.group)
+        self._measurement_subs = True
+
+    def start(self):
+        self.pump.start()
+
+    def stop(self):
+        self.pump.stop()
+
+    def decode(self):
+        from rclpy.serialization import deserialize_message
+        from std_msgs.msg import Float64MultiArray
+
+        def ns(h):
+            return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
+        dec = {t: [deserialize_message(b, self._types[t]) for b in self.raw[t]] for t in self.TOPICS}
+        self.truth = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec["/flexobs/truth"]}
+        self.tip = {ns(m.header): (m.pose.position.x, m.pose.position.y) for m in dec["/flexobs/truth/tip_pose"]}
+        self.est = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec["/flexobs/state"]}
+        self.commands = [(t, list(deserialize_message(b, Float64MultiArray).data)) for t, b in self.cmds]
+
+
+def analyse(rec: Recorder, ref, window: float = 1.0) -> dict:
+    """Metrics of one run from the truth, against the path (t = stamp - first stamp)."""
+    from flexobs_core.control import tracking_metrics
+    stamps = sorted(set(rec.truth) & set(rec.tip))
+    if len(stamps) < 10:
+        return {"samples": len(stamps)}
+    s0 = stamps[0]
+    t = np.array([(s - s0) * 1e-9 for s in stamps])
+    tip = np.array([rec.tip[s] for s in stamps])
+    el = np.array([rec.truth[s][1] for s in stamps])
+    path = np.array([ref.tip(x) for x in t])
+    out = tracking_metrics(t, tip, path, el, window=window)
+    est = [s for s in stamps if s in rec.est]
+    out.update({"samples": len(stamps), "samples_estimated": len(est),
+                "duration_s": float(t[-1])})
+    if est:
+        e = np.array([np.array(rec.est[s][1]) - np.array(rec.truth[s][1]) for s in est])
+        out["estimate_tip_elastic_rms_error_m"] = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    out["_series"] = {"t": t, "tip": tip, "path": path, "tip_elastic": el}
+    return out
+
+
+def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
+    """One run: estimator (+ controller) + plant as processes, this process records."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    py = sys.executable
+    dur = a.motion + a.settle
+    est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args",
+               "--params-file", str(a.estimator_params)]
+    plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(a.plant_params),
+                 "-p", f"input_mode:={'external' if closed else 'reference'}",
+                 "-p", f"motion_duration:={float(a.motion)}", "-p", f"duration:={float(dur)}",
+                 "-p", f"seed:={int(a.seed)}", "-p", "end_mode:=hold",
+                 "-p", "wait_for_subscribers:=2", "-p", f"wait_timeout:={float(a.startup_timeout)}"]
+    ctl_cmd = [py, "-m", "flexobs_controller.controller_node", "--ros-args",
+               "--params-file", str(a.controller_params), "-p", f"motion_duration:={float(a.motion)}",
+               "-p", f"nominal_settle:={float(a.settle)}",
+               "-p", f"estimator_params_file:={a.estimator_params}"]
+    procs: dict[str, Proc] = {}
+    errors: list[str] = []
+    ctx = rclpy.Context()
+    try:
+        procs["estimator"] = Proc(f"{name}_estimator", est_cmd, log_dir, env)
+        if closed:
+            procs["controller"] = Proc(f"{name}_controller", ctl_cmd, log_dir, env)
+        procs["plant"] = Proc(f"{name}_plant", plant_cmd, log_dir, env)
+        print(f"flexobs demo --closed-loop: {name}: started " + ", ".join(
+            f"{n} (pid {p.p.pid})" for n, p in procs.items()), file=sys.stderr, flush=True)
+        rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node(f"flexobs_demo_{name}", context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        rec = Recorder(node)
+        if not closed:
+            rec.subscribe_measurements()
+        rec.start()
+        t0 = time.monotonic()
+        subscribed = False
+        while STOP["sig"] is None:
+            ex.spin_once(timeout_sec=0.01)
+            dead = [n for n, p in procs.items() if not p.alive() and n != "plant"]
+            if dead:
+                errors.append(f"{name}: node(s) exited during the run: {', '.join(dead)}")
+                break
+            if not subscribed and closed:
+                # the controller subscribes once its nominal target is built: then let the
+                # plant start (it waits for the estimator and this monitor)
+                if (node.count_subscribers("/flexobs/state") >= 2
+                        and node.count_publishers("/flexobs/torque_commands") >= 1):
+                    rec.subscribe_measurements()
+                    subscribed = True
+            if not procs["plant"].alive():
+                break       # the plant stops itself after --motion + --settle
+            if time.monotonic() - t0 > a.startup_timeout + dur + 60:
+                errors.append(f"{name}: the run did not finish in time")
+                break
+        t_drain = time.monotonic() + 1.0
+        while time.monotonic() < t_drain:
+            ex.spin_once(timeout_sec=0.02)
+        if STOP["sig"] is not None:
+            errors.append("interrupted")
+    finally:
+        with contextlib.suppress(Exception):
+            rec.stop()
+        codes = {}
+        for n in ("plant", "controller", "estimator"):
+            if n in procs:
+                codes[n] = procs[n].stop()
+        with contextlib.suppress(Exception):
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    from flexobs_core.full_model import FullModel
+    from flexobs_core.trajectory import ReferenceMotion
+    ref = ReferenceMotion(FullModel(), duration=a.motion)
+    rec.decode()
+    res = analyse(rec, ref, window=min(1.0, a.settle) if a.settle > 0 else 1.0)
+    if closed:
+        c = rec.commands
+        res["commands"] = len(c)
+        res["nan_commands"] = sum(1 for _, d in c if not all(math.isfinite(x) for x in d))
+    res["nodes"] = {n: {"exit_code": codes.get(n), "log": str(p.log), "tracebacks": _tracebacks(p.text())}
+                    for n, p in procs.items()}
+    for n, d in res["nodes"].items():
+        if d["tracebacks"]:
+            errors.append(f"{name}: traceback in the {n} log")
+        if d["exit_code"] not in (0, None, -2, 130) and STOP["sig"] is None:
+            errors.append(f"{name}: {n} exited with {d['exit_code']}")
+    if res.get("samples", 0) < 10:
+        errors.append(f"{name}: no ground truth recorded")
+    res["errors"] = errors
+    return res
+
+
+STOP = {"sig": None}
+
+
+def plot(res: dict, path: Path, motion: float) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(3, 1, figsize=(9, 9.5), sharex=True)
+    for key, color, label in (("open_loop", "tab:gray", "open loop (rigid computed torques)"),
+                              ("closed_loop", "tab:blue", "closed loop on the estimate")):
+        s = res[key].get("_series")
+        if s is None:
+            continue
+        m = res[key]
+        err = np.linalg.norm(s["tip"] - s["path"], axis=1)
+        ax[0].plot(s["t"], 1e3 * err, color=color,
+                   label=f"{label}: RMS {1e3 * m['tip_tracking_rms_m']:.3f} mm")
+        ax[1].plot(s["t"], 1e6 * s["tip_elastic"][:, 0], color=color, lw=0.8,
+                   label=f"{label}")
+        ax[2].plot(s["t"], 1e6 * s["tip_elastic"][:, 1], color=color, lw=0.8,
+                   label=f"{label}: residual RMS (last 1 s) {1e6 * m['tip_residual_vibration_rms_m']:.1f} um")
+    ax[0].set_ylabel("|tip - path| [mm]")
+    ax[1].set_ylabel("tip elastic x [um]")
+    ax[2].set_ylabel("tip elastic y [um]")
+    ax[2].set_xlabel("time [s]")
+    for a_ in ax:
+        a_.axvline(motion, color="k", lw=0.6, ls="--")
+        a_.grid(alpha=0.3)
+        a_.legend(fontsize=8, loc="upper right")
+    # the residual vibration is ~100x smaller than the motion's deflection: inset zoom
+    for i in (1, 2):
+        ins = ax[i].inset_axes([0.58, 0.08, 0.4, 0.4])
+        for key, color in (("open_loop", "tab:gray"), ("closed_loop", "tab:blue")):
+            s = res[key].get("_series")
+            if s is not None:
+                k = s["t"] >= s["t"][-1] - 1.0
+                ins.plot(s["t"][k], 1e6 * s["tip_elastic"][k, i - 1], color=color, lw=0.7)
+        ins.set_title("last second", fontsize=7)
+        ins.tick_params(labelsize=6)
+    red = res.get("residual_reduction_percent")
+    fig.suptitle(f"flexobs: semicircle in {motion:g} s, closed loop on the estimate vs open loop"
+                 + (f" (residual vibration {red:+.0f} %)" if red is not None else ""), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="flexobs demo --closed-loop", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--motion", type=float, default=None,
+                    help="duration of the semicircle [s] (default: the controller file's motion_duration)")
+    ap.add_argument("--settle", type=float, default=1.0, help="seconds after the motion (default 1)")
+    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed of the plant (default 0)")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    ap.add_argument("--png", type=Path, help="figure (default <log dir>/closed_loop.png)")
+    ap.add_argument("--plant-params", type=Path, help="plant parameter file (default: shipped)")
+    ap.add_argument("--estimator-params", type=Path, help="estimator parameter file (default: shipped)")
+    ap.add_argument("--controller-params", type=Path, help="controller parameter file (default: shipped)")
+    ap.add_argument("--log-dir", type=Path, help="node logs (default log/demo/closed-loop-<time>)")
+    ap.add_argument("--startup-timeout", type=float, default=180.0,
+                    help="seconds to wait for the nodes before the plant starts anyway (default 180)")
+    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor")
+    ap.add_argument("--nice", type=int, default=-10,
+                    help="CPU priority (nice) of the nodes and the monitor (default -10, as the demo)")
+    ap.add_argument("--closed-only", action="store_true", help="skip the open-loop run")
+    a = ap.parse_args(argv)
+    a.plant_params = a.plant_params or _config("flexobs_plant", "plant.yaml")
+    a.estimator_params = a.estimator_params or _config("flexobs_estimator", "estimator.yaml")
+    a.controller_params = a.controller_params or _config("flexobs_controller", "controller.yaml")
+    for f in (a.plant_params, a.estimator_params, a.controller_params):
+        if not Path(f).is_file():
+            ap.error(f"parameter file not found: {f}")
+    if a.motion is None:
+        import yaml
+        doc = yaml.safe_load(Path(a.controller_params).read_text()) or {}
+        a.motion = float(next(iter(doc.values()), {}).get("ros__parameters", {}).get("motion_duration", 1.0))
+    if not (0.1 <= a.motion <= 60 and math.isfinite(a.motion)):
+        ap.error("--motion must be in [0.1, 60] s")
+    if not (0 <= a.settle <= 60):
+        ap.error("--settle must be in [0, 60] s")
+    if a.log_dir is None:
+        base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
+        a.log_dir = base / "demo" / time.strftime("closed-loop-%Y%m%d-%H%M%S")
+    a.log_dir.mkdir(parents=True, exist_ok=True)
+    if a.domain_id is not None and not (0 <= a.domain_id <= 232):
+        ap.error("--domain-id must be in 0..232 (Fast DDS port range)")
+    if not (-20 <= a.nice <= 19):
+        ap.error("--nice must be in -20..19")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        env.setdefault(v, "1")   # small matrices: BLAS threads only compete for the 2 cores
+    if a.domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(a.domain_id)
+        os.environ["ROS_DOMAIN_ID"] = str(a.domain_id)
+    _NICE["value"] = a.nice
+    if a.nice and not _raise_priority(a.nice):
+        print(f"flexobs demo --closed-loop: warning: cannot set nice {a.nice}: normal priority",
+              file=sys.stderr)
+    profile = _dds_profile(a.log_dir)
+    if profile:
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile   # the monitor's participant
+
+    def on_signal(sig, _frame):
+        STOP["sig"] = sig
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    res: dict = {"motion_duration_s": a.motion, "settle_s": a.settle, "seed": a.seed,
+                 "log_dir": str(a.log_dir)}
+    res["closed_loop"] = run_once("closed_loop", True, a, env, a.log_dir)
+    if not a.closed_only and STOP["sig"] is None:
+        res["open_loop"] = run_once("open_loop", False, a, env, a.log_dir)
+    else:
+        res["open_loop"] = {}
+    errors = res["closed_loop"].get("errors", []) + res["open_loop"].get("errors", [])
+    o, c = res["open_loop"], res["closed_loop"]
+    if "tip_residual_vibration_rms_m" in o and "tip_residual_vibration_rms_m" in c:
+        res["residual_reduction_percent"] = 100.0 * (1 - c["tip_residual_vibration_rms_m"]
+                                                     / o["tip_residual_vibration_rms_m"])
+        res["tracking_ratio"] = c["tip_tracking_rms_m"] / o["tip_tracking_rms_m"]
+    if "_series" in c:
+        a.png = a.png or (a.log_dir / "closed_loop.png")
+        plot(res, a.png, a.motion)
+        res["png"] = str(a.png)
+    for k in ("open_loop", "closed_loop"):
+        res[k].pop("_series", None)
+    res["errors"] = errors
+    summary = _summary(res)
+    if a.json:
+        print(json.dumps(res, indent=2, default=float))
+        print(summary, file=sys.stderr)
+    else:
+        print(summary)
+    if STOP["sig"] is not None:
+        return 130
+    return 1 if errors else 0
+
+
+def _summary(res: dict) -> str:
+    lines = [f"flexobs demo --closed-loop: semicircle {res['motion_duration_s']:g} s + settle "
+             f"{res['settle_s']:g} s, seed {res['seed']}"]
+    for k in ("open_loop", "closed_loop"):
+        m = res.get(k, {})
+        if "tip_tracking_rms_m" in m:
+            lines.append(f"  {k:12s} tip tracking RMS {1e3 * m['tip_tracking_rms_m']:.3f} mm (max "
+                         f"{1e3 * m['tip_tracking_max_m']:.3f}), residual vibration RMS "
+                         f"{1e6 * m['tip_residual_vibration_rms_m']:.1f} um, samples {m['samples']}")
+    if "residual_reduction_percent" in res:
+        lines.append(f"  residual vibration {res['residual_reduction_percent']:+.1f} % reduction, tracking "
+                     f"x{res['tracking_ratio']:.2f} of open loop")
+    if res.get("png"):
+        lines.append(f"  figure {res['png']}")
+    if res.get("errors"):
+        lines.append("  FAILED: " + "; ".join(res["errors"]))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -77,12 +77,10 @@
     stale_timeout: 0.05
     # period of the staleness check and of the NaN commands while stale [s] [range 0.001 .. 10]
     watchdog_period: 0.01
-    # also treat estimates whose stamp is older than stale_timeout on this node's clock as stale
-    # (off: a simulated plant that falls behind the wall clock stamps its samples late; staleness
-    # is by receive time)
-    check_stamp_age: false
-    # latency compensation never assumes more than this many samples (a plant behind the wall
-    # clock makes stamp ages meaningless) [range 1 .. 100]
-    max_latency_samples: 3
+    # an estimate whose stamp is older than this on arrival (node clock) is not used: the loop
+    # cannot be compensated for more [s]; 0 = off [range 0 .. 60]
+    max_estimate_age: 0.02
+    # latency compensation never assumes more than this many samples [range 1 .. 1000]
+    max_latency_samples: 10
     # the motion starts this long after the first estimate's stamp [s] [range 0 .. 3600]
     start_delay: 0.0

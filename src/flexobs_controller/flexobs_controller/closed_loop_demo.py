@@ -224,6 +224,54 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
 STOP = {"sig": None}
 
 
+def run_offline(a) -> dict:
+    """Both runs without ROS: controller parameters from the controller file, the estimator's
+    from its file (as the nodes would read them)."""
+    import yaml
+
+    from flexobs_core.control import ControllerGains, TrackingController, closed_loop_run
+    from flexobs_core.estimation import EstimatorConfig, make_core_observer
+    from flexobs_core.full_model import FullModel
+    from flexobs_core.trajectory import ReferenceMotion
+
+    def params(path):
+        out: dict = {}
+        for v in (yaml.safe_load(Path(path).read_text()) or {}).values():
+            if isinstance(v, dict):
+                out.update(v.get("ros__parameters", {}) or {})
+        return out
+    cp, ep = params(a.controller_params), params(a.estimator_params)
+    known = set(ControllerGains().to_dict())
+    kw = {k: v for k, v in cp.items() if k in known}
+    kw.update(sample_dt=cp.get("sample_period", 2e-3), nominal_settle=a.settle)
+    gains = ControllerGains(**kw)
+    ecfg = EstimatorConfig.from_dict({k: v for k, v in ep.items() if k in {f for f in EstimatorConfig().__dict__}})
+    model = FullModel(cp.get("mechanism") or None)
+    ref = ReferenceMotion(model, radius=cp.get("motion_radius", 0.15), duration=a.motion)
+    obs = make_core_observer(ecfg)
+    ctl = TrackingController(model, ref, gains, observer=make_core_observer(ecfg), modal_model=obs.model)
+    closed = closed_loop_run(ctl, obs, FullModel(cp.get("mechanism") or None), a.motion, settle=a.settle,
+                             seed=a.seed, delay=a.delay)
+    out = {"closed_loop": _offline_result(closed, commands=len(closed["t"]), saturated=ctl.n_saturated),
+           "delay_samples": a.delay}
+    if not a.closed_only:
+        open_ = closed_loop_run(None, make_core_observer(ecfg), FullModel(cp.get("mechanism") or None),
+                                a.motion, settle=a.settle, seed=a.seed, closed=False, ref=ref)
+        out["open_loop"] = _offline_result(open_)
+    else:
+        out["open_loop"] = {}
+    return out
+
+
+def _offline_result(r: dict, **extra) -> dict:
+    keys = ("tip_tracking_rms_m", "tip_tracking_max_m", "tip_residual_vibration_rms_m",
+            "tip_residual_elastic_rms_m")
+    out = {k: r[k] for k in keys}
+    out.update(samples=len(r["t"]), duration_s=float(r["t"][-1]), errors=[], **extra)
+    out["_series"] = {"t": r["t"], "tip": r["tip"], "path": r["tip_ref"], "tip_elastic": r["tip_elastic"]}
+    return out
+
+
 def plot(res: dict, path: Path, motion: float) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -262,7 +310,7 @@ def plot(res: dict, path: Path, motion: float) -> None:
         ins.tick_params(labelsize=6)
     red = res.get("residual_reduction_percent")
     fig.suptitle(f"flexobs: semicircle in {motion:g} s, closed loop on the estimate vs open loop"
-                 + (f" (residual vibration {red:+.0f} %)" if red is not None else ""), fontsize=10)
+                 + (f" (residual vibration {-red:+.0f} %)" if red is not None else ""), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -286,6 +334,12 @@ def main(argv=None) -> int:
     ap.add_argument("--nice", type=int, default=-10,
                     help="CPU priority (nice) of the nodes and the monitor (default -10, as the demo)")
     ap.add_argument("--closed-only", action="store_true", help="skip the open-loop run")
+    ap.add_argument("--offline", action="store_true",
+                    help="no ROS: the same plant, observer and controller stepped in one process "
+                    "(flexobs_core.control.closed_loop_run; deterministic)")
+    ap.add_argument("--delay", type=int, default=1,
+                    help="--offline: samples between an estimate and the command acting (default 1, "
+                    "the plant node's minimum)")
     a = ap.parse_args(argv)
     a.plant_params = a.plant_params or _config("flexobs_plant", "plant.yaml")
     a.estimator_params = a.estimator_params or _config("flexobs_estimator", "estimator.yaml")
@@ -330,12 +384,15 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
 
     res: dict = {"motion_duration_s": a.motion, "settle_s": a.settle, "seed": a.seed,
-                 "log_dir": str(a.log_dir)}
-    res["closed_loop"] = run_once("closed_loop", True, a, env, a.log_dir)
-    if not a.closed_only and STOP["sig"] is None:
-        res["open_loop"] = run_once("open_loop", False, a, env, a.log_dir)
+                 "log_dir": str(a.log_dir), "mode": "offline" if a.offline else "ros"}
+    if a.offline:
+        res.update(run_offline(a))
     else:
-        res["open_loop"] = {}
+        res["closed_loop"] = run_once("closed_loop", True, a, env, a.log_dir)
+        if not a.closed_only and STOP["sig"] is None:
+            res["open_loop"] = run_once("open_loop", False, a, env, a.log_dir)
+        else:
+            res["open_loop"] = {}
     errors = res["closed_loop"].get("errors", []) + res["open_loop"].get("errors", [])
     o, c = res["open_loop"], res["closed_loop"]
     if "tip_residual_vibration_rms_m" in o and "tip_residual_vibration_rms_m" in c:

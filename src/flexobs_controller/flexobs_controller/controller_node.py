@@ -15,9 +15,12 @@ compensation + active damping of the estimated tip elastic velocity, saturation)
 A command is computed when both estimates of one stamp have arrived (the estimator publishes
 them together).  Trajectory time is the estimate stamp minus the stamp of the first estimate
 (or ``start_delay`` later).  Stale estimates: a watchdog timer (``watchdog_period``) publishes
-NaN for every actuator whenever the newest estimate was received more than ``stale_timeout``
-ago (wall clock), or its stamp is older than that on the node's clock (``check_stamp_age``),
-and keeps doing so until fresh estimates arrive (the controller's filters restart then).
+NaN for every actuator whenever no usable estimate was received for ``stale_timeout`` (wall
+clock), and keeps doing so until fresh estimates arrive (the controller's filters restart
+then).  An estimate whose stamp is already older than ``max_estimate_age`` on arrival is not
+used (a loop that late cannot be compensated: commanding on it would destabilise the plant).
+Latency: each command is computed for the plant sample at which it will act (the plant
+latches the newest command when it publishes a sample), from the estimate's age on arrival.
 """
 from __future__ import annotations
 
@@ -116,11 +119,11 @@ def _specs():
              1e-3, 60.0),
         Spec("watchdog_period", 0.01, "period of the staleness check and of the NaN commands "
              "while stale [s]", 1e-3, 10.0),
-        Spec("check_stamp_age", False, "also treat estimates whose stamp is older than "
-             "stale_timeout on this node's clock as stale (off: a simulated plant that falls "
-             "behind the wall clock stamps its samples late; staleness is by receive time)"),
-        Spec("max_latency_samples", 3, "latency compensation never assumes more than this many "
-             "samples (a plant behind the wall clock makes stamp ages meaningless)", 1, 100),
+        Spec("max_estimate_age", 0.02, "an estimate whose stamp is older than this on arrival "
+             "(node clock) is not used: the loop cannot be compensated for more [s]; 0 = off",
+             0.0, 60.0),
+        Spec("max_latency_samples", 10, "latency compensation never assumes more than this many "
+             "samples", 1, 1000),
         Spec("start_delay", 0.0, "the motion starts this long after the first estimate's stamp "
              "[s]", 0.0, 3600.0),
     )
@@ -295,9 +298,8 @@ class ControllerNode(Node):
         return T * min(max(1, math.ceil(lag / T - 1e-9)), self.p["max_latency_samples"])
 
     def _too_old(self, stamp: int) -> bool:
-        if not self.p["check_stamp_age"]:
-            return False
-        return (self.get_clock().now().nanoseconds - stamp) * 1e-9 > self.p["stale_timeout"]
+        lim = self.p["max_estimate_age"]
+        return lim > 0 and (self.get_clock().now().nanoseconds - stamp) * 1e-9 > lim
 
     # ------------------------------------------------------------------ outputs
     def _publish(self, tau) -> None:

@@ -135,7 +135,7 @@ def test_silent_before_the_first_estimate(ctx):
 
 
 def test_old_stamps_are_stale(ctx):
-    rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01, check_stamp_age=True)
+    rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01, max_estimate_age=0.05)
     try:
         rig.wait_matched()
         clock = rig.t.get_clock()

@@ -1,0 +1,61 @@
+"""`./flexobs demo --closed-loop` (issue 9): the JSON contract, offline and live over ROS.
+
+Offline (no ROS, deterministic): keys `open_loop` / `closed_loop` with the two metrics, the
+figure written.  Live (slow): plant + estimator + controller, then the open loop, each for the
+whole motion + settle; the controller commanded and both runs recorded every sample (the
+numbers depend on the machine keeping real time, so they are reported, not asserted here:
+the acceptance numbers are the offline test in src/flexobs_core/test/test_control.py).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = ("tip_tracking_rms_m", "tip_residual_vibration_rms_m")
+
+
+def _run(args, tmp_path, timeout):
+    env = dict(os.environ)
+    r = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--closed-loop", "--json",
+                        "--log-dir", str(tmp_path / "logs"), "--png", str(tmp_path / "cl.png"), *args],
+                       capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+    return r
+
+
+def test_offline_closed_loop_json_and_figure(tmp_path):
+    r = _run(["--offline", "--motion", "1.0", "--settle", "1.0"], tmp_path, 600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout)
+    for k in ("open_loop", "closed_loop"):
+        for m in KEYS:
+            assert res[k][m] > 0, (k, m)
+        assert res[k]["samples"] == 1001
+    assert res["residual_reduction_percent"] >= 50.0
+    assert (tmp_path / "cl.png").stat().st_size > 10_000
+    assert "open_loop" in r.stderr and "closed_loop" in r.stderr   # the summary
+
+
+def test_bad_arguments_exit_2(tmp_path):
+    r = _run(["--motion", "-1"], tmp_path, 120)
+    assert r.returncode == 2 and "--motion" in r.stderr
+
+
+@pytest.mark.slow
+def test_live_closed_loop_over_ros(tmp_path):
+    domain = 60 + os.getpid() % 40
+    r = _run(["--motion", "1.0", "--settle", "0.5", "--domain-id", str(domain)], tmp_path, 900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout)
+    for k in ("open_loop", "closed_loop"):
+        assert res[k]["samples"] == 751, (k, res[k]["samples"])
+        for m in KEYS:
+            assert res[k][m] > 0
+    assert res["closed_loop"]["commands"] > 100
+    assert res["open_loop"]["tip_tracking_rms_m"] < 1e-3           # the plant's own reference
+    print(json.dumps({k: {m: res[k][m] for m in KEYS} for k in ("open_loop", "closed_loop")}))

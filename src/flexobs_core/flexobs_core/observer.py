@@ -47,6 +47,8 @@ class ObserverConfig:
     gate: float | None = None      # Mahalanobis (NIS) gate, None = off
     max_gap: float = 0.1           # a gap longer than this [s] is "stale": reset needed
     torque_filter_hz: float = 0.0  # first-order low-pass of the measured torques, 0 = off (paper)
+    jacobian_refresh: int = 5      # recompute the configuration (q) columns of A and D every N
+    #                                intervals (1 = every interval); see Observer.jacobian
 
 
 def _rk4_poly(Ah: np.ndarray) -> np.ndarray:
@@ -119,6 +121,10 @@ class Observer:
                                         gate_threshold=cfg.gate)
         self.t = None
         self._curv_key, self._curv_val = None, None
+        self._Aq = self._Dq = None
+        self._n_jac = self._n_gjac = 0
+        if int(cfg.jacobian_refresh) < 1:
+            raise ValueError(f"jacobian_refresh must be >= 1, got {cfg.jacobian_refresh}")
         self.n_stale = 0
         self.n_out_of_order = 0
 
@@ -132,6 +138,8 @@ class Observer:
                    np.full(self.r, cfg.p0_rate)]
         self.ekf.reset(z, np.diag(sd**2))
         self.t = float(t)
+        self._Aq = self._Dq = None
+        self._n_jac = self._n_gjac = 0
         self._tau_f = None
 
     # ---------------------------------------------------------------- model
@@ -174,11 +182,16 @@ class Observer:
             Ck = self.model.matrices(q, qd + e)[1] - C
             rhs[:, k] = Ck @ pd
         A[r:, r:r + nq] -= np.linalg.solve(M, rhs)
-        for c in range(nq):
-            h = 1e-7 * max(1.0, abs(z[c]))
-            zp = z.copy()
-            zp[c] += h
-            A[:, c] = (self.f(zp, tau) - f0) / h
+        if self._Aq is None or self._n_jac % self.cfg.jacobian_refresh == 0:
+            Aq = np.empty((self.nz, nq))
+            for c in range(nq):
+                h = 1e-7 * max(1.0, abs(z[c]))
+                zp = z.copy()
+                zp[c] += h
+                Aq[:, c] = (self.f(zp, tau) - f0) / h
+            self._Aq = Aq
+        A[:, :nq] = self._Aq
+        self._n_jac += 1
         return A
 
     def _curv(self, q):
@@ -200,6 +213,11 @@ class Observer:
         na = len(self.angle_idx)
         D[np.arange(na), self.angle_idx] = 1.0
         D[na:, : self.r] = self._curv(q)
+        if self._Dq is not None and self._n_gjac % self.cfg.jacobian_refresh != 0:
+            D[na:, : self.n_q] = self._Dq  # slow configuration part (dC/dq p), see jacobian()
+            self._n_gjac += 1
+            return D
+        self._n_gjac += 1
         for c in range(self.n_q):
             e = 1e-6
             pp, pm = p.copy(), p.copy()
@@ -207,6 +225,7 @@ class Observer:
             pm[c] -= e
             D[na:, c] = (self.model.curvature_matrix(pp[: self.n_q]) @ pp
                          - self.model.curvature_matrix(pm[: self.n_q]) @ pm) / (2 * e)
+        self._Dq = D[na:, : self.n_q].copy()
         return D
 
     # ---------------------------------------------------------------- filter

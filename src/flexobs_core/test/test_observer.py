@@ -31,7 +31,7 @@ def _moving_state(obs, rng):
 
 
 def test_jacobians_of_f_and_g_match_finite_differences(reduced):
-    obs = Observer(reduced)
+    obs = Observer(reduced, ObserverConfig(jacobian_refresh=1))
     rng = np.random.default_rng(0)
     z = _moving_state(obs, rng)
     tau = np.array([0.2, -0.3, 1e-3])
@@ -41,6 +41,9 @@ def test_jacobians_of_f_and_g_match_finite_differences(reduced):
     D = obs.g_jac(z)
     D_fd = numerical_jacobian(lambda x, u: obs.g(x), z, None)
     assert np.max(np.abs(D - D_fd)) < 1e-6 * np.max(np.abs(D_fd))
+    # the q columns are the small, slow part that jacobian_refresh > 1 reuses: they are
+    # nonzero (they matter), and orders of magnitude below the structural terms
+    assert 0 < np.max(np.abs(A_fd[:, : obs.n_q])) < 1e-3 * np.max(np.abs(A_fd))
 
 
 def test_rk4_predictor_is_stable_for_the_reduced_model(reduced):

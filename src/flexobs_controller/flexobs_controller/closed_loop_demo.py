@@ -135,8 +135,10 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
 
     py = sys.executable
     dur = a.motion + a.settle
+    # the controller needs no covariance: 400 doubles less to serialise per sample, for
+    # the estimator and the controller (the closed loop is on the critical path)
     est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args",
-               "--params-file", str(a.estimator_params)]
+               "--params-file", str(a.estimator_params), "-p", "publish_covariance:=false"]
     plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(a.plant_params),
                  "-p", f"input_mode:={'external' if closed else 'reference'}",
                  "-p", f"motion_duration:={float(a.motion)}", "-p", f"duration:={float(dur)}",
@@ -208,6 +210,10 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
         c = rec.commands
         res["commands"] = len(c)
         res["nan_commands"] = sum(1 for _, d in c if not all(math.isfinite(x) for x in d))
+        if not c or res["nan_commands"] > 0.05 * len(c):
+            errors.append(f"{name}: the loop did not keep real time: {res['nan_commands']} of {len(c)} "
+                          "commands NaN (estimates stale or older than the controller's "
+                          "max_estimate_age; see the controller log's summary and the plant's lateness)")
     res["nodes"] = {n: {"exit_code": codes.get(n), "log": str(p.log), "tracebacks": _tracebacks(p.text())}
                     for n, p in procs.items()}
     for n, d in res["nodes"].items():

@@ -140,11 +140,16 @@ class ModalDamper:
         self.r, self.n_q = model.r, model.n_q
         self._q = None
 
+    #: the mode shape and the rigid projection are refreshed when q moved by more than this
+    #: [rad] (they vary on the configuration's scale: 5 mrad changes the 13 Hz mode's
+    #: frequency by ~1e-4 relative; refreshing every sample costs a third of the law's time)
+    refresh_rad = 5e-3
+
     def _shape(self, q, qd):
         from scipy.linalg import eigh
-        if self._q is not None and np.max(np.abs(q - self._q)) < 1e-3:
+        if self._q is not None and np.max(np.abs(q - self._q)) < self.refresh_rad:
             return self._cache
-        M, _, K, F = self.model.matrices(q, qd)
+        M, _, K, F = self.model.matrices(q, np.zeros_like(q))
         w2, V = eigh(K, M)
         k = self.n_q + self.mode - 1          # the first n_q are the rigid (zero) modes
         phi = V[:, k]
@@ -153,6 +158,8 @@ class ModalDamper:
         # (an even split puts most of it on motor 3, whose link is ~100 x lighter, and swings it)
         W = np.diag(M)[: self.n_q] if self.weighted else np.ones(self.n_q)
         alloc = W * b / float(b @ (W * b))
+        nq = self.n_q
+        self._rigid = np.linalg.solve(M[:nq, :nq], M[:nq, :])
         self._q, self._cache = q.copy(), (phi @ M, float(np.sqrt(max(w2[k], 0.0))), alloc)
         return self._cache
 
@@ -162,9 +169,8 @@ class ModalDamper:
         The elastic modes are M~-orthogonal to the rigid directions, so q_r carries none of
         their motion: a PD on it cannot pump them whatever the latency (a PD on the ERLS q
         does: the hubs move with every mode)."""
-        M, _, _, _ = self.model.matrices(np.asarray(q, float), np.asarray(qd, float))
-        nq = self.n_q
-        A = np.linalg.solve(M[:nq, :nq], M[:nq, :])
+        self._shape(np.asarray(q, float), np.asarray(qd, float))
+        A = self._rigid
         return A @ p, A @ p_dot
 
     def modal_state(self, q, qd, p, p_dot):

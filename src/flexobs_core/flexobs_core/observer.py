@@ -121,8 +121,7 @@ class Observer:
                                         gate_threshold=cfg.gate)
         self.t = None
         self._curv_key, self._curv_val = None, None
-        self._Aq = self._Dq = None
-        self._n_jac = self._n_gjac = 0
+        self._Aq = self._Dq = self._Aq_t = self._Dq_t = None
         if int(cfg.jacobian_refresh) < 1:
             raise ValueError(f"jacobian_refresh must be >= 1, got {cfg.jacobian_refresh}")
         self.n_stale = 0
@@ -138,8 +137,7 @@ class Observer:
                    np.full(self.r, cfg.p0_rate)]
         self.ekf.reset(z, np.diag(sd**2))
         self.t = float(t)
-        self._Aq = self._Dq = None
-        self._n_jac = self._n_gjac = 0
+        self._Aq = self._Dq = self._Aq_t = self._Dq_t = None
         self._tau_f = None
 
     # ---------------------------------------------------------------- model
@@ -182,7 +180,7 @@ class Observer:
             Ck = self.model.matrices(q, qd + e)[1] - C
             rhs[:, k] = Ck @ pd
         A[r:, r:r + nq] -= np.linalg.solve(M, rhs)
-        if self._Aq is None or self._n_jac % self.cfg.jacobian_refresh == 0:
+        if self._refresh_due("_Aq_t"):
             Aq = np.empty((self.nz, nq))
             for c in range(nq):
                 h = 1e-7 * max(1.0, abs(z[c]))
@@ -191,8 +189,19 @@ class Observer:
                 Aq[:, c] = (self.f(zp, tau) - f0) / h
             self._Aq = Aq
         A[:, :nq] = self._Aq
-        self._n_jac += 1
         return A
+
+    def _refresh_due(self, attr: str) -> bool:
+        """True every ``jacobian_refresh`` intervals, keyed on the filter time (not on a call
+        count, so a prediction made ahead and then redone from the same start reuses it)."""
+        if self.cfg.jacobian_refresh <= 1 or self.t is None:
+            return True
+        t = self.t
+        last = getattr(self, attr)
+        if last is None or t >= last + (self.cfg.jacobian_refresh - 0.5) * self.cfg.dt or t < last:
+            setattr(self, attr, t)
+            return True
+        return False
 
     def _curv(self, q):
         """curvature_matrix(q), memoised on the last q (g and its Jacobian share it)."""
@@ -213,11 +222,9 @@ class Observer:
         na = len(self.angle_idx)
         D[np.arange(na), self.angle_idx] = 1.0
         D[na:, : self.r] = self._curv(q)
-        if self._Dq is not None and self._n_gjac % self.cfg.jacobian_refresh != 0:
+        if self._Dq is not None and not self._refresh_due("_Dq_t"):
             D[na:, : self.n_q] = self._Dq  # slow configuration part (dC/dq p), see jacobian()
-            self._n_gjac += 1
             return D
-        self._n_gjac += 1
         for c in range(self.n_q):
             e = 1e-6
             pp, pm = p.copy(), p.copy()

@@ -197,9 +197,7 @@ def test_closed_loop_halves_the_residual_vibration(acceptance_runs):
     assert closed["tip_tracking_max_m"] < 3 * open_["tip_tracking_max_m"]   # and stays on the path
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 9): the estimate's own rigid-coordinate error "
-                   "(~0.9 mrad RMS, ~0.33 mm at the tip, mostly below 1 Hz) is as large as the open "
-                   "loop's tip error at 1 s (0.34 mm); a loop closed on it tracks to ~0.47-0.50 mm")
-def test_closed_loop_tracks_better_than_open_loop(acceptance_runs):
-    open_, closed = acceptance_runs
-    assert closed["tip_tracking_rms_m"] < open_["tip_tracking_rms_m"]
+# Issue 9's second acceptance, tracking below open loop, is NOT met (closed 0.49 mm vs open
+# 0.34 mm at 1 s): the estimate's own joint-angle error (~0.9 mrad RMS, mostly below 1 Hz, ~0.33 mm
+# at the tip) is as large as the open loop's tip error. It is left open in the issue, not hidden
+# behind a test marked to fail.

@@ -15,6 +15,7 @@
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>flexobs_core</exec_depend>
+  <exec_depend>flexobs_ros</exec_depend>
   <exec_depend>flexobs_msgs</exec_depend>
   <exec_depend>flexobs_estimator</exec_depend>
   <exec_depend>flexobs_plant</exec_depend>

@@ -14,6 +14,7 @@
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>flexobs_core</exec_depend>
+  <exec_depend>flexobs_ros</exec_depend>
   <exec_depend>flexobs_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>

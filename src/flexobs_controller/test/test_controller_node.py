@@ -20,8 +20,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexobs_controller.controller_node import ControllerNode, _specs
-from flexobs_controller.params import ParameterError
 from flexobs_msgs.msg import FlexState
+from flexobs_ros.params import ParameterError
 
 DOMAIN = 100 + os.getpid() % 50
 Q0 = None
@@ -199,8 +199,3 @@ def test_every_parameter_documented_in_the_shipped_yaml():
             assert (v == pytest.approx(s.default)) if isinstance(s.default, (float, list)) \
                 else v == s.default, s.name
 
-
-def test_params_helper_is_the_plant_copy():
-    here = Path(__file__).resolve().parents[1] / "flexobs_controller" / "params.py"
-    plant = Path(__file__).resolve().parents[2] / "flexobs_plant" / "flexobs_plant" / "params.py"
-    assert here.read_text() == plant.read_text()

@@ -34,9 +34,9 @@ from std_srvs.srv import Trigger
 
 from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
+from flexobs_ros.params import ParameterError, Spec, declare_all
 
 from .cdr import CdrError, StampedArrays
-from .params import ParameterError, Spec, declare_all
 from .pump import SubscriptionPump
 
 _D = EstimatorConfig()

@@ -23,8 +23,8 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from flexobs_estimator.estimator_node import PARAMS, EstimatorNode
-from flexobs_estimator.params import ParameterError
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
+from flexobs_ros.params import ParameterError
 
 DOMAIN = 100 + os.getpid() % 50
 WAIT_S = 60.0
@@ -74,11 +74,6 @@ def test_shipped_yaml_documents_every_parameter():
         v = shipped[s.name]
         assert (v == pytest.approx(s.default)) if isinstance(s.default, float) else v == s.default, s.name
 
-
-def test_params_helper_is_the_plant_copy():
-    here = Path(__file__).resolve().parents[1] / "flexobs_estimator" / "params.py"
-    plant = Path(__file__).resolve().parents[2] / "flexobs_plant" / "flexobs_plant" / "params.py"
-    assert here.read_text() == plant.read_text()
 
 
 class Rig:

@@ -37,9 +37,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexobs_msgs.msg import CurvatureArray, FlexState
+from flexobs_ros.params import ParameterError, Spec, declare_all
 
 from . import sim_worker
-from .params import ParameterError, Spec, declare_all
 
 SENSOR_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
                         depth=10)

@@ -22,8 +22,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexobs_msgs.msg import CurvatureArray, FlexState
-from flexobs_plant.params import ParameterError
 from flexobs_plant.plant_node import PARAMS, PlantNode
+from flexobs_ros.params import ParameterError
 
 DOMAIN = 150 + os.getpid() % 50
 WAIT_S = 90.0   # generous: spawning the simulation process takes seconds on a loaded machine

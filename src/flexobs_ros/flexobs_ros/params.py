@@ -1,5 +1,5 @@
-"""Declaring validated, documented ROS parameters (flexobs_plant and flexobs_estimator each
-ship this same file, so that neither package depends on the other; a test keeps them equal).
+"""Declaring validated, documented ROS parameters (shared by the plant, estimator and
+controller nodes).
 
 ``declare_all(node, SPECS)`` declares every parameter read-only with a ParameterDescriptor
 (description, range, allowed values) and returns their values as a dict; any bad value

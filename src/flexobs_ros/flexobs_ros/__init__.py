@@ -1,0 +1,1 @@
+"""ROS helpers shared by the flexobs nodes (plant, estimator, controller)."""

@@ -233,7 +233,10 @@ def test_play_timing_and_counts(recorded, tmp_path, domain, rate):
     assert rc == 0, err
     assert json.loads(out)["published"] == dict.fromkeys(topics, N)
     for topic, arrivals in lst.got.items():
-        assert len(arrivals) == N, f"{topic}: got {len(arrivals)} of {N}"
+        if topic == "/flexobs/state":   # reliable (as recorded): every message arrives
+            assert len(arrivals) == N, f"{topic}: got {len(arrivals)} of {N}"
+        else:   # best effort (the sensor QoS, as recorded): DDS may drop a rare sample
+            assert N - max(2, N // 200) <= len(arrivals) <= N, f"{topic}: got {len(arrivals)} of {N}"
         span = arrivals[-1] - arrivals[0]
         want = (N - 1) / RATE / rate
         assert abs(span - want) < 0.1 * want + 0.05, f"{topic}: span {span:.3f} s, want {want:.3f}"

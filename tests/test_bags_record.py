@@ -179,11 +179,12 @@ class _Listener:
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         self.got: dict[str, list[float]] = {t: [] for t in topics}
-        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
         for topic, typename in topics.items():
+            # match the publisher: best effort for the sensor topics, reliable for the outputs
+            rel = ReliabilityPolicy.BEST_EFFORT if topic in SENSOR else ReliabilityPolicy.RELIABLE
             self.node.create_subscription(rclpy_class(typename), topic,
                                           lambda _m, t=topic: self.got[t].append(time.monotonic()),
-                                          qos, raw=True)
+                                          QoSProfile(depth=1000, reliability=rel), raw=True)
         self.clock: list[int] = []
         if clock:
             from rosgraph_msgs.msg import Clock
@@ -233,7 +234,7 @@ def test_play_timing_and_counts(recorded, tmp_path, domain, rate):
     assert rc == 0, err
     assert json.loads(out)["published"] == dict.fromkeys(topics, N)
     for topic, arrivals in lst.got.items():
-        if topic == "/flexobs/state":   # reliable (as recorded): every message arrives
+        if topic not in SENSOR:   # reliable (as recorded): every message arrives
             assert len(arrivals) == N, f"{topic}: got {len(arrivals)} of {N}"
         else:   # best effort (the sensor QoS, as recorded): DDS may drop a rare sample
             assert N - max(2, N // 200) <= len(arrivals) <= N, f"{topic}: got {len(arrivals)} of {N}"

@@ -31,14 +31,13 @@ class KinematicsError(RuntimeError):
 
 @dataclass
 class KinState:
-    """Rigid kinematic state at q: z, Z = dz/dq, S = db/dq and the factor of Phi_z."""
+    """Rigid kinematic state at q: z, Z = dz/dq, S = db/dq and Phi_z."""
 
     q: np.ndarray
     z: np.ndarray
     Z: np.ndarray
     S: np.ndarray
     Phi_z: np.ndarray
-    cond: float
 
 
 class Kinematics:
@@ -225,7 +224,7 @@ class Kinematics:
             Pz = self.jacobian(z)
             Z = np.linalg.solve(Pz, self.E)
             S = self.D(z) @ Z
-        st = KinState(q.copy(), z, Z, S, Pz, 0.0)
+        st = KinState(q.copy(), z, Z, S, Pz)
         self._last, self._last_key = st, key
         return st
 

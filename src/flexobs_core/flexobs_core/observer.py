@@ -73,9 +73,6 @@ class _FullAsReduced:
         C = self.full.curvature_matrix(q)
         return np.hstack([np.zeros((C.shape[0], self.n_q)), C])
 
-    def expand(self, p):
-        return p
-
     def max_frequency_hz(self):
         return float(self.full.modes()[0][-1])
 

@@ -105,7 +105,8 @@ class ReferenceMotion:
         self.t = np.linspace(0.0, duration, n)
         nq = model.n_q
         Q, Qd, Qdd, Tau = (np.zeros((n, nq)) for _ in range(4))
-        self.cond = np.zeros(n)
+        self.cond_task = np.zeros(n)     # condition number of the task Jacobian [J_tip; e_hold]
+        self.cond_closure = np.zeros(n)  # condition number of the loop-closure Jacobian Phi_z
         # march backwards from the apex to the start, then forward: stays on the q* branch
         order = list(range(n // 2, -1, -1)) + list(range(n // 2 + 1, n))
         q = self.q_star.copy()
@@ -116,7 +117,7 @@ class ReferenceMotion:
             q = inverse_kinematics(model, p, self.hold_value, hold, q)
             st, J = tip_jacobian(model, q)
             Jt = np.vstack([J, np.eye(nq)[hold]])
-            self.cond[k] = np.linalg.cond(Jt) * np.linalg.cond(st.Phi_z) / 1e3
+            self.cond_task[k], self.cond_closure[k] = np.linalg.cond(Jt), np.linalg.cond(st.Phi_z)
             qd = np.linalg.solve(Jt, np.r_[v, 0.0])
             st = model.kin.state(q)
             qdd = np.linalg.solve(Jt, np.r_[a - tip_convective(model, st, qd), 0.0])

@@ -205,13 +205,18 @@ def test_demo_record_option(tmp_path):
     assert bag.is_dir(), f"demo exit {res.returncode}, no bag:\n{res.stderr[-3000:]}"
     meta = __import__("yaml").safe_load((bag / "metadata.yaml").read_text())
     rec = json.loads(meta["rosbag2_bagfile_information"]["custom_data"]["flexobs.recorder"])
-    assert rec["lost"] == 0, rec
+    lost = {t: v["lost"] for t, v in rec["topics"].items() if v["lost"]}
+    # reliable topics lose nothing; the best-effort sensor topics (as the plant offers them)
+    # may drop a rare sample in DDS, which the recorder counts from the sequence numbers
+    assert not {t for t in lost if t not in INPUT_TOPICS}, lost
     with bc.BagReader(bag) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
         n = counts["/flexobs/truth"]
         assert n > 500 and set(counts) >= {*INPUT_TOPICS, *OUTPUTS}
         for t in INPUT_TOPICS:
-            assert abs(counts[t] - n) <= 1, counts   # the last sample may be cut by the stop
+            assert lost.get(t, 0) <= max(2, n // 100), lost
+            # the last sample may be cut by the stop
+            assert abs(counts[t] + lost.get(t, 0) - n) <= 1, (counts, lost)
         store = bc.typestore()
         for conn, _ts, raw in reader.messages():
             store.deserialize_cdr(raw, conn.msgtype)

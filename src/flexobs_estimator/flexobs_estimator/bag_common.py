@@ -394,9 +394,14 @@ def qos_to_rclpy(qos: Qos):
     return QoSProfile(**kwargs)
 
 
-def playback_qos(offered: Sequence[Qos]):
+def playback_qos(offered: Sequence[Qos], min_reliable_depth: int = 1000):
     """The QoS to publish a recorded topic with: the recorded publishers' (first one's),
-    reliable only if every recorded publisher was, transient-local only if all were."""
+    reliable only if every recorded publisher was, transient-local only if all were.
+
+    A reliable keep-last writer overwrites samples a slow reader has not acknowledged yet
+    once its history is full, so reliable playback keeps at least `min_reliable_depth`
+    samples (2 s at 500 Hz): a reader stalled by a loaded machine catches up instead of
+    losing messages."""
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     if not offered:
@@ -404,6 +409,8 @@ def playback_qos(offered: Sequence[Qos]):
     prof = qos_to_rclpy(offered[0])
     if any(q.reliability != QosReliability.RELIABLE for q in offered):
         prof.reliability = ReliabilityPolicy.BEST_EFFORT
+    else:
+        prof.depth = max(prof.depth, min_reliable_depth)
     if any(q.durability != QosDurability.TRANSIENT_LOCAL for q in offered):
         prof.durability = DurabilityPolicy.VOLATILE
     return prof

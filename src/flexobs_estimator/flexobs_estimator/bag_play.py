@@ -131,10 +131,23 @@ class Player:
                 loops += 1
                 if not self.loop:
                     break
-            return {"published": dict(self.published), "loops": loops,
-                    "wall_s": time.monotonic() - t0}
+            wall = time.monotonic() - t0
+            self._drain()
+            return {"published": dict(self.published), "loops": loops, "wall_s": wall}
         finally:
             self.close()
+
+    def _drain(self, timeout_s: float = 5.0) -> None:
+        """Wait until reliable subscribers have acknowledged everything published: a
+        publisher destroyed right after its last publish() takes undelivered samples with it."""
+        from rclpy.duration import Duration
+        from rclpy.qos import ReliabilityPolicy
+
+        for topic, pub in self.pubs.items():
+            if pub.qos_profile.reliability != ReliabilityPolicy.RELIABLE:
+                continue
+            if not pub.wait_for_all_acked(Duration(seconds=timeout_s)):
+                self.log(f"warning: {topic}: not every sample acknowledged after {timeout_s:g} s")
 
     def close(self) -> None:
         import rclpy

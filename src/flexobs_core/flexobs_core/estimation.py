@@ -332,8 +332,7 @@ class EstimatorCore:
                 ahead, self._ahead = self._ahead, None
                 if ahead is not None and ahead[0] == stamp:   # predicted already: correct only
                     ahead_ms = ahead[2]
-                    r = o.ekf.update(np.concatenate([parts["angles"], parts["curvatures"]]), o.g,
-                                     o.g_jac)
+                    r = o.update(np.concatenate([parts["angles"], parts["curvatures"]]))
                     res = {"accepted": bool(r), "reason": r.reason, "nis": float(r.nis)}
                 else:
                     if ahead is not None:                      # another stamp: undo, then step
@@ -401,7 +400,7 @@ class EstimatorCore:
         ``sample_dt``) now, so that that sample only needs the correction: lower latency for a
         live caller, who calls this after publishing the outputs of :meth:`add`.  This is
         ``Observer.step`` split in two (same calls, same order: the torque low-pass,
-        ``predict``, then ``ekf.update``), so the outputs are bit-for-bit those without it.
+        ``predict``, then ``update``), so the outputs are bit-for-bit those without it.
         A sample with another stamp (one was lost) first restores the filter state saved here
         and steps as usual; the model's internal warm starts (loop-closure Newton) then differ,
         so its outputs agree to the solver tolerance (~1e-10), not bit-for-bit.  The core's

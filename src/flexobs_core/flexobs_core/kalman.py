@@ -606,15 +606,7 @@ class ExtendedKalmanFilter:
             P = Phi @ self._P @ Phi.T
             P += self.discrete_Q(dt)
         P = 0.5 * (P + P.T)
-        if not _finite(x_new):
-            self._diverge("predicted state x")
-        if not _finite(P):
-            self._diverge("predicted covariance P")
-        self._x, self._P = x_new, P
-        self.F, self.A = Phi, A
-        self.x_prior = x_new.copy()
-        self.P_prior = P.copy()
-        self.n_predict += 1
+        self.commit_prediction(x_new, P, Phi, A)
 
     def predict_linear(
         self,
@@ -642,12 +634,22 @@ class ExtendedKalmanFilter:
             x_new = x_new + B @ u
         P = F @ self._P @ F.T + Qd
         P = 0.5 * (P + P.T)
+        self.commit_prediction(x_new, P, F.copy())
+
+    def commit_prediction(self, x_new: np.ndarray, P: np.ndarray, F: np.ndarray,
+                          A: np.ndarray | None = None) -> None:
+        """Commit a prediction computed elsewhere (here, or a compiled kernel of the same
+        equations): ``x <- x_new``, ``P <- P`` (symmetric), ``F = Phi`` of the interval.
+        Raises :class:`FilterDivergedError` if either is non-finite (nothing committed)."""
+        self._check_alive()
         if not _finite(x_new):
             self._diverge("predicted state x")
         if not _finite(P):
             self._diverge("predicted covariance P")
         self._x, self._P = x_new, P
-        self.F = F.copy()
+        self.F = F
+        if A is not None:
+            self.A = A
         self.x_prior = x_new.copy()
         self.P_prior = P.copy()
         self.n_predict += 1
@@ -706,13 +708,9 @@ class ExtendedKalmanFilter:
             return UpdateResult(False, REJECTED_SINGULAR)
         Sinv_y, _ = dpotrs(c, y, lower=1)
         nis = float(y @ Sinv_y)
-        self.y, self.S, self.nis = y, S, nis
-        self._chol_diag = np.diagonal(c).copy()  # for the lazy log_likelihood
         gate = self._gate
         if gate is not None and not (nis <= gate):
-            self.K = np.zeros((nx, nz))
-            self.n_rejected_gated += 1
-            return UpdateResult(False, REJECTED_GATED, nis)
+            return self.record_correction(y, S, np.diagonal(c).copy(), nis)
         Kt, _ = dpotrs(c, PDt.T, lower=1)  # S^-1 D P = K^T  (S, P symmetric)
         K = Kt.T
         x_new = x + K @ y
@@ -720,6 +718,21 @@ class ExtendedKalmanFilter:
         P_new = IKD @ P @ IKD.T
         P_new += K @ R @ Kt
         P_new = 0.5 * (P_new + P_new.T)
+        return self.record_correction(y, S, np.diagonal(c).copy(), nis, K, x_new, P_new)
+
+    def record_correction(self, y: np.ndarray, S: np.ndarray, chol_diag: np.ndarray, nis: float,
+                          K: np.ndarray | None = None, x_new: np.ndarray | None = None,
+                          P_new: np.ndarray | None = None) -> UpdateResult:
+        """Commit a correction computed elsewhere (here, or a compiled kernel of the same
+        equations): innovation ``y``, its covariance ``S`` and Cholesky diagonal, the NIS;
+        ``K is None`` means the gate rejected it (counted, state untouched), else
+        ``x <- x_new``, ``P <- P_new`` (:class:`FilterDivergedError` if non-finite)."""
+        self.y, self.S, self.nis = y, S, float(nis)
+        self._chol_diag = chol_diag  # for the lazy log_likelihood
+        if K is None:
+            self.K = np.zeros((self.dim_x, self.dim_z))
+            self.n_rejected_gated += 1
+            return UpdateResult(False, REJECTED_GATED, self.nis)
         self.K = K
         if not _finite(x_new):
             self._diverge("corrected state x")
@@ -729,7 +742,7 @@ class ExtendedKalmanFilter:
         self.x_post = x_new.copy()
         self.P_post = P_new.copy()
         self.n_update += 1
-        return UpdateResult(True, ACCEPTED, nis)
+        return UpdateResult(True, ACCEPTED, self.nis)
 
 
 # ----------------------------------------------------------------------------

@@ -14,6 +14,11 @@ Prediction over an interval dt (eq. 11-12), two discretisations of eq. 9:
 A = df/dz (eq. 12): exact in p, p_dot for the frozen matrices; the q and q_dot columns (through
 which the matrices depend on the state) by central finite differences.
 
+Backends: ``"numba"`` runs the rk4 interval of a numba ReducedModel as two compiled kernels
+(observer_kernels.py: the same equations, ~10x cheaper); ``"python"`` is the numpy reference
+(and the only path of the full-order baseline and of ``"ll"``); ``"auto"`` picks numba when
+it can.  Both agree to the loop-closure tolerance (test_observer_fast.py).
+
 Noise: R = diag(Table 3 sigma^2) (+ the ADC's LSB^2/12).  Q is built per interval from the
 physics of the input: the measured torques carry white noise of Table 3's sigma_T, held over
 the interval, so  Q_d = G Sigma_T G^T + q_model * diag(0, I_p_dot) dt  with
@@ -27,9 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from . import observer_kernels as ok
 from .full_model import FullModel
-from .kalman import ExtendedKalmanFilter
+from .kalman import REJECTED_SINGULAR, ExtendedKalmanFilter, UpdateResult
 from .plant import sensor_layout
+from .reduction import ReductionError
 from .sensors import TABLE3_SIGMA
 
 
@@ -49,6 +56,7 @@ class ObserverConfig:
     torque_filter_hz: float = 0.0  # first-order low-pass of the measured torques, 0 = off (paper)
     jacobian_refresh: int = 5      # recompute the configuration (q) columns of A and D every N
     #                                intervals (1 = every interval); see Observer.jacobian
+    backend: str = "auto"          # "numba" | "python" | "auto" (numba if the model allows)
 
 
 def _rk4_poly(Ah: np.ndarray) -> np.ndarray:
@@ -123,6 +131,30 @@ class Observer:
             raise ValueError(f"jacobian_refresh must be >= 1, got {cfg.jacobian_refresh}")
         self.n_stale = 0
         self.n_out_of_order = 0
+        self.backend = self._choose_backend(cfg.backend)
+        if self.backend == "numba":
+            self._nb = model._nb_args
+            self._qm = np.r_[np.full(self.n_q, cfg.q_model_rigid), np.full(self.r - self.n_q, cfg.q_model)]
+            self._n_curv = len(self.curv_names)
+
+    def _choose_backend(self, want: str) -> str:
+        """'numba' needs a numba ReducedModel (modified method) and the rk4 predictor."""
+        if want not in ("auto", "numba", "python"):
+            raise ValueError(f"backend must be 'numba', 'python' or 'auto', got {want!r}")
+        m = self.model
+        why = None
+        if not ok.HAVE_NUMBA:
+            why = "numba is not installed"
+        elif self.filter_type != "reduced" or getattr(m, "backend", None) != "numba" \
+                or getattr(m, "method", None) == "constant" or not hasattr(m, "_nb_args"):
+            why = "the model is not a numba ReducedModel of the modified method"
+        elif self.predictor != "rk4":
+            why = f"predictor {self.predictor!r} has no compiled kernel"
+        if why is None:
+            return "python" if want == "python" else "numba"
+        if want == "numba":
+            raise ValueError(f"backend 'numba' unavailable: {why}")
+        return "python"
 
     # ---------------------------------------------------------------- init
     def reset(self, t: float, q0, x0_full=None) -> None:
@@ -234,6 +266,9 @@ class Observer:
 
     # ---------------------------------------------------------------- filter
     def predict(self, dt: float, tau) -> None:
+        """Prediction over dt with the torques tau held (eqs. 11-12)."""
+        if self.backend == "numba":
+            return self._predict_numba(dt, tau)
         z = self.ekf.x
         A_lin, MF = self._linear(z, tau)
         f0 = A_lin @ z
@@ -258,18 +293,67 @@ class Observer:
         G = np.zeros((nz, MF.shape[1]))
         G[:r] = 0.5 * dt * dt * MF
         G[r:] = dt * MF
-        fc = self.cfg.torque_filter_hz
-        if fc > 0:  # variance of first-order low-passed white noise: a / (2 - a)
-            a = 1.0 - np.exp(-2 * np.pi * fc * dt)
-            Qd = (a / (2 - a)) * (G @ self.Sigma_T @ G.T)
-        else:
-            Qd = G @ self.Sigma_T @ G.T
+        Qd = self._torque_noise_scale(dt) * (G @ self.Sigma_T @ G.T)
         qm = np.r_[np.full(self.n_q, self.cfg.q_model_rigid), np.full(r - self.n_q, self.cfg.q_model)]
         Qd[r:, r:] += np.diag(qm * dt)
         Qd[:r, :r] += np.diag(qm * dt**3 / 3)
         Qd = 0.5 * (Qd + Qd.T)
         self.ekf.Q = Qd
         self.ekf.predict_linear(Phi, np.eye(nz), z_new - Phi @ z)
+
+    def _torque_noise_scale(self, dt: float) -> float:
+        fc = self.cfg.torque_filter_hz
+        if fc > 0:  # variance of first-order low-passed white noise: a / (2 - a)
+            a = 1.0 - np.exp(-2 * np.pi * fc * dt)
+            return float(a / (2 - a))
+        return 1.0
+
+    def _predict_numba(self, dt: float, tau) -> None:
+        """predict() as observer_kernels.predict (same equations and refresh schedule)."""
+        ekf = self.ekf
+        ekf._check_alive()
+        nz, nq = self.nz, self.n_q
+        refresh = self._refresh_due("_Aq_t") or self._Aq is None
+        Aq = np.zeros((nz, nq)) if refresh else self._Aq
+        z_new, P_new = np.empty(nz), np.empty((nz, nz))
+        Phi, Qd = np.empty((nz, nz)), np.empty((nz, nz))
+        par = np.array([dt, self.h, self._torque_noise_scale(dt)])
+        st = ok.predict(ekf._x, ekf._P, np.ascontiguousarray(tau, dtype=float), par,
+                        int(round(dt / self.h)), refresh, Aq, self.Sigma_T, self._qm, *self._nb,
+                        z_new, P_new, Phi, Qd)
+        if st != ok.OK:
+            raise ReductionError(f"loop closure did not converge near q={ekf._x[:nq]}")
+        self._Aq = Aq
+        ekf._Q = Qd
+        ekf.commit_prediction(z_new, P_new, Phi)
+
+    def update(self, y) -> UpdateResult:
+        """Correction with the measurement y = [angles; curvatures] (eqs. 13-15)."""
+        ekf = self.ekf
+        if self.backend != "numba":
+            return ekf.update(y, self.g, self.g_jac)
+        y = np.asarray(y, dtype=float)
+        if y.shape != (self.ny,) or not np.all(np.isfinite(y)):
+            return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError / rejection
+        ekf._check_alive()
+        nz, ny = self.nz, self.ny
+        refresh = self._Dq is None or self._refresh_due("_Dq_t")
+        Dq = np.zeros((self._n_curv, self.n_q)) if refresh else self._Dq
+        x_new, P_new = np.empty(nz), np.empty((nz, nz))
+        innov, S, K = np.empty(ny), np.empty((ny, ny)), np.empty((nz, ny))
+        cdiag, nis = np.empty(ny), np.empty(1)
+        gate = np.inf if ekf.gate_threshold is None else float(ekf.gate_threshold)
+        st = ok.update(ekf._x, ekf._P, y, self.angle_idx, ekf._R, gate, refresh, Dq, *self._nb,
+                       x_new, P_new, innov, S, K, cdiag, nis)
+        if st == ok.SINGULAR:
+            ekf.n_rejected_singular += 1
+            return UpdateResult(False, REJECTED_SINGULAR)
+        if st not in (ok.OK, ok.GATED):
+            raise ReductionError(f"loop closure did not converge near q={ekf._x[:self.n_q]}")
+        self._Dq = Dq
+        if st == ok.GATED:
+            return ekf.record_correction(innov, S, cdiag, nis[0])
+        return ekf.record_correction(innov, S, cdiag, nis[0], K, x_new, P_new)
 
     def step(self, t: float, angles, curvatures, torques_held) -> dict:
         """Predict from the last time to t with the torques held, then correct with y(t).
@@ -301,7 +385,7 @@ class Observer:
             tau = self._tau_f
         self.predict(dt, tau)
         self.t = float(t)
-        res = self.ekf.update(y, self.g, self.g_jac)
+        res = self.update(y)
         return {"accepted": bool(res), "reason": res.reason, "nis": float(res.nis)}
 
     # ---------------------------------------------------------------- outputs

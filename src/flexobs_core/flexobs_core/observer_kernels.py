@@ -1,0 +1,287 @@
+"""Numba kernels of the reduced-order EKF interval: ``Observer`` backend ``"numba"``.
+
+The same mathematics as the numpy path of :class:`flexobs_core.observer.Observer` (its
+``predict`` with the ``"rk4"`` predictor and ``ekf.update`` with ``g``/``g_jac``), in two
+compiled calls per measurement interval instead of ~150 small numpy calls:
+
+- :func:`predict` (eqs. 11-12): frozen matrices of eq. 7 at the interval start from one
+  :func:`reduction_kernels.evaluate` call (M~, K~, F~ and the exact linear form of C~ in
+  q_dot), the frozen affine system and its RK4 transition over ``n`` substeps, the Jacobian
+  A (exact p, p_dot and q_dot columns; q columns by forward differences when asked, else the
+  caller's cached ones), Q_d = s G Sigma_T G^T + diag(q_m) terms, P <- Phi P Phi^T + Q_d;
+- :func:`update` (eqs. 13-15): g(z) = [q_angles; C_kappa~(q) p], D (the q columns by
+  central differences when asked, else cached), S, Cholesky, NIS, gate, gain, the Joseph form.
+
+The bookkeeping (finite checks, counters, divergence) stays in
+:class:`flexobs_core.kalman.ExtendedKalmanFilter`; the refresh schedule of the q columns stays
+in the Observer.  The two backends agree to the loop-closure tolerance (test_observer_fast.py).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import reduction_kernels as rk
+from .reduction_kernels import D_NACT, D_NQ, D_NS, evaluate, lu_factor, lu_solve, njit, njit_in
+
+HAVE_NUMBA = rk.HAVE_NUMBA
+OK = rk.OK                      # 0; rk.NOT_CONVERGED (1): the loop closure failed
+GATED, SINGULAR = 10, 11        # update() outcomes besides OK (= accepted)
+FD_Q = 1e-7                     # relative forward step of the A q-columns (as Observer.jacobian)
+FD_D = 1e-6                     # central step of the D q-columns (as Observer.g_jac)
+
+
+@njit_in
+def _rk4_poly(Ah):
+    """I + Ah + Ah^2/2 + Ah^3/6 + Ah^4/24 (Horner, as observer._rk4_poly)."""
+    n = Ah.shape[0]
+    Id = np.eye(n)
+    T = Id + Ah / 4.0
+    T = Id + np.dot(Ah / 3.0, T)
+    T = Id + np.dot(Ah / 2.0, T)
+    return Id + np.dot(Ah, T)
+
+
+@njit_in
+def _mpow(A, n):
+    """A^n (n >= 1) by binary powering."""
+    result = np.eye(A.shape[0])
+    first = True
+    base = A.copy()
+    while n > 0:
+        if n & 1:
+            if first:
+                result = base.copy()
+                first = False
+            else:
+                result = np.dot(result, base)
+        n >>= 1
+        if n:
+            base = np.dot(base, base)
+    return result
+
+
+@njit_in
+def _chol(A, L):
+    """Lower Cholesky factor of a symmetric A into L; False if A is not positive definite."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j):
+            L[i, j] = 0.0
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    return True
+
+
+@njit_in
+def _chol_solve(L, B):
+    """X = (L L^T)^{-1} B (B: n x k), a new array."""
+    n, k = B.shape
+    X = B.copy()
+    for c in range(k):
+        for i in range(n):
+            t = X[i, c]
+            for j in range(i):
+                t -= L[i, j] * X[j, c]
+            X[i, c] = t / L[i, i]
+        for i in range(n - 1, -1, -1):
+            t = X[i, c]
+            for j in range(i + 1, n):
+                t -= L[j, i] * X[j, c]
+            X[i, c] = t / L[i, i]
+    return X
+
+
+@njit_in
+def _frozen(q, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims):
+    """Matrices at (q, q_dot) and X = M~^-1 [K~ | C~ | F~ | Cb_1 p_dot .. Cb_nq p_dot]:
+    the last n_q columns are d(C~ p_dot)/d q_dot_k (C~ is linear in q_dot)."""
+    M = np.empty((r, r))
+    Cb = np.empty((nq + 1, r, r))
+    K = np.empty((r, r))
+    F = np.empty((r, nact))
+    CK = np.empty((0, r))
+    status = evaluate(q, rk.WANT_MF | rk.WANT_K | rk.WANT_C, st, ff, fo, fi, io, dims,
+                      M, Cb, K, F, CK)
+    X = np.empty((r, 2 * r + nact + nq))
+    if status != OK:
+        return status, X
+    C = np.empty((r, r))
+    rk.combine(Cb, qd, C)
+    X[:, :r] = K
+    X[:, r:2 * r] = C
+    X[:, 2 * r:2 * r + nact] = F
+    for k in range(nq):
+        X[:, 2 * r + nact + k] = np.dot(Cb[1 + k], pd)
+    piv = np.empty(r, np.int64)
+    lu_factor(M, piv)
+    lu_solve(M, piv, X)
+    return OK, X
+
+
+@njit
+def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, io, dims,
+            z_new, P_new, Phi, Qd):
+    """One interval of eqs. 11-12 into z_new, P_new, Phi, Qd (and Aq when ``refresh_q``).
+
+    par = [dt, h, torque_noise_scale]; qm: model-error spectral densities (r) on the
+    accelerations.  Returns OK or the loop-closure failure status."""
+    nz = z.shape[0]
+    r = nz // 2
+    nq, nact = dims[D_NQ], dims[D_NACT]
+    dt, h, scale = par[0], par[1], par[2]
+    q = z[:nq].copy()
+    qd = z[r:r + nq].copy()
+    pd = z[r:].copy()
+    status, X = _frozen(q, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims)
+    if status != OK:
+        return status
+    MF = X[:, 2 * r:2 * r + nact].copy()
+    Mtau = np.dot(MF, tau)
+    A = np.zeros((nz, nz))
+    for i in range(r):
+        A[i, r + i] = 1.0
+        for j in range(r):
+            A[r + i, j] = -X[i, j]
+            A[r + i, r + j] = -X[i, r + j]
+    f0 = np.dot(A, z)
+    f0[r:] += Mtau
+    # state: the frozen affine system on [z; 1], n RK4 substeps
+    Aa = np.zeros((nz + 1, nz + 1))
+    Aa[:nz, :nz] = A
+    Aa[r:nz, nz] = Mtau
+    za = np.empty(nz + 1)
+    za[:nz] = z
+    za[nz] = 1.0
+    Ta = _rk4_poly(Aa * h)
+    for _ in range(n_sub):          # n mat-vec products: cheaper than forming Ta^n
+        za = np.dot(Ta, za)
+    z_new[:] = za[:nz]
+    # Jacobian A = df/dz: exact q_dot columns, q columns by forward differences (or cached)
+    for k in range(nq):
+        for i in range(r):
+            A[r + i, r + k] -= X[i, 2 * r + nact + k]
+    if refresh_q:
+        p = z[:r]
+        for c in range(nq):
+            hc = FD_Q * max(1.0, abs(z[c]))
+            qp = q.copy()
+            qp[c] += hc
+            status, Xp = _frozen(qp, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims)
+            if status != OK:
+                return status
+            pp = p.copy()
+            pp[c] += hc
+            for i in range(r):
+                Aq[i, c] = (pd[i] - f0[i]) / hc
+            acc = np.dot(np.ascontiguousarray(Xp[:, 2 * r:2 * r + nact]), tau) \
+                - np.dot(np.ascontiguousarray(Xp[:, :r]), pp) \
+                - np.dot(np.ascontiguousarray(Xp[:, r:2 * r]), pd)
+            for i in range(r):
+                Aq[r + i, c] = (acc[i] - f0[r + i]) / hc
+    A[:, :nq] = Aq
+    Phi[:, :] = _mpow(_rk4_poly(A * h), n_sub)
+    # Q_d = s G Sigma_T G^T + model-error terms, G = [dt^2/2; dt] M~^-1 F~
+    G = np.empty((nz, nact))
+    G[:r] = 0.5 * dt * dt * MF
+    G[r:] = dt * MF
+    Q = scale * np.dot(np.dot(G, Sigma_T), G.T)
+    for i in range(r):
+        Q[r + i, r + i] += qm[i] * dt
+        Q[i, i] += qm[i] * dt ** 3 / 3.0
+    Qd[:, :] = 0.5 * (Q + Q.T)
+    Pn = np.dot(np.dot(Phi, P), Phi.T) + Qd
+    P_new[:, :] = 0.5 * (Pn + Pn.T)
+    return OK
+
+
+@njit_in
+def _curvature(q, r, nq, nact, ns, st, ff, fo, fi, io, dims):
+    M = np.empty((r, r))
+    Cb = np.empty((nq + 1, r, r))
+    K = np.empty((r, r))
+    F = np.empty((r, nact))
+    CK = np.empty((ns, r))
+    status = evaluate(q, rk.WANT_CK, st, ff, fo, fi, io, dims, M, Cb, K, F, CK)
+    return status, CK
+
+
+@njit
+def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, dims,
+           x_new, P_new, innov, S, K, cdiag, nis):
+    """Correction of eqs. 13-15 into x_new, P_new (and innov, S, K, cdiag = diag(chol S),
+    nis[0]; Dq when ``refresh_d``).  Returns OK (accepted), GATED (nis > gate, K = 0),
+    SINGULAR (S not positive definite) or the loop-closure failure status."""
+    nz = x.shape[0]
+    r = nz // 2
+    nq, nact, ns = dims[D_NQ], dims[D_NACT], dims[D_NS]
+    na = angle_idx.shape[0]
+    ny = na + ns
+    p = x[:r].copy()
+    q = p[:nq].copy()
+    status, CK = _curvature(q, r, nq, nact, ns, st, ff, fo, fi, io, dims)
+    if status != OK:
+        return status
+    kap = np.dot(CK, p)
+    D = np.zeros((ny, nz))
+    for i in range(na):
+        innov[i] = ymeas[i] - x[angle_idx[i]]
+        D[i, angle_idx[i]] = 1.0
+    for i in range(ns):
+        innov[na + i] = ymeas[na + i] - kap[i]
+        for j in range(r):
+            D[na + i, j] = CK[i, j]
+    if refresh_d:
+        for c in range(nq):
+            pp = p.copy()
+            pm = p.copy()
+            pp[c] += FD_D
+            pm[c] -= FD_D
+            status, Cp = _curvature(pp[:nq].copy(), r, nq, nact, ns, st, ff, fo, fi, io, dims)
+            if status != OK:
+                return status
+            status, Cm = _curvature(pm[:nq].copy(), r, nq, nact, ns, st, ff, fo, fi, io, dims)
+            if status != OK:
+                return status
+            dk = (np.dot(Cp, pp) - np.dot(Cm, pm)) / (2.0 * FD_D)
+            for i in range(ns):
+                Dq[i, c] = dk[i]
+    for i in range(ns):
+        for c in range(nq):
+            D[na + i, c] = Dq[i, c]
+    PDt = np.dot(P, D.T)
+    Sn = np.dot(D, PDt) + R
+    S[:, :] = 0.5 * (Sn + Sn.T)
+    L = np.zeros((ny, ny))
+    if not _chol(S, L):
+        return SINGULAR
+    for i in range(ny):
+        cdiag[i] = L[i, i]
+    iv = np.empty((ny, 1))
+    iv[:, 0] = innov
+    Siy = _chol_solve(L, iv)
+    s = 0.0
+    for i in range(ny):
+        s += innov[i] * Siy[i, 0]
+    nis[0] = s
+    if not s <= gate:
+        K[:, :] = 0.0
+        return GATED
+    Kt = _chol_solve(L, PDt.T.copy())
+    K[:, :] = Kt.T
+    x_new[:] = x + np.dot(K, innov)
+    IKD = np.eye(nz) - np.dot(K, D)
+    Pn = np.dot(np.dot(IKD, P), IKD.T) + np.dot(np.dot(K, R), Kt)
+    P_new[:, :] = 0.5 * (Pn + Pn.T)
+    return OK

@@ -1,0 +1,127 @@
+"""The numba EKF interval (observer_kernels.py) against the numpy reference Observer.
+
+Same equations, two implementations: a prediction, a correction and a whole noisy run must
+agree.  The loop closure is solved to 1e-12 from different warm starts by the two paths and
+the A q-columns are forward differences with a 1e-7 step, so agreement is ~1e-9 relative,
+not bit-for-bit; the bound is 1e-7 (estimates along a run) and 1e-6 (A's difference columns).
+"""
+import copy
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from flexobs_core.full_model import FullModel  # noqa: E402
+from flexobs_core.kalman import REJECTED_GATED, REJECTED_NONFINITE  # noqa: E402
+from flexobs_core.observer import Observer, ObserverConfig  # noqa: E402
+from flexobs_core.study import make_observer, run_study  # noqa: E402
+
+
+def rel(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(a)), 1e-300))
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """(python, numba) observers on the same reduced model, in a mid-motion state."""
+    py = make_observer("reduced", config=ObserverConfig(backend="python"))
+    run_study(py, duration=0.4, settle=0.0, seed=3)     # a realistic x, P mid-motion
+    nb = Observer(py.model, ObserverConfig(backend="numba"))
+    assert (py.backend, nb.backend) == ("python", "numba")
+    return py, nb
+
+
+def _twins(pair, **cfg):
+    """Copies of the pair with the same filter state (and optional config changes)."""
+    py0, nb0 = pair
+    py, nb = copy.deepcopy(py0), copy.deepcopy(nb0)
+    for o in (py, nb):
+        for k, v in cfg.items():
+            setattr(o.cfg, k, v)
+        o.t = py0.t
+        o._Aq = o._Dq = o._Aq_t = o._Dq_t = None
+    nb.ekf._x, nb.ekf._P = py.ekf._x.copy(), py.ekf._P.copy()
+    return py, nb
+
+
+def test_prediction_matches_the_numpy_path(pair):
+    py, nb = _twins(pair)
+    tau = np.array([0.8, -0.3, 0.2])
+    py.predict(2e-3, tau)
+    nb.predict(2e-3, tau)
+    assert rel(py.ekf.x, nb.ekf.x) < 1e-9
+    assert rel(py.ekf.P, nb.ekf.P) < 1e-7
+    assert rel(py.ekf.F, nb.ekf.F) < 1e-7
+    assert rel(py.ekf.Q, nb.ekf.Q) < 1e-9
+    np.testing.assert_allclose(py._Aq, nb._Aq, rtol=0, atol=1e-6 * np.abs(py._Aq).max())
+
+
+def test_cached_q_columns_and_torque_filter_match(pair):
+    """Second interval inside the refresh period reuses the cached columns on both paths;
+    the torque low-pass scales Q_d the same way."""
+    py, nb = _twins(pair, torque_filter_hz=50.0, jacobian_refresh=5)
+    tau = np.array([0.5, 0.1, -0.2])
+    for _ in range(3):
+        for o in (py, nb):
+            o.predict(2e-3, tau)
+            o.t += 2e-3
+    assert py._Aq_t == nb._Aq_t
+    assert rel(py.ekf.P, nb.ekf.P) < 1e-7
+    assert rel(py.ekf.Q, nb.ekf.Q) < 1e-9
+
+
+def test_correction_matches_the_numpy_path(pair):
+    py, nb = _twins(pair)
+    y = py.g(py.ekf.x) + np.array([1e-4, -2e-4, 3e-4, 1e-3, -1e-3, 5e-4])
+    n0 = nb.ekf.n_update
+    r_py, r_nb = py.update(y), nb.update(y)
+    assert r_py.accepted and r_nb.accepted
+    assert abs(r_py.nis - r_nb.nis) < 1e-8 * r_py.nis
+    assert rel(py.ekf.x, nb.ekf.x) < 1e-10
+    assert rel(py.ekf.P, nb.ekf.P) < 1e-8
+    assert rel(py.ekf.K, nb.ekf.K) < 1e-7
+    assert rel(py.ekf.S, nb.ekf.S) < 1e-8
+    assert nb.ekf.n_update == n0 + 1
+
+
+def test_gate_and_nonfinite_rejections_are_the_same(pair):
+    py, nb = _twins(pair)
+    for o in (py, nb):
+        o.ekf.gate_threshold = 1e-6
+    y = py.g(py.ekf.x) + 1e-3
+    x0 = nb.ekf.x.copy()
+    n_gated, n_nan = nb.ekf.n_rejected_gated, nb.ekf.n_rejected_nan
+    r_py, r_nb = py.update(y), nb.update(y)
+    assert (r_py.reason, r_nb.reason) == (REJECTED_GATED, REJECTED_GATED)
+    assert abs(r_py.nis - r_nb.nis) < 1e-8 * r_py.nis
+    np.testing.assert_array_equal(nb.ekf.x, x0)
+    assert nb.ekf.n_rejected_gated == n_gated + 1 and not nb.ekf.K.any()
+    y[2] = np.nan
+    assert nb.update(y).reason == REJECTED_NONFINITE
+    assert nb.ekf.n_rejected_nan == n_nan + 1
+    with pytest.raises(ValueError, match="z"):
+        nb.update(np.zeros(4))
+
+
+def test_noisy_run_matches_along_the_motion():
+    """1 s of the semicircle, noise on: the two backends give the same estimates throughout."""
+    runs = {}
+    for b in ("python", "numba"):
+        o = make_observer("reduced", config=ObserverConfig(backend=b))
+        runs[b] = run_study(o, duration=1.0, settle=0.0, seed=1)
+    for k in ("q", "q_dot", "tip_elastic", "tip_elastic_velocity"):
+        a, b = np.asarray(runs["python"].est[k]), np.asarray(runs["numba"].est[k])
+        assert rel(a, b) < 1e-7, k
+    np.testing.assert_allclose(runs["python"].nis, runs["numba"].nis, rtol=1e-6)
+
+
+def test_backend_choice():
+    full = FullModel()
+    assert Observer(full).backend == "python"        # full-order baseline: no kernel
+    with pytest.raises(ValueError, match="unavailable"):
+        Observer(full, ObserverConfig(backend="numba"))
+    with pytest.raises(ValueError, match="backend must be"):
+        make_observer("reduced", config=ObserverConfig(backend="fortran"))
+    assert make_observer("reduced").backend == "numba"   # the default picks the kernels

@@ -4,13 +4,15 @@
 (same parameters, same EstimatorCore, same message -> core and output -> message code) in a
 private rclpy context with DDS discovery off, and never spins it. Instead each bag message is
 handed to the node's own subscription callback for its topic (what the executor does live),
-and the node's publishers are replaced by captures that serialise each published message at
-once (canonical CDR, see bag_common). So the offline outputs are, field for field, what the
-live node publishes for the same samples in the same order; the node's timers
-(/diagnostics) never fire offline.
+and the node's publishers are replaced by captures that keep each published message's bytes
+(the node publishes its per-sample outputs as canonical CDR bytes, cdr_out.py; a message
+object would be serialised canonically, see bag_common). So the offline outputs are, byte
+for byte, what the live node publishes for the same samples in the same order; the node's
+timers (/diagnostics) never fire offline.
 
-The two wall-clock fields of EstimatorStatus (step_time_ms, latency_ms) are set to 0 in the
-captured messages, so that re-estimation is deterministic.
+The two wall-clock fields of EstimatorStatus (step_time_ms, latency_ms) are written as 0
+offline (the node's encoder with ``wall_clock=False``), so that re-estimation is
+deterministic.
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ from .bag_common import BagError, ros_typename, serialize_rclpy_fast
 
 # Publications of the node that are not per-sample estimator outputs.
 NOT_OUTPUTS = {"/diagnostics", "/rosout", "/parameter_events"}
-WALL_CLOCK_FIELDS = {"flexobs_msgs/msg/EstimatorStatus": ("step_time_ms", "latency_ms")}
 
 
 class OfflineEstimator:
@@ -66,6 +67,7 @@ class OfflineEstimator:
         except BaseException:
             self.close()
             raise
+        self.node.encoder.wall_clock = False   # EstimatorStatus step_time_ms, latency_ms = 0
         self.sink: list[tuple[str, bytes]] = []
         self.callbacks = {}         # topic -> (callback, takes raw CDR bytes?)
         self.inputs = {}            # topic -> (ros type, rclpy class)
@@ -85,12 +87,10 @@ class OfflineEstimator:
 
     def _capture(self, topic: str, typename: str):
         sink = self.sink
-        zero = WALL_CLOCK_FIELDS.get(typename, ())
 
         def publish(msg):
-            for name in zero:
-                setattr(msg, name, 0.0)
-            sink.append((topic, serialize_rclpy_fast(msg, typename)))
+            sink.append((topic, msg if isinstance(msg, bytes) else
+                         serialize_rclpy_fast(msg, typename)))
 
         return publish
 

@@ -37,6 +37,7 @@ from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
 from .cdr import CdrError, StampedArrays
+from .cdr_out import OutputEncoder
 from .pump import SubscriptionPump
 
 _D = EstimatorConfig()
@@ -98,6 +99,7 @@ class EstimatorNode(Node):
         info = self.core.info()
         self.info = info
         self.joint_names = info["q_names"]
+        self.encoder = OutputEncoder(info, p["frame_id"], p["publish_covariance"])
         sensor_qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                                 history=HistoryPolicy.KEEP_LAST, depth=p["sensor_qos_depth"])
         self.pub_state = self.create_publisher(FlexState, "/flexobs/state", OUT_QOS)
@@ -177,67 +179,17 @@ class EstimatorNode(Node):
 
     # ------------------------------------------------------------------ outputs
     def _publish(self, out: dict) -> None:
-        e, info = out["estimate"], self.info
-        sec, nsec = divmod(out["stamp_ns"], 1_000_000_000)
-        st = FlexState()
-        st.header.stamp.sec, st.header.stamp.nanosec = sec, nsec
-        st.header.frame_id = self.p["frame_id"]
-        st.p_names = info["p_names"]
-        st.p = e["p"].tolist()
-        st.p_dot = e["p_dot"].tolist()
-        st.q_names = info["q_names"]
-        st.q = e["q"].tolist()
-        st.q_dot = e["q_dot"].tolist()
-        st.tip_names = info["tip_names"]
-        st.tip_elastic = e["tip_elastic"].tolist()
-        st.tip_elastic_velocity = e["tip_elastic_velocity"].tolist()
-        if self.p["publish_covariance"]:
-            st.covariance = e["P"].ravel().tolist()
-        st.state_dim = info["state_dim"]
-        self.pub_state.publish(st)
+        # written straight as CDR bytes (cdr_out.py: templates patched per sample), the same
+        # bytes as rosbags' serialize_cdr of the messages built field by field
+        enc = self.encoder
+        self.pub_state.publish(enc.flex_state(out))
         now_ns = self.get_clock().now().nanoseconds
         self.latency_ms = lat = (now_ns - out["stamp_ns"]) * 1e-6
-        js = JointState()
-        js.header.stamp = st.header.stamp
-        js.name = self.joint_names
-        js.position = st.q
-        js.velocity = st.q_dot
-        self.pub_joints.publish(js)
-        tp = PoseWithCovarianceStamped()
-        tp.header = st.header
-        pos = e["tip_position"]
-        tp.pose.pose.position.x, tp.pose.pose.position.y = float(pos[0]), float(pos[1])
-        yaw = float(e["tip_yaw"])
-        o = tp.pose.pose.orientation
-        o.z, o.w = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
-        cov = np.zeros((6, 6))        # x y z roll pitch yaw; planar: z, roll, pitch exact
-        cov[:2, :2] = e["tip_position_cov"]
-        nq = len(info["q_names"])
-        cov[5, 5] = float(e["P"][nq - 1, nq - 1])
-        tp.pose.covariance = cov.ravel().tolist()
-        self.pub_tip.publish(tp)
-        self.pub_status.publish(self._status_msg(st.header, out, lat))
+        self.pub_joints.publish(enc.joint_state(out))
+        self.pub_tip.publish(enc.tip_pose(out))
+        self.pub_status.publish(enc.status(out, self.core.status(timing=False), lat))
         self._lat_window.append(lat)
         self._n_out_window += 1
-
-    def _status_msg(self, header, out, lat) -> EstimatorStatus:
-        s = self.core.status(timing=False)
-        m = EstimatorStatus()
-        m.header = header
-        m.header.frame_id = ""
-        m.innovation = out["innovation"].tolist()
-        m.nis = float(s["nis"])
-        m.nis_mean = float(s["nis_mean"])
-        m.updates, m.predictions = s["updates"], s["predictions"]
-        m.rejected_nan = s["rejected_nan"] + s["nonfinite_parts"]
-        m.rejected_gated = s["rejected_gated"]
-        m.rejected_stale = s["late_parts"] + s["duplicate_parts"]
-        m.incomplete_samples = s["incomplete_dropped"]
-        m.step_time_ms = float(out["step_ms"])
-        m.latency_ms = float(lat)
-        m.diverged = bool(s["diverged"])
-        m.filter_type = s["filter_type"]
-        return m
 
     def _publish_diagnostics(self) -> None:
         with self.lock:

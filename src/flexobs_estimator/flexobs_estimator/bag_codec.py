@@ -25,6 +25,11 @@ from .bag_common import BagError, ros_typename, serialize_rclpy_fast
 NOT_OUTPUTS = {"/diagnostics", "/rosout", "/parameter_events"}
 
 
+class CorruptInput(BagError):
+    """An input message the node's parser cannot read (live: counted and skipped; offline:
+    the bag is corrupt)."""
+
+
 class OfflineEstimator:
     def __init__(self, params: dict | None = None):
         import rclpy
@@ -68,6 +73,7 @@ class OfflineEstimator:
             self.close()
             raise
         self.node.encoder.wall_clock = False   # EstimatorStatus step_time_ms, latency_ms = 0
+        self.node._undecodable = self._undecodable
         self.sink: list[tuple[str, bytes]] = []
         self.callbacks = {}         # topic -> (callback, takes raw CDR bytes?)
         self.inputs = {}            # topic -> (ros type, rclpy class)
@@ -94,12 +100,17 @@ class OfflineEstimator:
 
         return publish
 
+    @staticmethod
+    def _undecodable(kind: str, exc: Exception) -> None:
+        raise CorruptInput(f"{kind}: {exc}")
+
     def wants_raw(self, topic: str) -> bool:
         return self.callbacks[topic][1]
 
     def feed(self, topic: str, msg) -> list[tuple[str, bytes]]:
         """Hand one input message (rclpy message, or CDR bytes for a raw subscription) to the
-        node's callback for ``topic``; return what the node published (topic, CDR)."""
+        node's callback for ``topic``; return what the node published (topic, CDR).
+        Raises :class:`CorruptInput` for bytes the node's parser cannot read."""
         self.callbacks[topic][0](msg)
         out = list(self.sink)
         self.sink.clear()

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from .bag_codec import OfflineEstimator
+from .bag_codec import CorruptInput, OfflineEstimator
 from .bag_common import AtomicBag, BagError, BagReader, cdr_end, decode_cdr, qos_from_rclpy
 
 _STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
@@ -108,31 +108,42 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                 for topic, (typename, qos) in est.outputs.items():
                     writer.add_topic(topic, typename, [qos_from_rclpy(qos)])
                 n_in = 0
-                n_out = dict.fromkeys(est.outputs, 0)
                 t_first = t_last = None
+                write = writer.write
                 t_loop = time.perf_counter()
                 for conn, ts, raw in reader.messages(INPUT_TOPICS):
                     n_in += 1
+                    topic = conn.topic
                     # the bag's time span from the header stamps (all three types start with
                     # a std_msgs/Header): log times stretch when the publisher ran late
                     if len(raw) >= 12:
                         sec, nsec = _STAMP_LE.unpack_from(raw, 4) if raw[1] else _STAMP_BE.unpack_from(raw, 4)
                         stamp = sec * 1_000_000_000 + nsec
-                        t_first = stamp if t_first is None else min(t_first, stamp)
-                        t_last = stamp if t_last is None else max(t_last, stamp)
-                    # rclpy's decoder accepts some garbage: check the CDR structure first
+                        if t_first is None:
+                            t_first = t_last = stamp
+                        elif stamp < t_first:
+                            t_first = stamp
+                        elif stamp > t_last:
+                            t_last = stamp
+                    if raw_topics[topic]:
+                        # the node's own parser checks the structure (CorruptInput offline)
+                        msg = raw if type(raw) is bytes else bytes(raw)
+                    else:
+                        # rclpy's decoder accepts some garbage: check the CDR structure first
+                        try:
+                            cdr_end(raw, INPUT_TOPICS[topic])
+                            msg = decode(raw, topic)
+                        except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
+                            raise _corrupt(bag, n_in, topic, exc) from None
                     try:
-                        cdr_end(raw, INPUT_TOPICS[conn.topic])
-                        msg = (bytes(raw) if raw_topics[conn.topic]
-                               else decode(raw, conn.topic))
-                    except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
-                        raise BagError(f"bag {bag}: corrupt message #{n_in} on {conn.topic} "
-                                       f"({' '.join(str(exc).split())[:120]})") from None
-                    for topic, data in est.feed(conn.topic, msg):
-                        writer.write(topic, ts, data)
-                        n_out[topic] += 1
+                        outs = est.feed(topic, msg)
+                    except CorruptInput as exc:
+                        raise _corrupt(bag, n_in, topic, exc) from None
+                    for out_topic, data in outs:
+                        write(out_topic, ts, data)
                 loop_s = time.perf_counter() - t_loop
                 status = est.status()
+                n_out = writer.counts()
                 writer.set_custom_data("flexobs.reestimate", json.dumps(
                     {"source": str(bag), "params": params or {}}, sort_keys=True, default=str))
                 writer.close()
@@ -150,6 +161,11 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
         "speed_x_realtime": (span / loop_s) if loop_s > 0 and span > 0 else math.nan,
         "status": {k: v for k, v in status.items() if not k.startswith("step_ms")},
     }
+
+
+def _corrupt(bag, n: int, topic: str, exc: Exception) -> BagError:
+    return BagError(f"bag {bag}: corrupt message #{n} on {topic} "
+                    f"({' '.join(str(exc).split())[:120]})")
 
 
 def reestimate_cli(bag: str, out: str, params_file: str | None, storage: str,

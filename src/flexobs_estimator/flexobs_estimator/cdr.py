@@ -27,15 +27,31 @@ class CdrError(ValueError):
 
 
 class StampedArrays:
-    """Parser of ``Header, string[], float64[] x n_arrays`` messages; caches decoded names."""
+    """Parser of ``Header, string[], float64[] x n_arrays`` messages.
+
+    A stream repeats one layout (frame id, names, array sizes): after a full parse, the
+    layout is kept (its structure bytes: encapsulation, frame id + names, array counts, and
+    the message length), and a message with the same structure bytes is read from the kept
+    offsets (~1 us instead of ~4 us). Same checks, same results, either way."""
 
     def __init__(self, n_arrays: int):
         self.n_arrays = n_arrays
-        self._names_key: bytes | None = None
         self._names: list[str] = []
+        self._layout = None   # (length, names end, names bytes, ((count offset, count bytes), ...), arrays spec)
 
     def parse(self, buf: bytes) -> tuple[int, list[str], list[np.ndarray]]:
         """(stamp in ns, names, the float64 arrays) of one message."""
+        lay = self._layout
+        if (lay is not None and len(buf) == lay[0] and buf[:2] == b"\x00\x01"
+                and buf[12:lay[1]] == lay[2]
+                and all(buf[o:o + 4] == c for o, c in lay[3])):
+            sec, nsec = _I32U32.unpack_from(buf, 4)
+            return (sec * 1_000_000_000 + nsec, self._names,
+                    [np.frombuffer(buf, dtype="<f8", count=m, offset=o) if m else np.zeros(0)
+                     for o, m in lay[4]])
+        return self._parse_full(buf)
+
+    def _parse_full(self, buf: bytes) -> tuple[int, list[str], list[np.ndarray]]:
         n = len(buf)
         if n < 16 or buf[0] != 0 or buf[1] != 1:
             raise CdrError("not a little-endian plain CDR message")
@@ -51,16 +67,15 @@ class StampedArrays:
         off += 4
         for _ in range(count):
             off = _skip_string(buf, _align4(off))
-        key = bytes(buf[4 + start:4 + off])
-        if key != self._names_key:
-            self._names = _decode_strings(buf, start, count)
-            self._names_key = key
-        arrays = []
+        names_end = 4 + off
+        names = _decode_strings(buf, start, count)
+        arrays, counts, spec = [], [], []
         for _ in range(self.n_arrays):
             off = _align4(off)
             if 4 + off + 4 > n:
                 raise CdrError("truncated array")
             (m,) = _U32.unpack_from(buf, 4 + off)
+            counts.append((4 + off, bytes(buf[4 + off:8 + off])))
             off += 4
             if m:
                 off = (off + 7) & ~7
@@ -71,6 +86,10 @@ class StampedArrays:
                 off = end
             else:
                 arrays.append(np.zeros(0))
+            spec.append((4 + off - 8 * m, m))
+        if names != self._names:
+            self._names = names
+        self._layout = (n, names_end, bytes(buf[12:names_end]), tuple(counts), tuple(spec))
         return sec * 1_000_000_000 + nsec, self._names, arrays
 
 

@@ -143,12 +143,16 @@ class EstimatorNode(Node):
         def cb(data: bytes) -> None:
             try:
                 stamp, names, arrays = parser.parse(data)
-            except CdrError:
-                with self.lock:
-                    self.core.reject(kind)
+            except CdrError as exc:
+                self._undecodable(kind, exc)
                 return
             self._on(kind, stamp, names, arrays[field])
         return cb
+
+    def _undecodable(self, kind: str, exc: CdrError) -> None:
+        """A part whose bytes do not parse: counted (``undecodable_parts``) and skipped."""
+        with self.lock:
+            self.core.reject(kind)
 
     def _on(self, kind, stamp_ns: int, names, values) -> None:
         with self.lock:

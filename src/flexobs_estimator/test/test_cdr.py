@@ -1,6 +1,8 @@
 """cdr.StampedArrays reads what rclpy serialises (every alignment case) and rejects garbage."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
@@ -44,3 +46,33 @@ def test_garbage_rejected():
                 good[:12] + b"\xff\xff\xff\x7f" + good[16:]):
         with pytest.raises(CdrError):
             p.parse(bad)
+
+
+def test_kept_layout_same_results_and_checks():
+    """After one message, the parser reads same-layout messages from the kept offsets: the
+    results equal a fresh full parse's, a changed layout is parsed in full, garbage still raises."""
+    p = StampedArrays(3)
+    rng = np.random.default_rng(0)
+    msgs = []
+    for names, frame in ((["q1", "q2", "q3"], "w"), (["q1", "q2", "q3"], "w"), (["q1", "q2"], "w"),
+                         (["q1", "q2", "q3"], "w"), (["q1", "q2", "q4"], "w"), (["q1", "q2", "q4"], "wx")):
+        n = len(names)
+        for k in range(3):
+            vel = [] if k else rng.normal(size=n).tolist()
+            m = JointState(name=names, position=rng.normal(size=n).tolist(), velocity=vel,
+                           effort=[math.nan, -0.0, math.inf][:n])
+            m.header.frame_id = frame
+            m.header.stamp.sec, m.header.stamp.nanosec = -3 + k, 7 * k
+            msgs.append(serialize_message(m))
+    for raw in msgs:
+        got, want = p.parse(raw), StampedArrays(3).parse(raw)
+        assert got[0] == want[0] and got[1] == want[1]
+        for a, b in zip(got[2], want[2], strict=True):
+            np.testing.assert_array_equal(a, b)
+    good = msgs[-1]
+    p.parse(good)
+    for bad in (good[:-20], good[:40], b"\x00\x00" + good[2:],
+                good[:12] + b"\xff\xff\xff\x7f" + good[16:]):
+        with pytest.raises(CdrError):
+            p.parse(bad)
+        np.testing.assert_array_equal(p.parse(good)[2][0], StampedArrays(3).parse(good)[2][0])

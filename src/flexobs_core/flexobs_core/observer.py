@@ -27,6 +27,7 @@ spectral density ``q_model`` on the accelerations (tuned: see README "Q tuning")
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,6 +132,9 @@ class Observer:
             raise ValueError(f"jacobian_refresh must be >= 1, got {cfg.jacobian_refresh}")
         self.n_stale = 0
         self.n_out_of_order = 0
+        self._tip_idx = np.asarray(self.model.tip_p, int)
+        if self._tip_idx.shape != (2,):
+            raise ValueError(f"the model's tip must be 2 coordinates (x, y), got {self._tip_idx}")
         self.backend = self._choose_backend(cfg.backend)
         if self.backend == "numba":
             self._nb = model._nb_args
@@ -390,23 +394,27 @@ class Observer:
 
     # ---------------------------------------------------------------- outputs
     def estimate(self) -> dict:
-        """Current estimate: p, p_dot, q, q_dot, tip elastic state and covariance."""
+        """Current estimate: p, p_dot, q, q_dot, tip elastic state and covariance.
+
+        Tip position = rigid_tip(q) + u_tip; its covariance J P J^T with J = [J_tip(q), I]
+        on the (q, u_tip) columns, J_tip = d point / dz Z (the loop-closure Jacobian)."""
         z, P = self.ekf.x, self.ekf.P
         r, nq = self.r, self.n_q
-        tp = np.asarray(self.model.tip_p)
+        tp = self._tip_idx
         full = self.full
         q = z[:nq]
         st = full.kin.state(q)
-        tip_rigid = full.kin.point(st.z, full.tip_link, full.tip_s)
-        return {"t": self.t, "p": z[:r].copy(), "p_dot": z[r:].copy(), "q": q.copy(), "q_dot": z[r:r + nq].copy(),
-                "tip_elastic": z[tp].copy(), "tip_elastic_velocity": z[r + tp].copy(),
-                "tip_position": tip_rigid + z[tp], "tip_position_cov": self._tip_cov(st, P, tp),
-                "tip_yaw": float(q[-1]), "P": P.copy(), "tip_cov": P[np.ix_(tp, tp)].copy()}
-
-    def _tip_cov(self, st, P, tp):
-        """Covariance of rigid_tip(q) + u_tip: J P J^T with J = [J_tip(q), I]."""
-        full = self.full
+        k = 3 * full.tip_link
+        th = st.z[k + 2]
+        c, s = math.cos(th), math.sin(th)
+        ts = full.tip_s
+        tip_rigid = st.z[k:k + 2] + ts * np.array([c, s])
         J = np.zeros((2, self.nz))
-        J[:, : self.n_q] = full.kin.point_Dz(st.z, full.tip_link, full.tip_s) @ st.Z
-        J[:, tp] += np.eye(2)
-        return J @ P @ J.T
+        J[:, :nq] = st.Z[k:k + 2] + ts * np.outer((-s, c), st.Z[k + 2])
+        J[0, tp[0]] += 1.0
+        J[1, tp[1]] += 1.0
+        tip_cov = P[tp][:, tp]
+        return {"t": self.t, "p": z[:r].copy(), "p_dot": z[r:].copy(), "q": q.copy(), "q_dot": z[r:r + nq].copy(),
+                "tip_elastic": z[tp], "tip_elastic_velocity": z[r + tp],
+                "tip_position": tip_rigid + z[tp], "tip_position_cov": J @ P @ J.T,
+                "tip_yaw": float(q[-1]), "P": P.copy(), "tip_cov": tip_cov}

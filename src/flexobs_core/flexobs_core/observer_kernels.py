@@ -7,8 +7,8 @@ compiled calls per measurement interval instead of ~150 small numpy calls:
 - :func:`predict` (eqs. 11-12): frozen matrices of eq. 7 at the interval start from one
   :func:`reduction_kernels.evaluate` call (M~, K~, F~ and the exact linear form of C~ in
   q_dot), the frozen affine system and its RK4 transition over ``n`` substeps, the Jacobian
-  A (exact p, p_dot and q_dot columns; q columns by forward differences when asked, else the
-  caller's cached ones), Q_d = s G Sigma_T G^T + diag(q_m) terms, P <- Phi P Phi^T + Q_d;
+  A (exact p, p_dot and q_dot columns; q columns by forward differences of the vector form
+  ``reduction_kernels.accel`` when asked, else the caller's cached ones), Q_d = s G Sigma_T G^T + diag(q_m) terms, P <- Phi P Phi^T + Q_d;
 - :func:`update` (eqs. 13-15): g(z) = [q_angles; C_kappa~(q) p], D (the q columns by
   central differences when asked, else cached), S, Cholesky, NIS, gate, gain, the Joseph form.
 
@@ -173,23 +173,24 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
         for i in range(r):
             A[r + i, r + k] -= X[i, 2 * r + nact + k]
     if refresh_q:
-        p = z[:r]
+        # d f / d q_c by forward differences of the vector form of eq. 9 (rk.accel: the
+        # accelerations without forming the matrices; p_dot rows are exactly zero)
+        p = z[:r].copy()
+        a0 = np.empty(r)
+        a1 = np.empty(r)
+        status = rk.accel(p, pd, tau, st, ff, fo, fi, io, dims, a0)
+        if status != OK:
+            return status
         for c in range(nq):
             hc = FD_Q * max(1.0, abs(z[c]))
-            qp = q.copy()
-            qp[c] += hc
-            status, Xp = _frozen(qp, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims)
-            if status != OK:
-                return status
             pp = p.copy()
             pp[c] += hc
+            status = rk.accel(pp, pd, tau, st, ff, fo, fi, io, dims, a1)
+            if status != OK:
+                return status
             for i in range(r):
-                Aq[i, c] = (pd[i] - f0[i]) / hc
-            acc = np.dot(np.ascontiguousarray(Xp[:, 2 * r:2 * r + nact]), tau) \
-                - np.dot(np.ascontiguousarray(Xp[:, :r]), pp) \
-                - np.dot(np.ascontiguousarray(Xp[:, r:2 * r]), pd)
-            for i in range(r):
-                Aq[r + i, c] = (acc[i] - f0[r + i]) / hc
+                Aq[i, c] = 0.0
+                Aq[r + i, c] = (a1[i] - a0[i]) / hc
     A[:, :nq] = Aq
     Phi[:, :] = _mpow(_rk4_poly(A * h), n_sub)
     # Q_d = s G Sigma_T G^T + model-error terms, G = [dt^2/2; dt] M~^-1 F~

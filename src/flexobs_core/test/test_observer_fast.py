@@ -125,3 +125,26 @@ def test_backend_choice():
     with pytest.raises(ValueError, match="backend must be"):
         make_observer("reduced", config=ObserverConfig(backend="fortran"))
     assert make_observer("reduced").backend == "numba"   # the default picks the kernels
+
+
+def test_tip_covariance_is_J_P_Jt_with_a_finite_difference_J(pair):
+    """estimate()'s tip_position_cov against J P J^T with J = d tip_position / d z by central
+    differences of estimate() itself (the tip moves with q through the loop closure)."""
+    _, nb = _twins(pair)
+    e0 = nb.estimate()
+    z0 = nb.ekf.x.copy()
+    J = np.empty((2, nb.nz))
+    for c in range(nb.nz):
+        h = 1e-6
+        for sgn, col in ((1, "p"), (-1, "m")):
+            nb.ekf._x = z0.copy()
+            nb.ekf._x[c] += sgn * h
+            if col == "p":
+                tp = nb.estimate()["tip_position"]
+            else:
+                J[:, c] = (tp - nb.estimate()["tip_position"]) / (2 * h)
+    nb.ekf._x = z0
+    P = e0["P"]
+    C = e0["tip_position_cov"]
+    np.testing.assert_allclose(C, J @ P @ J.T, rtol=0, atol=1e-5 * np.max(np.diag(C)))
+    assert not J[:, nb.nz // 2:].any()           # the rates do not move the tip

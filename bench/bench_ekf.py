@@ -1,7 +1,8 @@
 """Benchmark: reduced vs full-order EKF cost per 2 ms measurement interval (issue 5).
 
 One interval = prediction over 2 ms (20 RK4 substeps of 0.1 ms for the reduced model; local
-linearisation for the full one) + correction with 6 measurements.  Runs the 3 s semicircle
+linearisation for the full one) + correction with 6 measurements.  The reduced EKF runs with
+its default numba kernels ("reduced") and with the numpy reference path ("reduced_python").  Runs the 3 s semicircle
 study (truth + sensors + observer) and times each observer step.  Single-threaded BLAS.
 Usage: python bench/bench_ekf.py [--duration S] [--skip-full]
 Writes bench/results/ekf.json.
@@ -18,6 +19,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from flexobs_core.observer import ObserverConfig  # noqa: E402
 from flexobs_core.study import make_observer, run_study  # noqa: E402
 
 
@@ -33,16 +35,24 @@ def main():
     ap.add_argument("--skip-full", action="store_true")
     a = ap.parse_args()
     out = {}
-    for kind in ("reduced",) + (() if a.skip_full else ("full",)):
-        obs = make_observer(kind)
+    for kind in ("reduced", "reduced_python") + (() if a.skip_full else ("full",)):
+        if kind == "reduced_python":
+            obs = make_observer("reduced", config=ObserverConfig(backend="python"))
+        else:
+            obs = make_observer(kind)
         t0 = time.perf_counter()
         res = run_study(obs, duration=a.duration, settle=0.0)
-        out[kind] = {"state_dim": obs.nz, "predictor": obs.predictor, "step_ms": stats(res.step_ms),
+        out[kind] = {"state_dim": obs.nz, "predictor": obs.predictor, "backend": obs.backend,
+                     "step_ms": stats(res.step_ms),
                      "study_wall_s": time.perf_counter() - t0,
                      "tip_rms_error_m": [res.metrics["rms_error"]["tip_x"], res.metrics["rms_error"]["tip_y"]]}
         s = out[kind]["step_ms"]
-        print(f"{kind:8s} EKF ({obs.nz} states, {obs.predictor}): per 2 ms interval median {s['median']:.3f} ms, "
+        print(f"{kind:14s} EKF ({obs.nz} states, {obs.predictor}, {obs.backend}): per 2 ms interval median {s['median']:.3f} ms, "
               f"p99 {s['p99']:.3f} ms, mean {s['mean']:.3f} ms")
+    out["numba_over_python_speedup"] = (out["reduced_python"]["step_ms"]["median"]
+                                        / out["reduced"]["step_ms"]["median"])
+    print(f"numba kernels: {out['numba_over_python_speedup']:.1f}x faster than the numpy path (median step)")
+    out["load_avg"] = os.getloadavg()
     if "full" in out:
         ratio = out["full"]["step_ms"]["median"] / out["reduced"]["step_ms"]["median"]
         out["full_over_reduced_cost"] = ratio

@@ -81,6 +81,7 @@ class EstimatorConfig:
     sample_dt: float = _OC.dt          # nominal measurement period [s]
     n_substeps: int = _OC.n_substeps   # RK4 substeps per period
     predictor: str = _OC.predictor     # "rk4" | "ll" | "auto"
+    backend: str = _OC.backend         # "numba" | "python" | "auto": EKF interval kernels
     q_model: float = _OC.q_model
     q_model_rigid: float = _OC.q_model_rigid
     sigma_scale_R: float = _OC.sigma_scale_R
@@ -116,6 +117,8 @@ class EstimatorConfig:
             bad("filter", "must be 'reduced' or 'full'")
         if self.predictor not in ("rk4", "ll", "auto"):
             bad("predictor", "must be 'rk4', 'll' or 'auto'")
+        if self.backend not in ("numba", "python", "auto"):
+            bad("backend", "must be 'numba', 'python' or 'auto'")
         for name in ("sample_dt", "q_model", "q_model_rigid", "sigma_scale_R", "p0_q", "p0_u",
                      "p0_rate", "max_gap", "converged_nis_factor"):
             v = getattr(self, name)
@@ -138,7 +141,7 @@ class EstimatorConfig:
                   q_model=self.q_model, q_model_rigid=self.q_model_rigid,
                   sigma_scale_R=self.sigma_scale_R, p0_q=self.p0_q, p0_u=self.p0_u,
                   p0_rate=self.p0_rate, gate=self.gate if self.gate > 0 else None,
-                  max_gap=self.max_gap)
+                  max_gap=self.max_gap, backend=self.backend)
         if self.torque_filter_hz:
             kw["torque_filter_hz"] = self.torque_filter_hz
         return ObserverConfig(**kw)
@@ -163,7 +166,8 @@ def make_core_observer(cfg: EstimatorConfig) -> Observer:
     try:
         return make_observer(cfg.filter, mech, cfg.observer_config())
     except ValueError as e:
-        raise ConfigError("predictor" if "predictor" in str(e) else "filter", str(e)) from e
+        name = next((n for n in ("backend", "predictor") if n in str(e)), "filter")
+        raise ConfigError(name, str(e)) from e
 
 
 _COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",

@@ -148,3 +148,12 @@ def test_tip_covariance_is_J_P_Jt_with_a_finite_difference_J(pair):
     C = e0["tip_position_cov"]
     np.testing.assert_allclose(C, J @ P @ J.T, rtol=0, atol=1e-5 * np.max(np.diag(C)))
     assert not J[:, nb.nz // 2:].any()           # the rates do not move the tip
+
+
+def test_estimator_backend_parameter():
+    from flexobs_core.estimation import ConfigError, EstimatorCore
+    assert EstimatorCore({"backend": "python"}).obs.backend == "python"
+    with pytest.raises(ConfigError, match="'backend'"):
+        EstimatorCore({"backend": "cuda"})
+    with pytest.raises(ConfigError, match="'backend'.*unavailable"):
+        EstimatorCore({"filter": "full", "backend": "numba"})

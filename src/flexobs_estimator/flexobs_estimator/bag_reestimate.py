@@ -14,11 +14,13 @@ moment the live node could have produced it), so the output bag lines up with th
 
 from __future__ import annotations
 
+import heapq
 import json
 import math
 import struct
 import sys
 import time
+from operator import itemgetter
 from pathlib import Path
 
 from .bag_codec import CorruptInput, OfflineEstimator
@@ -30,6 +32,78 @@ INPUT_TOPICS = {
     "/flexobs/curvatures": "flexobs_msgs/msg/CurvatureArray",
     "/flexobs/measured_torques": "sensor_msgs/msg/JointState",
 }
+
+
+_OP_LEN, _MCAP_MSG = struct.Struct("<BQ"), struct.Struct("<HIQQ")   # record head; Message
+
+
+def fast_mcap_source(reader: BagReader) -> bool:
+    """Give ``reader`` a cheaper message source where the bag is of the usual kind (mcap
+    files of indexed chunks, no per-message compression; what flexobs writes): the same
+    (connection, log time, bytes) in the same order as rosbags' own reader, whose chunk
+    reading builds a BytesIO per record (~6 us a message; this ~1.5 us). It replaces the
+    ``messages`` of this one rosbags Reader; :meth:`BagReader.messages` (metadata count
+    check, one-line errors) is unchanged. Returns False (nothing changed) for other bags.
+    Mirrors rosbags 0.11.9 (``DirectoryReader.messages``, ``McapReader.messages``, ``msgsrc``);
+    tests/test_bags_fast_read.py compares the two on every kind of bag the tools write."""
+    from rosbags.rosbag2.reader import DirectoryReader
+    from rosbags.rosbag2.storage_mcap import McapReader, read_exact
+    from rosbags.rosbag2.storage_mcap import decompress as decompress_chunk
+
+    rd = reader.reader
+    top = getattr(rd, "storage", None)
+    if (type(top) is not DirectoryReader or top.metadata.compression_mode == "message"
+            or not top.storages
+            or not all(type(st) is McapReader and st.chunks for st in top.storages)):
+        return False
+
+    def chunk_messages(chunk, channels, bio):
+        # as rosbags' msgsrc: a head at the chunk's start time, decompressed only when the
+        # merge reaches it; the chunk's messages of the wanted channels, sorted by log time
+        yield chunk.message_start_time, 0, None, None
+        bio.seek(chunk.chunk_start_offset + 9 + 24)
+        crc = int.from_bytes(read_exact(bio, 4), "little")
+        bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+        data = decompress_chunk(read_exact(bio, chunk.compressed_size), chunk.compression,
+                                chunk.uncompressed_size, crc)
+        lo, hi, where = chunk.message_start_time, chunk.message_end_time, chunk.chunk_start_offset
+        out = []
+        pos, end = 0, len(data)
+        while pos < end:
+            op, size = _OP_LEN.unpack_from(data, pos)
+            rec, pos = pos + 9, pos + 9 + size
+            if op == 0x05:
+                cid, _seq, log_time, _pub = _MCAP_MSG.unpack_from(data, rec)
+                conn = channels.get(cid)
+                if conn is not None and lo <= log_time <= hi:
+                    out.append((log_time, where, conn, data[rec + 22:pos]))
+        if pos != end:
+            raise ValueError(f"truncated record in the chunk at offset {where}")
+        out.sort(key=itemgetter(0))
+        yield from out
+
+    def messages(connections=(), start=None, stop=None):
+        if start is not None or stop is not None:
+            raise NotImplementedError("fast_mcap_source: no time window")
+        wanted = connections or top.connections
+        for st in top.storages:
+            channels = {}
+            for x in st.connections:   # storage connection -> bag connection (as rosbags)
+                conn = next((y for y in wanted if y.topic == x.topic and y.msgtype == x.msgtype
+                             and y.ext == x.ext
+                             and (not x.digest or not y.digest or y.digest == x.digest)), None)
+                if conn is not None:
+                    channels[x.id] = conn
+            if not channels:
+                continue
+            chunks = [chunk_messages(c, channels, st.bio) for c in st.chunks
+                      if any(c.channel_count.get(cid, 0) for cid in channels)]
+            for ts, where, conn, data in heapq.merge(*chunks):
+                if where:
+                    yield conn, ts, data
+
+    rd.messages = messages
+    return True
 
 
 def default_params_file() -> Path | None:
@@ -81,6 +155,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
 
     t_wall = time.perf_counter()
     with BagReader(bag) as reader:
+        fast_mcap_source(reader)
         # check the bag before the (slower) estimator is built
         reader.require(INPUT_TOPICS)
         for topic, typename in INPUT_TOPICS.items():

@@ -9,6 +9,12 @@ torques, all with Gaussian noise of Table 3's sigma and a 24-bit ADC over +-10 V
 Inputs: ``input_mode="reference"`` applies the rigid computed torques of the semicircle
 (zero-order hold at the sample rate, evaluated at the sample instant); ``"external"``
 applies the last ``command()`` (NaN entries = no command = zero torque on that motor).
+Sample order in a closed loop (``"external"``): ``s = measure()`` (angles, curvatures and
+truth at t), then ``command(tau)`` (the command that holds over [t, t + dt)), then
+``measure_torques()`` (the measured torques *of that command*, with the noise this sample's
+``measure()`` drew for the torque channels: no new draw, so open and closed loops with the
+same seed see the same noise on every channel), then ``advance()``.  ``measure().torques`` is
+the command latched when ``measure()`` ran; in reference mode both are the same reading.
 ``end_mode`` after the motion: ``"hold"`` (zero torque, the mechanism rings down) or
 ``"repeat"`` (the motion is played backwards, then forwards again, ...: rest-to-rest, and
 the rigid torques of a time-reversed motion are the time-reversed torques).
@@ -126,6 +132,13 @@ class Plant:
         vel = np.array([v[m.n_q + i] if i >= 0 else 0.0 for i in m.tip_u])
         return Sample(self.t, y[na:na + nq], y[na + nq:], y[:na], tau, x.copy(), v.copy(),
                       m.tip_position(x), m.tip_elastic(x), vel, kappa)
+
+    def measure_torques(self) -> np.ndarray:
+        """Measured torques [N m] of the torque applied over [t, t + dt) (the command latched
+        now, in external mode), with the torque-channel noise of this sample's :meth:`measure`
+        (call that first); only the sensor chain runs, no truth is computed."""
+        na = len(self.torque_names)
+        return self.sensors.requantize(self._torque(self.t), np.arange(na))
 
     def advance(self) -> None:
         """Integrate one sample period with the torque held (ZOH) from the current sample."""

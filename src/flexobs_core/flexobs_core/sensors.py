@@ -230,6 +230,7 @@ class SensorChain:
         self.full_scale_units = self.v_range / self.gain
         self.reseed(seed)
         self.last_saturated = np.zeros(n, dtype=bool)
+        self.last_noise: np.ndarray | None = None   # noise added by the last measure()
         self.reset_counters()
 
     @classmethod
@@ -293,13 +294,29 @@ class SensorChain:
         if not np.all(np.isfinite(v)):
             raise ValueError("true_values must be finite (contains NaN or inf)")
         if self.noise:
-            v = v + self.rng.standard_normal(v.shape) * self.sigma
+            self.last_noise = self.rng.standard_normal(v.shape) * self.sigma
+            v = v + self.last_noise
+        else:
+            self.last_noise = np.zeros(v.shape)
         measured, saturated = adc_quantize(v, self.gain, self.bits, self.v_range)
         self.last_saturated = saturated
         self.n_clipped += saturated.reshape(-1, n).sum(axis=0)
         self.n_samples += 1 if v.ndim == 1 else v.shape[0]
         if return_saturated:
             return measured, saturated
+        return measured
+
+    def requantize(self, true_values: Any, channels: Any) -> np.ndarray:
+        """Measured values of some ``channels`` (indices) with the noise of the last
+        :meth:`measure` on them: ``adc(true + last_noise[channels])``; no new random draw,
+        no counter change.  For a signal that is only known after the sample's draw (the
+        plant's external torque command, latched after the other channels are read)."""
+        idx = np.asarray(channels, dtype=int)
+        v = np.asarray(true_values, dtype=float)
+        if v.shape != idx.shape or not np.all(np.isfinite(v)):
+            raise ValueError(f"true_values must be {idx.size} finite values, got shape {v.shape}")
+        noise = 0.0 if self.last_noise is None else np.atleast_2d(self.last_noise)[-1, idx]
+        measured, _ = adc_quantize(v + noise, self.gain[idx], self.bits, self.v_range)
         return measured
 
     def __call__(self, true_values: Any) -> np.ndarray:

@@ -73,3 +73,29 @@ def test_repeat_mode_plays_the_motion_backwards(model_ref):
     T = ref.duration
     np.testing.assert_allclose(plant._torque(T + 0.3), ref.torque(T - 0.3), atol=1e-12)
     np.testing.assert_allclose(plant._torque(2 * T + 0.3), ref.torque(0.3), atol=1e-12)
+
+
+def test_measure_torques_reads_the_latched_command_with_the_samples_noise(model_ref):
+    """Closed loop: measure(), command(), measure_torques(): no extra noise draw, no truth;
+    the same seed gives the same noise on every channel in reference and external mode."""
+    fm, ref = model_ref
+    ext, rfm = Plant(fm, ref, seed=5, input_mode="external"), Plant(fm, ref, seed=5)
+    for k in range(5):
+        if k:
+            ext.advance()
+            rfm.advance()
+        se, sr = ext.measure(), rfm.measure()
+        tau = ref.torque(ext.t)
+        ext.command(tau)
+        assert np.array_equal(se.angles, sr.angles) and np.array_equal(se.curvatures, sr.curvatures)
+        # the external plant's reading of its command = the reference plant's reading of the same torque
+        np.testing.assert_allclose(ext.measure_torques(), sr.torques, atol=1e-5)
+        assert np.array_equal(rfm.measure_torques(), sr.torques)       # reference: the same reading
+        state = ext.sensors.rng.bit_generator.state
+        ext.measure_torques()
+        assert ext.sensors.rng.bit_generator.state == state              # no new draw
+    np.testing.assert_allclose(ext.integ.x, rfm.integ.x, atol=1e-12)    # same torques applied
+    quiet = Plant(fm, ref, noise=False, input_mode="external")
+    quiet.measure()
+    quiet.command([0.5, -0.25, 0.01])
+    np.testing.assert_allclose(quiet.measure_torques(), [0.5, -0.25, 0.01], atol=3e-6)

@@ -11,6 +11,23 @@
     motion_duration: 1.0
     # radius of the semicircle of the tip [m] [range 0.001 .. 1]
     motion_radius: 0.15
+    # --- target 'planned' (the default; flexobs_core.control.PlannedMotion) ---
+    # bandwidth of the PD on the deviation of the estimate from the planned estimate, gains from
+    # the model: K = W M_qq W, D = 2 zeta W M_qq (W = 2 pi bandwidth diag(pd_scale)) [Hz]; 0 = off
+    pd_bandwidth_hz: 1.0
+    # per-joint factor on pd_bandwidth_hz [-]
+    pd_scale: [1.0, 1.0, 1.0]
+    # damping ratio of the PD [range 0 .. 10]
+    pd_damping_ratio: 0.7
+    # learning iterations of the feedforward on the controller's model (0 = the rigid computed
+    # torques) [range 0 .. 20]
+    plan_iterations: 2
+    # zero-phase low-pass of the learning correction (below the first elastic mode) [Hz]
+    plan_cutoff_hz: 5.0
+    # high-pass of the damped mode's deviation from its planned bending (damp the vibration band
+    # only) [Hz]; 0 = off
+    modal_highpass_hz: 3.0
+    # --- targets 'rigid' / 'nominal' (kept for comparison) ---
     # joint stiffness per ERLS coordinate [N m/rad]
     kp: [20.0, 20.0, 0.5]
     # joint damping per ERLS coordinate [N m s/rad]
@@ -60,9 +77,10 @@
     tau_max: [5.0, 5.0, 0.5]
     # add the rigid computed torques of the semicircle
     feedforward: true
-    # joint target: 'rigid' (inverse kinematics of the path) or 'nominal' (the model's flexible
-    # response to the feedforward, tip error corrected) [rigid | nominal]
-    target: "nominal"
+    # 'planned' (learned feedforward on the model + PD on the deviation from the planned
+    # estimate), 'rigid' (inverse kinematics of the path) or 'nominal' (the model's flexible
+    # response to the rigid feedforward) [planned | rigid | nominal]
+    target: "planned"
     # integration step of the nominal response [s] [range 1e-06 .. 0.01]
     nominal_h: 0.0001
     # nominal response simulated past the motion [s] [range 0 .. 60]

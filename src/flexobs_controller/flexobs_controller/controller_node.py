@@ -63,8 +63,24 @@ def _specs():
         Spec("motion_duration", 1.0, "duration of the semicircle to track [s] (the plant's "
              "reference motion_duration in open loop)", 0.1, 3600.0),
         Spec("motion_radius", 0.15, "radius of the semicircle of the tip [m]", 1e-3, 1.0),
-        Spec("kp", [float(v) for v in g.kp], "joint stiffness per ERLS coordinate [N m/rad]"),
-        Spec("kd", [float(v) for v in g.kd], "joint damping per ERLS coordinate [N m s/rad]"),
+        Spec("pd_bandwidth_hz", float(g.pd_bandwidth_hz), "target 'planned': bandwidth of the PD on the "
+             "deviation of the estimate from the planned estimate, gains from the model: "
+             "K = W M_qq W, D = 2 zeta W M_qq (W = 2 pi bandwidth diag(pd_scale)) [Hz]; 0 = off", 0.0, 100.0),
+        Spec("pd_scale", [float(v) for v in g.pd_scale], "target 'planned': per-joint factor on "
+             "pd_bandwidth_hz [-]"),
+        Spec("pd_damping_ratio", float(g.pd_damping_ratio), "target 'planned': damping ratio of the PD",
+             0.0, 10.0),
+        Spec("plan_iterations", int(g.plan_iterations), "target 'planned': learning iterations of the "
+             "feedforward on the controller's model (0 = the rigid computed torques)", 0, 20),
+        Spec("plan_cutoff_hz", float(g.plan_cutoff_hz), "target 'planned': zero-phase low-pass of the "
+             "learning correction (below the first elastic mode) [Hz]", 0.1, 100.0),
+        Spec("modal_highpass_hz", float(g.modal_highpass_hz), "target 'planned': high-pass of the damped "
+             "mode's deviation from its planned bending (damp the vibration band only) [Hz]; 0 = off",
+             0.0, 1e3),
+        Spec("kp", [float(v) for v in g.kp], "targets 'rigid'/'nominal': joint stiffness per ERLS "
+             "coordinate [N m/rad]"),
+        Spec("kd", [float(v) for v in g.kd], "targets 'rigid'/'nominal': joint damping per ERLS "
+             "coordinate [N m s/rad]"),
         Spec("d_el", [float(v) for v in g.d_el], "damping of the tip elastic velocity, x and y "
              "[N s/m]"),
         Spec("damping_sign", float(g.damping_sign), "sign of the elastic damping torque J^T D v "
@@ -101,9 +117,10 @@ def _specs():
              "same observer (nominal estimate, modal damping); empty = the estimator's defaults"),
         Spec("tau_max", [float(v) for v in g.tau_max], "saturation per actuator [N m]"),
         Spec("feedforward", bool(g.feedforward), "add the rigid computed torques of the semicircle"),
-        Spec("target", g.target, "joint target: 'rigid' (inverse kinematics of the path) or "
-             "'nominal' (the model's flexible response to the feedforward, tip error corrected)",
-             choices=("rigid", "nominal")),
+        Spec("target", g.target, "'planned' (learned feedforward on the model + PD on the deviation "
+             "from the planned estimate, flexobs_core.control.PlannedMotion), 'rigid' (inverse kinematics "
+             "of the path) or 'nominal' (the model's flexible response to the rigid feedforward)",
+             choices=("planned", "rigid", "nominal")),
         Spec("nominal_h", float(g.nominal_h), "integration step of the nominal response [s]",
              1e-6, 1e-2),
         Spec("nominal_settle", float(g.nominal_settle), "nominal response simulated past the "
@@ -142,7 +159,7 @@ class ControllerNode(Node):
         except (OSError, ValueError) as e:
             raise ParameterError("mechanism", f"cannot load {p['mechanism'] or 'six-bar'!r}: {e}") from e
         n = model.n_q
-        for name, size in (("kp", n), ("kd", n), ("tau_max", n), ("d_el", 2), ("d_cutoff_hz", n)):
+        for name, size in (("kp", n), ("kd", n), ("tau_max", n), ("d_el", 2), ("d_cutoff_hz", n), ("pd_scale", n)):
             v = p[name]
             if len(v) != size or not all(math.isfinite(x) and x >= 0 for x in v):
                 raise ParameterError(name, f"must be {size} finite values >= 0, got {list(v)}")
@@ -160,7 +177,8 @@ class ControllerNode(Node):
         self.n_act = len(self.actuators)
         ref = ReferenceMotion(model, radius=p["motion_radius"], duration=p["motion_duration"])
         observer = None
-        if (gains.target == "nominal" and gains.nominal_estimate) or gains.modal_gain > 0 or gains.rigid_filter:
+        if (gains.target in ("nominal", "planned") and gains.nominal_estimate) or gains.modal_gain > 0 \
+                or gains.rigid_filter or gains.target == "planned":
             observer = self._observer(p["estimator_params_file"], p["mechanism"])
         self.ctl = TrackingController(model, ref, gains, observer=observer,
                                       modal_model=observer.model if observer is not None else None)

@@ -40,8 +40,8 @@ import numpy as np
 from .full_model import FullModel
 from .trajectory import ReferenceMotion, tip_jacobian
 
-_LISTS = {"kp": "n_q", "kd": "n_q", "tau_max": "n_q", "d_el": 2, "d_cutoff_hz": "n_q"}
-_SCALARS = ("k_comp", "comp_cutoff_hz", "qd_cutoff_hz", "vel_cutoff_hz", "vel_highpass_hz", "nominal_cutoff_hz",
+_LISTS = {"pd_scale": "n_q", "kp": "n_q", "kd": "n_q", "tau_max": "n_q", "d_el": 2, "d_cutoff_hz": "n_q"}
+_SCALARS = ("modal_highpass_hz", "pd_bandwidth_hz", "pd_damping_ratio", "plan_cutoff_hz", "k_comp", "comp_cutoff_hz", "qd_cutoff_hz", "vel_cutoff_hz", "vel_highpass_hz", "nominal_cutoff_hz",
             "modal_gain", "sample_dt")
 
 
@@ -64,7 +64,13 @@ class ControllerGains:
     sample_dt: float = 2e-3                                          # command hold (ZOH) period [s]
     tau_max: list = field(default_factory=lambda: [5.0, 5.0, 0.5])  # N m saturation
     feedforward: bool = True
-    target: str = "nominal"                                          # "rigid" | "nominal" (see NominalTarget)
+    target: str = "planned"                                          # "planned" | "rigid" | "nominal"
+    pd_bandwidth_hz: float = 1.0                                     # planned: PD = M_qq (w^2 e + 2 zeta w e_dot)
+    pd_scale: list = field(default_factory=lambda: [1.0, 1.0, 1.0])   # planned: per-joint bandwidth factor
+    pd_damping_ratio: float = 0.7                                    # planned: zeta of the PD
+    plan_iterations: int = 2                                         # planned: learning iterations on the model
+    plan_cutoff_hz: float = 5.0                                      # planned: learning filter (zero phase)
+    modal_highpass_hz: float = 3.0                                   # planned: HP of the damped mode's deviation
     nominal_h: float = 1e-4                                          # integration step of the nominal response [s]
     nominal_settle: float = 1.0                                      # nominal response simulated past the motion [s]
     nominal_cutoff_hz: float = 5.0                                   # LP of the nominal tip-error correction
@@ -88,8 +94,12 @@ class ControllerGains:
             raise ValueError("'sample_dt' must be > 0")
         if self.k_comp > 1.5:
             raise ValueError(f"gain 'k_comp' must be in [0, 1.5], got {self.k_comp!r}")
-        if self.target not in ("rigid", "nominal"):
-            raise ValueError(f"'target' must be 'rigid' or 'nominal', got {self.target!r}")
+        if self.target not in ("planned", "rigid", "nominal"):
+            raise ValueError(f"'target' must be 'planned', 'rigid' or 'nominal', got {self.target!r}")
+        if not (isinstance(self.plan_iterations, int) and 0 <= self.plan_iterations <= 20):
+            raise ValueError(f"'plan_iterations' must be an integer in 0..20, got {self.plan_iterations!r}")
+        if not (0 < self.plan_cutoff_hz < 0.5 / self.sample_dt):
+            raise ValueError(f"'plan_cutoff_hz' must be in (0, Nyquist), got {self.plan_cutoff_hz!r}")
         if not (self.nominal_h > 0 and self.nominal_settle >= 0):
             raise ValueError("'nominal_h' must be > 0 and 'nominal_settle' >= 0")
         if self.damping_sign not in (1.0, -1.0, 1, -1):
@@ -319,6 +329,134 @@ class NominalTarget:
         return self._soff(tt), (self._soffd(tt) if 0.0 <= t <= self.t_end else np.zeros(self.rigid_off.shape[1]))
 
 
+def _rigid_id(model: FullModel, q, qd, qdd) -> np.ndarray:
+    """Rigid inverse dynamics: the motor torques F_q^-1 (M_qq q'' + C_qq q') of the ERLS
+    coordinates (as ``ReferenceMotion``'s computed torques)."""
+    nq = model.n_q
+    M, C, _, F = model.matrices(q, qd)
+    return np.linalg.solve(F[:nq], M[:nq, :nq] @ qdd + C[:nq, :nq] @ qd)
+
+
+class PlannedMotion:
+    """Model-based feedforward and the *planned estimate* (``target="planned"``, the default).
+
+    Feedforward: the rigid computed torques of the semicircle, refined by iterative learning
+    on the controller's own flexible model (offline, noise-free, at the plant's ZOH rate):
+
+        tau_{i+1} = tau_i + ID(q_i + dq) - ID(q_i),   ID(q) = F_q^-1 (M_qq q'' + C_qq q')
+        dq = LP(J_task(q_i)^-1 [path - tip_i; q_hold - q_i,hold])
+
+    (LP: zero-phase Butterworth at ``cutoff_hz``, the learning filter: the correction stays
+    below the first elastic mode, 13 Hz, where the mechanism moves as the rigid model says).
+    ``iterations`` = 0 leaves the rigid computed torques (what the plant applies open loop).
+    Two effects of flexibility are corrected this way: the joints' elastic lead during the
+    motion, and the rigid velocity that the rigid torques leave at the end of the motion (the
+    open loop drifts off the end point by ~0.1 mm per 0.3 s after a 1 s motion).
+
+    Planned estimate: the same observer as the estimator, run on the noise-free measurements
+    of the model's response to that feedforward.  The feedback compares the live estimate with
+    *this*, not with the rigid reference: the estimator's own systematic error along the
+    motion (the reduced model lags the full one by up to 2 mrad in the 1 s motion) is in both,
+    so the loop does not act on it.  The feedback then only sees what the model did not
+    predict (noise, mismatch, disturbances) and the first mode's vibration.
+    """
+
+    def __init__(self, model: FullModel, ref: ReferenceMotion, settle: float = 1.0, h: float = 1e-4,
+                 sample_dt: float = 2e-3, iterations: int = 3, cutoff_hz: float = 5.0,
+                 observer=None, modal: ModalDamper | None = None):
+        from scipy.interpolate import CubicSpline
+        from scipy.signal import butter, filtfilt
+
+        from .plant import Plant
+        nq = model.n_q
+        self.dt = float(sample_dt)
+        n = int(round((ref.duration + settle) / sample_dt)) + 1
+        t = np.arange(n) * sample_dt
+        path = np.array([ref.tip(x) for x in t])
+        tau = np.array([ref.torque(x) if x < ref.duration else np.zeros(nq) for x in t])
+        b, a = butter(2, cutoff_hz / (0.5 / sample_dt))
+        pad = min(60, n - 1)
+        self.history = []                     # model tip tracking RMS per iteration [m]
+        self.errors = []                      # model tip error (tip - path) per iteration [m]
+        for it in range(iterations + 1):
+            last = it == iterations
+            plant = Plant(model, ref, sample_dt=sample_dt, h=h, noise=False, input_mode="external")
+            Q, QD, TIP = np.empty((n, nq)), np.empty((n, nq)), np.empty((n, 2))
+            Z, ZD, ETA, MQQ = [], [], [], []
+            held = None
+            for k in range(n):
+                if k:
+                    plant.advance()
+                s = plant.measure()
+                Q[k], QD[k], TIP[k] = s.x[:nq], s.v[:nq], s.tip
+                plant.command(tau[k])
+                if last:
+                    if observer is not None:
+                        if k == 0:
+                            observer.reset(s.t, s.angles)
+                        else:
+                            observer.step(s.t, s.angles, s.curvatures, held)
+                        e = observer.estimate()
+                        if modal is not None:
+                            z, zd = modal.rigid_coordinates(e["q"], e["q_dot"], e["p"], e["p_dot"])
+                            ETA.append(modal.modal_state(e["q"], e["q_dot"], e["p"], e["p_dot"])[:2])
+                        else:
+                            z, zd = e["q"], e["q_dot"]
+                    else:
+                        z, zd = s.x[:nq], s.v[:nq]
+                    Z.append(z)
+                    ZD.append(zd)
+                    MQQ.append(model.matrices(Q[k], np.zeros(nq))[0][:nq, :nq])
+                    held = plant.measure_torques()
+            err = TIP - path
+            self.history.append(float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
+            self.errors.append(err)
+            if last:
+                break
+            dq = np.empty((n, nq))
+            for k in range(n):
+                _, J = tip_jacobian(model, Q[k])
+                Jt = np.vstack([J, np.eye(nq)[ref.hold]])
+                dq[k] = np.linalg.solve(Jt, np.r_[-err[k], ref.hold_value - Q[k, ref.hold]])
+            # the mechanism is at rest before t = 0: filter with zeros before the start, and
+            # take the filter's leak at t = 0 (value and rate) out smoothly over the first
+            # 0.2 s so that the correction starts from rest
+            n0 = int(round(0.5 / sample_dt))
+            dqf = filtfilt(b, a, np.vstack([np.zeros((n0, nq)), dq]), axis=0, padlen=pad)[n0:]
+            d0, v0 = dqf[0], (dqf[1] - dqf[0]) / sample_dt
+            phi = np.clip(1.0 - t / 0.2, 0.0, 1.0)[:, None] ** 2
+            dqf = (dqf - (d0 + t[:, None] * v0) * phi)
+            sp = CubicSpline(t, dqf)
+            dq, dqd, dqdd = sp(t), sp.derivative()(t), sp.derivative(2)(t)
+            sq = CubicSpline(t, Q)
+            qd, qdd = sq.derivative()(t), sq.derivative(2)(t)
+            for k in range(n):   # exact rigid inverse-dynamics difference (not M dq'': the
+                # configuration and Coriolis terms of the nominal motion matter as much)
+                tau[k] = tau[k] + (_rigid_id(model, Q[k] + dq[k], qd[k] + dqd[k], qdd[k] + dqdd[k])
+                                   - _rigid_id(model, Q[k], qd[k], qdd[k]))
+        self.t, self.tau, self.q_nom, self.tip_nom = t, tau, Q, TIP
+        self.z_plan, self.zd_plan = np.array(Z), np.array(ZD)
+        # the planned part of the damped mode's motion is its slow, quasi-static bending under
+        # the motion's inertial load (zero-phase low-passed); its ringing is what the damper removes
+        self.eta_plan = filtfilt(b, a, np.array(ETA), axis=0, padlen=pad) if ETA else np.zeros((n, 2))
+        self.m_qq = np.array(MQQ)
+        self.t_end = float(t[-1])
+
+    def index(self, t: float) -> int:
+        """The sample whose ZOH interval starts at (or nearest to) t, clamped to the plan."""
+        return int(min(max(round(t / self.dt), 0), len(self.t) - 1))
+
+    def torque(self, t: float) -> np.ndarray:
+        """Feedforward for the ZOH interval starting at t; zero after the plan."""
+        return self.tau[self.index(t)] if t <= self.t_end + 0.5 * self.dt else np.zeros(self.tau.shape[1])
+
+    def planned(self, t: float):
+        """Planned estimate (rigid-mode coordinates and rates), modal state and M_qq at t."""
+        k = self.index(t)
+        zd = self.zd_plan[k] if t <= self.t_end + 0.5 * self.dt else np.zeros(self.zd_plan.shape[1])
+        return self.z_plan[k], zd, self.eta_plan[k], self.m_qq[k]
+
+
 class TrackingController:
     """tau(t, estimate) for the semicircle reference (see module docstring).  Stateful (its
     low-pass filters); ``reset()`` before a new run or after a gap in the estimates."""
@@ -337,8 +475,12 @@ class TrackingController:
         self.n_saturated = 0
         self.hold = ref.hold
         self.modal = ModalDamper(modal_model, g.modal_gain, g.modal_mode) if modal_model is not None else None
-        self.nominal = None
-        if g.target == "nominal":
+        self.nominal = self.plan = None
+        if g.target == "planned":
+            self.plan = PlannedMotion(model, ref, settle=g.nominal_settle, h=g.nominal_h, sample_dt=g.sample_dt,
+                                      iterations=g.plan_iterations, cutoff_hz=g.plan_cutoff_hz,
+                                      observer=observer, modal=self.modal if observer is not None else None)
+        elif g.target == "nominal":
             self.nominal = NominalTarget(model, ref, settle=g.nominal_settle, h=g.nominal_h,
                                          cutoff_hz=g.nominal_cutoff_hz, observer=observer,
                                          modal=self.modal if observer is not None else None,
@@ -350,6 +492,7 @@ class TrackingController:
         self._lp_u, self._lp_qd, self._lp_v = (_LowPass(g.comp_cutoff_hz), _LowPass(g.qd_cutoff_hz),
                                                _LowPass(g.vel_cutoff_hz))
         self._hp_v = _LowPass(g.vel_highpass_hz)   # its output is subtracted: a high-pass
+        self._hp_m = _LowPass(g.modal_highpass_hz)
         self._d_f = np.asarray(g.d_cutoff_hz, float) > 0
         self._lp_d1, self._lp_d2 = _LowPass(g.d_cutoff_hz), _LowPass(g.d_cutoff_hz)
         self._t = None
@@ -393,6 +536,8 @@ class TrackingController:
                 return np.full(n, np.nan)
             modal = (p, p_dot)
         g = self.gains
+        if self.plan is not None:
+            return self._planned_torque(t, q, qd, modal, ahead)
         # act for the time the command will hold: trajectory at t + ahead, state extrapolated
         ta = t + ahead
         q = q + ahead * qd
@@ -430,10 +575,49 @@ class TrackingController:
         return np.clip(tau, -self.tau_max, self.tau_max)
 
 
+    def _planned_torque(self, t, q, qd, modal, ahead):
+        """target="planned": feedforward of the plan for the interval the command will hold
+        (t + ahead), PD on the deviation of the estimate from the planned estimate at the
+        estimate's own time t (the PD's bandwidth, ~1 Hz, makes the latency's phase lag
+        negligible: 2 pi f D = 0.7 deg at 1 ms), modal damping phase-advanced by the latency."""
+        g, plan = self.gains, self.plan
+        ta = t + ahead
+        tau = plan.torque(ta) if g.feedforward else np.zeros(self.model.n_q)
+        z_p, zd_p, _, m_qq = plan.planned(t)
+        if modal is not None:
+            z, zd = self.modal.rigid_coordinates(modal[0][: self.model.n_q], modal[1][: self.model.n_q], *modal)
+        else:
+            z, zd = q, qd
+        dt = 0.0 if self._t is None else t - self._t
+        self._t = t
+        w = 2 * np.pi * np.asarray(g.pd_bandwidth_hz, float) * np.asarray(g.pd_scale, float)
+        ed = zd_p - zd
+        if self._d_f.any():
+            ed = np.where(self._d_f, self._lp_d2(self._lp_d1(ed, dt), dt), ed)
+        # K = W M W, D = 2 zeta W M W / w (W = diag w): per-joint bandwidth, symmetric
+        wm = w[:, None] * m_qq
+        tau = tau + wm @ (w * (z_p - z)) + 2 * g.pd_damping_ratio * (wm @ ed)
+        if modal is not None and g.modal_gain > 0:
+            # deviation of the mode from its planned slow bending, high-passed: only the
+            # vibration band is damped (a low-frequency modal force pushes the rigid motion:
+            # with 3 collocated motors every torque does), phase-advanced by the latency
+            eta, eta_d, w_m, alloc = self.modal.modal_state(q + ahead * qd, qd, *modal)
+            eta_p = plan.planned(t)[2]
+            x = np.array([eta - eta_p[0], eta_d - eta_p[1]])
+            if g.modal_highpass_hz > 0:
+                x = x - self._hp_m(x, dt)
+            a_ = ahead + 0.5 * g.sample_dt
+            rate = x[1] * np.cos(w_m * a_) - w_m * x[0] * np.sin(w_m * a_)
+            tau = tau - g.modal_gain * alloc * rate
+        sat = np.abs(tau) > self.tau_max
+        self.n_saturated += int(np.any(sat))
+        return np.clip(tau, -self.tau_max, self.tau_max)
+
+
 def closed_loop_run(controller: TrackingController | None, observer, truth: FullModel, duration: float,
                     settle: float = 1.0, seed: int = 0, closed: bool = True,
                     ref: ReferenceMotion | None = None, delay: int = 0,
-                    compensate_delay: bool = True) -> dict:
+                    compensate_delay: bool = True, noise: bool = True) -> dict:
     """Plant + observer (+ controller) at the sample rate; open loop if closed=False.
 
     Each sample: measure, observer update (with the torques measured over the last interval),
@@ -450,7 +634,7 @@ def closed_loop_run(controller: TrackingController | None, observer, truth: Full
     """
     from .plant import Plant
     ref = ref if ref is not None else controller.ref
-    plant = Plant(truth, ref, sample_dt=observer.cfg.dt, seed=seed,
+    plant = Plant(truth, ref, sample_dt=observer.cfg.dt, seed=seed, noise=noise,
                   input_mode="external" if closed else "reference")
     if controller is not None:
         controller.reset()
@@ -473,11 +657,9 @@ def closed_loop_run(controller: TrackingController | None, observer, truth: Full
             pending.append(controller.torque(s.t, e["q"], e["q_dot"], e["tip_elastic_velocity"], e["tip_elastic"],
                                              e["p"], e["p_dot"], ahead=ahead))
             plant.command(pending.pop(0) if len(pending) > delay else np.full(truth.n_q, np.nan))
-            held = plant.measure().torques
-        else:
-            held = s.torques
+        held = plant.measure_torques()   # = s.torques in open loop (same noise draw)
         for key, val in zip(keys, (s.t, s.tip, ref.tip(s.t), s.tip_elastic, e["tip_elastic"], s.x[:truth.n_q],
-                                   e["q"], plant._torque(s.t)), strict=True):
+                                   e["q"], plant._torque(plant.t)), strict=True):
             H[key].append(val)
     out = {k: np.array(v) for k, v in H.items()}
     out.update(tracking_metrics(out["t"], out["tip"], out["tip_ref"], out["tip_elastic"]))

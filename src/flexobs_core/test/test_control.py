@@ -188,16 +188,38 @@ def acceptance_runs():
     open_ = closed_loop_run(None, make_observer("reduced"), FullModel(), 1.0, settle=1.0, seed=0,
                             closed=False, ref=ref)
     print({k: (open_[k], closed[k]) for k in ("tip_tracking_rms_m", "tip_residual_vibration_rms_m")})
-    return open_, closed
+    return open_, closed, ctl
 
 
 def test_closed_loop_halves_the_residual_vibration(acceptance_runs):
-    open_, closed = acceptance_runs
+    open_, closed, _ = acceptance_runs
     assert closed["tip_residual_vibration_rms_m"] <= 0.5 * open_["tip_residual_vibration_rms_m"]
-    assert closed["tip_tracking_max_m"] < 3 * open_["tip_tracking_max_m"]   # and stays on the path
+    assert closed["tip_tracking_max_m"] < 1.5 * open_["tip_tracking_max_m"]   # and stays on the path
 
 
-# Issue 9's second acceptance, tracking below open loop, is NOT met (closed 0.49 mm vs open
-# 0.34 mm at 1 s): the estimate's own joint-angle error (~0.9 mrad RMS, mostly below 1 Hz, ~0.33 mm
-# at the tip) is as large as the open loop's tip error. It is left open in the issue, not hidden
-# behind a test marked to fail.
+def test_closed_loop_tracks_the_motion_better_and_on_par_overall(acceptance_runs):
+    """Seed 0: during the motion the loop has half the open loop's tip error; over motion +
+    settle it is on par with it (not below: see the note at the end)."""
+    open_, closed, _ = acceptance_runs
+
+    def rms_motion(r):
+        m = r["t"] <= 1.0
+        return np.sqrt(np.mean(np.sum((r["tip"][m] - r["tip_ref"][m]) ** 2, axis=1)))
+    assert rms_motion(closed) < 0.6 * rms_motion(open_)
+    assert closed["tip_tracking_rms_m"] < 1.1 * open_["tip_tracking_rms_m"]
+
+
+def test_planned_feedforward_learns_on_the_model(acceptance_runs):
+    """The learning iterations cut the model's own tip error by > 10x (rigid torques: 0.34 mm)."""
+    _, _, ctl = acceptance_runs
+    h = ctl.plan.history
+    assert h[0] == pytest.approx(3.4e-4, rel=0.05) and h[-1] < 0.1 * h[0]
+    np.testing.assert_allclose(ctl.plan.tau[0], ctl.ref.torque(0.0), atol=0.05)
+    assert np.all(ctl.plan.torque(ctl.plan.t_end + 1.0) == 0.0)
+
+
+# Issue 9's second acceptance, tracking *below* open loop over motion + settle, is NOT met
+# (seed 0: closed 0.342 mm vs open 0.341 mm; seeds 1, 2: 0.49, 1.19 mm): the learned feedforward
+# alone tracks to 0.04 mm, and the loop on the estimate injects the estimate's own error (~0.8
+# mrad RMS in the rigid coordinates, driven by Table 3's torque noise on the estimator's inputs).
+# It is left open in the issue, not hidden behind a test marked to fail.

@@ -116,6 +116,9 @@ class PlantNode(Node):
         self.max_lateness_ms = 0.0
         self.commands_accepted = 0
         self.commands_rejected = 0
+        self.commands_missed = 0      # external: samples latched with no new command since the last (held)
+        self.commands_nan = 0         # external: samples latched with a NaN entry (zero torque there)
+        self._fresh = False
         self.failed: Exception | None = None
         self.finished = threading.Event()
         self._stop = threading.Event()
@@ -140,6 +143,7 @@ class PlantNode(Node):
                                       once=True)
             return
         self._command = np.array(msg.data, float)   # latched at the next sample
+        self._fresh = True
         self.commands_accepted += 1
 
     # ------------------------------------------------------------------ worker + loop
@@ -171,6 +175,12 @@ class PlantNode(Node):
         if b is None:
             raise EOFError("plant simulation process exited")
         return self._unpack(b)
+
+    def _read_torques(self):
+        b = sim_worker._read_exact(self._proc.stdout, 8 * len(self.torque_names))
+        if b is None:
+            raise EOFError("plant simulation process exited")
+        return np.frombuffer(b, dtype=float)
 
     def _kill_worker(self) -> None:
         proc = getattr(self, "_proc", None)
@@ -242,8 +252,19 @@ class PlantNode(Node):
             if wait > 0:
                 time.sleep(wait * 1e-9)
             late_ns = time.monotonic_ns() - due
+            if self.external:
+                # latch the newest command for [t_k, t_k+1) (zero-order hold), send it, and
+                # publish sample k with the measured torques of that command
+                cmd, fresh, self._fresh = self._command, self._fresh, False
+                if self.commands_accepted and not fresh:
+                    self.commands_missed += 1
+                if not np.all(np.isfinite(cmd)):
+                    self.commands_nan += 1
+                stdin.write(cmd.tobytes())
+                s = dict(s, torques=self._read_torques())
             self._publish(s, start_ros + k * period)
-            stdin.write(self._command.tobytes() if self.external else self._credit)
+            if not self.external:
+                stdin.write(self._credit)
             self.n_published += 1
             if late_ns > period:
                 self.n_late += 1
@@ -296,9 +317,12 @@ class PlantNode(Node):
         self.pub_tip.publish(tp)
 
     def summary(self) -> str:
-        return (f"published {self.n_published} samples; {self.n_late} later than one period "
-                f"(max lateness {self.max_lateness_ms:.2f} ms); commands accepted "
-                f"{self.commands_accepted}, rejected {self.commands_rejected}")
+        out = (f"published {self.n_published} samples; {self.n_late} later than one period "
+               f"(max lateness {self.max_lateness_ms:.2f} ms); commands accepted "
+               f"{self.commands_accepted}, rejected {self.commands_rejected}")
+        if self.external:
+            out += f", missed {self.commands_missed} (held), NaN {self.commands_nan}"
+        return out
 
 
 def main(args=None) -> int:

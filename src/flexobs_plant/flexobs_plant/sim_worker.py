@@ -12,9 +12,12 @@ Protocol over the child's stdin/stdout (binary, native float64):
 - node -> child: one *credit* per sample to compute, each the n_act float64 torque command
   to apply over the next interval (used in ``input_mode="external"``, ignored otherwise).
   In reference mode the node grants ``lead`` credits up front, so the simulation may run up to
-  ``lead`` samples ahead of publication (absorbs the integrator's jitter, changes no number);
-  in external mode it grants one per published sample, with the command latched at that
-  moment: strictly causal.
+  ``lead`` samples ahead of publication (absorbs the integrator's jitter, changes no number).
+  In external mode the node sends, at the instant sample k is due, the command it latched
+  then (the newest received, held); the child answers at once with the *measured torques of
+  that command* (n_act float64: ``Plant.measure_torques``, with sample k's noise draw), which
+  the node publishes with sample k, then integrates [t_k, t_k+1) under that command and
+  writes sample k+1's frame (ready before t_k+1 if the integration takes less than a period).
 The child exits when its stdin closes (the node went away).
 """
 from __future__ import annotations
@@ -110,6 +113,8 @@ def main(argv=None) -> int:
                 return 0
             if external:
                 plant.command(np.frombuffer(credit, dtype=float))
+                out.write(plant.measure_torques().astype(float).tobytes())
+                out.flush()
             plant.advance()
             out.write(pack(plant.measure()))
             out.flush()

@@ -1,8 +1,9 @@
 """Controller node: closes the loop on the estimate (issue 9).
 
-A thin ROS adapter of :class:`flexobs_core.control.TrackingController` (rigid computed-torque
-feedforward of the semicircle + joint PD on the estimated ERLS coordinates + tip-deflection
-compensation + active damping of the estimated tip elastic velocity, saturation).
+A thin ROS adapter of :class:`flexobs_core.control.TrackingController` (default target
+'planned': feedforward learned on the model, PD with gains from M_qq on the deviation of the
+estimate from the planned estimate, active damping of the first elastic mode, saturation;
+README "Controllers").
 
   /flexobs/joint_states    sensor_msgs/JointState       (sub) estimated q (position) [rad],
                            q_dot (velocity) [rad/s], by joint name

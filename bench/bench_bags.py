@@ -2,9 +2,10 @@
 
 1. Re-estimation of the sample bag (bags/semicircle_3s; else --bag): wall time of the
    estimation loop against the bag's time span (targets >= 10x real time), split into the
-   estimator core (EstimatorCore.add + predict_ahead) and everything else (bag reading, rclpy decoding, the
-   node's message building, CDR encoding, writing); the estimator's construction is reported
-   apart (it is paid once).
+   estimator core (EstimatorCore.add + predict_ahead) and everything else (bag reading, CDR
+   parsing of the inputs, the node's output encoding, writing), in wall time and in CPU time
+   of the loop's thread (less sensitive to other jobs on the machine); the estimator's
+   construction is reported apart (it is paid once).
 2. Recording at 500 Hz on all nine /flexobs topics (plant + estimator, tests/bag_publisher.py
    publishing them): CPU of the recorder process over the publishing window, in % of one
    core (target < 15 %), from /proc/<pid>/stat; also per thread, and with --reserialize.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import shutil
@@ -36,7 +38,7 @@ def bench_reestimate(bag: Path, repeats: int) -> dict:
     from flexobs_core import estimation
     from flexobs_estimator.bag_reestimate import reestimate
 
-    core_s = [0.0]
+    core_s = [0.0, 0.0]   # wall, CPU time of this thread
     originals = {}
     # the estimator's filter work: the update (add) and, with the node's predict_ahead, the
     # prediction it runs right after publishing (both are what the live node runs too)
@@ -47,20 +49,24 @@ def bench_reestimate(bag: Path, repeats: int) -> dict:
         originals[name] = orig
 
         def timed(self, *a, _orig=orig, **k):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             try:
                 return _orig(self, *a, **k)
             finally:
                 core_s[0] += time.perf_counter() - t
+                core_s[1] += time.thread_time() - c
 
         setattr(estimation.EstimatorCore, name, timed)
     runs = []
     try:
         with tempfile.TemporaryDirectory() as d:
             for i in range(repeats):
-                core_s[0] = 0.0
+                core_s[:] = [0.0, 0.0]
+                load = os.getloadavg()[0]
                 s = reestimate(bag, Path(d) / f"out{i}")
                 runs.append({"loop_s": s["loop_s"], "setup_s": s["setup_s"], "core_s": core_s[0],
+                             "loop_cpu_s": s.get("loop_cpu_s", math.nan), "core_cpu_s": core_s[1],
+                             "load_avg_1min": load,
                              "span_s": s["bag_span_s"], "samples": s["samples_estimated"],
                              "input_messages": s["input_messages"],
                              "output_messages": sum(s["outputs"].values())})
@@ -77,12 +83,18 @@ def bench_reestimate(bag: Path, repeats: int) -> dict:
         "core_s": best["core_s"], "core_ms_per_sample": 1e3 * best["core_s"] / n,
         "other_ms_per_sample": 1e3 * (best["loop_s"] - best["core_s"]) / n,
         "core_bound_speed_x_realtime": best["span_s"] / best["core_s"],
+        # the same split in CPU time of the loop's thread: on this shared 2-core machine the
+        # wall times above grow with the load of other jobs, the CPU times much less
+        "core_cpu_ms_per_sample": 1e3 * best["core_cpu_s"] / n,
+        "other_cpu_ms_per_sample": 1e3 * (best["loop_cpu_s"] - best["core_cpu_s"]) / n,
         "target_x_realtime": 10.0, "runs": runs,
     }
     print(f"re-estimation of {bag.name}: {n} samples ({best['span_s']:.2f} s of bag) in "
           f"{best['loop_s']:.2f} s = {res['speed_x_realtime']:.2f}x real time "
           f"(core {res['core_ms_per_sample']:.3f} ms/sample, rest "
           f"{res['other_ms_per_sample']:.3f} ms/sample; estimator setup {best['setup_s']:.1f} s)")
+    print(f"  CPU time: core {res['core_cpu_ms_per_sample']:.3f} ms/sample, rest "
+          f"{res['other_cpu_ms_per_sample']:.3f} ms/sample (load {best['load_avg_1min']:.2f})")
     print(f"  the core alone allows at most {res['core_bound_speed_x_realtime']:.1f}x real time")
     return res
 

@@ -1,12 +1,19 @@
 """Re-estimate a bag offline: the estimator core run directly on the bag's measurements.
 
-No DDS, no clock: the bag's three measurement topics are read in log-time order, each message
-is decoded (rosbags' decoder; rclpy's with ``rclpy_decode``: same field values) and handed to
-the *live estimator node's own* subscription callback; what the node publishes is captured and written
-(canonical CDR) into a new bag (see bag_codec.OfflineEstimator). The same samples therefore
-give the same estimates as the live node; the only fields that differ are wall-clock ones
-(EstimatorStatus.step_time_ms and latency_ms), written as 0 offline so that re-estimation is
-deterministic (byte-identical output for the same input).
+No DDS, no clock: the bag's three measurement topics are read in log-time order (mcap bags
+through :func:`fast_mcap_source`) and each message's CDR bytes are handed to the *live
+estimator node's own* raw subscription callback (the node parses them, cdr.py; a message it
+cannot parse makes the bag corrupt here, where the live node counts and skips it; for a
+subscription taking messages, the bytes would be decoded first: rosbags' decoder, rclpy's
+with ``rclpy_decode``). What the node publishes, canonical CDR bytes (cdr_out.py), is
+captured and written into a new bag as it is (see bag_codec.OfflineEstimator). The same
+samples therefore give the same estimates as the live node; the only fields that differ are
+wall-clock ones (EstimatorStatus.step_time_ms and latency_ms), written as 0 offline so that
+re-estimation is deterministic (byte-identical output for the same input).
+
+Per sample, besides the estimator core (~0.1-0.2 ms with the numba kernels): ~0.06-0.08 ms
+for reading (zstd chunks), parsing, encoding the four outputs and writing them
+(bench/bench_bags.py).
 
 Each output is logged at the log time of the input message that completed its sample (the
 moment the live node could have produced it), so the output bag lines up with the input.
@@ -185,7 +192,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                 n_in = 0
                 t_first = t_last = None
                 write = writer.write
-                t_loop = time.perf_counter()
+                t_loop, cpu_loop = time.perf_counter(), time.thread_time()
                 for conn, ts, raw in reader.messages(INPUT_TOPICS):
                     n_in += 1
                     topic = conn.topic
@@ -217,6 +224,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                     for out_topic, data in outs:
                         write(out_topic, ts, data)
                 loop_s = time.perf_counter() - t_loop
+                loop_cpu_s = time.thread_time() - cpu_loop
                 status = est.status()
                 n_out = writer.counts()
                 writer.set_custom_data("flexobs.reestimate", json.dumps(
@@ -232,6 +240,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
         "samples_estimated": int(status.get("samples_estimated", 0)),
         "bag_span_s": span,   # header stamps of the measurements, last - first
         "wall_s": wall, "setup_s": t_setup, "loop_s": loop_s,
+        "loop_cpu_s": loop_cpu_s,   # CPU time of this thread in the loop (less load-dependent)
         # speed of the estimation itself (the estimator's construction, ~1 s, excluded)
         "speed_x_realtime": (span / loop_s) if loop_s > 0 and span > 0 else math.nan,
         "status": {k: v for k, v in status.items() if not k.startswith("step_ms")},

@@ -153,7 +153,7 @@ class OutputEncoder:
         e = out["estimate"]
         arrays = [e["p"], e["p_dot"], e["q"], e["q_dot"], e["tip_elastic"],
                   e["tip_elastic_velocity"], e["P"] if self.publish_covariance else _EMPTY]
-        t = self._get("state", tuple(a.size for a in arrays), self._build_state)
+        t = self._get("state", tuple([a.size for a in arrays]), self._build_state)
         f = t.f
         for sl, a in zip(t.slices, arrays, strict=True):
             f[sl] = a.ravel()

@@ -16,6 +16,9 @@
     # prediction: 'rk4' (paper), 'll' (local linearisation), 'auto' (rk4 if stable) [rk4 | ll |
     # auto]
     predictor: "auto"
+    # EKF interval: 'numba' (compiled kernels), 'python' (numpy reference), 'auto' (numba when
+    # the model allows) [numba | python | auto]
+    backend: "auto"
     # Q: model-error spectral density on the elastic accelerations [range 1e-20 .. 1e+06]
     q_model: 1.0e-06
     # Q: same on the ERLS accelerations [(rad/s^2)^2 s] [range 1e-20 .. 1e+06]
@@ -56,3 +59,6 @@
     # after publishing a sample, predict to the next nominal stamp (the next sample then only
     # needs the correction: lower latency, same numbers)
     predict_ahead: true
+    # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): wakeups preempt
+    # other work at once (flexobs_ros.realtime) [range 0 .. 98]
+    realtime_priority: 0

@@ -359,7 +359,13 @@ def main(argv=None) -> int:
                     help="CPU priority (nice) of the nodes and the monitor, as a real-time setup "
                     "would give them on a shared machine (default -10; 0 = unchanged; needs "
                     "CAP_SYS_NICE, else ignored with a warning)")
+    ap.add_argument("--realtime-priority", type=int, default=40,
+                    help="SCHED_FIFO priority of the plant's and the estimator's threads, the "
+                    "nodes' realtime_priority parameter (default 40, as a real-time setup; 0 = "
+                    "normal scheduler; needs CAP_SYS_NICE, else the nodes warn and run normally)")
     a = ap.parse_args(argv)
+    if not 0 <= a.realtime_priority <= 98:
+        ap.error("--realtime-priority must be in 0..98")
     if not (a.duration > 0 and math.isfinite(a.duration)):
         ap.error("--duration must be > 0")
     if a.payload_factor is not None and not (a.payload_factor >= 0 and math.isfinite(a.payload_factor)):
@@ -406,10 +412,12 @@ def main(argv=None) -> int:
     est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args", "--params-file", str(est_yaml)]
     if a.filter:
         est_cmd += ["-p", f"filter:={a.filter}"]
+    rt = ["-p", f"realtime_priority:={a.realtime_priority}"]
+    est_cmd += rt
     plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(plant_yaml),
                  *(["-p", f"payload_factor:={float(a.payload_factor)}"] if a.payload_factor is not None else []),
                  "-p", f"wait_for_subscribers:={n_subs}",
-                 "-p", f"wait_timeout:={float(a.startup_timeout)}"]
+                 "-p", f"wait_timeout:={float(a.startup_timeout)}", *rt]
     procs: dict[str, Proc] = {}
     errors: list[str] = []
     t_first = t_end = None

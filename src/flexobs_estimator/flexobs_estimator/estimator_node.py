@@ -35,6 +35,7 @@ from std_srvs.srv import Trigger
 from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
+from flexobs_ros.realtime import freeze_startup_heap, set_realtime_priority
 
 from .cdr import CdrError, StampedArrays
 from .cdr_out import OutputEncoder
@@ -49,6 +50,8 @@ CORE_PARAMS = (
     Spec("n_substeps", int(_D.n_substeps), "RK4 substeps per measurement period", 1, 1000),
     Spec("predictor", _D.predictor, "prediction: 'rk4' (paper), 'll' (local linearisation), "
          "'auto' (rk4 if stable)", choices=("rk4", "ll", "auto")),
+    Spec("backend", _D.backend, "EKF interval: 'numba' (compiled kernels), 'python' (numpy "
+         "reference), 'auto' (numba when the model allows)", choices=("numba", "python", "auto")),
     Spec("q_model", float(_D.q_model), "Q: model-error spectral density on the elastic "
          "accelerations", 1e-20, 1e6),
     Spec("q_model_rigid", float(_D.q_model_rigid), "Q: same on the ERLS accelerations "
@@ -79,6 +82,8 @@ NODE_PARAMS = (
     Spec("publish_covariance", True, "fill FlexState.covariance (state_dim^2 values)"),
     Spec("predict_ahead", True, "after publishing a sample, predict to the next nominal stamp "
          "(the next sample then only needs the correction: lower latency, same numbers)"),
+    Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
+         "scheduler): wakeups preempt other work at once (flexobs_ros.realtime)", 0, 98),
 )
 PARAMS = CORE_PARAMS + NODE_PARAMS
 
@@ -261,6 +266,10 @@ def main(args=None) -> int:
     rc = 0
     try:
         node = EstimatorNode()
+        why = set_realtime_priority(node.p["realtime_priority"])
+        if why:
+            node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
+        freeze_startup_heap()   # no full-heap GC pauses in the sample path (flexobs_ros.realtime)
         node.start()
         while rclpy.ok() and node.pump.thread.is_alive():
             rclpy.spin_once(node, timeout_sec=0.2)

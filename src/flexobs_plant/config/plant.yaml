@@ -45,3 +45,6 @@
     # input_mode=reference: samples the simulation may run ahead of publication (absorbs
     # integrator jitter; external mode is strictly causal) [range 1 .. 10000]
     lead: 50
+    # SCHED_FIFO priority of the node's threads, not of its simulation worker (1-98; 0 = normal
+    # scheduler): samples leave on time on a busy machine [range 0 .. 98]
+    realtime_priority: 0

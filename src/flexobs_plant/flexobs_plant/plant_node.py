@@ -38,6 +38,7 @@ from std_msgs.msg import Float64MultiArray
 
 from flexobs_msgs.msg import CurvatureArray, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
+from flexobs_ros.realtime import freeze_startup_heap, set_realtime_priority
 
 from . import sim_worker
 
@@ -73,6 +74,8 @@ PARAMS = (
     Spec("wait_timeout", 60.0, "give up waiting for subscribers after this [s] and start", 0.0, 3600.0),
     Spec("lead", 50, "input_mode=reference: samples the simulation may run ahead of publication "
          "(absorbs integrator jitter; external mode is strictly causal)", 1, 10000),
+    Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads, not of its simulation "
+         "worker (1-98; 0 = normal scheduler): samples leave on time on a busy machine", 0, 98),
 )
 
 
@@ -331,6 +334,10 @@ def main(args=None) -> int:
     rc = 0
     try:
         node = PlantNode()
+        why = set_realtime_priority(node.p["realtime_priority"])
+        if why:
+            node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
+        freeze_startup_heap()   # no full-heap GC pauses in the sample path (flexobs_ros.realtime)
         node.start()
         # spin until Ctrl-C / external shutdown, or the loop thread is done
         while rclpy.ok() and not node.finished.is_set():

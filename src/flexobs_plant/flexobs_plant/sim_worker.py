@@ -88,6 +88,8 @@ def main(argv=None) -> int:
     import json
     import sys
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from flexobs_ros.realtime import reset_scheduling
+    reset_scheduling()   # a worker started by a real-time node computes at normal priority
     cfg = json.loads((argv or sys.argv[1:])[0])
     out, inp = sys.stdout.buffer, sys.stdin.buffer
     try:

@@ -1,0 +1,61 @@
+"""Process settings for the 500 Hz nodes: keep the garbage collector out of the sample path.
+
+CPython's cyclic collector walks every tracked object of the generation it collects; after
+the imports of rclpy, numpy, scipy and numba a node holds some 10^5-10^6 of them, so an
+occasional full (generation 2) collection stalls the process for tens of milliseconds: a
+latency spike far above the 2 ms of a sample.  :func:`freeze_startup_heap` moves everything
+allocated during start-up (modules, models, compiled kernels, the node) to the permanent
+generation (``gc.freeze``), which the collector never scans; the per-sample garbage (small
+arrays, messages) is still collected in the young generations, whose passes stay short.
+"""
+from __future__ import annotations
+
+import gc
+
+
+def freeze_startup_heap() -> int:
+    """Collect once, then freeze the surviving start-up objects; returns how many were frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
+def set_realtime_priority(priority: int) -> str:
+    """Run every thread of this process under SCHED_FIFO at ``priority`` (1-98; 0 = leave the
+    normal scheduler); threads created afterwards inherit it.  The 500 Hz threads block on
+    their wait sets / sleeps between samples, so they use little CPU, but with it a wakeup
+    preempts the normal-priority work (simulation, monitoring, other users) at once instead
+    of waiting for a time slice on a busy machine (as ros2_control runs its control loop).
+    Linux throttles real-time threads to 95 % of each second (sched_rt_runtime_us).
+
+    Returns "" on success, else why not (e.g. no permission: CAP_SYS_NICE / rtprio limit)."""
+    import os
+
+    if priority == 0:
+        return ""
+    if not 1 <= priority <= 98:
+        return f"priority must be 1..98 (0 = off), got {priority}"
+    if not hasattr(os, "sched_setscheduler"):
+        return "no SCHED_FIFO on this platform"
+    param = os.sched_param(priority)
+    try:
+        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except ProcessLookupError:   # a thread that ended meanwhile
+                pass
+    except OSError as e:
+        return f"cannot set SCHED_FIFO {priority}: {e.strerror or e}"
+    return ""
+
+
+def reset_scheduling() -> None:
+    """Back to the normal scheduler (for worker processes started by a real-time node)."""
+    import os
+
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            if os.sched_getscheduler(0) != os.SCHED_OTHER:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass

@@ -17,6 +17,13 @@
     pd_bandwidth_hz: 1.0
     # per-joint factor on pd_bandwidth_hz [-]
     pd_scale: [1.0, 1.0, 1.0]
+    # target 'planned': per-joint factor on the PD bandwidth during the motion, ramped to 1 over
+    # pd_motion_ramp after it (q3: 0, its estimate is off by 4-7 mrad in the fast motion, the
+    # feedforward alone tracks it) [-]
+    pd_motion_scale: [2.0, 2.0, 0.0]
+    # target 'planned': raised-cosine ramp of the PD from pd_motion_scale to 1 after the motion [s]
+    # [range 0 .. 60]
+    pd_motion_ramp: 0.1
     # damping ratio of the PD [range 0 .. 10]
     pd_damping_ratio: 0.7
     # learning iterations of the feedforward on the controller's model (0 = the rigid computed
@@ -56,6 +63,8 @@
     # active damping of the estimated first elastic mode: modal force -g eta_dot [1/s] (adds a
     # damping ratio g / 2 omega); 0 = off [range 0 .. 10000]
     modal_gain: 15.0
+    # per actuator: share of the modal damping (x its rigid inertia; 0 = that motor does none) [-]
+    modal_weights: [1.0, 1.0, 0.0]
     # elastic mode damped by modal_gain (1 = the lowest) [range 1 .. 100]
     modal_mode: 1
     # PD on the rigid-mode coordinates of the estimated reduced state (M_qq^-1 M_q. p: no elastic

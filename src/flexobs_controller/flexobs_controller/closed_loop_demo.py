@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -254,11 +255,14 @@ def run_offline(a) -> dict:
     ecfg = EstimatorConfig.from_dict({k: v for k, v in ep.items() if k in {f for f in EstimatorConfig().__dict__}})
     model = FullModel(cp.get("mechanism") or None)
     ref = ReferenceMotion(model, radius=cp.get("motion_radius", 0.15), duration=a.motion)
-    obs = make_core_observer(ecfg)
-    ctl = TrackingController(model, ref, gains, observer=make_core_observer(ecfg), modal_model=obs.model)
+    # the closed loop's estimator takes the applied torques (the commands) by default
+    ccfg = dataclasses.replace(ecfg, torque_input=a.torque_input)
+    obs = make_core_observer(ccfg)
+    ctl = TrackingController(model, ref, gains, observer=make_core_observer(ccfg), modal_model=obs.model)
     closed = closed_loop_run(ctl, obs, FullModel(cp.get("mechanism") or None), a.motion, settle=a.settle,
-                             seed=a.seed, delay=a.delay)
-    out = {"closed_loop": _offline_result(closed, commands=len(closed["t"]), saturated=ctl.n_saturated),
+                             seed=a.seed, delay=a.delay, torque_input=a.torque_input)
+    out = {"closed_loop": _offline_result(closed, commands=len(closed["t"]), saturated=ctl.n_saturated,
+                                          estimate_tip_elastic_rms_error_m=_est_error(closed)),
            "delay_samples": a.delay}
     if not a.closed_only:
         open_ = closed_loop_run(None, make_core_observer(ecfg), FullModel(cp.get("mechanism") or None),
@@ -267,6 +271,11 @@ def run_offline(a) -> dict:
     else:
         out["open_loop"] = {}
     return out
+
+
+def _est_error(r: dict) -> float:
+    e = np.asarray(r["tip_elastic_est"]) - np.asarray(r["tip_elastic"])
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
 
 
 def _offline_result(r: dict, **extra) -> dict:
@@ -346,6 +355,9 @@ def main(argv=None) -> int:
     ap.add_argument("--delay", type=int, default=1,
                     help="--offline: samples between an estimate and the command acting (default 1, "
                     "the plant node's minimum)")
+    ap.add_argument("--torque-input", choices=("applied", "measured"), default="applied",
+                    help="torques fed to the closed loop's estimator: 'applied' (the plant's applied "
+                    "torques = the commands, default) or 'measured' (the torque sensors, the paper's)")
     a = ap.parse_args(argv)
     a.plant_params = a.plant_params or _config("flexobs_plant", "plant.yaml")
     a.estimator_params = a.estimator_params or _config("flexobs_estimator", "estimator.yaml")

@@ -69,6 +69,12 @@ def _specs():
              "K = W M_qq W, D = 2 zeta W M_qq (W = 2 pi bandwidth diag(pd_scale)) [Hz]; 0 = off", 0.0, 100.0),
         Spec("pd_scale", [float(v) for v in g.pd_scale], "target 'planned': per-joint factor on "
              "pd_bandwidth_hz [-]"),
+        Spec("pd_motion_scale", [float(v) for v in g.pd_motion_scale], "target 'planned': per-joint "
+             "factor on the PD bandwidth during the motion, ramped to 1 over pd_motion_ramp after it "
+             "(q3: 0, its estimate is off by 4-7 mrad in the fast motion, the feedforward alone "
+             "tracks it) [-]"),
+        Spec("pd_motion_ramp", float(g.pd_motion_ramp), "target 'planned': raised-cosine ramp of the "
+             "PD from pd_motion_scale to 1 after the motion [s]", 0.0, 60.0),
         Spec("pd_damping_ratio", float(g.pd_damping_ratio), "target 'planned': damping ratio of the PD",
              0.0, 10.0),
         Spec("plan_iterations", int(g.plan_iterations), "target 'planned': learning iterations of the "
@@ -103,6 +109,8 @@ def _specs():
              "through the hubs) [Hz]; 0 = off (q3: its light link needs the phase)"),
         Spec("modal_gain", float(g.modal_gain), "active damping of the estimated first elastic mode: "
              "modal force -g eta_dot [1/s] (adds a damping ratio g / 2 omega); 0 = off", 0.0, 1e4),
+        Spec("modal_weights", [float(v) for v in g.modal_weights], "per actuator: share of the modal "
+             "damping (x its rigid inertia; 0 = that motor does none) [-]"),
         Spec("modal_mode", int(g.modal_mode), "elastic mode damped by modal_gain (1 = the lowest)", 1, 100),
         Spec("rigid_filter", bool(g.rigid_filter), "PD on the rigid-mode coordinates of the estimated "
              "reduced state (M_qq^-1 M_q. p: no elastic mode in them, so the PD cannot pump one over "
@@ -160,7 +168,8 @@ class ControllerNode(Node):
         except (OSError, ValueError) as e:
             raise ParameterError("mechanism", f"cannot load {p['mechanism'] or 'six-bar'!r}: {e}") from e
         n = model.n_q
-        for name, size in (("kp", n), ("kd", n), ("tau_max", n), ("d_el", 2), ("d_cutoff_hz", n), ("pd_scale", n)):
+        for name, size in (("kp", n), ("kd", n), ("tau_max", n), ("d_el", 2), ("d_cutoff_hz", n), ("pd_scale", n),
+                           ("pd_motion_scale", n), ("modal_weights", n)):
             v = p[name]
             if len(v) != size or not all(math.isfinite(x) and x >= 0 for x in v):
                 raise ParameterError(name, f"must be {size} finite values >= 0, got {list(v)}")

@@ -40,8 +40,8 @@ import numpy as np
 from .full_model import FullModel
 from .trajectory import ReferenceMotion, tip_jacobian
 
-_LISTS = {"pd_scale": "n_q", "kp": "n_q", "kd": "n_q", "tau_max": "n_q", "d_el": 2, "d_cutoff_hz": "n_q"}
-_SCALARS = ("modal_highpass_hz", "pd_bandwidth_hz", "pd_damping_ratio", "plan_cutoff_hz", "k_comp", "comp_cutoff_hz", "qd_cutoff_hz", "vel_cutoff_hz", "vel_highpass_hz", "nominal_cutoff_hz",
+_LISTS = {"pd_motion_scale": "n_q", "pd_scale": "n_q", "modal_weights": "n_q", "kp": "n_q", "kd": "n_q", "tau_max": "n_q", "d_el": 2, "d_cutoff_hz": "n_q"}
+_SCALARS = ("pd_motion_ramp", "modal_highpass_hz", "pd_bandwidth_hz", "pd_damping_ratio", "plan_cutoff_hz", "k_comp", "comp_cutoff_hz", "qd_cutoff_hz", "vel_cutoff_hz", "vel_highpass_hz", "nominal_cutoff_hz",
             "modal_gain", "sample_dt")
 
 
@@ -59,6 +59,8 @@ class ControllerGains:
     d_cutoff_hz: list = field(default_factory=lambda: [0.0, 0.0, 0.0])   # 2 x first-order LP of each D torque, 0 = off
     modal_gain: float = 15.0                                         # modal damping g [1/s] (adds zeta = g / 2 w)
     modal_mode: int = 1                                              # which elastic mode (1 = the lowest)
+    modal_weights: list = field(default_factory=lambda: [1.0, 1.0, 0.0])  # per motor: share of the modal
+    #                                                                  damping x its rigid inertia (0 = none)
     rigid_filter: bool = True                                        # PD on the rigid-mode coordinates of p
     nominal_ff: bool = True                                          # feedforward of the nominal target's correction
     sample_dt: float = 2e-3                                          # command hold (ZOH) period [s]
@@ -67,6 +69,9 @@ class ControllerGains:
     target: str = "planned"                                          # "planned" | "rigid" | "nominal"
     pd_bandwidth_hz: float = 1.0                                     # planned: PD = M_qq (w^2 e + 2 zeta w e_dot)
     pd_scale: list = field(default_factory=lambda: [1.0, 1.0, 1.0])   # planned: per-joint bandwidth factor
+    pd_motion_scale: list = field(default_factory=lambda: [2.0, 2.0, 0.0])  # planned: per-joint factor on the
+    #                                                                  bandwidth during the motion (ramped to 1 over pd_motion_ramp after it)
+    pd_motion_ramp: float = 0.1                                      # planned: [s]
     pd_damping_ratio: float = 0.7                                    # planned: zeta of the PD
     plan_iterations: int = 2                                         # planned: learning iterations on the model
     plan_cutoff_hz: float = 5.0                                      # planned: learning filter (zero phase)
@@ -84,6 +89,8 @@ class ControllerGains:
                 raise ValueError(f"gain '{name}' must be {n} finite values >= 0, got {getattr(self, name)!r}")
         if np.any(np.asarray(self.tau_max, float) <= 0):
             raise ValueError("gain 'tau_max' must be > 0")
+        if not np.any(np.asarray(self.modal_weights, float) > 0):
+            raise ValueError("gain 'modal_weights' needs at least one value > 0")
         for name in _SCALARS:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
@@ -145,8 +152,9 @@ class ModalDamper:
     modes and, filtered enough to stay stable, it no longer damps the 13 Hz one.
     """
 
-    def __init__(self, model, gain: float, mode: int = 1, weighted: bool = True):
+    def __init__(self, model, gain: float, mode: int = 1, weighted: bool = True, weights=None):
         self.model, self.gain, self.mode, self.weighted = model, float(gain), int(mode), weighted
+        self.weights = None if weights is None else np.asarray(weights, float)
         self.r, self.n_q = model.r, model.n_q
         self._q = None
 
@@ -167,6 +175,8 @@ class ModalDamper:
         # least-effort split weighted by each joint's rigid inertia: the heavy hubs do the work
         # (an even split puts most of it on motor 3, whose link is ~100 x lighter, and swings it)
         W = np.diag(M)[: self.n_q] if self.weighted else np.ones(self.n_q)
+        if self.weights is not None:
+            W = W * self.weights
         alloc = W * b / float(b @ (W * b))
         nq = self.n_q
         self._rigid = np.linalg.solve(M[:nq, :nq], M[:nq, :])
@@ -474,7 +484,8 @@ class TrackingController:
         self.d_el, self.tau_max = np.asarray(g.d_el, float), np.asarray(g.tau_max, float)
         self.n_saturated = 0
         self.hold = ref.hold
-        self.modal = ModalDamper(modal_model, g.modal_gain, g.modal_mode) if modal_model is not None else None
+        self.modal = (ModalDamper(modal_model, g.modal_gain, g.modal_mode, weights=g.modal_weights)
+                      if modal_model is not None else None)
         self.nominal = self.plan = None
         if g.target == "planned":
             self.plan = PlannedMotion(model, ref, settle=g.nominal_settle, h=g.nominal_h, sample_dt=g.sample_dt,
@@ -575,6 +586,15 @@ class TrackingController:
         return np.clip(tau, -self.tau_max, self.tau_max)
 
 
+    def _motion_factor(self, t: float) -> np.ndarray:
+        """Per-joint PD bandwidth factor: ``pd_motion_scale`` during the motion, raised-cosine
+        ramp to 1 over ``pd_motion_ramp`` after it."""
+        g = self.gains
+        m = np.asarray(g.pd_motion_scale, float)
+        x = (t - self.ref.duration) / g.pd_motion_ramp if g.pd_motion_ramp > 0 else float(t >= self.ref.duration)
+        a = 0.5 - 0.5 * np.cos(np.pi * min(max(x, 0.0), 1.0))
+        return m + a * (1.0 - m)
+
     def _planned_torque(self, t, q, qd, modal, ahead):
         """target="planned": feedforward of the plan for the interval the command will hold
         (t + ahead), PD on the deviation of the estimate from the planned estimate at the
@@ -591,6 +611,7 @@ class TrackingController:
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
         w = 2 * np.pi * np.asarray(g.pd_bandwidth_hz, float) * np.asarray(g.pd_scale, float)
+        w = w * self._motion_factor(t)
         ed = zd_p - zd
         if self._d_f.any():
             ed = np.where(self._d_f, self._lp_d2(self._lp_d1(ed, dt), dt), ed)
@@ -617,10 +638,13 @@ class TrackingController:
 def closed_loop_run(controller: TrackingController | None, observer, truth: FullModel, duration: float,
                     settle: float = 1.0, seed: int = 0, closed: bool = True,
                     ref: ReferenceMotion | None = None, delay: int = 0,
-                    compensate_delay: bool = True, noise: bool = True) -> dict:
+                    compensate_delay: bool = True, noise: bool = True,
+                    torque_input: str = "measured") -> dict:
     """Plant + observer (+ controller) at the sample rate; open loop if closed=False.
 
-    Each sample: measure, observer update (with the torques measured over the last interval),
+    Each sample: measure, observer update (with the torques over the last interval: measured,
+    or with ``torque_input="applied"`` the torque the plant applied, i.e. the command, exact;
+    configure the observer to match, ``EstimatorConfig.torque_input``),
     controller on the new estimate, command held over the next interval (one sample of
     latency); ``delay`` more samples of it model the ROS loop (the plant node latches the
     newest command when it publishes a sample, i.e. the one computed from the previous
@@ -633,6 +657,8 @@ def closed_loop_run(controller: TrackingController | None, observer, truth: Full
     (tip elastic displacement RMS, mean removed, over the last second).
     """
     from .plant import Plant
+    if torque_input not in ("measured", "applied"):
+        raise ValueError(f"torque_input must be 'measured' or 'applied', got {torque_input!r}")
     ref = ref if ref is not None else controller.ref
     plant = Plant(truth, ref, sample_dt=observer.cfg.dt, seed=seed, noise=noise,
                   input_mode="external" if closed else "reference")
@@ -657,7 +683,8 @@ def closed_loop_run(controller: TrackingController | None, observer, truth: Full
             pending.append(controller.torque(s.t, e["q"], e["q_dot"], e["tip_elastic_velocity"], e["tip_elastic"],
                                              e["p"], e["p_dot"], ahead=ahead))
             plant.command(pending.pop(0) if len(pending) > delay else np.full(truth.n_q, np.nan))
-        held = plant.measure_torques()   # = s.torques in open loop (same noise draw)
+        # measured: = s.torques in open loop (same noise draw); applied: the command itself
+        held = plant.applied_torques() if torque_input == "applied" else plant.measure_torques()
         for key, val in zip(keys, (s.t, s.tip, ref.tip(s.t), s.tip_elastic, e["tip_elastic"], s.x[:truth.n_q],
                                    e["q"], plant._torque(plant.t)), strict=True):
             H[key].append(val)

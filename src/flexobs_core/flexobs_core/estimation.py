@@ -25,7 +25,10 @@ reach the filter and never raise.
 Filtering.  The first complete sample (after construction or :meth:`reset`) initialises the
 observer at rest at the measured angles, as the offline study does; every later one is an
 ``Observer.step`` with the measured torques of the *previous* filtered sample held over the
-interval.  Filter time is ``(stamp_ns - stamp of the initialising sample) * 1e-9`` seconds, so
+interval.  The "torques" part is whatever torque stream the caller feeds: the measured torques
+(``torque_input="measured"``, the paper) or, in a closed loop, the torques the plant *applied*
+(``"applied"``: the commands, known exactly; Q then uses ``applied_torque_sigma_scale`` x
+Table 3's sigma_T instead of sigma_T, see ``Observer``).  Filter time is ``(stamp_ns - stamp of the initialising sample) * 1e-9`` seconds, so
 float precision does not depend on the epoch.  A gap longer than ``max_gap`` re-initialises at
 the new sample (``stale_resets``); a diverged filter (non-finite state) is re-initialised on the
 next sample when ``reset_on_divergence`` (``divergences``); a run of late parts longer than
@@ -91,6 +94,11 @@ class EstimatorConfig:
     gate: float = 0.0                  # NIS gate (chi-square); 0 = off
     max_gap: float = _OC.max_gap       # [s] longer gap between samples: re-initialise
     torque_filter_hz: float = getattr(_OC, "torque_filter_hz", 0.0)  # torque low-pass, 0 = off
+    torque_input: str = "measured"     # "measured" (the torque sensors, paper) | "applied" (the
+    #                                    torque the plant applied = the command, in closed loop)
+    applied_torque_sigma_scale: float = 0.05   # torque_input "applied": Sigma_T = (this x Table 3
+    #                                    sigma_T)^2, the drive's error on the command (5 %: 0.01 N m
+    #                                    on T1; 0-0.2 give the same closed loop within the seeds' spread)
     max_pending: int = 250             # incomplete samples kept waiting for their parts (0.5 s:
     #                                    delivery of the three topics can be skewed that much
     #                                    on a loaded machine)
@@ -124,7 +132,9 @@ class EstimatorConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "must be a finite number > 0")
-        for name in ("gate", "torque_filter_hz"):
+        if self.torque_input not in ("measured", "applied"):
+            bad("torque_input", "must be 'measured' or 'applied'")
+        for name in ("gate", "torque_filter_hz", "applied_torque_sigma_scale"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, "must be a finite number >= 0 (0 = off)")
@@ -141,7 +151,8 @@ class EstimatorConfig:
                   q_model=self.q_model, q_model_rigid=self.q_model_rigid,
                   sigma_scale_R=self.sigma_scale_R, p0_q=self.p0_q, p0_u=self.p0_u,
                   p0_rate=self.p0_rate, gate=self.gate if self.gate > 0 else None,
-                  max_gap=self.max_gap, backend=self.backend)
+                  max_gap=self.max_gap, backend=self.backend,
+                  torque_sigma_scale=self.applied_torque_sigma_scale if self.torque_input == "applied" else 1.0)
         if self.torque_filter_hz:
             kw["torque_filter_hz"] = self.torque_filter_hz
         return ObserverConfig(**kw)

@@ -24,6 +24,8 @@ physics of the input: the measured torques carry white noise of Table 3's sigma_
 the interval, so  Q_d = G Sigma_T G^T + q_model * diag(0, I_p_dot) dt  with
 G = [dt^2/2; dt] M~^-1 F~ (the response of z to a held torque error), plus a model-error
 spectral density ``q_model`` on the accelerations (tuned: see README "Q tuning").
+``torque_sigma_scale`` scales sigma_T: 1 for the measured torques (the paper), small when the
+input is the *applied* (commanded) torque of a closed loop, known up to the actuator's error.
 """
 from __future__ import annotations
 
@@ -58,6 +60,9 @@ class ObserverConfig:
     jacobian_refresh: int = 5      # recompute the configuration (q) columns of A and D every N
     #                                intervals (1 = every interval); see Observer.jacobian
     backend: str = "auto"          # "numba" | "python" | "auto" (numba if the model allows)
+    torque_sigma_scale: float = 1.0  # scale of Table 3's sigma_T in Sigma_T (the input's noise in
+    #                                  Q): 1 = measured torques (paper); small = the applied
+    #                                  (commanded) torques, known up to the actuator's error
 
 
 def _rk4_poly(Ah: np.ndarray) -> np.ndarray:
@@ -108,7 +113,10 @@ class Observer:
         self.torque_names = [a.name for a in mech.actuators]
         sig_y = np.array([TABLE3_SIGMA[n] for n in self.y_names]) * cfg.sigma_scale_R
         self.R = np.diag(sig_y**2)
-        self.Sigma_T = np.diag([TABLE3_SIGMA[n] ** 2 for n in self.torque_names])
+        if not (math.isfinite(cfg.torque_sigma_scale) and cfg.torque_sigma_scale >= 0):
+            raise ValueError(f"torque_sigma_scale must be a finite number >= 0, got {cfg.torque_sigma_scale!r}")
+        # both backends read Sigma_T (the numba kernels as an array): scaled here for both
+        self.Sigma_T = np.diag([(cfg.torque_sigma_scale * TABLE3_SIGMA[n]) ** 2 for n in self.torque_names])
         if cfg.dt <= 0 or cfg.n_substeps < 1:
             raise ValueError("dt must be > 0 and n_substeps >= 1")
         self.h = cfg.dt / cfg.n_substeps

@@ -15,6 +15,8 @@ truth at t), then ``command(tau)`` (the command that holds over [t, t + dt)), th
 ``measure()`` drew for the torque channels: no new draw, so open and closed loops with the
 same seed see the same noise on every channel), then ``advance()``.  ``measure().torques`` is
 the command latched when ``measure()`` ran; in reference mode both are the same reading.
+``applied_torques()`` is the same torque exactly (no sensor): the input of an estimator fed
+the commands (``torque_input="applied"``).
 ``end_mode`` after the motion: ``"hold"`` (zero torque, the mechanism rings down) or
 ``"repeat"`` (the motion is played backwards, then forwards again, ...: rest-to-rest, and
 the rigid torques of a time-reversed motion are the time-reversed torques).
@@ -139,6 +141,12 @@ class Plant:
         (call that first); only the sensor chain runs, no truth is computed."""
         na = len(self.torque_names)
         return self.sensors.requantize(self._torque(self.t), np.arange(na))
+
+    def applied_torques(self) -> np.ndarray:
+        """The torque actually applied over [t, t + dt) [N m], exact (no sensor): the latched
+        command in external mode (NaN entries already zero), the reference torque otherwise.
+        What a closed loop knows without a torque sensor (``torque_input="applied"``)."""
+        return self._torque(self.t)
 
     def advance(self) -> None:
         """Integrate one sample period with the torque held (ZOH) from the current sample."""

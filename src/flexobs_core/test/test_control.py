@@ -34,7 +34,7 @@ def ref(model):
 @pytest.mark.parametrize("kw", [{"kp": [1.0, 2.0]}, {"kd": [1.0, -1.0, 0.0]}, {"tau_max": [1.0, 0.0, 1.0]},
                                 {"d_el": [1.0]}, {"kp": [np.nan, 1.0, 1.0]}, {"k_comp": 2.0},
                                 {"vel_cutoff_hz": -1.0}, {"damping_sign": 0.5}, {"target": "magic"},
-                                {"nominal_h": 0.0}])
+                                {"nominal_h": 0.0}, {"modal_weights": [0.0, 0.0, 0.0]}, {"pd_motion_scale": [1.0, -1.0, 0.0]}])
 def test_bad_gains_rejected_naming_them(model, ref, kw):
     with pytest.raises(ValueError) as e:
         TrackingController(model, ref, ControllerGains(**{"target": "rigid", **kw}))
@@ -175,51 +175,79 @@ def test_modal_damper_acts_on_its_mode_only():
     assert np.abs(tau1[2]) < np.abs(tau1[0])
 
 
+def _est_error(r):
+    e = r["tip_elastic_est"] - r["tip_elastic"]
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
+
 @pytest.fixture(scope="module")
 def acceptance_runs():
-    """Issue 9 acceptance, offline: the 1 s semicircle, seed 0, one sample of ROS latency."""
+    """Issue 9 acceptance, offline: the 1 s semicircle, seeds 0-2, one sample of ROS latency,
+    the closed loop's estimator fed the applied torques (the commands)."""
     from flexobs_core.control import closed_loop_run
-    from flexobs_core.study import make_observer
+    from flexobs_core.estimation import EstimatorConfig, make_core_observer
     model = FullModel()
     ref = ReferenceMotion(model, duration=1.0)
-    obs = make_observer("reduced")
-    ctl = TrackingController(model, ref, ControllerGains(), observer=make_observer("reduced"), modal_model=obs.model)
-    closed = closed_loop_run(ctl, obs, FullModel(), 1.0, settle=1.0, seed=0, delay=1)
-    open_ = closed_loop_run(None, make_observer("reduced"), FullModel(), 1.0, settle=1.0, seed=0,
+    cfg = EstimatorConfig(torque_input="applied")
+    obs = make_core_observer(cfg)
+    ctl = TrackingController(model, ref, ControllerGains(), observer=make_core_observer(cfg), modal_model=obs.model)
+    closed = {seed: closed_loop_run(ctl, make_core_observer(cfg), FullModel(), 1.0, settle=1.0, seed=seed,
+                                    delay=1, torque_input="applied") for seed in (0, 1, 2)}
+    open_ = closed_loop_run(None, make_core_observer(EstimatorConfig()), FullModel(), 1.0, settle=1.0, seed=0,
                             closed=False, ref=ref)
-    print({k: (open_[k], closed[k]) for k in ("tip_tracking_rms_m", "tip_residual_vibration_rms_m")})
-    return open_, closed, ctl
+    # the same loop with the estimator on the measured torques (the paper's input)
+    measured = closed_loop_run(ctl, make_core_observer(EstimatorConfig()), FullModel(), 1.0, settle=1.0,
+                               seed=0, delay=1, torque_input="measured")
+    print({k: (open_[k], [closed[s][k] for s in closed], measured[k])
+           for k in ("tip_tracking_rms_m", "tip_residual_vibration_rms_m")})
+    return open_, closed, ctl, measured
 
 
-def test_closed_loop_halves_the_residual_vibration(acceptance_runs):
-    open_, closed, _ = acceptance_runs
-    assert closed["tip_residual_vibration_rms_m"] <= 0.5 * open_["tip_residual_vibration_rms_m"]
-    assert closed["tip_tracking_max_m"] < 1.5 * open_["tip_tracking_max_m"]   # and stays on the path
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_closed_loop_halves_the_residual_vibration(acceptance_runs, seed):
+    open_, closed, _, _ = acceptance_runs
+    assert closed[seed]["tip_residual_vibration_rms_m"] <= 0.5 * open_["tip_residual_vibration_rms_m"]
+    assert closed[seed]["tip_tracking_max_m"] < open_["tip_tracking_max_m"]   # and stays on the path
 
 
-def test_closed_loop_tracks_the_motion_better_and_on_par_overall(acceptance_runs):
-    """Seed 0: during the motion the loop has half the open loop's tip error; over motion +
-    settle it is on par with it (not below: see the note at the end)."""
-    open_, closed, _ = acceptance_runs
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_closed_loop_tracks_below_open_loop(acceptance_runs, seed):
+    """Tip tracking RMS over motion + settle below the open loop's (which is noise-free: the
+    same 0.341 mm for every seed), with a margin."""
+    open_, closed, _, _ = acceptance_runs
+    assert closed[seed]["tip_tracking_rms_m"] < 0.8 * open_["tip_tracking_rms_m"]
 
-    def rms_motion(r):
-        m = r["t"] <= 1.0
-        return np.sqrt(np.mean(np.sum((r["tip"][m] - r["tip_ref"][m]) ** 2, axis=1)))
-    assert rms_motion(closed) < 0.6 * rms_motion(open_)
-    assert closed["tip_tracking_rms_m"] < 1.1 * open_["tip_tracking_rms_m"]
+
+def test_applied_torque_input_estimates_better_than_measured(acceptance_runs):
+    """Closed loop, seed 0: fed the applied torques the estimator's tip elastic estimate is
+    closer to the truth than fed the measured ones (Table 3's torque noise is gone)."""
+    _, closed, _, measured = acceptance_runs
+    assert _est_error(closed[0]) < 0.8 * _est_error(measured)
+    assert closed[0]["tip_tracking_rms_m"] < measured["tip_tracking_rms_m"]
 
 
 def test_planned_feedforward_learns_on_the_model(acceptance_runs):
     """The learning iterations cut the model's own tip error by > 10x (rigid torques: 0.34 mm)."""
-    _, _, ctl = acceptance_runs
+    _, _, ctl, _ = acceptance_runs
     h = ctl.plan.history
     assert h[0] == pytest.approx(3.4e-4, rel=0.05) and h[-1] < 0.1 * h[0]
     np.testing.assert_allclose(ctl.plan.tau[0], ctl.ref.torque(0.0), atol=0.05)
     assert np.all(ctl.plan.torque(ctl.plan.t_end + 1.0) == 0.0)
 
 
-# Issue 9's second acceptance, tracking *below* open loop over motion + settle, is NOT met
-# (seed 0: closed 0.342 mm vs open 0.341 mm; seeds 1, 2: 0.49, 1.19 mm): the learned feedforward
-# alone tracks to 0.04 mm, and the loop on the estimate injects the estimate's own error (~0.8
-# mrad RMS in the rigid coordinates, driven by Table 3's torque noise on the estimator's inputs).
-# It is left open in the issue, not hidden behind a test marked to fail.
+def test_pd_motion_scale_ramps_to_one_after_the_motion(model, ref):
+    c = TrackingController(model, ref, ControllerGains(target="rigid", pd_motion_scale=[2.0, 2.0, 0.0]))
+    np.testing.assert_allclose(c._motion_factor(0.5), [2.0, 2.0, 0.0])
+    np.testing.assert_allclose(c._motion_factor(ref.duration + 0.05), [1.5, 1.5, 0.5])
+    np.testing.assert_allclose(c._motion_factor(ref.duration + 1.0), [1.0, 1.0, 1.0])
+
+
+def test_modal_weights_zero_keeps_a_motor_out():
+    from flexobs_core.control import ModalDamper
+    from flexobs_core.study import make_observer
+    red = make_observer("reduced").model
+    q = ReferenceMotion(FullModel(), duration=1.0).q(0.3)
+    p = np.r_[q, np.zeros(red.r - 3)]
+    pd = np.r_[np.zeros(3), 1e-3 * np.ones(red.r - 3)]
+    tau = ModalDamper(red, 15.0, weights=[1.0, 1.0, 0.0]).torque(q, np.zeros(3), p, pd, ahead=0.0)
+    assert tau[2] == 0.0 and np.any(tau[:2] != 0.0)

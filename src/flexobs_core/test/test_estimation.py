@@ -221,7 +221,8 @@ def test_convergence_flag_from_nis_window():
 
 @pytest.mark.parametrize("bad", [{"max_pending": 0}, {"sample_dt": -1.0}, {"gate": -2.0},
                                  {"filter": "ukf"}, {"predictor": "euler"}, {"n_substeps": 1.5},
-                                 {"max_gap": 1e-4}])
+                                 {"max_gap": 1e-4}, {"torque_input": "commanded"},
+                                 {"applied_torque_sigma_scale": -0.1}])
 def test_bad_config_names_the_parameter(bad):
     with pytest.raises(ValueError) as e:
         EstimatorCore(EstimatorConfig(**{"filter": "full", **bad}), observer=StubObserver())
@@ -320,3 +321,11 @@ def test_predict_ahead_is_bit_exact_including_gaps(kind):
     assert sa["ahead_undone"] == 2 + 1 and n_ahead == sa["ahead_predictions"] > 30
     assert sa["predictions"] == sb["predictions"] and sa["updates"] == sb["updates"]
     assert sa["stale_resets"] == sb["stale_resets"] == 1
+
+
+def test_torque_input_sets_the_observer_torque_sigma():
+    """measured: Table 3's sigma_T (scale 1); applied: applied_torque_sigma_scale x sigma_T."""
+    assert EstimatorConfig().observer_config().torque_sigma_scale == 1.0
+    cfg = EstimatorConfig(torque_input="applied", applied_torque_sigma_scale=0.05)
+    assert cfg.observer_config().torque_sigma_scale == 0.05
+    assert EstimatorConfig(applied_torque_sigma_scale=0.05).observer_config().torque_sigma_scale == 1.0

@@ -157,3 +157,22 @@ def test_estimator_backend_parameter():
         EstimatorCore({"backend": "cuda"})
     with pytest.raises(ConfigError, match="'backend'.*unavailable"):
         EstimatorCore({"filter": "full", "backend": "numba"})
+
+
+def test_torque_sigma_scale_scales_sigma_T_on_both_paths(pair):
+    """ObserverConfig.torque_sigma_scale (the applied-torque input): Sigma_T scaled by its
+    square in __init__, which both backends read; the predictions still agree."""
+    py0, nb0 = pair
+    for scale in (0.05, 0.0):
+        py = Observer(py0.model, ObserverConfig(backend="python", torque_sigma_scale=scale))
+        nb = Observer(py0.model, ObserverConfig(backend="numba", torque_sigma_scale=scale))
+        np.testing.assert_allclose(py.Sigma_T, scale**2 * py0.Sigma_T)
+        np.testing.assert_array_equal(nb.Sigma_T, py.Sigma_T)
+        for o in (py, nb):
+            o.reset(py0.t, py0.ekf.x[:3])
+            o.ekf._x, o.ekf._P = py0.ekf.x.copy(), py0.ekf.P.copy()
+            o.predict(2e-3, np.array([0.8, -0.3, 0.2]))
+        assert rel(py.ekf.Q, nb.ekf.Q) < 1e-9
+        assert rel(py.ekf.P, nb.ekf.P) < 1e-7
+    with pytest.raises(ValueError, match="torque_sigma_scale"):
+        Observer(py0.model, ObserverConfig(torque_sigma_scale=-1.0))

@@ -37,6 +37,13 @@
     max_gap: 0.1
     # low-pass of the measured torques [Hz]; 0 = off (paper) [range 0 .. 10000]
     torque_filter_hz: 0.0
+    # torques fed to the filter: 'measured' (/flexobs/measured_torques, the paper) or 'applied'
+    # (/flexobs/applied_torques: the torque the plant applied, i.e. the command, in a closed loop)
+    # [measured | applied]
+    torque_input: "measured"
+    # torque_input 'applied': Q uses this x Table-3 sigma_T as the input's noise (the drive's
+    # error on the command) [range 0 .. 10]
+    applied_torque_sigma_scale: 0.05
     # incomplete samples kept waiting for their parts [range 1 .. 1000]
     max_pending: 250
     # re-initialise after a divergence

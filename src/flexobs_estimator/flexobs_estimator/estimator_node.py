@@ -11,7 +11,8 @@ converts messages).  Per filtered sample it publishes, stamped with the measurem
 and at ``diagnostics_period``: /diagnostics (diagnostic_msgs/DiagnosticArray).
 Service ~/reset (std_srvs/Trigger): the filter re-initialises on the next complete sample.
 Inputs (best effort, keep last ``sensor_qos_depth``): /flexobs/joint_angles (JointState,
-position), /flexobs/curvatures (CurvatureArray), /flexobs/measured_torques (JointState, effort).
+position), /flexobs/curvatures (CurvatureArray), /flexobs/measured_torques (JointState, effort;
+or /flexobs/applied_torques with ``torque_input: applied``).
 """
 from __future__ import annotations
 
@@ -65,6 +66,11 @@ CORE_PARAMS = (
          "filter", 1e-4, 3600.0),
     Spec("torque_filter_hz", float(_D.torque_filter_hz), "low-pass of the measured torques [Hz]; "
          "0 = off (paper)", 0.0, 1e4),
+    Spec("torque_input", _D.torque_input, "torques fed to the filter: 'measured' "
+         "(/flexobs/measured_torques, the paper) or 'applied' (/flexobs/applied_torques: the torque "
+         "the plant applied, i.e. the command, in a closed loop)", choices=("measured", "applied")),
+    Spec("applied_torque_sigma_scale", float(_D.applied_torque_sigma_scale), "torque_input 'applied': "
+         "Q uses this x Table-3 sigma_T as the input's noise (the drive's error on the command)", 0.0, 10.0),
     Spec("max_pending", int(_D.max_pending), "incomplete samples kept waiting for their parts", 1, 1000),
     Spec("reset_on_divergence", bool(_D.reset_on_divergence), "re-initialise after a divergence"),
     Spec("time_jump_parts", int(_D.time_jump_parts), "consecutive late parts taken as time going "
@@ -120,7 +126,7 @@ class EstimatorNode(Node):
         for kind, mtype, topic, parser, field in (
                 ("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0),
                 ("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0),
-                ("torques", JointState, "/flexobs/measured_torques", StampedArrays(3), 2)):
+                ("torques", JointState, f"/flexobs/{p['torque_input']}_torques", StampedArrays(3), 2)):
             self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
                                           sensor_qos, raw=True)
         self.create_service(Trigger, "~/reset", self._on_reset)

@@ -103,7 +103,10 @@ class Recorder:
         self.truth = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec["/flexobs/truth"]}
         self.tip = {ns(m.header): (m.pose.position.x, m.pose.position.y) for m in dec["/flexobs/truth/tip_pose"]}
         self.est = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec["/flexobs/state"]}
-        self.commands = [(t, list(deserialize_message(b, Float64MultiArray).data)) for t, b in self.cmds]
+        msgs = [(t, deserialize_message(b, Float64MultiArray)) for t, b in self.cmds]
+        # (time, data, answers a sample: labelled with its stamp; watchdog NaN are not)
+        self.commands = [(t, list(m.data), bool(m.layout.dim) and m.layout.dim[0].label.startswith("stamp_ns="))
+                         for t, m in msgs]
 
 
 def analyse(rec: Recorder, ref, window: float = 1.0) -> dict:
@@ -138,17 +141,24 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
     dur = a.motion + a.settle
     # the controller needs no covariance: 400 doubles less to serialise per sample, for
     # the estimator and the controller (the closed loop is on the critical path)
+    est_params = a.closed_estimator_params if closed else a.estimator_params
     est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args",
-               "--params-file", str(a.estimator_params), "-p", "publish_covariance:=false"]
+               "--params-file", str(est_params), "-p", "publish_covariance:=false"]
+    lockstep = closed and a.pacing == "lockstep"
     plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(a.plant_params),
                  "-p", f"input_mode:={'external' if closed else 'reference'}",
+                 "-p", f"pacing:={'lockstep' if lockstep else 'wallclock'}",
                  "-p", f"motion_duration:={float(a.motion)}", "-p", f"duration:={float(dur)}",
                  "-p", f"seed:={int(a.seed)}", "-p", "end_mode:=hold",
                  "-p", "wait_for_subscribers:=2", "-p", f"wait_timeout:={float(a.startup_timeout)}"]
     ctl_cmd = [py, "-m", "flexobs_controller.controller_node", "--ros-args",
                "--params-file", str(a.controller_params), "-p", f"motion_duration:={float(a.motion)}",
                "-p", f"nominal_settle:={float(a.settle)}",
-               "-p", f"estimator_params_file:={a.estimator_params}"]
+               "-p", f"estimator_params_file:={est_params}"]
+    if lockstep:   # stamps are simulated time, not the clock: exactly one sample of latency; the
+        # watchdog stays on, at a timeout longer than a loaded machine's pauses of the loop
+        ctl_cmd += ["-p", "fixed_latency_samples:=1", "-p", "max_estimate_age:=0.0",
+                    "-p", f"stale_timeout:={a.lockstep_stale_timeout}"]
     procs: dict[str, Proc] = {}
     errors: list[str] = []
     ctx = rclpy.Context()
@@ -208,13 +218,15 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
     rec.decode()
     res = analyse(rec, ref, window=min(1.0, a.settle) if a.settle > 0 else 1.0)
     if closed:
-        c = rec.commands
+        c = [x for x in rec.commands if x[2]]      # the commands answering an estimate
         res["commands"] = len(c)
-        res["nan_commands"] = sum(1 for _, d in c if not all(math.isfinite(x) for x in d))
+        res["nan_commands"] = sum(1 for _, d, _ in c if not all(math.isfinite(x) for x in d))
+        res["watchdog_nan_commands"] = len(rec.commands) - len(c)   # includes the stop after the run
+        res["plant_summary"] = _node_summary(procs["plant"].text(), "published ")
         if not c or res["nan_commands"] > 0.05 * len(c):
             errors.append(f"{name}: the loop did not keep real time: {res['nan_commands']} of {len(c)} "
-                          "commands NaN (estimates stale or older than the controller's "
-                          "max_estimate_age; see the controller log's summary and the plant's lateness)")
+                          "commands NaN (estimates older than the controller's max_estimate_age; see "
+                          "the controller log's summary and the plant's lateness)")
     res["nodes"] = {n: {"exit_code": codes.get(n), "log": str(p.log), "tracebacks": _tracebacks(p.text())}
                     for n, p in procs.items()}
     for n, d in res["nodes"].items():
@@ -355,6 +367,13 @@ def main(argv=None) -> int:
     ap.add_argument("--delay", type=int, default=1,
                     help="--offline: samples between an estimate and the command acting (default 1, "
                     "the plant node's minimum)")
+    ap.add_argument("--pacing", choices=("lockstep", "wallclock"), default="lockstep",
+                    help="live closed loop: 'lockstep' (default: the plant waits for the command "
+                    "answering each sample; deterministic, = --offline --delay 1, not real time) or "
+                    "'wallclock' (500 Hz real time, newest command latched; needs a machine that "
+                    "keeps up)")
+    ap.add_argument("--lockstep-stale-timeout", type=float, default=0.5,
+                    help="lockstep: the controller's stale_timeout [s] (default 0.5)")
     ap.add_argument("--torque-input", choices=("applied", "measured"), default="applied",
                     help="torques fed to the closed loop's estimator: 'applied' (the plant's applied "
                     "torques = the commands, default) or 'measured' (the torque sensors, the paper's)")
@@ -402,7 +421,9 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
 
     res: dict = {"motion_duration_s": a.motion, "settle_s": a.settle, "seed": a.seed,
-                 "log_dir": str(a.log_dir), "mode": "offline" if a.offline else "ros"}
+                 "log_dir": str(a.log_dir), "mode": "offline" if a.offline else "ros",
+                 "pacing": "offline" if a.offline else a.pacing, "torque_input": a.torque_input}
+    a.closed_estimator_params = _closed_estimator_params(a)
     if a.offline:
         res.update(run_offline(a))
     else:
@@ -433,6 +454,23 @@ def main(argv=None) -> int:
     if STOP["sig"] is not None:
         return 130
     return 1 if errors else 0
+
+
+def _node_summary(text: str, key: str) -> str:
+    return next((ln.split("]: ", 1)[-1] for ln in reversed(text.splitlines()) if key in ln), "")
+
+
+def _closed_estimator_params(a) -> Path:
+    """The estimator file with the closed loop's torque input (shared with the controller,
+    which builds the same observer for its plan)."""
+    import yaml
+    doc = yaml.safe_load(Path(a.estimator_params).read_text()) or {}
+    for v in doc.values():
+        if isinstance(v, dict):
+            v.setdefault("ros__parameters", {})["torque_input"] = a.torque_input
+    out = Path(a.log_dir) / "estimator_closed_loop.yaml"
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
 
 
 def _summary(res: dict) -> str:

@@ -10,8 +10,11 @@ README "Controllers").
   /flexobs/state           flexobs_msgs/FlexState       (sub) tip_elastic [m],
                            tip_elastic_velocity [m/s] (global frame)
   /flexobs/torque_commands std_msgs/Float64MultiArray   (pub) one torque per actuator [N m],
-                           in the mechanism's actuator order (T1, T2, T3), layout empty:
-                           ros2_control forward_command_controller convention; NaN = no command
+                           in the mechanism's actuator order (T1, T2, T3): ros2_control
+                           forward_command_controller convention; NaN = no command.  A command
+                           answering an estimate names its stamp in layout.dim[0].label
+                           ("stamp_ns=<int>", size 3, stride 3; the plant's lock-step pacing
+                           matches on it); watchdog NaN commands have an empty layout
 
 A command is computed when both estimates of one stamp have arrived (the estimator publishes
 them together).  Trajectory time is the estimate stamp minus the stamp of the first estimate
@@ -38,7 +41,7 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from flexobs_msgs.msg import FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
@@ -147,6 +150,9 @@ def _specs():
         Spec("max_estimate_age", 0.02, "an estimate whose stamp is older than this on arrival "
              "(node clock) is not used: the loop cannot be compensated for more [s]; 0 = off",
              0.0, 60.0),
+        Spec("fixed_latency_samples", 0, "compensate exactly this many samples of latency instead of "
+             "the estimate's age on the clock (1 with the plant's pacing=lockstep, whose stamps are "
+             "not wall-clock); 0 = from the clock", 0, 1000),
         Spec("max_latency_samples", 10, "latency compensation never assumes more than this many "
              "samples", 1, 1000),
         Spec("start_delay", 0.0, "the motion starts this long after the first estimate's stamp "
@@ -315,12 +321,14 @@ class ControllerNode(Node):
                 tau = np.full(self.n_act, np.nan)
             else:
                 tau = self.ctl.torque(t, q, qd, v, u, *(pp or (None, None)), ahead=ahead)
-            self._publish(tau)
+            self._publish(tau, stamp)
 
     def _ahead(self, stamp: int) -> float:
         """Stamp -> start of the sample over which this command will act: the plant latches
         the newest command when it publishes a sample (stamps stamp + k T)."""
         T = self.p["sample_period"]
+        if self.p["fixed_latency_samples"] > 0:
+            return T * self.p["fixed_latency_samples"]
         lag = (self.get_clock().now().nanoseconds - stamp) * 1e-9 + self.p["command_transit"]
         return T * min(max(1, math.ceil(lag / T - 1e-9)), self.p["max_latency_samples"])
 
@@ -329,9 +337,15 @@ class ControllerNode(Node):
         return lim > 0 and (self.get_clock().now().nanoseconds - stamp) * 1e-9 > lim
 
     # ------------------------------------------------------------------ outputs
-    def _publish(self, tau) -> None:
+    def _publish(self, tau, stamp: int | None = None) -> None:
+        """``stamp``: the estimate's stamp this command answers, in ``layout.dim[0].label``
+        (``stamp_ns=<int>``: the lock-step plant matches on it; forward-command controllers
+        ignore the layout); None (watchdog NaN) = answers no sample."""
         m = Float64MultiArray()
         m.data = [float(x) for x in tau]
+        if stamp is not None:
+            m.layout.dim = [MultiArrayDimension(label=f"stamp_ns={int(stamp)}", size=len(m.data),
+                                                stride=len(m.data))]
         self.pub.publish(m)
         self.n_commands += 1
         if not np.all(np.isfinite(tau)):

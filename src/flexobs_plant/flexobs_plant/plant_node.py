@@ -12,10 +12,24 @@ Topics (frames and QoS: README "ROS interface"):
   /flexobs/joint_angles      sensor_msgs/JointState      measured angles (position) [rad]
   /flexobs/curvatures        flexobs_msgs/CurvatureArray measured curvatures [1/m]
   /flexobs/measured_torques  sensor_msgs/JointState      measured torques (effort) [N m]
+  /flexobs/applied_torques   sensor_msgs/JointState      torques actually applied over the next
+                             interval (effort) [N m], exact (the command, NaN -> 0): the input
+                             of an estimator with torque_input=applied
   /flexobs/truth             flexobs_msgs/FlexState      simulator ground truth (evaluation only)
   /flexobs/truth/tip_pose    geometry_msgs/PoseStamped   true tip pose (evaluation only)
   /flexobs/torque_commands   std_msgs/Float64MultiArray  (sub) input_mode=external: one value
                              per actuator, NaN = no command (zero torque), wrong size rejected
+
+Pacing (``pacing``): ``wallclock`` publishes sample k at start + k / rate on the monotonic clock
+(external input: the newest command is latched at each sample, zero-order hold).  ``lockstep``
+(external input only) is not wall-clock paced: sample k is published with the command that
+answered sample k-1 (one sample of latency, as ``closed_loop_run(delay=1)``), then the plant
+waits for the command that answers sample k (a command whose ``layout.dim[0].label`` is
+``stamp_ns=<stamp of sample k>``, see ``command_stamp_label``) before publishing k+1; after
+``lockstep_timeout`` it holds the last command and counts a miss.  The simulation then runs
+as fast as the loop allows, deterministically whatever the CPU load; stamps stay
+start + k / rate.  Unlabelled commands (e.g. a controller's staleness NaN) do not answer a
+sample in lock-step (counted as ``unmatched``).
 """
 from __future__ import annotations
 
@@ -70,13 +84,40 @@ PARAMS = (
     Spec("frame_id", "world", "fixed (ground) frame of the truth tip pose and FlexState"),
     Spec("publish_truth", True, "publish /flexobs/truth and /flexobs/truth/tip_pose"),
     Spec("wait_for_subscribers", 0, "before starting the clock, wait until this many subscriptions "
-         "match each measurement topic (0 = start at once)", 0, 100),
+         "match each measurement topic (torques: measured + applied) (0 = start at once)", 0, 100),
     Spec("wait_timeout", 60.0, "give up waiting for subscribers after this [s] and start", 0.0, 3600.0),
+    Spec("pacing", "wallclock", "'wallclock': sample k published at start + k / rate; 'lockstep' "
+         "(input_mode external): wait for the command answering each sample (stamp-labelled), "
+         "not wall-clock paced", choices=("wallclock", "lockstep")),
+    Spec("lockstep_timeout", 1.0, "pacing=lockstep: wait at most this for the command answering a "
+         "sample, then hold the last one (a miss) [s]", 1e-3, 3600.0),
     Spec("lead", 50, "input_mode=reference: samples the simulation may run ahead of publication "
          "(absorbs integrator jitter; external mode is strictly causal)", 1, 10000),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads, not of its simulation "
          "worker (1-98; 0 = normal scheduler): samples leave on time on a busy machine", 0, 98),
 )
+
+
+#: label prefix of ``layout.dim[0]`` naming the sample a command answers (lock-step)
+STAMP_LABEL = "stamp_ns="
+
+
+def command_stamp_label(stamp_ns: int) -> str:
+    """The label a controller puts in ``Float64MultiArray.layout.dim[0].label`` of the command
+    answering the sample of stamp ``stamp_ns`` (ros2_control's forward-command controllers
+    ignore the layout, so the message stays a plain command for them)."""
+    return f"{STAMP_LABEL}{int(stamp_ns)}"
+
+
+def command_stamp(msg) -> int | None:
+    """The stamp a command answers (its layout label), None if it names none."""
+    dims = msg.layout.dim
+    if not dims or not dims[0].label.startswith(STAMP_LABEL):
+        return None
+    try:
+        return int(dims[0].label[len(STAMP_LABEL):])
+    except ValueError:
+        return None
 
 
 def _yaw_quaternion(yaw: float):
@@ -109,6 +150,7 @@ class PlantNode(Node):
         self.pub_angles = self.create_publisher(JointState, "/flexobs/joint_angles", SENSOR_QOS)
         self.pub_curv = self.create_publisher(CurvatureArray, "/flexobs/curvatures", SENSOR_QOS)
         self.pub_torque = self.create_publisher(JointState, "/flexobs/measured_torques", SENSOR_QOS)
+        self.pub_applied = self.create_publisher(JointState, "/flexobs/applied_torques", SENSOR_QOS)
         if p["publish_truth"]:
             self.pub_truth = self.create_publisher(FlexState, "/flexobs/truth", TRUTH_QOS)
             self.pub_tip = self.create_publisher(PoseStamped, "/flexobs/truth/tip_pose", TRUTH_QOS)
@@ -121,6 +163,12 @@ class PlantNode(Node):
         self.commands_rejected = 0
         self.commands_missed = 0      # external: samples latched with no new command since the last (held)
         self.commands_nan = 0         # external: samples latched with a NaN entry (zero torque there)
+        self.commands_unmatched = 0   # lockstep: commands answering no awaited sample (no/old label)
+        self.lockstep = p["pacing"] == "lockstep"
+        if self.lockstep and p["input_mode"] != "external":
+            raise ParameterError("pacing", "'lockstep' needs input_mode 'external'")
+        self._awaiting: int | None = None     # lockstep: stamp whose answer is awaited
+        self._answered = threading.Event()
         self._fresh = False
         self.failed: Exception | None = None
         self.finished = threading.Event()
@@ -144,6 +192,16 @@ class PlantNode(Node):
         if self.p["input_mode"] != "external":
             self.get_logger().warning("torque command ignored: input_mode is 'reference'",
                                       once=True)
+            return
+        if self.lockstep:
+            stamp = command_stamp(msg)
+            if stamp is None or stamp != self._awaiting:
+                self.commands_unmatched += 1
+                return
+            self._command = np.array(msg.data, float)
+            self._awaiting = None
+            self.commands_accepted += 1
+            self._answered.set()
             return
         self._command = np.array(msg.data, float)   # latched at the next sample
         self._fresh = True
@@ -180,10 +238,13 @@ class PlantNode(Node):
         return self._unpack(b)
 
     def _read_torques(self):
-        b = sim_worker._read_exact(self._proc.stdout, 8 * len(self.torque_names))
+        """(measured, applied) torques of the command just sent (external mode)."""
+        n = len(self.torque_names)
+        b = sim_worker._read_exact(self._proc.stdout, 16 * n)
         if b is None:
             raise EOFError("plant simulation process exited")
-        return np.frombuffer(b, dtype=float)
+        a = np.frombuffer(b, dtype=float)
+        return a[:n], a[n:]
 
     def _kill_worker(self) -> None:
         proc = getattr(self, "_proc", None)
@@ -215,9 +276,10 @@ class PlantNode(Node):
         want, t_end = self.p["wait_for_subscribers"], time.monotonic() + self.p["wait_timeout"]
         if want <= 0:
             return
-        pubs = (self.pub_angles, self.pub_curv, self.pub_torque)
         while not self._stop.is_set():
-            counts = [pub.get_subscription_count() for pub in pubs]
+            # torques: an estimator takes either the measured or the applied ones
+            counts = [self.pub_angles.get_subscription_count(), self.pub_curv.get_subscription_count(),
+                      self.pub_torque.get_subscription_count() + self.pub_applied.get_subscription_count()]
             if min(counts) >= want:
                 self.get_logger().info(f"{min(counts)} subscriber(s) matched: starting")
                 return
@@ -248,6 +310,8 @@ class PlantNode(Node):
         start_mono = time.monotonic_ns()
         self.start_stamp_ns = start_ros
         k = 0
+        if self.lockstep:
+            return self._lockstep_loop(start_ros, n_stop)
         while not self._stop.is_set():
             s = buf.popleft() if buf else self._read_sample()
             due = start_mono + k * period
@@ -264,7 +328,8 @@ class PlantNode(Node):
                 if not np.all(np.isfinite(cmd)):
                     self.commands_nan += 1
                 stdin.write(cmd.tobytes())
-                s = dict(s, torques=self._read_torques())
+                meas, applied = self._read_torques()
+                s = dict(s, torques=meas, applied_torques=applied)
             self._publish(s, start_ros + k * period)
             if not self.external:
                 stdin.write(self._credit)
@@ -275,6 +340,31 @@ class PlantNode(Node):
             if k == n_stop:
                 self.get_logger().info(f"duration {self.p['duration']:g} s reached")
                 break
+            k += 1
+
+    def _lockstep_loop(self, start_ros: int, n_stop: int) -> None:
+        """pacing=lockstep: sample k carries the command answering sample k-1 (NaN = zero before
+        the first); publish it, then wait for the answer to k (the worker integrates meanwhile)."""
+        stdin, period, k = self._proc.stdin, self.period_ns, 0
+        timeout = self.p["lockstep_timeout"]
+        while not self._stop.is_set():
+            s = self._read_sample()
+            cmd = self._command
+            if not np.all(np.isfinite(cmd)) and k > 0:
+                self.commands_nan += 1
+            stamp = start_ros + k * period
+            self._answered.clear()
+            self._awaiting = stamp          # answers may arrive as soon as sample k is out
+            stdin.write(cmd.tobytes())
+            meas, applied = self._read_torques()
+            self._publish(dict(s, torques=meas, applied_torques=applied), stamp)
+            self.n_published += 1
+            if k == n_stop:
+                self.get_logger().info(f"duration {self.p['duration']:g} s reached")
+                break
+            if not self._answered.wait(timeout):
+                self._awaiting = None
+                self.commands_missed += 1   # hold the last command
             k += 1
 
     def _publish(self, s, stamp_ns: int) -> None:
@@ -295,6 +385,11 @@ class PlantNode(Node):
         self.pub_angles.publish(ja)
         self.pub_curv.publish(cu)
         self.pub_torque.publish(tq)
+        ap = JointState()
+        ap.header.stamp = ja.header.stamp
+        ap.name = self.torque_names
+        ap.effort = s["applied_torques"].tolist()
+        self.pub_applied.publish(ap)
         if not self.p["publish_truth"]:
             return
         nq = len(self.q_names)
@@ -325,6 +420,8 @@ class PlantNode(Node):
                f"{self.commands_accepted}, rejected {self.commands_rejected}")
         if self.external:
             out += f", missed {self.commands_missed} (held), NaN {self.commands_nan}"
+        if self.lockstep:
+            out += f", unmatched {self.commands_unmatched} (pacing lockstep)"
         return out
 
 

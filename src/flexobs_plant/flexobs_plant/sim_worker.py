@@ -7,16 +7,16 @@ pacing and publishing, where the GIL never waits on the integrator.
 
 Protocol over the child's stdin/stdout (binary, native float64):
 - child -> node: one JSON line ``{"ready": {field: size}}`` (or ``{"error": text}``), then one
-  frame per sample, the float64 vector ``[t, angles, curvatures, torques, x, v, tip,
-  tip_elastic, tip_elastic_velocity]`` (sizes from the header), sample 0 first;
+  frame per sample, the float64 vector ``[t, angles, curvatures, torques, applied_torques, x, v,
+  tip, tip_elastic, tip_elastic_velocity]`` (sizes from the header), sample 0 first;
 - node -> child: one *credit* per sample to compute, each the n_act float64 torque command
   to apply over the next interval (used in ``input_mode="external"``, ignored otherwise).
   In reference mode the node grants ``lead`` credits up front, so the simulation may run up to
   ``lead`` samples ahead of publication (absorbs the integrator's jitter, changes no number).
   In external mode the node sends, at the instant sample k is due, the command it latched
   then (the newest received, held); the child answers at once with the *measured torques of
-  that command* (n_act float64: ``Plant.measure_torques``, with sample k's noise draw), which
-  the node publishes with sample k, then integrates [t_k, t_k+1) under that command and
+  that command* and the applied torques (2 n_act float64: ``Plant.measure_torques``, with sample
+  k's noise draw, then ``Plant.applied_torques``, exact), which the node publishes with sample k, then integrates [t_k, t_k+1) under that command and
   writes sample k+1's frame (ready before t_k+1 if the integration takes less than a period).
 The child exits when its stdin closes (the node went away).
 """
@@ -29,7 +29,7 @@ if __name__ == "__main__":   # the node handles Ctrl-C and stops us: ignore it f
 
 import numpy as np  # noqa: E402
 
-FIELDS = ("t", "angles", "curvatures", "torques", "x", "v", "tip", "tip_elastic",
+FIELDS = ("t", "angles", "curvatures", "torques", "applied_torques", "x", "v", "tip", "tip_elastic",
           "tip_elastic_velocity")
 
 
@@ -46,7 +46,7 @@ def build_plant(cfg: dict):
 
 
 def pack(s) -> bytes:
-    return np.concatenate([[s.t], s.angles, s.curvatures, s.torques, s.x, s.v, s.tip, s.tip_elastic,
+    return np.concatenate([[s.t], s.angles, s.curvatures, s.torques, s.true_torques, s.x, s.v, s.tip, s.tip_elastic,
                            s.tip_elastic_velocity]).astype(float).tobytes()
 
 
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     _warm_up(plant)
     s = plant.measure()
     sizes = {"t": 1, "angles": s.angles.size, "curvatures": s.curvatures.size,
-             "torques": s.torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,
+             "torques": s.torques.size, "applied_torques": s.true_torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,
              "tip_elastic_velocity": 2}
     n_act = len(plant.torque_names)
     external = cfg["input_mode"] == "external"
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
                 return 0
             if external:
                 plant.command(np.frombuffer(credit, dtype=float))
-                out.write(plant.measure_torques().astype(float).tobytes())
+                out.write(np.concatenate([plant.measure_torques(), plant.applied_torques()]).astype(float).tobytes())
                 out.flush()
             plant.advance()
             out.write(pack(plant.measure()))

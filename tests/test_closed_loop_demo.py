@@ -2,9 +2,8 @@
 
 Offline (no ROS, deterministic): keys `open_loop` / `closed_loop` with the two metrics, the
 figure written.  Live (slow): plant + estimator + controller, then the open loop, each for the
-whole motion + settle; the controller commanded and both runs recorded every sample (the
-numbers depend on the machine keeping real time, so they are reported, not asserted here:
-the acceptance numbers are the offline test in src/flexobs_core/test/test_control.py).
+whole motion + settle, the closed loop in lock-step (deterministic whatever the load): every
+sample answered and the numbers those of the offline run with the same seed.
 """
 from __future__ import annotations
 
@@ -48,14 +47,29 @@ def test_bad_arguments_exit_2(tmp_path):
 
 @pytest.mark.slow
 def test_live_closed_loop_over_ros(tmp_path):
+    """Live, lock-step (the demo's default): every sample answered, and the result is the
+    offline closed_loop_run's with the same seed (same models, same latency, same noise)."""
     domain = 60 + os.getpid() % 40
-    r = _run(["--motion", "1.0", "--settle", "0.5", "--domain-id", str(domain)], tmp_path, 900)
+    r = _run(["--motion", "1.0", "--settle", "1.0", "--domain-id", str(domain)], tmp_path, 900)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(r.stdout)
+    assert res["pacing"] == "lockstep" and res["torque_input"] == "applied"
     for k in ("open_loop", "closed_loop"):
-        assert res[k]["samples"] == 751, (k, res[k]["samples"])
+        assert res[k]["samples"] == 1001, (k, res[k]["samples"])
         for m in KEYS:
             assert res[k][m] > 0
-    assert res["closed_loop"]["commands"] > 100
+    c = res["closed_loop"]
+    assert c["commands"] >= 1000 and c["nan_commands"] == 0   # the last answer may come after the stop
+    assert "missed 0 " in c["plant_summary"], c["plant_summary"]
     assert res["open_loop"]["tip_tracking_rms_m"] < 1e-3           # the plant's own reference
+    off = _run(["--offline", "--motion", "1.0", "--settle", "1.0", "--log-dir", str(tmp_path / "off")],
+               tmp_path, 600)
+    assert off.returncode == 0, off.stderr[-2000:]
+    o = json.loads(off.stdout)
+    # (the offline residual uses a 1 s window, the live one min(1 s, settle): tracking compared)
+    for k in ("open_loop", "closed_loop"):
+        m = "tip_tracking_rms_m"
+        assert res[k][m] == pytest.approx(o[k][m], rel=0.02), (k, m, res[k][m], o[k][m])
+    assert c["tip_tracking_rms_m"] < res["open_loop"]["tip_tracking_rms_m"]
+    assert c["tip_residual_vibration_rms_m"] <= 0.5 * res["open_loop"]["tip_residual_vibration_rms_m"]
     print(json.dumps({k: {m: res[k][m] for m in KEYS} for k in ("open_loop", "closed_loop")}))

@@ -12,6 +12,7 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -199,3 +200,24 @@ def test_every_parameter_documented_in_the_shipped_yaml():
             assert (v == pytest.approx(s.default)) if isinstance(s.default, (float, list)) \
                 else v == s.default, s.name
 
+
+
+def test_commands_name_the_stamp_they_answer(ctx):
+    """layout.dim[0].label = "stamp_ns=<estimate stamp>" on the answers (the lock-step plant
+    matches on it); the watchdog's NaN carry no label; fixed_latency_samples sets the latency."""
+    from flexobs_plant.plant_node import command_stamp
+    rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01, fixed_latency_samples=1, max_estimate_age=0.0)
+    msgs = []
+    rig.t.create_subscription(Float64MultiArray, "/flexobs/torque_commands", msgs.append, 100)
+    try:
+        rig.wait_matched()
+        rig.spin_for(0.2, publish_every=0.004)
+        rig.spin_for(0.2)
+        answers = [m for m in msgs if command_stamp(m) is not None]
+        nan = [m for m in msgs if command_stamp(m) is None]
+        assert len(answers) > 10 and all(math.isfinite(x) for m in answers for x in m.data)
+        assert nan and all(math.isnan(x) for m in nan for x in m.data)
+        assert len({command_stamp(m) for m in answers}) == len(answers)
+        assert set(np.round(rig.node.aheads_ms, 6)) == {2.0}
+    finally:
+        rig.close()

@@ -226,6 +226,7 @@ class EstimatorCore:
         self._reset_stream()
         self.counters = dict.fromkeys(_COUNTERS, 0)
         self._nis_win: deque[float] = deque(maxlen=self.cfg.converged_window)
+        self._nis_win_sum, self._nis_win_n = 0.0, 0   # running sum, re-summed every window
         self._nis_sum, self._nis_n = 0.0, 0
         self._step_ms: deque[float] = deque(maxlen=self.cfg.timing_window)
         self._last_nis = math.nan
@@ -271,7 +272,7 @@ class EstimatorCore:
                 c["bad_name_parts"] += 1
                 return []
             vals = vals[[names.index(n) for n in exp]]
-        if not np.all(np.isfinite(vals)):
+        if not np.isfinite(vals).all():
             c["nonfinite_parts"] += 1
             return []
         if self._last_stamp is not None and stamp <= self._last_stamp:
@@ -380,7 +381,7 @@ class EstimatorCore:
         if res.get("accepted"):
             self._last_nis = nis
             self._last_innovation = np.array(o.ekf.y, float)
-            self._nis_win.append(nis)
+            self._nis_window_append(nis)
             self._nis_sum += nis
             self._nis_n += 1
             if self.converged:
@@ -455,12 +456,25 @@ class EstimatorCore:
             o._tau_f = snap[3]
 
     # ------------------------------------------------------------------ status
+    def _nis_window_append(self, nis: float) -> None:
+        """Append to the convergence window, keeping its sum (exactly re-summed once per
+        window length, so the running sum's rounding cannot drift)."""
+        w = self._nis_win
+        if len(w) == w.maxlen:
+            self._nis_win_sum -= w[0]
+        w.append(nis)
+        self._nis_win_n += 1
+        if self._nis_win_n % w.maxlen == 0:
+            self._nis_win_sum = sum(w)
+        else:
+            self._nis_win_sum += nis
+
     @property
     def converged(self) -> bool:
         w = self._nis_win
         if len(w) < w.maxlen or self.obs.ekf.diverged:
             return False
-        return sum(w) / len(w) < self.cfg.converged_nis_factor * self.obs.ny
+        return self._nis_win_sum / len(w) < self.cfg.converged_nis_factor * self.obs.ny
 
     def status(self, timing: bool = True) -> dict:
         """Counters since the last reset (see the module docstring), NIS and timing
@@ -486,7 +500,7 @@ class EstimatorCore:
             "out_of_order": int(self.obs.n_out_of_order - self._out_of_order_base),
             "nis": self._last_nis,
             "nis_mean": self._nis_sum / self._nis_n if self._nis_n else math.nan,
-            "nis_window_mean": sum(w) / len(w) if w else math.nan,
+            "nis_window_mean": self._nis_win_sum / len(w) if w else math.nan,
             "converged": self.converged, "ever_converged": self.ever_converged,
             "diverged": bool(ekf.diverged), "initialized": not self._need_init,
             **tm, "last_stamp_ns": self._last_stamp, "resets": self.resets, "last_error": self.last_error,

@@ -345,7 +345,7 @@ class Observer:
         if self.backend != "numba":
             return ekf.update(y, self.g, self.g_jac)
         y = np.asarray(y, dtype=float)
-        if y.shape != (self.ny,) or not np.all(np.isfinite(y)):
+        if y.shape != (self.ny,) or not np.isfinite(y).all():
             return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError / rejection
         ekf._check_alive()
         nz, ny = self.nz, self.ny

@@ -329,3 +329,18 @@ def test_torque_input_sets_the_observer_torque_sigma():
     cfg = EstimatorConfig(torque_input="applied", applied_torque_sigma_scale=0.05)
     assert cfg.observer_config().torque_sigma_scale == 0.05
     assert EstimatorConfig(applied_torque_sigma_scale=0.05).observer_config().torque_sigma_scale == 1.0
+
+
+def test_nis_window_running_sum_equals_the_window_mean():
+    """The convergence window keeps a running sum: it equals the exact mean of the last
+    converged_window values at every step (re-summed once per window: no drift)."""
+    core = EstimatorCore(EstimatorConfig(filter="full", converged_window=7), observer=StubObserver())
+    rng = np.random.default_rng(0)
+    vals = []
+    for k in range(100):
+        v = float(rng.exponential(6.0) * (1e6 if k == 3 else 1.0))   # one huge value must leave
+        core._nis_window_append(v)
+        vals.append(v)
+        win = vals[-7:]
+        assert core._nis_win_sum == pytest.approx(sum(win), rel=1e-12, abs=1e-9)
+    assert core.status()["nis_window_mean"] == pytest.approx(np.mean(vals[-7:]), rel=1e-12)

@@ -33,7 +33,7 @@ bad = []
 if rec["lost"]:
     bad.append(f"recorder lost {rec['lost']} messages")
 meas = ("/flexobs/joint_angles", "/flexobs/curvatures", "/flexobs/measured_torques",
-        "/flexobs/truth", "/flexobs/truth/tip_pose")
+        "/flexobs/applied_torques", "/flexobs/truth", "/flexobs/truth/tip_pose")
 if any(counts.get(t) != 1501 for t in meas):
     bad.append("not 1501 samples on every plant topic")
 missed = 1501 - counts.get("/flexobs/state", 0)

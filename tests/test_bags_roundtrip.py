@@ -33,7 +33,12 @@ import numpy as np
 import pytest
 
 from flexobs_estimator import bag_common as bc
-from flexobs_estimator.bag_reestimate import INPUT_TOPICS, default_params_file, reestimate
+from flexobs_estimator.bag_reestimate import (
+    INPUT_TOPICS,
+    default_params_file,
+    load_params,
+    reestimate,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "bags" / "semicircle_3s"
@@ -253,7 +258,8 @@ def test_sample_bag(tmp_path):
         pytest.skip("no sample bag")
     with bc.BagReader(SAMPLE) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
-    assert set(counts) == {*INPUT_TOPICS, "/flexobs/truth", "/flexobs/truth/tip_pose", *OUTPUTS}
+    assert set(counts) == {*INPUT_TOPICS, "/flexobs/applied_torques", "/flexobs/truth",
+                           "/flexobs/truth/tip_pose", *OUTPUTS}
     truth = sorted(by_stamp(SAMPLE, ["/flexobs/truth"])["/flexobs/truth"])
     assert len(truth) == 1501 and truth[-1] - truth[0] == 3_000_000_000   # 3 s at 500 Hz
     assert sum(p.stat().st_size for p in SAMPLE.iterdir()) < 6e6
@@ -303,3 +309,26 @@ def test_play_into_estimator_node(tmp_path):
     result = check_against_live(merged, tmp_path)
     assert result["live"] >= 0.1 * result["samples"], (result, est_out[-2000:])  # a busy machine
     print("play vs re-estimation:", result)
+
+
+def test_reestimate_with_applied_torques(tmp_path):
+    """torque_input: applied re-estimates from /flexobs/applied_torques (the sample bag has
+    them): every sample estimated, q closer to the truth than with the noisy measured torques;
+    a bag without that topic is refused by name."""
+    if not SAMPLE.is_dir():
+        pytest.skip("no sample bag")
+    params = load_params(None)
+    res = reestimate(SAMPLE, tmp_path / "applied", {**params, "torque_input": "applied"})
+    assert res["samples_estimated"] == 1501
+
+    def q_err(bag):
+        truth = {s: m for s, (_b, m) in by_stamp(SAMPLE, ["/flexobs/truth"])["/flexobs/truth"].items()}
+        est = by_stamp(bag, ["/flexobs/state"])["/flexobs/state"]
+        e = [np.asarray(m.q) - np.asarray(truth[s].q) for s, (_b, m) in est.items() if s in truth]
+        return np.sqrt(np.mean(np.square(e[250:]), axis=0))   # after 0.5 s of convergence
+
+    e_app, e_meas = q_err(tmp_path / "applied"), q_err(SAMPLE)
+    assert np.all(e_app < e_meas), (e_app, e_meas)
+    no_applied = filtered_inputs(SAMPLE, set(), tmp_path / "measured_only")
+    with pytest.raises(bc.BagError, match="/flexobs/applied_torques"):
+        reestimate(no_applied, tmp_path / "x", {**params, "torque_input": "applied"})

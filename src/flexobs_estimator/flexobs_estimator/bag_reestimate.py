@@ -41,6 +41,16 @@ INPUT_TOPICS = {
 }
 
 
+def input_topics(params: dict | None) -> dict[str, str]:
+    """The measurement topics the estimator reads with these parameters: the torques from
+    /flexobs/applied_torques with ``torque_input: applied`` (closed loop), else measured."""
+    topics = dict(INPUT_TOPICS)
+    if (params or {}).get("torque_input", "measured") == "applied":
+        del topics["/flexobs/measured_torques"]
+        topics["/flexobs/applied_torques"] = "sensor_msgs/msg/JointState"
+    return topics
+
+
 _OP_LEN, _MCAP_MSG = struct.Struct("<BQ"), struct.Struct("<HIQQ")   # record head; Message
 
 
@@ -164,15 +174,16 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
     with BagReader(bag) as reader:
         fast_mcap_source(reader)
         # check the bag before the (slower) estimator is built
-        reader.require(INPUT_TOPICS)
-        for topic, typename in INPUT_TOPICS.items():
+        inputs = input_topics(params)
+        reader.require(inputs)
+        for topic, typename in inputs.items():
             have = reader.topics[topic].msgtype
             if have != typename:
                 raise BagError(f"bag {bag}: {topic} has type {have}, expected {typename}")
         with OfflineEstimator(params) as est:
-            if set(est.inputs) != set(INPUT_TOPICS):
+            if set(est.inputs) != set(inputs):
                 raise BagError(f"the estimator node subscribes {sorted(est.inputs)}, "
-                               f"bagtools expects {sorted(INPUT_TOPICS)}")
+                               f"bagtools expects {sorted(inputs)}")
             classes = {t: cls for t, (_tn, cls) in est.inputs.items()}
             raw_topics = {t: est.wants_raw(t) for t in est.inputs}
             if rclpy_decode:
@@ -183,7 +194,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                 # node's callbacks read header.stamp and the name/value arrays), ~7x cheaper
                 # than building rclpy messages; the round-trip tests check the outputs equal
                 def decode(raw, topic):
-                    return decode_cdr(raw, INPUT_TOPICS[topic])
+                    return decode_cdr(raw, inputs[topic])
             t_setup = time.perf_counter() - t_wall
             writer = AtomicBag(out, storage)
             try:
@@ -193,7 +204,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                 t_first = t_last = None
                 write = writer.write
                 t_loop, cpu_loop = time.perf_counter(), time.thread_time()
-                for conn, ts, raw in reader.messages(INPUT_TOPICS):
+                for conn, ts, raw in reader.messages(inputs):
                     n_in += 1
                     topic = conn.topic
                     # the bag's time span from the header stamps (all three types start with
@@ -213,7 +224,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                     else:
                         # rclpy's decoder accepts some garbage: check the CDR structure first
                         try:
-                            cdr_end(raw, INPUT_TOPICS[topic])
+                            cdr_end(raw, inputs[topic])
                             msg = decode(raw, topic)
                         except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
                             raise _corrupt(bag, n_in, topic, exc) from None

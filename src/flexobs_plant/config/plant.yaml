@@ -44,7 +44,14 @@
     wait_timeout: 60.0
     # input_mode=reference: samples the simulation may run ahead of publication (absorbs
     # integrator jitter; external mode is strictly causal) [range 1 .. 10000]
-    lead: 50
+    lead: 500
+    # 'wallclock': sample k published at start + k / rate; 'lockstep' (input_mode external):
+    # wait for the command answering each sample (stamp-labelled), not wall-clock paced
+    # [wallclock | lockstep]
+    pacing: "wallclock"
+    # pacing=lockstep: wait at most this for the command answering a sample, then hold the
+    # last one (a miss) [s] [range 0.001 .. 3600]
+    lockstep_timeout: 1.0
     # SCHED_FIFO priority of the node's threads, not of its simulation worker (1-98; 0 = normal
     # scheduler): samples leave on time on a busy machine [range 0 .. 98]
     realtime_priority: 0

@@ -91,7 +91,7 @@ PARAMS = (
          "not wall-clock paced", choices=("wallclock", "lockstep")),
     Spec("lockstep_timeout", 1.0, "pacing=lockstep: wait at most this for the command answering a "
          "sample, then hold the last one (a miss) [s]", 1e-3, 3600.0),
-    Spec("lead", 50, "input_mode=reference: samples the simulation may run ahead of publication "
+    Spec("lead", 500, "input_mode=reference: samples the simulation may run ahead of publication "
          "(absorbs integrator jitter; external mode is strictly causal)", 1, 10000),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads, not of its simulation "
          "worker (1-98; 0 = normal scheduler): samples leave on time on a busy machine", 0, 98),

@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     import json
     import sys
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from flexobs_ros.realtime import reset_scheduling
+    from flexobs_ros.realtime import freeze_startup_heap, reset_scheduling
     reset_scheduling()   # a worker started by a real-time node computes at normal priority
     cfg = json.loads((argv or sys.argv[1:])[0])
     out, inp = sys.stdout.buffer, sys.stdin.buffer
@@ -99,6 +99,7 @@ def main(argv=None) -> int:
         out.flush()
         return 1
     _warm_up(plant)
+    freeze_startup_heap()   # no full-heap GC pauses while it must stay ahead of the clock
     s = plant.measure()
     sizes = {"t": 1, "angles": s.angles.size, "curvatures": s.curvatures.size,
              "torques": s.torques.size, "applied_torques": s.true_torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,

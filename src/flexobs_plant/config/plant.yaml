@@ -38,7 +38,9 @@
     # publish /flexobs/truth and /flexobs/truth/tip_pose
     publish_truth: true
     # before starting the clock, wait until this many subscriptions match each measurement topic
-    # (0 = start at once) [range 0 .. 100]
+    # (torques: measured + applied) and, with input_mode external, a publisher matches
+    # /flexobs/torque_commands (the controller creates it once ready) (0 = start at once)
+    # [range 0 .. 100]
     wait_for_subscribers: 0
     # give up waiting for subscribers after this [s] and start [range 0 .. 3600]
     wait_timeout: 60.0
@@ -52,6 +54,7 @@
     # pacing=lockstep: wait at most this for the command answering a sample, then hold the
     # last one (a miss) [s] [range 0.001 .. 3600]
     lockstep_timeout: 1.0
-    # SCHED_FIFO priority of the node's threads, not of its simulation worker (1-98; 0 = normal
-    # scheduler): samples leave on time on a busy machine [range 0 .. 98]
+    # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): samples leave on
+    # time on a busy machine; its simulation worker runs at this - 1 with input_mode external (on
+    # the loop's critical path), normally in reference mode [range 0 .. 98]
     realtime_priority: 0

@@ -84,7 +84,9 @@ PARAMS = (
     Spec("frame_id", "world", "fixed (ground) frame of the truth tip pose and FlexState"),
     Spec("publish_truth", True, "publish /flexobs/truth and /flexobs/truth/tip_pose"),
     Spec("wait_for_subscribers", 0, "before starting the clock, wait until this many subscriptions "
-         "match each measurement topic (torques: measured + applied) (0 = start at once)", 0, 100),
+         "match each measurement topic (torques: measured + applied) and, with input_mode external, "
+         "a publisher matches /flexobs/torque_commands (the controller creates it once ready) "
+         "(0 = start at once)", 0, 100),
     Spec("wait_timeout", 60.0, "give up waiting for subscribers after this [s] and start", 0.0, 3600.0),
     Spec("pacing", "wallclock", "'wallclock': sample k published at start + k / rate; 'lockstep' "
          "(input_mode external): wait for the command answering each sample (stamp-labelled), "
@@ -93,8 +95,9 @@ PARAMS = (
          "sample, then hold the last one (a miss) [s]", 1e-3, 3600.0),
     Spec("lead", 500, "input_mode=reference: samples the simulation may run ahead of publication "
          "(absorbs integrator jitter; external mode is strictly causal)", 1, 10000),
-    Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads, not of its simulation "
-         "worker (1-98; 0 = normal scheduler): samples leave on time on a busy machine", 0, 98),
+    Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
+         "scheduler): samples leave on time on a busy machine; its simulation worker runs at this "
+         "- 1 with input_mode external (on the loop's critical path), normally in reference mode", 0, 98),
 )
 
 
@@ -154,8 +157,8 @@ class PlantNode(Node):
         if p["publish_truth"]:
             self.pub_truth = self.create_publisher(FlexState, "/flexobs/truth", TRUTH_QOS)
             self.pub_tip = self.create_publisher(PoseStamped, "/flexobs/truth/tip_pose", TRUTH_QOS)
-        self.create_subscription(Float64MultiArray, "/flexobs/torque_commands", self._on_command,
-                                 COMMAND_QOS)
+        self.sub_cmd = self.create_subscription(Float64MultiArray, "/flexobs/torque_commands",
+                                                self._on_command, COMMAND_QOS)
         self.n_published = 0
         self.n_late = 0               # samples published more than one period after their time
         self.max_lateness_ms = 0.0
@@ -280,12 +283,16 @@ class PlantNode(Node):
             # torques: an estimator takes either the measured or the applied ones
             counts = [self.pub_angles.get_subscription_count(), self.pub_curv.get_subscription_count(),
                       self.pub_torque.get_subscription_count() + self.pub_applied.get_subscription_count()]
-            if min(counts) >= want:
-                self.get_logger().info(f"{min(counts)} subscriber(s) matched: starting")
+            # external input: the commander too (a sample published before it is matched would
+            # go unanswered: zero torque, the mechanism falls before the loop closes)
+            commanders = self.sub_cmd.get_publisher_count() if self.external else 1
+            if min(counts) >= want and commanders >= 1:
+                self.get_logger().info(f"{min(counts)} subscriber(s)" + (
+                    f", {commanders} commander(s)" if self.external else "") + " matched: starting")
                 return
             if time.monotonic() > t_end:
-                self.get_logger().warning(f"only {counts} subscriber(s) after "
-                                          f"{self.p['wait_timeout']:g} s: starting anyway")
+                self.get_logger().warning(f"only {counts} subscriber(s), {commanders} commander(s) "
+                                          f"after {self.p['wait_timeout']:g} s: starting anyway")
                 return
             time.sleep(0.02)
 

@@ -88,8 +88,8 @@ def main(argv=None) -> int:
     import json
     import sys
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from flexobs_ros.realtime import freeze_startup_heap, reset_scheduling
-    reset_scheduling()   # a worker started by a real-time node computes at normal priority
+    from flexobs_ros.realtime import apply_worker_priority, freeze_startup_heap, reset_scheduling
+    reset_scheduling()   # builds at normal priority (seconds of CPU: not ahead of the other nodes)
     cfg = json.loads((argv or sys.argv[1:])[0])
     out, inp = sys.stdout.buffer, sys.stdin.buffer
     try:
@@ -100,6 +100,13 @@ def main(argv=None) -> int:
         return 1
     _warm_up(plant)
     freeze_startup_heap()   # no full-heap GC pauses while it must stay ahead of the clock
+    # external input: the integration of [t_k, t_k+1) starts only when command k arrives, so
+    # the worker is on the closed loop's critical path: SCHED_FIFO one below the node's
+    # threads; reference input (computes `lead` samples ahead): normal scheduler
+    why = apply_worker_priority(int(cfg.get("realtime_priority", 0)), cfg["input_mode"] == "external")
+    if why:
+        print(f"flexobs_plant.sim_worker: realtime priority: {why}; normal scheduler", file=sys.stderr,
+              flush=True)
     s = plant.measure()
     sizes = {"t": 1, "angles": s.angles.size, "curvatures": s.curvatures.size,
              "torques": s.torques.size, "applied_torques": s.true_torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,

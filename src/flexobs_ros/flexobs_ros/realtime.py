@@ -59,3 +59,21 @@ def reset_scheduling() -> None:
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except OSError:
             pass
+
+
+def worker_priority(node_priority: int, critical: bool) -> int:
+    """Scheduling of a worker process started by a node at ``node_priority``: on the loop's
+    critical path (``critical``: e.g. the plant's integrator in closed loop, which computes
+    sample k+1 only once the command answering k arrived) it runs SCHED_FIFO one below the
+    node (its wakeups still preempt the worker, the worker preempts everything normal);
+    otherwise (computing ahead) the normal scheduler.  Returns the priority to use (0 = normal)."""
+    return max(1, node_priority - 1) if critical and node_priority > 0 else 0
+
+
+def apply_worker_priority(node_priority: int, critical: bool) -> str:
+    """:func:`worker_priority` applied to this process; "" on success, else why not."""
+    prio = worker_priority(node_priority, critical)
+    if prio == 0:
+        reset_scheduling()
+        return ""
+    return set_realtime_priority(prio)

@@ -45,6 +45,16 @@ _SCALARS = ("pd_motion_ramp", "modal_highpass_hz", "pd_bandwidth_hz", "pd_dampin
             "modal_gain", "sample_dt")
 
 
+def _observe(observer, k: int, s, held):
+    """The observer on sample k of a run: initialised on the first (at rest, at the measured
+    angles), then stepped with the torques held over the last interval; its estimate."""
+    if k == 0:
+        observer.reset(s.t, s.angles)
+    else:
+        observer.step(s.t, s.angles, s.curvatures, held)
+    return observer.estimate()
+
+
 @dataclass
 class ControllerGains:
     kp: list = field(default_factory=lambda: [20.0, 20.0, 0.5])    # N m / rad
@@ -244,11 +254,7 @@ class NominalTarget:
                 plant.advance()
             s = plant.measure()
             if observer is not None:
-                if k == 0:
-                    observer.reset(s.t, s.angles)
-                else:
-                    observer.step(s.t, s.angles, s.curvatures, held)
-                e = observer.estimate()
+                e = _observe(observer, k, s, held)
                 QE.append(e["q"])
                 QDE.append(e["q_dot"])
                 if modal is not None:   # what the estimate's modal filter sees along the plan
@@ -402,11 +408,7 @@ class PlannedMotion:
                 plant.command(tau[k])
                 if last:
                     if observer is not None:
-                        if k == 0:
-                            observer.reset(s.t, s.angles)
-                        else:
-                            observer.step(s.t, s.angles, s.curvatures, held)
-                        e = observer.estimate()
+                        e = _observe(observer, k, s, held)
                         if modal is not None:
                             z, zd = modal.rigid_coordinates(e["q"], e["q_dot"], e["p"], e["p_dot"])
                             ETA.append(modal.modal_state(e["q"], e["q_dot"], e["p"], e["p_dot"])[:2])

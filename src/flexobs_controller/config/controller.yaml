@@ -111,3 +111,6 @@
     max_latency_samples: 10
     # the motion starts this long after the first estimate's stamp [s] [range 0 .. 3600]
     start_delay: 0.0
+    # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): an estimate's
+    # wakeup preempts other work at once (flexobs_ros.realtime) [range 0 .. 98]
+    realtime_priority: 0

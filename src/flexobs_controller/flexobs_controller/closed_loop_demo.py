@@ -155,6 +155,8 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
                "--params-file", str(a.controller_params), "-p", f"motion_duration:={float(a.motion)}",
                "-p", f"nominal_settle:={float(a.settle)}",
                "-p", f"estimator_params_file:={est_params}"]
+    rt = ["-p", f"realtime_priority:={int(a.realtime_priority)}"]   # every node, both runs
+    est_cmd, plant_cmd, ctl_cmd = est_cmd + rt, plant_cmd + rt, ctl_cmd + rt
     if lockstep:   # stamps are simulated time, not the clock: exactly one sample of latency; the
         # watchdog stays on, at a timeout longer than a loaded machine's pauses of the loop
         ctl_cmd += ["-p", "fixed_latency_samples:=1", "-p", "max_estimate_age:=0.0",
@@ -360,6 +362,10 @@ def main(argv=None) -> int:
     ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor")
     ap.add_argument("--nice", type=int, default=-10,
                     help="CPU priority (nice) of the nodes and the monitor (default -10, as the demo)")
+    ap.add_argument("--realtime-priority", type=int, default=40,
+                    help="SCHED_FIFO priority of the plant, estimator and controller threads (their "
+                    "realtime_priority; the plant's worker one below in closed loop; default 40, as "
+                    "./flexobs demo; 0 = normal scheduler)")
     ap.add_argument("--closed-only", action="store_true", help="skip the open-loop run")
     ap.add_argument("--offline", action="store_true",
                     help="no ROS: the same plant, observer and controller stepped in one process "
@@ -398,6 +404,8 @@ def main(argv=None) -> int:
     a.log_dir.mkdir(parents=True, exist_ok=True)
     if a.domain_id is not None and not (0 <= a.domain_id <= 232):
         ap.error("--domain-id must be in 0..232 (Fast DDS port range)")
+    if not 0 <= a.realtime_priority <= 98:
+        ap.error("--realtime-priority must be in 0..98")
     if not (-20 <= a.nice <= 19):
         ap.error("--nice must be in -20..19")
     env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")

@@ -41,10 +41,11 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from flexobs_msgs.msg import FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
+from flexobs_ros.realtime import freeze_startup_heap, set_realtime_priority
 
 IN_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
 CMD_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
@@ -157,6 +158,9 @@ def _specs():
              "samples", 1, 1000),
         Spec("start_delay", 0.0, "the motion starts this long after the first estimate's stamp "
              "[s]", 0.0, 3600.0),
+        Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
+             "scheduler): an estimate's wakeup preempts other work at once (flexobs_ros.realtime)",
+             0, 98),
     )
 
 
@@ -213,13 +217,16 @@ class ControllerNode(Node):
         self.n_too_old = 0
         self.ages_ms: deque = deque(maxlen=100000)   # estimate age at pairing [ms]
         self.aheads_ms: deque = deque(maxlen=100000)  # latency compensated [ms]
-        self.pub = self.create_publisher(Float64MultiArray, "/flexobs/torque_commands", CMD_QOS)
+        self._warm_up()
         # the two 500 Hz inputs through a take loop of their own (the rclpy executor costs
         # ~0.2 ms per message); the watchdog timer stays with the executor
         from flexobs_estimator.pump import SubscriptionPump
         self.pump = SubscriptionPump(self)
         self.pump.create_subscription(JointState, "/flexobs/joint_states", self._on_joints, IN_QOS)
         self.pump.create_subscription(FlexState, "/flexobs/state", self._on_state, IN_QOS)
+        # the command publisher last: its appearance tells the plant (wait_for_subscribers,
+        # external input) that the controller is ready; the pump runs once it exists
+        self.pub = self.create_publisher(Float64MultiArray, "/flexobs/torque_commands", CMD_QOS)
         self.pump.start()
         self.create_timer(p["watchdog_period"], self._watchdog)
         self.get_logger().info(
@@ -227,6 +234,21 @@ class ControllerNode(Node):
             f"{p['motion_duration']:g} s, kp {list(p['kp'])}, kd {list(p['kd'])}, d_el {list(p['d_el'])}, "
             f"k_comp {p['k_comp']:g}, target {p['target']}, tau_max {list(p['tau_max'])}, "
             f"stale timeout {p['stale_timeout']:g} s")
+
+    def _warm_up(self) -> None:
+        """The law's first calls (lazy imports, caches, compiled kernels) and the command
+        message, on a copy, before any estimate: none of it on the first samples' path."""
+        import copy
+        try:
+            ctl = copy.deepcopy(self.ctl)
+            q = np.asarray(ctl.target(0.0)[0], float)
+            pp = (np.zeros(self.n_p), np.zeros(self.n_p)) if self.n_p is not None else (None, None)
+            for k in range(3):
+                tau = ctl.torque(2e-3 * k, q, np.zeros_like(q), np.zeros(2), np.zeros(2), *pp, ahead=2e-3)
+            Float64MultiArray(data=[float(x) for x in tau], layout=MultiArrayLayout(dim=[
+                MultiArrayDimension(label="stamp_ns=0", size=len(tau), stride=len(tau))]))
+        except Exception as e:  # noqa: BLE001 - not fatal: the real calls report real errors
+            self.get_logger().warning(f"warm-up of the law failed: {type(e).__name__}: {e}")
 
     @staticmethod
     def _observer(path: str, mechanism: str):
@@ -398,6 +420,10 @@ def main(args=None) -> int:
     rc = 0
     try:
         node = ControllerNode()
+        why = set_realtime_priority(node.p["realtime_priority"])
+        if why:
+            node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
+        freeze_startup_heap()   # no full-heap GC pauses in the command path (flexobs_ros.realtime)
         rclpy.spin(node)
     except ParameterError as e:
         get_logger("flexobs_controller").fatal(str(e))

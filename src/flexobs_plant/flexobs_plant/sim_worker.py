@@ -78,6 +78,10 @@ def _warm_up(plant) -> None:
     import copy
     try:
         p = copy.deepcopy(plant)
+        if p.input_mode == "external":   # the closed loop's calls too (first real command)
+            p.command(np.zeros(len(p.torque_names)))
+            p.measure_torques()
+            p.applied_torques()
         p.advance()
         p.measure()
     except Exception:  # noqa: BLE001 - not fatal; the real plant reports real errors

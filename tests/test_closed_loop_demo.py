@@ -43,6 +43,8 @@ def test_offline_closed_loop_json_and_figure(tmp_path):
 def test_bad_arguments_exit_2(tmp_path):
     r = _run(["--motion", "-1"], tmp_path, 120)
     assert r.returncode == 2 and "--motion" in r.stderr
+    r = _run(["--realtime-priority", "99"], tmp_path, 120)
+    assert r.returncode == 2 and "--realtime-priority" in r.stderr
 
 
 @pytest.mark.slow

@@ -7,8 +7,10 @@
 4. re-estimation is deterministic, and the same whether the node's callbacks get rclpy
    messages or rosbags-decoded ones (the default: cheaper, same field values).
 
-"Equal" is byte-identical CDR for /flexobs/state, /flexobs/joint_states and /flexobs/tip_pose,
-and field-identical EstimatorStatus except its wall-clock fields (step_time_ms, latency_ms).
+"Equal" is byte-identical CDR for /flexobs/state, /flexobs/joint_states and /flexobs/tip_pose
+within one process; across processes every field equal and floats within 1e-6 of the field's
+scale (numba kernels compiled separately can differ in the last bit: see assert_same_outputs),
+EstimatorStatus field by field except its wall-clock fields (step_time_ms, latency_ms).
 A live estimator on a busy machine can miss samples (best-effort sensor topics, bounded
 queues); it then filters a different sequence of samples than the offline run over the whole
 bag, and from the first missed sample on the estimates differ. So the live outputs are
@@ -79,28 +81,62 @@ def _fields(msg) -> dict:
     return {n: getattr(msg, n) for n, _ in bc.typestore().fielddefs[msg.__msgtype__][1]}
 
 
-def _equal(a, b) -> bool:
+RTOL = 1e-6   # float fields, relative to the field's largest magnitude (see _equal)
+
+
+def _equal(a, b, rtol: float = 0.0) -> bool:
+    """Equal values; floats within ``rtol`` x the field's largest magnitude (0 = exactly)."""
     a, b = np.asarray(a), np.asarray(b)
     if a.dtype.kind == "f" or b.dtype.kind == "f":
-        return a.shape == b.shape and bool(np.array_equal(a, b, equal_nan=True))
+        if a.shape != b.shape:
+            return False
+        if rtol == 0.0 or not np.all(np.isfinite(a) == np.isfinite(b)):
+            return bool(np.array_equal(a, b, equal_nan=True))
+        fin = np.isfinite(a)
+        scale = np.max(np.abs(a[fin]), initial=0.0)
+        return bool(np.all(np.abs(a[fin] - b[fin]) <= rtol * scale)
+                    and np.array_equal(a[~fin], b[~fin], equal_nan=True))
+    if a.dtype.kind == "O" or b.dtype.kind == "O":   # nested messages (header)
+        return a.shape == b.shape and all(_fields_equal(x, y, rtol) for x, y in zip(a.flat, b.flat, strict=True))
     return bool(np.array_equal(a, b))
 
 
+def _fields_equal(x, y, rtol: float, ignore=frozenset()) -> bool:
+    if not hasattr(x, "__msgtype__"):
+        return _equal(x, y, rtol)
+    fx, fy = _fields(x), _fields(y)
+    return all(_fields_equal(fx[n], fy[n], rtol) for n in fx if n not in ignore)
+
+
 def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
-    """Live vs offline outputs at ``stamps``: bytes for the estimates, fields for the status."""
+    """Live vs offline outputs at ``stamps``: the same CDR bytes for the estimates, or — where
+    the bytes differ — every field equal, floats within RTOL of the field's scale; the status
+    field by field (wall-clock fields excluded).
+
+    Why a tolerance: the numba kernels compiled in two processes (a cold cache in one, a warm
+    one in the other; the order in which kernels get compiled changes what LLVM inlines and
+    contracts into FMAs in the fastmath kernels) can differ in the last bit; a loop-closure
+    Newton solve then stops at its 1e-12 tolerance one iteration apart, and the filter carries
+    that on. Measured on a fresh clone against the sample bag: identical up to sample 366,
+    then at most 2e-11 (p), 1e-8 (p_dot), 5e-10 (covariance) relative. Within one process
+    (test_reestimate_deterministic) the outputs are byte-identical."""
+    n_bytes_equal = n_checked = 0
     for topic in OUTPUTS:
         for s in stamps:
             assert s in offline[topic], f"{topic}: no offline output at stamp {s}"
             (lraw, lmsg), (oraw, omsg) = live[topic][s], offline[topic][s]
-            if topic != "/flexobs/estimator_status":
-                assert lraw == oraw, f"{topic} differs at stamp {s}:\n{lmsg}\n{omsg}"
+            n_checked += 1
+            if topic != "/flexobs/estimator_status" and lraw == oraw:
+                n_bytes_equal += 1
                 continue
+            skip = (WALL_CLOCK | set(ignore)) if topic == "/flexobs/estimator_status" else set()
             lf, of = _fields(lmsg), _fields(omsg)
             for name in lf:
-                if name in WALL_CLOCK | set(ignore):
+                if name in skip:
                     continue
-                assert _equal(lf[name], of[name]), \
-                    f"status.{name} differs at stamp {s}: live {lf[name]} offline {of[name]}"
+                assert _fields_equal(lf[name], of[name], RTOL), \
+                    f"{topic}.{name} differs at stamp {s}: live {lf[name]} offline {of[name]}"
+    return {"checked": n_checked, "bytes_equal": n_bytes_equal}
 
 
 def check_against_live(bag: Path, tmp: Path) -> dict:
@@ -129,14 +165,14 @@ def check_against_live(bag: Path, tmp: Path) -> dict:
     assert sorted(offline["/flexobs/state"]) == complete
     missed = [s for s in complete if s not in live["/flexobs/state"]]
     prefix = [s for s in usable if not missed or s < missed[0]]
-    assert_same_outputs(live, offline, prefix)
+    eq_a = assert_same_outputs(live, offline, prefix)
     # (b) exactly the live node's samples: equal everywhere
     same = filtered_inputs(bag, set(usable), tmp / "same_in")
     reestimate(same, tmp / "same_out")
     offline_same = by_stamp(tmp / "same_out", OUTPUTS)
     assert sorted(offline_same["/flexobs/state"]) == usable
-    assert_same_outputs(live, offline_same, usable, ignore=DROP_COUNTERS)
-    return {"samples": len(complete), "live": len(live_stamps), "prefix_equal": len(prefix),
+    eq_b = assert_same_outputs(live, offline_same, usable, ignore=DROP_COUNTERS)
+    return {"equal_a": eq_a, "equal_b": eq_b, "samples": len(complete), "live": len(live_stamps), "prefix_equal": len(prefix),
             "all_equal_same_samples": len(usable), "live_not_in_bag": len(unusable),
             "speed_x_realtime": summary["speed_x_realtime"]}
 

@@ -330,7 +330,9 @@ class Observer:
         z_new, P_new = np.empty(nz), np.empty((nz, nz))
         Phi, Qd = np.empty((nz, nz)), np.empty((nz, nz))
         par = np.array([dt, self.h, self._torque_noise_scale(dt)])
-        st = ok.predict(ekf._x, ekf._P, np.ascontiguousarray(tau, dtype=float), par,
+        # a fresh writable copy: a read-only tau (a view of a message's bytes) would be another
+        # numba specialisation, compiled on the first live sample (~70 ms) instead of at warm-up
+        st = ok.predict(ekf._x, ekf._P, np.array(tau, dtype=float), par,
                         int(round(dt / self.h)), refresh, Aq, self.Sigma_T, self._qm, *self._nb,
                         z_new, P_new, Phi, Qd)
         if st != ok.OK:
@@ -344,7 +346,7 @@ class Observer:
         ekf = self.ekf
         if self.backend != "numba":
             return ekf.update(y, self.g, self.g_jac)
-        y = np.asarray(y, dtype=float)
+        y = np.array(y, dtype=float)   # writable: one numba specialisation (see predict)
         if y.shape != (self.ny,) or not np.isfinite(y).all():
             return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError / rejection
         ekf._check_alive()

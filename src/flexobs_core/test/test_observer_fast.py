@@ -176,3 +176,25 @@ def test_torque_sigma_scale_scales_sigma_T_on_both_paths(pair):
         assert rel(py.ekf.P, nb.ekf.P) < 1e-7
     with pytest.raises(ValueError, match="torque_sigma_scale"):
         Observer(py0.model, ObserverConfig(torque_sigma_scale=-1.0))
+
+
+def test_read_only_inputs_reuse_the_compiled_kernels():
+    """Inputs that are views of message bytes are read-only arrays: numba would compile another
+    specialisation for them on the first live sample (~70 ms of latency). The wrappers pass
+    writable copies, so only the warm-up's specialisations exist."""
+    from flexobs_core import observer_kernels as ok
+    o = make_observer("reduced")
+    q0 = np.asarray(o.full.mech.q_star, float)
+    o.reset(0.0, q0)
+
+    def ro(a):
+        a = np.array(a, float)
+        a.setflags(write=False)
+        return a
+
+    o.step(2e-3, ro(q0[o.angle_idx]), ro(np.zeros(3)), ro(np.zeros(3)))
+    o.update(ro(o.g(o.ekf.x)))
+    sigs = ok.predict.signatures + ok.update.signatures
+    from numba import types
+    read_only = [t for sig in sigs for t in sig if isinstance(t, types.Array) and not t.mutable]
+    assert sigs and not read_only, read_only

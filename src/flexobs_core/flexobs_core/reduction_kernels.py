@@ -33,14 +33,17 @@ try:  # pragma: no cover - depends on the environment
     njit = numba.njit(cache=True, nogil=True)
     # internal kernels (called from numba code only): no CPython wrapper to compile
     njit_in = numba.njit(cache=True, nogil=True, no_cpython_wrapper=True)
-    njit_fm = numba.njit(cache=True, nogil=True, fastmath=True, no_cpython_wrapper=True)
+    # no fastmath anywhere: with it, a kernel compiled in one process and the same kernel
+    # loaded from the cache in another gave results differing in the last bit (compile order
+    # changes what LLVM reassociates/contracts), so re-estimation differed from the live node;
+    # without it they are byte-identical, at no measurable cost here
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
     def njit(f):
         return f
 
-    njit_in = njit_fm = njit
+    njit_in = njit
 
 # dims
 (D_L, D_NQ, D_NMU, D_NE, D_NG, D_NJ, D_NB, D_NP, D_NZ, D_NT, D_NTB, D_NJP, D_NACT,
@@ -68,7 +71,7 @@ def pack(fields: list[np.ndarray], dtype) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------------- small dense algebra
-@njit_fm
+@njit_in
 def lu_factor(a, piv):
     """In-place LU with partial pivoting of a small matrix (a = P L U)."""
     n = a.shape[0]
@@ -94,7 +97,7 @@ def lu_factor(a, piv):
                     a[i, j] -= f * a[c, j]
 
 
-@njit_fm
+@njit_in
 def lu_solve(a, piv, x):
     """Solve in place a_LU X = x (x: n x k) with the factors of lu_factor."""
     n, k = x.shape
@@ -133,7 +136,7 @@ def solve(A, B):
     return x
 
 
-@njit_fm
+@njit_in
 def spd_solve(A, b):
     """x = A^{-1} b for a symmetric positive definite A (Cholesky); LU if a pivot is <= 0."""
     n = A.shape[0]
@@ -428,7 +431,7 @@ def _view(ff, fo, field, off, n, m):
     return ff[o:o + n * m].reshape((n, m))
 
 
-@njit_fm
+@njit_in
 def _add(A, B):
     for i in range(A.shape[0]):
         for j in range(A.shape[1]):
@@ -555,7 +558,7 @@ def combine(Cb, qd, C):
             C[i, k] = s
 
 
-@njit_fm
+@njit_in
 def _forces(MWK, u3, Ah, tau, MJ, s0, s1, s2, w):
     """w = A_l tau - [M_l | W_l | K_l] u3 - MJ_l s (the link's nodal forces, basis coordinates)."""
     kp = w.shape[0]

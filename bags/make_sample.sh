@@ -12,6 +12,12 @@ tmp="$(mktemp -d)"
 trap 'kill -INT "${rec:-}" 2>/dev/null || true; rm -rf "$tmp"' EXIT
 domain=$((150 + RANDOM % 50))
 ./flexobs setup
+# kernels compiled from the current sources, as on a fresh clone (numba's caches do not notice a
+# change in another module's kernels; a stale cache would give last-bit different estimates)
+find src -path '*__pycache__*' \( -name '*.nbi' -o -name '*.nbc' \) -delete
+# compile them once here (a study runs the plant's and the estimator's kernels), not in the
+# nodes while the plant's clock runs
+./flexobs exec python -c "from flexobs_core.study import make_observer, run_study; run_study(make_observer('reduced'), duration=3.0, settle=0.0)"
 # own session (setsid): the recorder then raises its scheduler group's priority, as the demo
 # does for its nodes
 ROS_DOMAIN_ID=$domain setsid ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
@@ -19,6 +25,7 @@ rec=$!
 sleep 3   # the recorder is up before the plant's topics appear
 sed 's/^\( *duration:\).*/\1 3.0/' src/flexobs_plant/config/plant.yaml >"$tmp/plant.yaml"
 ./flexobs demo --duration 15 --plant-params "$tmp/plant.yaml" --domain-id "$domain" --json \
+  --extra-subscribers 1 \
   >"$tmp/demo.json" || true   # judged below
 kill -INT "$rec"; wait "$rec"; rec=
 cat "$tmp/record.log" >&2

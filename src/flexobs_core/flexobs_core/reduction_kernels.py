@@ -33,10 +33,10 @@ try:  # pragma: no cover - depends on the environment
     njit = numba.njit(cache=True, nogil=True)
     # internal kernels (called from numba code only): no CPython wrapper to compile
     njit_in = numba.njit(cache=True, nogil=True, no_cpython_wrapper=True)
-    # no fastmath anywhere: with it, a kernel compiled in one process and the same kernel
-    # loaded from the cache in another gave results differing in the last bit (compile order
-    # changes what LLVM reassociates/contracts), so re-estimation differed from the live node;
-    # without it they are byte-identical, at no measurable cost here
+    # no fastmath (strict IEEE order: the same bits wherever a kernel is compiled; it cost
+    # nothing measurable here).  NOTE: numba's cache of a kernel does not notice changes in a
+    # kernel of *another* module it calls (observer_kernels -> these): after editing these,
+    # `./flexobs clean` (or delete __pycache__/*.nbi) or stale machine code survives
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 

@@ -359,6 +359,9 @@ def main(argv=None) -> int:
                     help="CPU priority (nice) of the nodes and the monitor, as a real-time setup "
                     "would give them on a shared machine (default -10; 0 = unchanged; needs "
                     "CAP_SYS_NICE, else ignored with a warning)")
+    ap.add_argument("--extra-subscribers", type=int, default=0,
+                    help="subscribers started outside the demo (e.g. a recorder) that the plant "
+                    "also waits for on each measurement topic before its clock starts")
     ap.add_argument("--realtime-priority", type=int, default=40,
                     help="SCHED_FIFO priority of the plant's and the estimator's threads, the "
                     "nodes' realtime_priority parameter (default 40, as a real-time setup; 0 = "
@@ -408,7 +411,7 @@ def main(argv=None) -> int:
     profile = _dds_profile(a.log_dir)
     est_env = dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=profile) if profile else env
     py = sys.executable
-    n_subs = 2 + (1 if a.record else 0)
+    n_subs = 2 + (1 if a.record else 0) + max(a.extra_subscribers, 0)
     est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args", "--params-file", str(est_yaml)]
     if a.filter:
         est_cmd += ["-p", f"filter:={a.filter}"]

@@ -8,9 +8,9 @@
    messages or rosbags-decoded ones (the default: cheaper, same field values).
 
 "Equal" is byte-identical CDR for /flexobs/state, /flexobs/joint_states and /flexobs/tip_pose
-within one process; across processes every field equal and floats within 1e-6 of the field's
-scale (numba kernels compiled separately can differ in the last bit: see assert_same_outputs),
-EstimatorStatus field by field except its wall-clock fields (step_time_ms, latency_ms).
+(checked and counted), or where the bytes differ every field equal and floats within 1e-6 of
+the field's scale (see assert_same_outputs); EstimatorStatus field by field except its
+wall-clock fields (step_time_ms, latency_ms).
 A live estimator on a busy machine can miss samples (best-effort sensor topics, bounded
 queues); it then filters a different sequence of samples than the offline run over the whole
 bag, and from the first missed sample on the estimates differ. So the live outputs are
@@ -113,13 +113,14 @@ def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
     the bytes differ — every field equal, floats within RTOL of the field's scale; the status
     field by field (wall-clock fields excluded).
 
-    Why a tolerance: the numba kernels compiled in two processes (a cold cache in one, a warm
-    one in the other; the order in which kernels get compiled changes what LLVM inlines and
-    contracts into FMAs in the fastmath kernels) can differ in the last bit; a loop-closure
-    Newton solve then stops at its 1e-12 tolerance one iteration apart, and the filter carries
-    that on. Measured on a fresh clone against the sample bag: identical up to sample 366,
-    then at most 2e-11 (p), 1e-8 (p_dot), 5e-10 (covariance) relative. Within one process
-    (test_reestimate_deterministic) the outputs are byte-identical."""
+    Why a tolerance at all: the sample bag is replayed on other machines, whose CPU gets other
+    machine code from numba and other BLAS kernels; a last-bit difference makes a loop-closure
+    Newton solve stop at its 1e-12 tolerance one iteration apart, and the filter carries that
+    on. Seen once here, from a stale numba cache (a kernel's cache misses edits of another
+    module's kernels; `./flexobs clean` clears them): identical up to sample 366, then at most
+    2e-11 (p), 1e-8 (p_dot), 5e-10 (covariance) relative. With kernels compiled from the same
+    sources on this machine the bytes are identical (a fresh clone re-estimates the sample bag
+    byte for byte; test_reestimate_deterministic within a process)."""
     n_bytes_equal = n_checked = 0
     for topic in OUTPUTS:
         for s in stamps:

@@ -32,23 +32,19 @@ from pathlib import Path
 
 from .bag_codec import CorruptInput, OfflineEstimator
 from .bag_common import AtomicBag, BagError, BagReader, cdr_end, decode_cdr, qos_from_rclpy
+from .estimator_node import TORQUE_TOPICS
+from .estimator_node import input_topics as node_input_topics
 
 _STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
-INPUT_TOPICS = {
-    "/flexobs/joint_angles": "sensor_msgs/msg/JointState",
-    "/flexobs/curvatures": "flexobs_msgs/msg/CurvatureArray",
-    "/flexobs/measured_torques": "sensor_msgs/msg/JointState",
-}
+INPUT_TOPICS = node_input_topics("measured")   # the default (the paper's) measurement topics
 
 
 def input_topics(params: dict | None) -> dict[str, str]:
-    """The measurement topics the estimator reads with these parameters: the torques from
-    /flexobs/applied_torques with ``torque_input: applied`` (closed loop), else measured."""
-    topics = dict(INPUT_TOPICS)
-    if (params or {}).get("torque_input", "measured") == "applied":
-        del topics["/flexobs/measured_torques"]
-        topics["/flexobs/applied_torques"] = "sensor_msgs/msg/JointState"
-    return topics
+    """The measurement topics the estimator node reads with these parameters (the torques from
+    /flexobs/applied_torques with ``torque_input: applied``); a bad value is left to the node's
+    parameter check."""
+    value = (params or {}).get("torque_input", "measured")
+    return node_input_topics(value if value in TORQUE_TOPICS else "measured")
 
 
 _OP_LEN, _MCAP_MSG = struct.Struct("<BQ"), struct.Struct("<HIQQ")   # record head; Message

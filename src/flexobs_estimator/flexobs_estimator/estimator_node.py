@@ -43,6 +43,16 @@ from .cdr_out import OutputEncoder
 from .pump import SubscriptionPump
 
 _D = EstimatorConfig()
+# the torque stream the node subscribes, per torque_input (see input_topics)
+TORQUE_TOPICS = {"measured": "/flexobs/measured_torques", "applied": "/flexobs/applied_torques"}
+
+
+def input_topics(torque_input: str) -> dict[str, str]:
+    """{topic: ROS type} of the three measurement streams for this ``torque_input``."""
+    return {"/flexobs/joint_angles": "sensor_msgs/msg/JointState",
+            "/flexobs/curvatures": "flexobs_msgs/msg/CurvatureArray",
+            TORQUE_TOPICS[torque_input]: "sensor_msgs/msg/JointState"}
+
 CORE_PARAMS = (
     Spec("filter", _D.filter, "observer: 'reduced' (modified Craig-Bampton, the paper's) or 'full' "
          "(full-order baseline, slow)", choices=("reduced", "full")),
@@ -126,7 +136,7 @@ class EstimatorNode(Node):
         for kind, mtype, topic, parser, field in (
                 ("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0),
                 ("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0),
-                ("torques", JointState, f"/flexobs/{p['torque_input']}_torques", StampedArrays(3), 2)):
+                ("torques", JointState, TORQUE_TOPICS[p["torque_input"]], StampedArrays(3), 2)):
             self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
                                           sensor_qos, raw=True)
         self.create_service(Trigger, "~/reset", self._on_reset)

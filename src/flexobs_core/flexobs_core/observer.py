@@ -11,11 +11,12 @@ Prediction over an interval dt (eq. 11-12), two discretisations of eq. 9:
   matrix product).  Stable only if omega_max h <= 2.78.
 - ``"ll"``: local linearisation z+ = z + phi1(A dt) dt f(z) with A = df/dz (exact for linear
   systems, A-stable): needed for the full-order baseline whose modes reach tens of kHz.
-A = df/dz (eq. 12): exact in p, p_dot for the frozen matrices; the q and q_dot columns (through
-which the matrices depend on the state) by central finite differences.
+A = df/dz (eq. 12): exact in p, p_dot for the frozen matrices and in q_dot (C~ is linear in
+q_dot); the q columns (the slow configuration dependence) by forward differences, refreshed
+every ``jacobian_refresh`` intervals (see Observer.jacobian).
 
 Backends: ``"numba"`` runs the rk4 interval of a numba ReducedModel as two compiled kernels
-(observer_kernels.py: the same equations, ~10x cheaper); ``"python"`` is the numpy reference
+(observer_kernels.py: the same equations, ~3x cheaper per interval: bench/bench_ekf.py); ``"python"`` is the numpy reference
 (and the only path of the full-order baseline and of ``"ll"``); ``"auto"`` picks numba when
 it can.  Both agree to the loop-closure tolerance (test_observer_fast.py).
 

@@ -1,4 +1,5 @@
-"""Process settings for the 500 Hz nodes: keep the garbage collector out of the sample path.
+"""Process settings for the 500 Hz nodes: the garbage collector out of the sample path, and
+SCHED_FIFO for the nodes' threads (and for a worker on a closed loop's critical path).
 
 CPython's cyclic collector walks every tracked object of the generation it collects; after
 the imports of rclpy, numpy, scipy and numba a node holds some 10^5-10^6 of them, so an

@@ -20,7 +20,7 @@ find src -path '*__pycache__*' \( -name '*.nbi' -o -name '*.nbc' \) -delete
 ./flexobs exec python -c "from flexobs_core.study import make_observer, run_study; run_study(make_observer('reduced'), duration=3.0, settle=0.0)"
 # own session (setsid): the recorder then raises its scheduler group's priority, as the demo
 # does for its nodes
-ROS_DOMAIN_ID=$domain setsid ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
+ROS_DOMAIN_ID=$domain FLEXOBS_RECORD_RTPRIO=40 setsid ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
 rec=$!
 sleep 3   # the recorder is up before the plant's topics appear
 sed 's/^\( *duration:\).*/\1 3.0/' src/flexobs_plant/config/plant.yaml >"$tmp/plant.yaml"

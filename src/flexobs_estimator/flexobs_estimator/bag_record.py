@@ -95,6 +95,7 @@ class Recorder:
                 self.context = context
                 self.node = rclpy.create_node(node_name, context=context,
                                               start_parameter_services=False)
+            _realtime_from_env(self.log)
         except BaseException:
             self.bag.abort()
             raise
@@ -338,6 +339,23 @@ def _raise_priority(step: int = 10) -> None:
         with contextlib.suppress(OSError):
             with open("/proc/self/autogroup", "w") as f:
                 f.write(str(nice))
+
+
+def _realtime_from_env(log) -> None:
+    """FLEXOBS_RECORD_RTPRIO=N (1-98): run the recorder's threads (DDS's, and the take thread
+    created later) SCHED_FIFO at N, as the nodes it records with ``realtime_priority`` N: a
+    recorder on the normal scheduler beside real-time nodes gets starved and loses samples.
+    The demo's ``--record`` sets it to the nodes' priority; unset or 0 = normal scheduler."""
+    try:
+        prio = int(os.environ.get("FLEXOBS_RECORD_RTPRIO", "0"))
+    except ValueError:
+        log("warning: FLEXOBS_RECORD_RTPRIO is not an integer: normal scheduler")
+        return
+    from flexobs_ros.realtime import set_realtime_priority
+
+    why = set_realtime_priority(prio)
+    if why:
+        log(f"warning: FLEXOBS_RECORD_RTPRIO={prio}: {why}; normal scheduler")
 
 
 def _yamlish(summary: dict) -> str:

@@ -432,8 +432,10 @@ def main(argv=None) -> int:
         # children first (fork before this process has DDS threads), then the monitor
         procs["estimator"] = Proc("estimator", est_cmd, a.log_dir, est_env)
         if a.record:
+            # real-time like the nodes it records, else they starve it (it loses samples)
+            rec_env = dict(env, FLEXOBS_RECORD_RTPRIO=str(a.realtime_priority))
             procs["recorder"] = Proc("recorder", [py, "-m", "flexobs_estimator.bagtools", "record",
-                                                  "-o", str(a.record)], a.log_dir, env)
+                                                  "-o", str(a.record)], a.log_dir, rec_env)
         procs["plant"] = Proc("plant", plant_cmd, a.log_dir, env)
         print("flexobs demo: started " + ", ".join(f"{n} (pid {p.p.pid})" for n, p in procs.items())
               + f"; logs in {a.log_dir}", file=sys.stderr, flush=True)

@@ -369,6 +369,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if not 0 <= a.realtime_priority <= 98:
         ap.error("--realtime-priority must be in 0..98")
+    if a.extra_subscribers < 0:
+        ap.error("--extra-subscribers must be >= 0")
     if not (a.duration > 0 and math.isfinite(a.duration)):
         ap.error("--duration must be > 0")
     if a.payload_factor is not None and not (a.payload_factor >= 0 and math.isfinite(a.payload_factor)):
@@ -411,7 +413,7 @@ def main(argv=None) -> int:
     profile = _dds_profile(a.log_dir)
     est_env = dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=profile) if profile else env
     py = sys.executable
-    n_subs = 2 + (1 if a.record else 0) + max(a.extra_subscribers, 0)
+    n_subs = 2 + (1 if a.record else 0) + a.extra_subscribers
     est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args", "--params-file", str(est_yaml)]
     if a.filter:
         est_cmd += ["-p", f"filter:={a.filter}"]

@@ -135,7 +135,8 @@ def test_record_without_bagtools_says_not_available(monkeypatch, capsys):
     assert "recording not available" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv", [["--duration", "0"], ["--payload-factor", "-1"]])
+@pytest.mark.parametrize("argv", [["--duration", "0"], ["--payload-factor", "-1"],
+                                  ["--realtime-priority", "99"], ["--extra-subscribers", "-1"]])
 def test_bad_arguments(argv, capsys):
     from flexobs_estimator import bringup
     with pytest.raises(SystemExit) as e:

@@ -63,6 +63,7 @@ from .kalman import FilterDivergedError
 from .observer import Observer, ObserverConfig
 
 KINDS = ("angles", "curvatures", "torques")
+_F8 = np.dtype(float)
 
 _OC = ObserverConfig()
 
@@ -253,26 +254,28 @@ class EstimatorCore:
         """One measurement part; returns the outputs it completed (0 or 1 dicts)."""
         c = self.counters
         c["parts_received"] += 1
-        if kind not in KINDS:
+        exp = self.expected.get(kind) if type(kind) is str else None
+        if exp is None:
             c["bad_kind_parts"] += 1
             return []
         try:
             stamp = int(stamp_ns)
-            vals = np.asarray(values, dtype=float).reshape(-1)
+            vals = values if type(values) is np.ndarray and values.dtype is _F8 and values.ndim == 1 \
+                else np.asarray(values, dtype=float).reshape(-1)
         except (TypeError, ValueError):
             c["bad_size_parts"] += 1
             return []
-        exp = self.expected[kind]
         if vals.size != len(exp):
             c["bad_size_parts"] += 1
             return []
-        names = list(names) if names is not None else []
+        if names is not None and type(names) is not list:
+            names = list(names)
         if names and names != exp:
             if sorted(names) != sorted(exp) or len(set(names)) != len(names):
                 c["bad_name_parts"] += 1
                 return []
             vals = vals[[names.index(n) for n in exp]]
-        if not np.isfinite(vals).all():
+        if not all(map(math.isfinite, vals.tolist())):
             c["nonfinite_parts"] += 1
             return []
         if self._last_stamp is not None and stamp <= self._last_stamp:
@@ -282,22 +285,25 @@ class EstimatorCore:
                 self._time_jump()
             return []
         self._late_streak = 0
-        parts = self._pending.get(stamp)
+        pending = self._pending
+        parts = pending.get(stamp)
         if parts is None:
-            self._expire(stamp)
-            parts = self._pending[stamp] = {}
+            if pending:
+                self._expire(stamp)
+            parts = pending[stamp] = {}
         elif kind in parts:
             c["duplicate_parts"] += 1
             return []
         parts[kind] = vals
         c["parts_accepted"] += 1
-        if len(parts) < len(KINDS):
+        if len(parts) < 3:   # len(KINDS)
             return []
         # complete: older pending stamps can never be used any more
-        del self._pending[stamp]
-        for s in [s for s in self._pending if s < stamp]:
-            del self._pending[s]
-            c["incomplete_dropped"] += 1
+        del pending[stamp]
+        if pending:
+            for s in [s for s in pending if s < stamp]:
+                del pending[s]
+                c["incomplete_dropped"] += 1
         c["samples_complete"] += 1
         out = self._filter(stamp, parts)
         return [out] if out is not None else []
@@ -348,8 +354,8 @@ class EstimatorCore:
                 ahead, self._ahead = self._ahead, None
                 if ahead is not None and ahead[0] == stamp:   # predicted already: correct only
                     ahead_ms = ahead[2]
-                    r = o.update(np.concatenate([parts["angles"], parts["curvatures"]]))
-                    res = {"accepted": bool(r), "reason": r.reason, "nis": float(r.nis)}
+                    r = o.update(np.concatenate((parts["angles"], parts["curvatures"])))
+                    res = {"accepted": r.accepted, "reason": r.reason, "nis": r.nis}
                 else:
                     if ahead is not None:                      # another stamp: undo, then step
                         self._restore(ahead[1])
@@ -377,8 +383,9 @@ class EstimatorCore:
         self._last_stamp = stamp
         self._held = parts["torques"]
         self._step_ms.append(step_ms)
-        nis = float(res.get("nis", math.nan))
-        if res.get("accepted"):
+        nis = float(res["nis"])
+        accepted = bool(res["accepted"])
+        if accepted:
             self._last_nis = nis
             self._last_innovation = np.array(o.ekf.y, float)
             self._nis_window_append(nis)
@@ -388,7 +395,7 @@ class EstimatorCore:
                 self.ever_converged = True
         c["samples_estimated"] += 1
         return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": initialized,
-                "accepted": bool(res.get("accepted")), "reason": str(res.get("reason", "")),
+                "accepted": accepted, "reason": str(res["reason"]),
                 "nis": nis, "innovation": self._last_innovation.copy(), "step_ms": step_ms,
                 "correction_ms": correction_ms, "estimate": est}
 
@@ -475,6 +482,25 @@ class EstimatorCore:
         if len(w) < w.maxlen or self.obs.ekf.diverged:
             return False
         return self._nis_win_sum / len(w) < self.cfg.converged_nis_factor * self.obs.ny
+
+    def status_brief(self) -> dict:
+        """The entries of :meth:`status` that an EstimatorStatus message carries (nis,
+        nis_mean, updates, predictions, rejected_nan, rejected_gated, nonfinite_parts,
+        late_parts, duplicate_parts, incomplete_dropped, diverged, filter_type): the same
+        values, built cheaply enough for every sample."""
+        ekf, acc, base, c = self.obs.ekf, self._ekf_acc, self._ekf_base, self.counters
+        return {
+            "nis": self._last_nis,
+            "nis_mean": self._nis_sum / self._nis_n if self._nis_n else math.nan,
+            "updates": acc["n_update"] + ekf.n_update - base["n_update"],
+            "predictions": acc["n_predict"] + ekf.n_predict - base["n_predict"] - c["ahead_undone"]
+            - (self._ahead is not None),
+            "rejected_nan": acc["n_rejected_nan"] + ekf.n_rejected_nan - base["n_rejected_nan"],
+            "rejected_gated": acc["n_rejected_gated"] + ekf.n_rejected_gated - base["n_rejected_gated"],
+            "nonfinite_parts": c["nonfinite_parts"], "late_parts": c["late_parts"],
+            "duplicate_parts": c["duplicate_parts"], "incomplete_dropped": c["incomplete_dropped"],
+            "diverged": bool(ekf.diverged), "filter_type": self.obs.filter_type,
+        }
 
     def status(self, timing: bool = True) -> dict:
         """Counters since the last reset (see the module docstring), NIS and timing

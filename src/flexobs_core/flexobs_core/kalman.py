@@ -637,14 +637,15 @@ class ExtendedKalmanFilter:
         self.commit_prediction(x_new, P, F.copy())
 
     def commit_prediction(self, x_new: np.ndarray, P: np.ndarray, F: np.ndarray,
-                          A: np.ndarray | None = None) -> None:
+                          A: np.ndarray | None = None, checked: bool = False) -> None:
         """Commit a prediction computed elsewhere (here, or a compiled kernel of the same
         equations): ``x <- x_new``, ``P <- P`` (symmetric), ``F = Phi`` of the interval.
-        Raises :class:`FilterDivergedError` if either is non-finite (nothing committed)."""
+        Raises :class:`FilterDivergedError` if either is non-finite (nothing committed);
+        ``checked``: the caller has already found both finite (a kernel's own check)."""
         self._check_alive()
-        if not _finite(x_new):
+        if not checked and not _finite(x_new):
             self._diverge("predicted state x")
-        if not _finite(P):
+        if not checked and not _finite(P):
             self._diverge("predicted covariance P")
         self._x, self._P = x_new, P
         self.F = F
@@ -722,11 +723,12 @@ class ExtendedKalmanFilter:
 
     def record_correction(self, y: np.ndarray, S: np.ndarray, chol_diag: np.ndarray, nis: float,
                           K: np.ndarray | None = None, x_new: np.ndarray | None = None,
-                          P_new: np.ndarray | None = None) -> UpdateResult:
+                          P_new: np.ndarray | None = None, checked: bool = False) -> UpdateResult:
         """Commit a correction computed elsewhere (here, or a compiled kernel of the same
         equations): innovation ``y``, its covariance ``S`` and Cholesky diagonal, the NIS;
         ``K is None`` means the gate rejected it (counted, state untouched), else
-        ``x <- x_new``, ``P <- P_new`` (:class:`FilterDivergedError` if non-finite)."""
+        ``x <- x_new``, ``P <- P_new`` (:class:`FilterDivergedError` if non-finite;
+        ``checked``: the caller has already found both finite)."""
         self.y, self.S, self.nis = y, S, float(nis)
         self._chol_diag = chol_diag  # for the lazy log_likelihood
         if K is None:
@@ -734,9 +736,9 @@ class ExtendedKalmanFilter:
             self.n_rejected_gated += 1
             return UpdateResult(False, REJECTED_GATED, self.nis)
         self.K = K
-        if not _finite(x_new):
+        if not checked and not _finite(x_new):
             self._diverge("corrected state x")
-        if not _finite(P_new):
+        if not checked and not _finite(P_new):
             self._diverge("corrected covariance P")
         self._x, self._P = x_new, P_new
         self.x_post = x_new.copy()

@@ -149,6 +149,7 @@ class Observer:
             self._nb = model._nb_args
             self._qm = np.r_[np.full(self.n_q, cfg.q_model_rigid), np.full(self.r - self.n_q, cfg.q_model)]
             self._n_curv = len(self.curv_names)
+            self._tip_k, self._tip_s = 3 * int(self.full.tip_link), float(self.full.tip_s)
 
     def _choose_backend(self, want: str) -> str:
         """'numba' needs a numba ReducedModel (modified method) and the rk4 predictor."""
@@ -324,23 +325,26 @@ class Observer:
     def _predict_numba(self, dt: float, tau) -> None:
         """predict() as observer_kernels.predict (same equations and refresh schedule)."""
         ekf = self.ekf
-        ekf._check_alive()
-        nz, nq = self.nz, self.n_q
+        if ekf.diverged:
+            ekf._check_alive()
+        nz = self.nz
         refresh = self._refresh_due("_Aq_t") or self._Aq is None
-        Aq = np.zeros((nz, nq)) if refresh else self._Aq
+        Aq = np.zeros((nz, self.n_q)) if refresh else self._Aq
         z_new, P_new = np.empty(nz), np.empty((nz, nz))
         Phi, Qd = np.empty((nz, nz)), np.empty((nz, nz))
-        par = np.array([dt, self.h, self._torque_noise_scale(dt)])
+        fc = self.cfg.torque_filter_hz
+        par = np.array([dt, self.h, self._torque_noise_scale(dt) if fc > 0 else 1.0])
         # a fresh writable copy: a read-only tau (a view of a message's bytes) would be another
         # numba specialisation, compiled on the first live sample (~70 ms) instead of at warm-up
         st = ok.predict(ekf._x, ekf._P, np.array(tau, dtype=float), par,
                         int(round(dt / self.h)), refresh, Aq, self.Sigma_T, self._qm, *self._nb,
                         z_new, P_new, Phi, Qd)
-        if st != ok.OK:
-            raise ReductionError(f"loop closure did not converge near q={ekf._x[:nq]}")
+        if st != ok.OK and st != ok.NONFINITE:
+            raise ReductionError(f"loop closure did not converge near q={ekf._x[:self.n_q]}")
         self._Aq = Aq
         ekf._Q = Qd
-        ekf.commit_prediction(z_new, P_new, Phi)
+        # the kernel checked finiteness (NONFINITE: let the EKF's own check raise)
+        ekf.commit_prediction(z_new, P_new, Phi, checked=st == ok.OK)
 
     def update(self, y) -> UpdateResult:
         """Correction with the measurement y = [angles; curvatures] (eqs. 13-15)."""
@@ -348,10 +352,12 @@ class Observer:
         if self.backend != "numba":
             return ekf.update(y, self.g, self.g_jac)
         y = np.array(y, dtype=float)   # writable: one numba specialisation (see predict)
-        if y.shape != (self.ny,) or not np.isfinite(y).all():
-            return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError / rejection
-        ekf._check_alive()
+        if y.shape != (self.ny,):
+            return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError
+        if ekf.diverged:
+            ekf._check_alive()
         nz, ny = self.nz, self.ny
+        dq_t = self._Dq_t
         refresh = self._Dq is None or self._refresh_due("_Dq_t")
         Dq = np.zeros((self._n_curv, self.n_q)) if refresh else self._Dq
         x_new, P_new = np.empty(nz), np.empty((nz, nz))
@@ -360,15 +366,21 @@ class Observer:
         gate = np.inf if ekf.gate_threshold is None else float(ekf.gate_threshold)
         st = ok.update(ekf._x, ekf._P, y, self.angle_idx, ekf._R, gate, refresh, Dq, *self._nb,
                        x_new, P_new, innov, S, K, cdiag, nis)
+        if st == ok.OK:   # accepted, x_new and P_new finite (checked by the kernel)
+            self._Dq = Dq
+            return ekf.record_correction(innov, S, cdiag, nis[0], K, x_new, P_new, checked=True)
+        if st == ok.BAD_Y:   # nothing computed: the refresh stays due
+            self._Dq_t = dq_t
+            return ekf.update(y, self.g, self.g_jac)   # its rejection of a non-finite y
         if st == ok.SINGULAR:
             ekf.n_rejected_singular += 1
             return UpdateResult(False, REJECTED_SINGULAR)
-        if st not in (ok.OK, ok.GATED):
+        if st not in (ok.GATED, ok.NONFINITE):
             raise ReductionError(f"loop closure did not converge near q={ekf._x[:self.n_q]}")
         self._Dq = Dq
         if st == ok.GATED:
             return ekf.record_correction(innov, S, cdiag, nis[0])
-        return ekf.record_correction(innov, S, cdiag, nis[0], K, x_new, P_new)
+        return ekf.record_correction(innov, S, cdiag, nis[0], K, x_new, P_new)   # raises
 
     def step(self, t: float, angles, curvatures, torques_held) -> dict:
         """Predict from the last time to t with the torques held, then correct with y(t).
@@ -408,24 +420,32 @@ class Observer:
         """Current estimate: p, p_dot, q, q_dot, tip elastic state and covariance.
 
         Tip position = rigid_tip(q) + u_tip; its covariance J P J^T with J = [J_tip(q), I]
-        on the (q, u_tip) columns, J_tip = d point / dz Z (the loop-closure Jacobian)."""
-        z, P = self.ekf.x, self.ekf.P
+        on the (q, u_tip) columns, J_tip = d point / dz Z (the loop-closure Jacobian); the
+        numba backend computes both in one kernel (observer_kernels.tip)."""
+        z, P = self.ekf._x, self.ekf._P
         r, nq = self.r, self.n_q
         tp = self._tip_idx
-        full = self.full
-        q = z[:nq]
-        st = full.kin.state(q)
+        if self.backend == "numba":
+            pos, cov = np.empty(2), np.empty((2, 2))
+            if ok.tip(z, P, self._tip_k, self._tip_s, tp, *self._nb, pos, cov) != ok.OK:
+                raise ReductionError(f"loop closure did not converge near q={z[:nq]}")
+        else:
+            pos, cov = self._tip_numpy(z, P)
+        q = z[:nq].copy()
+        return {"t": self.t, "p": z[:r].copy(), "p_dot": z[r:].copy(), "q": q, "q_dot": z[r:r + nq].copy(),
+                "tip_elastic": z[tp], "tip_elastic_velocity": z[r + tp],
+                "tip_position": pos, "tip_position_cov": cov,
+                "tip_yaw": float(q[-1]), "P": P.copy(), "tip_cov": P[tp[:, None], tp]}
+
+    def _tip_numpy(self, z, P):
+        full, nq, tp = self.full, self.n_q, self._tip_idx
+        st = full.kin.state(z[:nq])
         k = 3 * full.tip_link
         th = st.z[k + 2]
         c, s = math.cos(th), math.sin(th)
         ts = full.tip_s
-        tip_rigid = st.z[k:k + 2] + ts * np.array([c, s])
         J = np.zeros((2, self.nz))
         J[:, :nq] = st.Z[k:k + 2] + ts * np.outer((-s, c), st.Z[k + 2])
         J[0, tp[0]] += 1.0
         J[1, tp[1]] += 1.0
-        tip_cov = P[tp][:, tp]
-        return {"t": self.t, "p": z[:r].copy(), "p_dot": z[r:].copy(), "q": q.copy(), "q_dot": z[r:r + nq].copy(),
-                "tip_elastic": z[tp], "tip_elastic_velocity": z[r + tp],
-                "tip_position": tip_rigid + z[tp], "tip_position_cov": J @ P @ J.T,
-                "tip_yaw": float(q[-1]), "P": P.copy(), "tip_cov": tip_cov}
+        return st.z[k:k + 2] + ts * np.array([c, s]) + z[tp], J @ P @ J.T

@@ -28,6 +28,8 @@ from .reduction_kernels import D_NACT, D_NQ, D_NS, evaluate, lu_factor, lu_solve
 HAVE_NUMBA = rk.HAVE_NUMBA
 OK = rk.OK                      # 0; rk.NOT_CONVERGED (1): the loop closure failed
 GATED, SINGULAR = 10, 11        # update() outcomes besides OK (= accepted)
+NONFINITE = 12                  # predict()/update(): a non-finite result (the filter diverged)
+BAD_Y = 13                      # update(): a non-finite measurement (nothing computed)
 FD_Q = 1e-7                     # relative forward step of the A q-columns (as Observer.jacobian)
 FD_D = 1e-6                     # central step of the D q-columns (as Observer.g_jac)
 
@@ -204,6 +206,20 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
     Qd[:, :] = 0.5 * (Q + Q.T)
     Pn = np.dot(np.dot(Phi, P), Phi.T) + Qd
     P_new[:, :] = 0.5 * (Pn + Pn.T)
+    return _finite_status(z_new, P_new)
+
+
+@njit_in
+def _finite_status(x, P):
+    """OK if every entry of x and P is finite, else NONFINITE (the caller's divergence check
+    then needs no second pass over the arrays)."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return NONFINITE
+    for i in range(P.shape[0]):
+        for j in range(P.shape[1]):
+            if not math.isfinite(P[i, j]):
+                return NONFINITE
     return OK
 
 
@@ -223,12 +239,16 @@ def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, d
            x_new, P_new, innov, S, K, cdiag, nis):
     """Correction of eqs. 13-15 into x_new, P_new (and innov, S, K, cdiag = diag(chol S),
     nis[0]; Dq when ``refresh_d``).  Returns OK (accepted), GATED (nis > gate, K = 0),
-    SINGULAR (S not positive definite) or the loop-closure failure status."""
+    SINGULAR (S not positive definite), BAD_Y (a non-finite measurement: nothing computed),
+    NONFINITE (the corrected x or P is not finite) or the loop-closure failure status."""
     nz = x.shape[0]
     r = nz // 2
     nq, nact, ns = dims[D_NQ], dims[D_NACT], dims[D_NS]
     na = angle_idx.shape[0]
     ny = na + ns
+    for i in range(ny):
+        if not math.isfinite(ymeas[i]):
+            return BAD_Y
     p = x[:r].copy()
     q = p[:nq].copy()
     status, CK = _curvature(q, r, nq, nact, ns, st, ff, fo, fi, io, dims)
@@ -285,4 +305,40 @@ def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, d
     IKD = np.eye(nz) - np.dot(K, D)
     Pn = np.dot(np.dot(IKD, P), IKD.T) + np.dot(np.dot(K, R), Kt)
     P_new[:, :] = 0.5 * (Pn + Pn.T)
+    return _finite_status(x_new, P_new)
+
+
+@njit
+def tip(x, P, tip_k, tip_s, tip_idx, st, ff, fo, fi, io, dims, pos, cov):
+    """Tip position and its covariance at the state x (``Observer.estimate``): the loop
+    closure at q = x[:n_q] gives the rigid tip point b(z) of link ``tip_k // 3`` at abscissa
+    ``tip_s`` and J_q = d b / dz Z; pos = b + u_tip, cov = J P J^T with J = [J_q, e_tip]
+    (u_tip = x[tip_idx]).  Returns OK or the loop-closure failure status."""
+    nz, nq = dims[rk.D_NZ], dims[D_NQ]
+    n = x.shape[0]
+    q = x[:nq].copy()
+    z = np.empty(nz)
+    Z = np.empty((nz, nq))
+    LU = np.empty((nz, nz))
+    piv = np.empty(nz, np.int64)
+    status = rk.closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv)
+    if status != OK:
+        return status
+    th = z[tip_k + 2]
+    c, s = math.cos(th), math.sin(th)
+    pos[0] = z[tip_k] + tip_s * c + x[tip_idx[0]]
+    pos[1] = z[tip_k + 1] + tip_s * s + x[tip_idx[1]]
+    J = np.zeros((2, n))
+    for k in range(nq):
+        J[0, k] = Z[tip_k, k] - tip_s * s * Z[tip_k + 2, k]
+        J[1, k] = Z[tip_k + 1, k] + tip_s * c * Z[tip_k + 2, k]
+    J[0, tip_idx[0]] += 1.0
+    J[1, tip_idx[1]] += 1.0
+    JP = np.dot(J, P)
+    for a in range(2):
+        for b in range(2):
+            v = 0.0
+            for k in range(n):
+                v += JP[a, k] * J[b, k]
+            cov[a, b] = v
     return OK

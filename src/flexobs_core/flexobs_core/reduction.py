@@ -562,6 +562,7 @@ class ReducedModel:
         ff[rk.F_AB] = np.array([full.alpha, full.beta])
         ff[rk.F_MH], ff[rk.F_KH], ff[rk.F_WH], ff[rk.F_MJ] = cat(Mh), cat(Kh), cat(Wh), cat(MJ)
         ff[rk.F_AH], ff[rk.F_CK], ff[rk.F_MWK], ff[rk.F_MG] = cat(Ah), cat(Ck), cat(MWK), cat(MG)
+        ff[rk.F_MKW] = cat([np.vstack([m, k, w]) for m, k, w in zip(Mh, Kh, Wh, strict=True)])
         tr, tc, tl, tk = self._tb
         fi = [None] * rk.N_IFIELDS
         fi[rk.I_TL], fi[rk.I_TP], fi[rk.I_DRV], fi[rk.I_REF] = cl.tl, cl.tp, cl.drv, cl.ref

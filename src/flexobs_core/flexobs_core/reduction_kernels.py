@@ -51,9 +51,10 @@ except ImportError:  # pragma: no cover
 N_DIMS = 14
 # float fields
 (F_TS, F_TG, F_CONST, F_J0, F_SB, F_THS, F_PJX, F_PJY, F_AB, F_MH, F_KH, F_WH, F_MJ, F_AH,
- F_CK, F_MWK, F_MG) = range(17)
-N_FFIELDS = 17
+ F_CK, F_MWK, F_MG, F_MKW) = range(18)
+N_FFIELDS = 18
 # int fields: OFF = per-link offsets (L+1) x 5 into MH/KH/WH, MJ/MG, AH, CK, MWK = [M | W | K]
+# (F_MKW = [M; K; W] stacked vertically, 3 kp x kp per link: at 3 x the MH offset)
 (I_TL, I_TP, I_DRV, I_REF, I_NBOFF, I_TBR, I_TBC, I_TBL, I_TBK, I_JP, I_BLINK,
  I_OFF) = range(12)
 N_IFIELDS = 12
@@ -498,6 +499,10 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
         CK[:, :] = 0.0
     nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
     off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
+    # rows of [M_l; K_l; W_l] c needed, and the columns of B = [M_l c | K_l c | W_l c | A_l |
+    # MJ_l A1 + MG_l A2]: per link two BLAS products (X = [M; K; W] c, c^T B) instead of ten
+    nblk = 3 if want_c else (2 if want_k else (1 if want_mf else 0))
+    ncol = nblk * r + (nact if want_mf else 0) + (nqq if want_c else 0)
     A1 = np.empty((3, nqq))
     A2 = np.empty((3, nqq))
     for l in range(L):
@@ -506,35 +511,54 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
         kp = 3 + 2 * nbl + ne
         c = np.empty((kp, r))
         _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c)
-        cT = c.T
-        if want_mf:
-            Mh = _view(ff, fo, F_MH, off[l, 0], kp, kp)
-            _add(M, np.dot(cT, np.dot(Mh, c)))
-            Ah = _view(ff, fo, F_AH, off[l, 2], kp, nact)
-            _add(F, np.dot(cT, Ah))
-        if want_k:
-            Kh = _view(ff, fo, F_KH, off[l, 0], kp, kp)
-            _add(K, np.dot(cT, np.dot(Kh, c)))
-        if want_c:
-            Wh = _view(ff, fo, F_WH, off[l, 0], kp, kp)
-            CW = np.dot(cT, np.dot(Wh, c))
-            MJ = _view(ff, fo, F_MJ, off[l, 1], kp, 3)
-            MG = _view(ff, fo, F_MG, off[l, 1], kp, 3)
-            for g in range(3):
-                for j in range(nq):
-                    d = Z[3 * l + 2, j]
-                    for i in range(nq):
-                        A1[g, j * nq + i] = d * Y[3 * l + g, i]
-                        A2[g, j * nq + i] = Yd[3 * l + g, j * nq + i]
-            SX = np.dot(cT, np.dot(MJ, A1) + np.dot(MG, A2))     # r x nq*nq
-            for j in range(nq):
-                w2 = 2.0 * Z[3 * l + 2, j]
-                Cj = Cb[1 + j]
+        if ncol > 0:
+            X = np.dot(_view(ff, fo, F_MKW, 3 * off[l, 0], nblk * kp, kp), c)
+            B = np.empty((kp, ncol))
+            for a in range(kp):
+                for k in range(nblk):
+                    for j in range(r):
+                        B[a, k * r + j] = X[k * kp + a, j]
+            o = nblk * r
+            if want_mf:
+                Ah = _view(ff, fo, F_AH, off[l, 2], kp, nact)
+                for a in range(kp):
+                    for j in range(nact):
+                        B[a, o + j] = Ah[a, j]
+                o += nact
+            if want_c:
+                MJ = _view(ff, fo, F_MJ, off[l, 1], kp, 3)
+                MG = _view(ff, fo, F_MG, off[l, 1], kp, 3)
+                for g in range(3):
+                    for j in range(nq):
+                        d = Z[3 * l + 2, j]
+                        for i in range(nq):
+                            A1[g, j * nq + i] = d * Y[3 * l + g, i]
+                            A2[g, j * nq + i] = Yd[3 * l + g, j * nq + i]
+                for a in range(kp):
+                    for m in range(nqq):
+                        B[a, o + m] = (MJ[a, 0] * A1[0, m] + MJ[a, 1] * A1[1, m] + MJ[a, 2] * A1[2, m]
+                                       + MG[a, 0] * A2[0, m] + MG[a, 1] * A2[1, m] + MG[a, 2] * A2[2, m])
+            CB = np.dot(c.T, B)                  # r x ncol: c^T M_l c | c^T K_l c | ...
+            if want_mf:
                 for a in range(r):
-                    for i in range(nq):
-                        Cj[a, i] += SX[a, j * nq + i]
-                    for i in range(nq, r):
-                        Cj[a, i] += w2 * CW[a, i]
+                    for j in range(r):
+                        M[a, j] += CB[a, j]
+                    for j in range(nact):
+                        F[a, j] += CB[a, nblk * r + j]
+            if want_k:
+                for a in range(r):
+                    for j in range(r):
+                        K[a, j] += CB[a, r + j]
+            if want_c:
+                o = 3 * r + nact
+                for j in range(nq):
+                    w2 = 2.0 * Z[3 * l + 2, j]
+                    Cj = Cb[1 + j]
+                    for a in range(r):
+                        for i in range(nq):
+                            Cj[a, i] += CB[a, o + j * nq + i]
+                        for i in range(nq, r):
+                            Cj[a, i] += w2 * CB[a, 2 * r + i]
         if want_ck:
             Ck = _view(ff, fo, F_CK, off[l, 3], ns, kp)
             _add(CK, np.dot(Ck, c))

@@ -125,6 +125,32 @@ def test_malformed_parts_counted_and_skipped():
     assert core.status()["incomplete_dropped"] == 0
 
 
+def assert_brief_matches(core):
+    """status_brief() (what each EstimatorStatus carries) == the same entries of status()."""
+    brief, full = core.status_brief(), core.status()
+    assert set(brief) <= set(full)
+    for k, v in brief.items():
+        assert type(v) is type(full[k]) and (v == full[k] or (v != v and full[k] != full[k])), k
+
+
+def test_status_brief_equals_status_through_bad_parts_resets_and_names_types():
+    core, obs = make()
+    assert_brief_matches(core)                       # nothing yet: NaN NIS
+    s1 = sample(1)
+    feed(core, sample(0) + [("angles", s1[0][1], ANG, [1.0, math.nan, 0.0])] + sample(1)
+         + sample(1) + sample(0))                    # NaN, then late parts
+    assert_brief_matches(core)
+    # names given as a tuple or a numpy array, values as a list, tuple or int array
+    s2 = T0 + 2 * DT
+    outs = feed(core, [("angles", s2, tuple(ANG[::-1]), (2.3, 2.2, 2.1)),
+                       ("curvatures", s2, np.array(CURV), np.array([0, 0, 0])),
+                       ("torques", s2, None, [-2, -2, -2])])
+    assert len(outs) == 1 and obs.calls[-1][2] == (2.1, 2.2, 2.3)
+    core.reset()
+    feed(core, sample(5) + sample(6))
+    assert_brief_matches(core)
+
+
 def test_duplicate_late_and_out_of_order_stamps():
     core, obs = make()
     feed(core, sample(0) + sample(1))
@@ -318,6 +344,9 @@ def test_predict_ahead_is_bit_exact_including_gaps(kind):
                                            atol=1e-3 * np.max(np.abs(ref)), err_msg=f"{k} {key}")
         assert oa["nis"] == pytest.approx(ob["nis"], rel=1e-3, abs=1e-6, nan_ok=True)
     sa, sb = a.status(), b.status()
+    assert_brief_matches(a)
+    a.predict_ahead()            # a prediction pending: not counted in "predictions"
+    assert_brief_matches(a)
     assert sa["ahead_undone"] == 2 + 1 and n_ahead == sa["ahead_predictions"] > 30
     assert sa["predictions"] == sb["predictions"] and sa["updates"] == sb["updates"]
     assert sa["stale_resets"] == sb["stale_resets"] == 1

@@ -70,15 +70,17 @@ def fast_mcap_source(reader: BagReader) -> bool:
             or not all(type(st) is McapReader and st.chunks for st in top.storages)):
         return False
 
-    def chunk_messages(chunk, channels, bio):
-        # as rosbags' msgsrc: a head at the chunk's start time, decompressed only when the
-        # merge reaches it; the chunk's messages of the wanted channels, sorted by log time
-        yield chunk.message_start_time, 0, None, None
+    def read_chunk(chunk, bio):
         bio.seek(chunk.chunk_start_offset + 9 + 24)
         crc = int.from_bytes(read_exact(bio, 4), "little")
         bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
-        data = decompress_chunk(read_exact(bio, chunk.compressed_size), chunk.compression,
-                                chunk.uncompressed_size, crc)
+        return read_exact(bio, chunk.compressed_size), crc
+
+    def chunk_messages(chunk, channels, fetch):
+        # as rosbags' msgsrc: a head at the chunk's start time, decompressed only when the
+        # merge reaches it; the chunk's messages of the wanted channels, sorted by log time
+        yield chunk.message_start_time, 0, None, None
+        data = fetch(chunk)
         lo, hi, where = chunk.message_start_time, chunk.message_end_time, chunk.chunk_start_offset
         out = []
         pos, end = 0, len(data)
@@ -109,14 +111,54 @@ def fast_mcap_source(reader: BagReader) -> bool:
                     channels[x.id] = conn
             if not channels:
                 continue
-            chunks = [chunk_messages(c, channels, st.bio) for c in st.chunks
-                      if any(c.channel_count.get(cid, 0) for cid in channels)]
-            for ts, where, conn, data in heapq.merge(*chunks):
-                if where:
-                    yield conn, ts, data
+            wanted_chunks = [c for c in st.chunks
+                             if any(c.channel_count.get(cid, 0) for cid in channels)]
+            fetch = _Prefetch(sorted(wanted_chunks, key=lambda c: c.message_start_time),
+                              lambda c, bio=st.bio: read_chunk(c, bio),
+                              decompress_chunk)
+            try:
+                for ts, where, conn, data in heapq.merge(
+                        *[chunk_messages(c, channels, fetch) for c in wanted_chunks]):
+                    if where:
+                        yield conn, ts, data
+            finally:
+                fetch.close()
 
     rd.messages = messages
     return True
+
+
+class _Prefetch:
+    """Chunk decompression one chunk ahead, in a helper thread: zstd releases the GIL, so the
+    next chunk is decompressed (~2 ms a MB) while the estimator works through this one (the
+    kernels release the GIL too). ``fetch(chunk)`` returns the chunk's records, the same bytes
+    as decompressing in line; the file is read in the caller's thread (one reader at a time).
+    A failure is raised from ``fetch`` of that chunk, as if it had been decompressed there."""
+
+    def __init__(self, chunks, read, decompress):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.chunks = chunks                      # in the order the merge reaches them
+        self.order = {id(c): k for k, c in enumerate(chunks)}
+        self.read, self.decompress = read, decompress
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="flexobs-unzstd")
+        self.futures: dict[int, object] = {}
+
+    def _submit(self, k: int) -> None:
+        if 0 <= k < len(self.chunks) and k not in self.futures:
+            c = self.chunks[k]
+            data, crc = self.read(c)
+            self.futures[k] = self.pool.submit(self.decompress, data, c.compression,
+                                               c.uncompressed_size, crc)
+
+    def __call__(self, chunk):
+        k = self.order[id(chunk)]
+        self._submit(k)
+        self._submit(k + 1)
+        return self.futures.pop(k).result()
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def default_params_file() -> Path | None:

@@ -208,11 +208,14 @@ class EstimatorNode(Node):
         # bytes as rosbags' serialize_cdr of the messages built field by field
         enc = self.encoder
         self.pub_state.publish(enc.flex_state(out))
-        now_ns = self.get_clock().now().nanoseconds
-        self.latency_ms = lat = (now_ns - out["stamp_ns"]) * 1e-6
+        if enc.wall_clock:
+            now_ns = self.get_clock().now().nanoseconds
+            self.latency_ms = lat = (now_ns - out["stamp_ns"]) * 1e-6
+        else:   # offline (re-estimation): no wall clock, latency written as 0
+            self.latency_ms = lat = 0.0
         self.pub_joints.publish(enc.joint_state(out))
         self.pub_tip.publish(enc.tip_pose(out))
-        self.pub_status.publish(enc.status(out, self.core.status(timing=False), lat))
+        self.pub_status.publish(enc.status(out, self.core.status_brief(), lat))
         self._lat_window.append(lat)
         self._n_out_window += 1
 

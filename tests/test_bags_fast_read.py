@@ -24,8 +24,9 @@ def read(bag: Path, topics, fast: bool):
                       for c, ts, raw in reader.messages(topics)]
 
 
-def make(path: Path, storage="mcap", compress=False, n=12000) -> Path:
-    """~2.5 MB of String messages: several 1 MiB chunks; log times jump back and repeat."""
+def make(path: Path, storage="mcap", compress=False, n=12000, back=True) -> Path:
+    """~2.5 MB of String messages: several 1 MiB chunks; log times repeat and jump back, so
+    that chunks overlap in time (``back``; else increasing: the reader's no-merge path)."""
     store = bc.typestore()
     rng = random.Random(1)
     bag = bc.AtomicBag(path, storage, compress=compress)
@@ -34,7 +35,8 @@ def make(path: Path, storage="mcap", compress=False, n=12000) -> Path:
     cls = store.types["std_msgs/msg/String"]
     for k in range(n):
         topic = rng.choice(list(TOPICS))
-        ts = 1_000_000 + 1000 * (k // 3) - (50_000 if k % 97 == 0 else 0)
+        ts = (1_000_000 + 1000 * (k // 3) - (50_000 if k % 97 == 0 else 0)) if back \
+            else 1_000_000 + 1000 * k
         data = f"{k}:" + "x" * rng.randint(0, 300)
         bag.write(topic, ts, bytes(store.serialize_cdr(cls(data=data), TOPICS[topic])))
     return bag.close()
@@ -49,11 +51,15 @@ def test_sample_bag_same_messages(topics):
     assert len(fast) > 1000
 
 
+@pytest.mark.parametrize("back", [True, False])
 @pytest.mark.parametrize("compress", [False, True])
-def test_written_bags_same_messages(tmp_path, compress):
-    bag = make(tmp_path / "b", compress=compress)
+def test_written_bags_same_messages(tmp_path, compress, back):
+    bag = make(tmp_path / "b", compress=compress, back=back)
     with bc.BagReader(bag) as reader:
-        assert len(reader.reader.storage.storages[0].chunks) >= 2
+        chunks = sorted(reader.reader.storage.storages[0].chunks, key=lambda c: c.message_start_time)
+    assert len(chunks) >= 2
+    overlap = any(a.message_end_time >= b.message_start_time for a, b in zip(chunks, chunks[1:], strict=False))
+    assert overlap == back      # both paths of the reader: merge of overlapping chunks, or not
     for topics in (None, ["/b"], ["/a", "/c"]):
         used, fast = read(bag, topics, True)
         assert used and fast == read(bag, topics, False)[1]

@@ -221,6 +221,36 @@ def test_fast_mcap_write_is_byte_identical(tmp_path, sample_msgs):
     assert (a / "metadata.yaml").read_text() == (b / "metadata.yaml").read_text()
 
 
+@pytest.mark.parametrize("fast", [True, False])
+def test_write_many_is_write_one_by_one(tmp_path, fast):
+    """write_many (several messages at one log time, as re-estimation writes a sample's
+    outputs) == write() of each, byte for byte, across several 1 MB chunk boundaries;
+    and == rosbags' own writer when fast."""
+    from rclpy.qos import QoSProfile
+
+    qos = [bc.qos_from_rclpy(QoSProfile(depth=3))]
+    rng = np.random.default_rng(3)
+    samples = [[(f"/t{j}", rng.bytes(int(rng.integers(8, 90_000)))) for j in range(3)]
+               for _ in range(60)]                    # ~8 MB: several chunks, splits mid-sample
+    out = {}
+    for mode in ("many", "one", "rosbags"):
+        (tmp_path / mode).mkdir()
+        bag = bc.AtomicBag(tmp_path / mode / "bag", "mcap")
+        bag._fast &= fast and mode != "rosbags"
+        for j in range(3):
+            bag.add_topic(f"/t{j}", "std_msgs/msg/String", qos)
+        for k, items in enumerate(samples):
+            ts = 10**9 + k * 2_000_000
+            if mode == "many":
+                bag.write_many(ts, items)
+            else:
+                for topic, data in items:
+                    bag.write(topic, ts, data)
+        out[mode] = (bag.close() / "bag.mcap").read_bytes()
+    assert out["many"] == out["one"] == out["rosbags"]
+    assert len(out["many"]) > 7 * 2**20
+
+
 def test_atomic_bag_abort_leaves_nothing(tmp_path):
     bag = bc.AtomicBag(tmp_path / "out")
     bag.add_topic("/x", "std_msgs/msg/String")

@@ -175,14 +175,12 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
         for i in range(r):
             A[r + i, r + k] -= X[i, 2 * r + nact + k]
     if refresh_q:
-        # d f / d q_c by forward differences of the vector form of eq. 9 (rk.accel: the
-        # accelerations without forming the matrices; p_dot rows are exactly zero)
+        # d f / d q_c by forward differences: the perturbed accelerations from the vector
+        # form of eq. 9 (rk.accel: without forming the matrices), the base point's from the
+        # frozen matrices (f0, as Observer.jacobian does); p_dot rows are exactly zero
         p = z[:r].copy()
-        a0 = np.empty(r)
+        a0 = f0[r:].copy()
         a1 = np.empty(r)
-        status = rk.accel(p, pd, tau, st, ff, fo, fi, io, dims, a0)
-        if status != OK:
-            return status
         for c in range(nq):
             hc = FD_Q * max(1.0, abs(z[c]))
             pp = p.copy()
@@ -224,14 +222,24 @@ def _finite_status(x, P):
 
 
 @njit_in
-def _curvature(q, r, nq, nact, ns, st, ff, fo, fi, io, dims):
-    M = np.empty((r, r))
-    Cb = np.empty((nq + 1, r, r))
-    K = np.empty((r, r))
-    F = np.empty((r, nact))
-    CK = np.empty((ns, r))
-    status = evaluate(q, rk.WANT_CK, st, ff, fo, fi, io, dims, M, Cb, K, F, CK)
-    return status, CK
+def _curvature(q, r, nq, ns, st, ff, fo, fi, io, dims, CK, th, Zth):
+    """C_kappa~(q) into CK, the link angles theta(q) into th and d theta / dq into Zth."""
+    L, nz, nb, nmu, ne = dims[rk.D_L], dims[rk.D_NZ], dims[rk.D_NB], dims[rk.D_NMU], dims[rk.D_NE]
+    z = np.empty(nz)
+    Z = np.empty((nz, nq))
+    LU = np.empty((nz, nz))
+    piv = np.empty(nz, np.int64)
+    Y = np.empty((3 * L, nq))
+    bG = np.empty((nb, nmu))
+    bP = np.empty((nb, ne))
+    status = rk._state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
+    if status != OK:
+        return status
+    rk.curvature_rows(Y, bG, bP, ff, fo, fi, io, dims, CK)
+    for l in range(L):
+        for k in range(nq):
+            Zth[l, k] = Z[3 * l + 2, k]
+    return OK
 
 
 @njit
@@ -243,7 +251,7 @@ def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, d
     NONFINITE (the corrected x or P is not finite) or the loop-closure failure status."""
     nz = x.shape[0]
     r = nz // 2
-    nq, nact, ns = dims[D_NQ], dims[D_NACT], dims[D_NS]
+    nq, ns = dims[D_NQ], dims[D_NS]
     na = angle_idx.shape[0]
     ny = na + ns
     for i in range(ny):
@@ -251,7 +259,11 @@ def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, d
             return BAD_Y
     p = x[:r].copy()
     q = p[:nq].copy()
-    status, CK = _curvature(q, r, nq, nact, ns, st, ff, fo, fi, io, dims)
+    L = dims[rk.D_L]
+    CK = np.empty((ns, r))
+    th = np.empty(L)
+    Zth = np.empty((L, nq))
+    status = _curvature(q, r, nq, ns, st, ff, fo, fi, io, dims, CK, th, Zth)
     if status != OK:
         return status
     kap = np.dot(CK, p)
@@ -264,20 +276,22 @@ def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, d
         for j in range(r):
             D[na + i, j] = CK[i, j]
     if refresh_d:
+        # d (C_kappa~ p) / d q_c by central differences; C_kappa~ depends on q only through
+        # the link angles (rk.curvature_at_angles), stepped along d theta / d q_c: the same
+        # O(FD_D^2) accuracy as stepping q (theta(q +- h e_c) = theta +- h Zth e_c + O(h^2),
+        # the O(h^2) terms cancel in the difference), without two loop-closure solves a column
+        thp = np.empty(L)
+        thm = np.empty(L)
+        kp = np.empty(ns)
+        km = np.empty(ns)
         for c in range(nq):
-            pp = p.copy()
-            pm = p.copy()
-            pp[c] += FD_D
-            pm[c] -= FD_D
-            status, Cp = _curvature(pp[:nq].copy(), r, nq, nact, ns, st, ff, fo, fi, io, dims)
-            if status != OK:
-                return status
-            status, Cm = _curvature(pm[:nq].copy(), r, nq, nact, ns, st, ff, fo, fi, io, dims)
-            if status != OK:
-                return status
-            dk = (np.dot(Cp, pp) - np.dot(Cm, pm)) / (2.0 * FD_D)
+            for l in range(L):
+                thp[l] = th[l] + FD_D * Zth[l, c]
+                thm[l] = th[l] - FD_D * Zth[l, c]
+            rk.curvature_at_angles(thp, p, ff, fo, fi, io, dims, kp)
+            rk.curvature_at_angles(thm, p, ff, fo, fi, io, dims, km)
             for i in range(ns):
-                Dq[i, c] = dk[i]
+                Dq[i, c] = (kp[i] - km[i]) / (2.0 * FD_D)
     for i in range(ns):
         for c in range(nq):
             D[na + i, c] = Dq[i, c]

@@ -450,7 +450,7 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
     c^T W_l c + c^T (M_G dY_dot/dq_dot_j + M_J (d theta_dot_l/d q_dot_j) Y_l) on the q
     columns (K_l, W_l, Ck_l have their rigid columns zeroed: they act on c_el)."""
     L, nq, nmu, ne = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE]
-    nb, nz, nact, ns = dims[D_NB], dims[D_NZ], dims[D_NACT], dims[D_NS]
+    nb, nz, nact = dims[D_NB], dims[D_NZ], dims[D_NACT]
     r = nq + nmu + ne
     alpha = ff[fo[F_AB]]
     beta = ff[fo[F_AB] + 1]
@@ -495,8 +495,6 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
         F[:, :] = 0.0
     if want_k:
         K[:, :] = 0.0
-    if want_ck:
-        CK[:, :] = 0.0
     nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
     off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
     # rows of [M_l; K_l; W_l] c needed, and the columns of B = [M_l c | K_l c | W_l c | A_l |
@@ -559,14 +557,64 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
                             Cj[a, i] += CB[a, o + j * nq + i]
                         for i in range(nq, r):
                             Cj[a, i] += w2 * CB[a, 2 * r + i]
-        if want_ck:
-            Ck = _view(ff, fo, F_CK, off[l, 3], ns, kp)
-            _add(CK, np.dot(Ck, c))
     if want_c:
         for a in range(r):
             for i in range(nq, r):
                 Cb[0, a, i] = alpha * M[a, i] + beta * K[a, i]
+    if want_ck:
+        curvature_rows(Y, bG, bP, ff, fo, fi, io, dims, CK)
     return OK
+
+
+@njit_in
+def curvature_rows(Y, bG, bP, ff, fo, fi, io, dims, CK):
+    """C_kappa~ = sum_l Ck_l c_l (ns x r) from the state's Y, bG, bP (see evaluate)."""
+    L, nq, nmu, ne, ns = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE], dims[D_NS]
+    r = nq + nmu + ne
+    nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
+    off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
+    CK[:, :] = 0.0
+    for l in range(L):
+        b0 = nboff[l]
+        nbl = nboff[l + 1] - b0
+        kp = 3 + 2 * nbl + ne
+        c = np.empty((kp, r))
+        _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c)
+        _add(CK, np.dot(_view(ff, fo, F_CK, off[l, 3], ns, kp), c))
+
+
+@njit
+def curvature_at_angles(th, p, ff, fo, fi, io, dims, out):
+    """C_kappa~(theta) p into out (ns): the curvatures depend on the configuration only
+    through the link angles theta (L) of the boundary rotation Tb and Psi_J (boundary());
+    Ck_l has zero rigid columns, so Y does not enter.  For the q columns of the measurement
+    Jacobian by differences in theta (Observer backend numba)."""
+    L, nq, nmu, ne, ns, nb = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE], dims[D_NS], dims[D_NB]
+    m = nq + nmu
+    nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
+    off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
+    bG = np.empty((nb, nmu))
+    bP = np.empty((nb, ne))
+    boundary(th, ff, fo, fi, io, dims, bG, bP)
+    for i in range(ns):
+        out[i] = 0.0
+    for l in range(L):
+        b0 = nboff[l]
+        nbl = nboff[l + 1] - b0
+        kp = 3 + 2 * nbl + ne
+        Ck = _view(ff, fo, F_CK, off[l, 3], ns, kp)
+        for b in range(nbl):          # c_l p on the N and E rows, then the Phi rows
+            vn = 0.0
+            for j in range(nmu):
+                vn += bG[b0 + b, j] * p[nq + j]
+            ve = 0.0
+            for j in range(ne):
+                ve += bP[b0 + b, j] * p[m + j]
+            for i in range(ns):
+                out[i] += Ck[i, 3 + b] * vn + Ck[i, 3 + nbl + b] * ve
+        for j in range(ne):
+            for i in range(ns):
+                out[i] += Ck[i, 3 + 2 * nbl + j] * p[m + j]
 
 
 @njit

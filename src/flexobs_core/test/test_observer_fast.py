@@ -86,6 +86,48 @@ def test_correction_matches_the_numpy_path(pair):
     assert nb.ekf.n_update == n0 + 1
 
 
+def test_measurement_jacobian_q_columns_against_richardson(pair):
+    """D's q columns, d (C_kappa~(q) p) / dq: the numpy path differences q with a 1e-6 step
+    (each point a loop-closure solve to 1e-12: ~1e-6 relative error), the kernel differences
+    the link angles along d theta/dq (no solves: ~1e-9). Both against a Richardson
+    extrapolation of wider central differences in q (~1e-10)."""
+    py, nb = _twins(pair)
+    m, p = py.model, py.ekf.x[:py.r].copy()
+    y = py.g(py.ekf.x)
+    py.update(y)
+    nb.update(y)
+
+    def kappa(q):
+        pq = np.r_[q, p[m.n_q:]]
+        return m.curvature_matrix(q) @ pq
+
+    def central(h):
+        return np.array([(kappa(p[:3] + h * e) - kappa(p[:3] - h * e)) / (2 * h)
+                         for e in np.eye(3)]).T
+
+    ref = (4 * central(5e-5) - central(1e-4)) / 3
+    scale = np.abs(ref).max()
+    assert np.abs(nb._Dq - ref).max() < 1e-8 * scale
+    assert np.abs(py._Dq - ref).max() < 3e-6 * scale
+
+
+def test_curvatures_from_the_link_angles_equal_the_curvature_matrix(pair):
+    """rk.curvature_at_angles(theta(q), p) == C_kappa~(q) p: the curvatures depend on q only
+    through the link angles (what the kernel's D columns difference)."""
+    from flexobs_core import reduction_kernels as rk
+    py, _ = pair
+    m = py.model
+    rng = np.random.default_rng(4)
+    out = np.empty(len(py.curv_names))
+    for s in np.linspace(0.0, 1.0, 5):
+        q = np.asarray(m.full.mech.q_star, float) + s * np.array([0.3, -0.2, 0.4])
+        p = np.r_[q, 1e-3 * rng.standard_normal(m.r - m.n_q)]
+        th = m.full.kin.state(q).z[2::3]
+        rk.curvature_at_angles(th, p, *m._nb_args[1:], out)
+        want = m.curvature_matrix(q) @ p
+        np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-13 * np.abs(want).max())
+
+
 def test_gate_and_nonfinite_rejections_are_the_same(pair):
     py, nb = _twins(pair)
     for o in (py, nb):

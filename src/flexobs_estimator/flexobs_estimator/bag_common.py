@@ -483,9 +483,18 @@ class AtomicBag:
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         conn = self.connections[topic]
         if self._fast:
-            _fast_mcap_write(self.writer, conn, int(timestamp_ns), data)
+            _fast_mcap_write_many(self.writer, ((conn, data),), int(timestamp_ns))
         else:
             self.writer.write(conn, int(timestamp_ns), data)
+
+    def write_many(self, timestamp_ns: int, items) -> None:
+        """Write several (topic, CDR bytes) at one log time, in order (= write() each)."""
+        conns, ts = self.connections, int(timestamp_ns)
+        if self._fast:
+            _fast_mcap_write_many(self.writer, [(conns[t], d) for t, d in items], ts)
+        else:
+            for topic, data in items:
+                self.writer.write(conns[topic], ts, data)
 
     def set_custom_data(self, key: str, value: str) -> None:
         self.writer.set_custom_data(key, value)
@@ -529,27 +538,40 @@ class AtomicBag:
 _MCAP_MESSAGE = struct.Struct("<BQHIQQ")  # opcode 0x05, record length, channel, seq, times
 
 
-def _fast_mcap_write(writer: Writer, conn, ts: int, data: bytes) -> None:
-    """Writer.write + McapWriter.write of rosbags 0.11.9 (no message compression), inlined."""
+def _fast_mcap_write_many(writer: Writer, items, ts: int) -> None:
+    """Writer.write + McapWriter.write of rosbags 0.11.9 (no message compression), inlined,
+    for each (connection, data) at one log time: the same bytes and chunk boundaries as
+    writing them one by one, the chunk buffer written once per chunk."""
     storage = writer.storage
-    chunk = storage.chunk
-    cid = conn.id
     if ts < storage.message_start_time:
         storage.message_start_time = ts
     if ts > storage.message_end_time:
         storage.message_end_time = ts
-    storage.channel_stats[cid] += 1
-    if ts < chunk.message_start_time:
-        chunk.message_start_time = ts
-    if ts > chunk.message_end_time:
-        chunk.message_end_time = ts
-    bio = chunk.bio
-    chunk.msgs[cid].append((ts, bio.tell()))
-    bio.write(_MCAP_MESSAGE.pack(0x05, 22 + len(data), cid, 0, ts, ts))
-    bio.write(data)
-    if bio.tell() > 2**20:
-        storage.close_chunk()
-    writer.counts[cid] += 1
+    stats, counts = storage.channel_stats, writer.counts
+    chunk = None
+    for conn, data in items:
+        if chunk is None:
+            chunk = storage.chunk
+            if ts < chunk.message_start_time:
+                chunk.message_start_time = ts
+            if ts > chunk.message_end_time:
+                chunk.message_end_time = ts
+            bio, msgs = chunk.bio, chunk.msgs
+            pos = bio.tell()
+            parts = []
+        cid = conn.id
+        stats[cid] += 1
+        msgs[cid].append((ts, pos))
+        head = _MCAP_MESSAGE.pack(0x05, 22 + len(data), cid, 0, ts, ts)
+        parts += (head, data)
+        pos += len(head) + len(data)
+        counts[cid] += 1
+        if pos > 2**20:                 # as McapWriter: a full chunk is closed after a message
+            bio.write(b"".join(parts))
+            storage.close_chunk()
+            chunk = None
+    if chunk is not None:
+        bio.write(b"".join(parts))
     if ts < writer.min_timestamp:
         writer.min_timestamp = ts
     if ts > writer.max_timestamp:

@@ -117,10 +117,20 @@ def fast_mcap_source(reader: BagReader) -> bool:
                               lambda c, bio=st.bio: read_chunk(c, bio),
                               decompress_chunk)
             try:
-                for ts, where, conn, data in heapq.merge(
-                        *[chunk_messages(c, channels, fetch) for c in wanted_chunks]):
-                    if where:
-                        yield conn, ts, data
+                ordered = fetch.chunks
+                if all(a.message_end_time < b.message_start_time
+                       for a, b in zip(ordered, ordered[1:], strict=False)):
+                    # chunks apart in time (what flexobs writes): the merge is a concatenation
+                    for c in ordered:
+                        it = chunk_messages(c, channels, fetch)
+                        next(it)                                   # the chunk's head
+                        for ts, _where, conn, data in it:
+                            yield conn, ts, data
+                else:
+                    for ts, where, conn, data in heapq.merge(
+                            *[chunk_messages(c, channels, fetch) for c in wanted_chunks]):
+                        if where:
+                            yield conn, ts, data
             finally:
                 fetch.close()
 
@@ -240,7 +250,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                     writer.add_topic(topic, typename, [qos_from_rclpy(qos)])
                 n_in = 0
                 t_first = t_last = None
-                write = writer.write
+                write_many = writer.write_many
                 t_loop, cpu_loop = time.perf_counter(), time.thread_time()
                 for conn, ts, raw in reader.messages(inputs):
                     n_in += 1
@@ -270,8 +280,8 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                         outs = est.feed(topic, msg)
                     except CorruptInput as exc:
                         raise _corrupt(bag, n_in, topic, exc) from None
-                    for out_topic, data in outs:
-                        write(out_topic, ts, data)
+                    if outs:
+                        write_many(ts, outs)
                 loop_s = time.perf_counter() - t_loop
                 loop_cpu_s = time.thread_time() - cpu_loop
                 status = est.status()

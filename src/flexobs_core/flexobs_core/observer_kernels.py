@@ -35,14 +35,20 @@ FD_D = 1e-6                     # central step of the D q-columns (as Observer.g
 
 
 @njit_in
-def _rk4_poly(Ah):
-    """I + Ah + Ah^2/2 + Ah^3/6 + Ah^4/24 (Horner, as observer._rk4_poly)."""
-    n = Ah.shape[0]
-    Id = np.eye(n)
-    T = Id + Ah / 4.0
-    T = Id + np.dot(Ah / 3.0, T)
-    T = Id + np.dot(Ah / 2.0, T)
-    return Id + np.dot(Ah, T)
+def _rk4_poly(A, h):
+    """I + Ah + (Ah)^2/2 + (Ah)^3/6 + (Ah)^4/24 (Horner, as observer._rk4_poly), Ah = A h."""
+    n = A.shape[0]
+    Ah = A * h
+    T = Ah / 4.0
+    for i in range(n):
+        T[i, i] += 1.0
+    for k in (3.0, 2.0, 1.0):
+        T = np.dot(Ah, T)
+        for i in range(n):
+            for j in range(n):
+                T[i, j] /= k
+            T[i, i] += 1.0
+    return T
 
 
 @njit_in
@@ -166,7 +172,7 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
     za = np.empty(nz + 1)
     za[:nz] = z
     za[nz] = 1.0
-    Ta = _rk4_poly(Aa * h)
+    Ta = _rk4_poly(Aa, h)
     for _ in range(n_sub):          # n mat-vec products: cheaper than forming Ta^n
         za = np.dot(Ta, za)
     z_new[:] = za[:nz]
@@ -192,7 +198,7 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
                 Aq[i, c] = 0.0
                 Aq[r + i, c] = (a1[i] - a0[i]) / hc
     A[:, :nq] = Aq
-    Phi[:, :] = _mpow(_rk4_poly(A * h), n_sub)
+    Phi[:, :] = _mpow(_rk4_poly(A, h), n_sub)
     # Q_d = s G Sigma_T G^T + model-error terms, G = [dt^2/2; dt] M~^-1 F~
     G = np.empty((nz, nact))
     G[:r] = 0.5 * dt * dt * MF

@@ -3,8 +3,11 @@
 # project's own tools: `./flexobs record --compress` (zstd mcap chunks) running beside
 # `./flexobs demo` in a private ROS domain; the plant's `duration: 3.0` (simulated time) makes
 # it exactly 1501 samples whatever the machine's load. Refuses to keep a recording in which
-# the recorder saw a gap or a sample is incomplete, and one in which the live estimator missed
-# more than MAX_MISSED samples (default: any number; a busy machine cannot keep up with 500 Hz).
+# the recorder saw a gap or a sample is incomplete, and one in which more than MAX_MISSED
+# (default 0) of the live estimator's 1501 outputs are missing from the bag; tries ATTEMPTS
+# (default 3) times. (The recorder subscribes to the estimator's outputs when it discovers
+# them; on a busy machine DDS matching can lag the plant's start by a second: those first
+# outputs are then not in the bag.)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 out=bags/semicircle_3s
@@ -18,18 +21,20 @@ find src -path '*__pycache__*' \( -name '*.nbi' -o -name '*.nbc' \) -delete
 # compile them once here (a study runs the plant's and the estimator's kernels), not in the
 # nodes while the plant's clock runs
 ./flexobs exec python -c "from flexobs_core.study import make_observer, run_study; run_study(make_observer('reduced'), duration=3.0, settle=0.0)"
-# own session (setsid): the recorder then raises its scheduler group's priority, as the demo
-# does for its nodes
-ROS_DOMAIN_ID=$domain FLEXOBS_RECORD_RTPRIO=40 setsid ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
-rec=$!
-sleep 3   # the recorder is up before the plant's topics appear
-sed 's/^\( *duration:\).*/\1 3.0/' src/flexobs_plant/config/plant.yaml >"$tmp/plant.yaml"
-./flexobs demo --duration 15 --plant-params "$tmp/plant.yaml" --domain-id "$domain" --json \
-  --extra-subscribers 1 \
-  >"$tmp/demo.json" || true   # judged below
-kill -INT "$rec"; wait "$rec"; rec=
-cat "$tmp/record.log" >&2
-./flexobs exec -- python - "$tmp/semicircle_3s" "$tmp/demo.json" <<'PY'
+record_once() {
+  rm -rf "$tmp/semicircle_3s"
+  # own session (setsid): the recorder then raises its scheduler group's priority, as the demo
+  # does for its nodes
+  ROS_DOMAIN_ID=$domain FLEXOBS_RECORD_RTPRIO=40 setsid ./flexobs record --compress -o "$tmp/semicircle_3s" 2>"$tmp/record.log" &
+  rec=$!
+  sleep 3   # the recorder is up before the plant's topics appear
+  sed 's/^\( *duration:\).*/\1 3.0/' src/flexobs_plant/config/plant.yaml >"$tmp/plant.yaml"
+  ./flexobs demo --duration 15 --plant-params "$tmp/plant.yaml" --domain-id "$domain" --json \
+    --extra-subscribers 1 \
+    >"$tmp/demo.json" || true   # judged below
+  kill -INT "$rec"; wait "$rec"; rec=
+  cat "$tmp/record.log" >&2
+  ./flexobs exec -- python - "$tmp/semicircle_3s" "$tmp/demo.json" <<'PY'
 import json, os, sys, yaml
 bag, demo = sys.argv[1], json.load(open(sys.argv[2]))
 meta = yaml.safe_load(open(f"{bag}/metadata.yaml"))["rosbag2_bagfile_information"]
@@ -45,11 +50,17 @@ if any(counts.get(t) != 1501 for t in meas):
     bad.append("not 1501 samples on every plant topic")
 missed = 1501 - counts.get("/flexobs/state", 0)
 print(f"live estimator: {counts.get('/flexobs/state', 0)} of 1501 samples", file=sys.stderr)
-if missed > int(os.environ.get("MAX_MISSED", "1501")):
+if missed > int(os.environ.get("MAX_MISSED", "0")):
     bad.append(f"live estimator missed {missed} samples")
 if bad:
-    sys.exit("not kept: " + "; ".join(bad) + " (busy machine? run again)")
+    sys.exit("not kept: " + "; ".join(bad) + " (busy machine?)")
 PY
+}
+for attempt in $(seq "${ATTEMPTS:-3}"); do
+  if record_once; then break; fi
+  if [ "$attempt" -ge "${ATTEMPTS:-3}" ]; then echo "make_sample: no complete recording" >&2; exit 1; fi
+  echo "make_sample: attempt $attempt not kept, again" >&2
+done
 rm -rf "$out"
 mv "$tmp/semicircle_3s" "$out"
 du -sh "$out"

@@ -22,6 +22,7 @@ import math
 import os
 import platform
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -35,66 +36,81 @@ CLK = os.sysconf("SC_CLK_TCK")
 
 
 def bench_reestimate(bag: Path, repeats: int) -> dict:
+    """``repeats`` plain runs give the speed (best and median: this VM's speed drifts by
+    ~10-30 % between runs at the same load); as many runs with the estimator core's two entry
+    points timed give the split (the timers cost ~2 us a sample). One warm-up run first."""
     from flexobs_core import estimation
     from flexobs_estimator.bag_reestimate import reestimate
 
     core_s = [0.0, 0.0]   # wall, CPU time of this thread
-    originals = {}
-    # the estimator's filter work: the update (add) and, with the node's predict_ahead, the
-    # prediction it runs right after publishing (both are what the live node runs too)
-    for name in ("add", "predict_ahead"):
-        orig = getattr(estimation.EstimatorCore, name, None)
-        if orig is None:
-            continue
-        originals[name] = orig
+    originals = {name: getattr(estimation.EstimatorCore, name) for name in ("add", "predict_ahead")}
 
-        def timed(self, *a, _orig=orig, **k):
+    def timed_version(orig):
+        # the estimator's filter work: the update (add) and, with the node's predict_ahead,
+        # the prediction it runs right after publishing (both are what the live node runs too)
+        def timed(self, *a, **k):
             t, c = time.perf_counter(), time.thread_time()
             try:
-                return _orig(self, *a, **k)
+                return orig(self, *a, **k)
             finally:
                 core_s[0] += time.perf_counter() - t
                 core_s[1] += time.thread_time() - c
+        return timed
 
-        setattr(estimation.EstimatorCore, name, timed)
-    runs = []
+    runs, timed_runs = [], []
     try:
         with tempfile.TemporaryDirectory() as d:
-            for i in range(repeats):
+            reestimate(bag, Path(d) / "warm-up")
+            for i in range(2 * repeats):
+                timing = i % 2 == 1
+                for name, orig in originals.items():
+                    setattr(estimation.EstimatorCore, name, timed_version(orig) if timing else orig)
                 core_s[:] = [0.0, 0.0]
                 load = os.getloadavg()[0]
                 s = reestimate(bag, Path(d) / f"out{i}")
-                runs.append({"loop_s": s["loop_s"], "setup_s": s["setup_s"], "core_s": core_s[0],
-                             "loop_cpu_s": s.get("loop_cpu_s", math.nan), "core_cpu_s": core_s[1],
-                             "load_avg_1min": load,
-                             "span_s": s["bag_span_s"], "samples": s["samples_estimated"],
-                             "input_messages": s["input_messages"],
-                             "output_messages": sum(s["outputs"].values())})
+                run = {"loop_s": s["loop_s"], "setup_s": s["setup_s"],
+                       "loop_cpu_s": s.get("loop_cpu_s", math.nan), "load_avg_1min": load,
+                       "span_s": s["bag_span_s"], "samples": s["samples_estimated"],
+                       "input_messages": s["input_messages"],
+                       "output_messages": sum(s["outputs"].values())}
+                if timing:
+                    run.update(core_s=core_s[0], core_cpu_s=core_s[1])
+                (timed_runs if timing else runs).append(run)
     finally:
         for name, orig in originals.items():
             setattr(estimation.EstimatorCore, name, orig)
     best = min(runs, key=lambda r: r["loop_s"])
+    split = min(timed_runs, key=lambda r: r["loop_s"])
     n = best["samples"]
+    speeds = [r["span_s"] / r["loop_s"] for r in runs]
     res = {
         "bag": str(bag), "bag_span_s": best["span_s"], "samples": n,
         "input_messages": best["input_messages"], "output_messages": best["output_messages"],
         "loop_s": best["loop_s"], "setup_s": best["setup_s"],
-        "speed_x_realtime": best["span_s"] / best["loop_s"],
-        "core_s": best["core_s"], "core_ms_per_sample": 1e3 * best["core_s"] / n,
-        "other_ms_per_sample": 1e3 * (best["loop_s"] - best["core_s"]) / n,
-        "core_bound_speed_x_realtime": best["span_s"] / best["core_s"],
+        "speed_x_realtime": max(speeds),
+        "speed_x_realtime_median": float(statistics.median(speeds)),
+        "speed_x_realtime_worst": min(speeds),
+        "ms_per_sample": 1e3 * best["loop_s"] / n,
+        "cpu_ms_per_sample": 1e3 * best["loop_cpu_s"] / n,
+        # the split, from the best of the timed runs
+        "core_ms_per_sample": 1e3 * split["core_s"] / n,
+        "other_ms_per_sample": 1e3 * (split["loop_s"] - split["core_s"]) / n,
+        "core_bound_speed_x_realtime": split["span_s"] / split["core_s"],
         # the same split in CPU time of the loop's thread: on this shared 2-core machine the
         # wall times above grow with the load of other jobs, the CPU times much less
-        "core_cpu_ms_per_sample": 1e3 * best["core_cpu_s"] / n,
-        "other_cpu_ms_per_sample": 1e3 * (best["loop_cpu_s"] - best["core_cpu_s"]) / n,
-        "target_x_realtime": 10.0, "runs": runs,
+        "core_cpu_ms_per_sample": 1e3 * split["core_cpu_s"] / n,
+        "other_cpu_ms_per_sample": 1e3 * (split["loop_cpu_s"] - split["core_cpu_s"]) / n,
+        "target_x_realtime": 10.0, "runs": runs, "timed_runs": timed_runs,
     }
     print(f"re-estimation of {bag.name}: {n} samples ({best['span_s']:.2f} s of bag) in "
-          f"{best['loop_s']:.2f} s = {res['speed_x_realtime']:.2f}x real time "
-          f"(core {res['core_ms_per_sample']:.3f} ms/sample, rest "
-          f"{res['other_ms_per_sample']:.3f} ms/sample; estimator setup {best['setup_s']:.1f} s)")
-    print(f"  CPU time: core {res['core_cpu_ms_per_sample']:.3f} ms/sample, rest "
-          f"{res['other_cpu_ms_per_sample']:.3f} ms/sample (load {best['load_avg_1min']:.2f})")
+          f"{best['loop_s']:.3f} s = {res['speed_x_realtime']:.2f}x real time (best of "
+          f"{len(runs)}; median {res['speed_x_realtime_median']:.2f}x, worst "
+          f"{res['speed_x_realtime_worst']:.2f}x; {res['ms_per_sample']:.3f} ms/sample; "
+          f"estimator setup {best['setup_s']:.1f} s)")
+    print(f"  split: core {res['core_ms_per_sample']:.3f} ms/sample, rest "
+          f"{res['other_ms_per_sample']:.3f} ms/sample; CPU time: core "
+          f"{res['core_cpu_ms_per_sample']:.3f}, rest {res['other_cpu_ms_per_sample']:.3f} "
+          f"(load {best['load_avg_1min']:.2f})")
     print(f"  the core alone allows at most {res['core_bound_speed_x_realtime']:.1f}x real time")
     return res
 
@@ -160,7 +176,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bag", type=Path, default=SAMPLE, help="bag to re-estimate")
     ap.add_argument("--seconds", type=float, default=8.0, help="publishing time of the record bench")
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="plain (speed) and as many timed (split) re-estimation runs")
     ap.add_argument("--skip-record", action="store_true")
     ap.add_argument("--skip-reestimate", action="store_true")
     a = ap.parse_args()

@@ -2,8 +2,8 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    flexobs.recorder: '{"bag": "/tmp/tmp.aYfUIWACJc/semicircle_3s", "duration_s":
-      10.645883088, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
+    flexobs.recorder: '{"bag": "/tmp/tmp.cioCwQosoH/semicircle_3s", "duration_s":
+      11.272296716, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"},
       "/flexobs/curvatures": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
       "flexobs_msgs/msg/CurvatureArray"}, "/flexobs/estimator_status": {"lost": 0,
@@ -18,20 +18,20 @@ rosbag2_bagfile_information:
       "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"}, "/flexobs/truth/tip_pose":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "geometry_msgs/msg/PoseStamped"}}}'
   duration:
-    nanoseconds: 2998442031
+    nanoseconds: 3000551581
   files:
   - duration:
-      nanoseconds: 2998442031
+      nanoseconds: 3000551581
     message_count: 15010
     path: semicircle_3s.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797314878966977241
+      nanoseconds_since_epoch: 1797318683615035940
   message_count: 15010
   relative_file_paths:
   - semicircle_3s.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797314878966977241
+    nanoseconds_since_epoch: 1797318683615035940
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1501

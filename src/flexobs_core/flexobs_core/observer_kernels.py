@@ -2,18 +2,22 @@
 
 The same mathematics as the numpy path of :class:`flexobs_core.observer.Observer` (its
 ``predict`` with the ``"rk4"`` predictor and ``ekf.update`` with ``g``/``g_jac``), in two
-compiled calls per measurement interval instead of ~150 small numpy calls:
+compiled calls per measurement interval (and one per estimate) instead of ~150 small numpy
+calls:
 
 - :func:`predict` (eqs. 11-12): frozen matrices of eq. 7 at the interval start from one
   :func:`reduction_kernels.evaluate` call (M~, K~, F~ and the exact linear form of C~ in
   q_dot), the frozen affine system and its RK4 transition over ``n`` substeps, the Jacobian
   A (exact p, p_dot and q_dot columns; q columns by forward differences of the vector form
-  ``reduction_kernels.accel`` when asked, else the caller's cached ones), Q_d = s G Sigma_T G^T + diag(q_m) terms, P <- Phi P Phi^T + Q_d;
+  ``reduction_kernels.accel`` from the frozen-matrix accelerations when asked, else the
+  caller's cached ones), Q_d = s G Sigma_T G^T + diag(q_m) terms, P <- Phi P Phi^T + Q_d;
 - :func:`update` (eqs. 13-15): g(z) = [q_angles; C_kappa~(q) p], D (the q columns by
-  central differences when asked, else cached), S, Cholesky, NIS, gate, gain, the Joseph form.
+  central differences of the link angles along d theta/dq when asked, else cached), S,
+  Cholesky, NIS, gate, gain, the Joseph form; every result checked finite (NONFINITE);
+- :func:`tip` (Observer.estimate): the tip position and its covariance J P J^T.
 
-The bookkeeping (finite checks, counters, divergence) stays in
-:class:`flexobs_core.kalman.ExtendedKalmanFilter`; the refresh schedule of the q columns stays
+The bookkeeping (counters, divergence: a NONFINITE result is handed to the EKF's own
+checks, which raise) stays in :class:`flexobs_core.kalman.ExtendedKalmanFilter`; the refresh schedule of the q columns stays
 in the Observer.  The two backends agree to the loop-closure tolerance (test_observer_fast.py).
 """
 from __future__ import annotations

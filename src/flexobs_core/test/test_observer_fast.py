@@ -240,3 +240,18 @@ def test_read_only_inputs_reuse_the_compiled_kernels():
     from numba import types
     read_only = [t for sig in sigs for t in sig if isinstance(t, types.Array) and not t.mutable]
     assert sigs and not read_only, read_only
+
+
+def test_nonfinite_prediction_diverges_on_both_paths(pair):
+    """A non-finite covariance makes the prediction non-finite: the kernel reports it and the
+    EKF's own check raises FilterDivergedError, nothing committed, as on the numpy path."""
+    from flexobs_core.kalman import FilterDivergedError
+    for o in _twins(pair):
+        o.ekf._P = o.ekf._P.copy()
+        o.ekf._P[4, 4] = np.inf
+        x0 = o.ekf.x.copy()
+        n0 = o.ekf.n_predict
+        with pytest.raises(FilterDivergedError, match="predicted"):
+            o.predict(2e-3, np.array([0.1, 0.2, 0.3]))
+        assert o.ekf.diverged and o.ekf.n_predict == n0
+        np.testing.assert_array_equal(o.ekf.x, x0)

@@ -364,7 +364,7 @@ def main(argv=None) -> int:
                     help="CPU priority (nice) of the nodes and the monitor (default -10, as the demo)")
     ap.add_argument("--realtime-priority", type=int, default=40,
                     help="SCHED_FIFO priority of the plant, estimator and controller threads (their "
-                    "realtime_priority; the plant's worker one below in closed loop; default 40, as "
+                    "realtime_priority; the plant's worker one above in closed loop; default 40, as "
                     "./flexobs demo; 0 = normal scheduler)")
     ap.add_argument("--closed-only", action="store_true", help="skip the open-loop run")
     ap.add_argument("--offline", action="store_true",

@@ -224,8 +224,17 @@ class ControllerNode(Node):
         self.pump = SubscriptionPump(self)
         self.pump.create_subscription(JointState, "/flexobs/joint_states", self._on_joints, IN_QOS)
         self.pump.create_subscription(FlexState, "/flexobs/state", self._on_state, IN_QOS)
-        # the command publisher last: its appearance tells the plant (wait_for_subscribers,
-        # external input) that the controller is ready; the pump runs once it exists
+        self.pub = None
+
+    def start(self) -> None:
+        """Create the command publisher and start serving estimates. The publisher's
+        appearance tells the plant (``wait_for_subscribers``, external input) that the
+        controller is ready, so main() calls this after setting the real-time priority and
+        freezing the heap (a full GC at FIFO priority while the plant runs held a core and
+        this node's GIL for ~0.1 s: commands missed in the first samples)."""
+        if self.pub is not None:
+            return
+        p = self.p
         self.pub = self.create_publisher(Float64MultiArray, "/flexobs/torque_commands", CMD_QOS)
         self.pump.start()
         self.create_timer(p["watchdog_period"], self._watchdog)
@@ -424,6 +433,7 @@ def main(args=None) -> int:
         if why:
             node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
         freeze_startup_heap()   # no full-heap GC pauses in the command path (flexobs_ros.realtime)
+        node.start()            # only now the command publisher: the plant's start signal
         rclpy.spin(node)
     except ParameterError as e:
         get_logger("flexobs_controller").fatal(str(e))

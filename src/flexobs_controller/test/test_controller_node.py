@@ -57,6 +57,7 @@ class Rig:
         self.ex = SingleThreadedExecutor(context=ctx)
         self.ex.add_node(self.node)
         self.ex.add_node(self.t)
+        self.node.start()
         self.q0 = self.node.ctl.ref.q(0.0)
 
     def wait_matched(self, timeout=20.0):
@@ -221,3 +222,23 @@ def test_commands_name_the_stamp_they_answer(ctx):
         assert set(np.round(rig.node.aheads_ms, 6)) == {2.0}
     finally:
         rig.close()
+
+
+def test_command_publisher_appears_only_on_start(ctx):
+    """The command publisher is the plant's start signal (wait_for_subscribers, external
+    input): it exists only after start(), which main() calls once the real-time priority is
+    set and the heap frozen (a full GC at FIFO priority after the plant started cost commands)."""
+    node = make(ctx)
+    probe = rclpy.create_node("controller_start_probe", context=ctx)
+    try:
+        assert node.pub is None
+        assert probe.count_publishers("/flexobs/torque_commands") == 0
+        node.start()
+        node.start()                                   # idempotent
+        end = time.monotonic() + 10
+        while probe.count_publishers("/flexobs/torque_commands") != 1 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert probe.count_publishers("/flexobs/torque_commands") == 1
+    finally:
+        node.destroy_node()
+        probe.destroy_node()

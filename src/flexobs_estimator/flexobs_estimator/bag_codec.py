@@ -74,6 +74,7 @@ class OfflineEstimator:
             raise
         self.node.encoder.wall_clock = False   # EstimatorStatus step_time_ms, latency_ms = 0
         self.node._undecodable = self._undecodable
+        self.node.open_inputs()      # the subscriptions, never spun: their callbacks are fed
         self.sink: list[tuple[str, bytes]] = []
         self.callbacks = {}         # topic -> (callback, takes raw CDR bytes?)
         self.inputs = {}            # topic -> (ros type, rclpy class)

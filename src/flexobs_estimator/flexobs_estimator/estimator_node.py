@@ -132,13 +132,8 @@ class EstimatorNode(Node):
         # per-message overhead is too large at 1500 msg/s); services and timers by the executor
         self.lock = threading.Lock()
         self.pump = SubscriptionPump(self)
-        # taken raw and read by cdr.py (cheaper than building rclpy messages)
-        for kind, mtype, topic, parser, field in (
-                ("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0),
-                ("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0),
-                ("torques", JointState, TORQUE_TOPICS[p["torque_input"]], StampedArrays(3), 2)):
-            self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
-                                          sensor_qos, raw=True)
+        self._sensor_qos = sensor_qos
+        self._inputs_open = False
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(p["diagnostics_period"], self._publish_diagnostics)
         self._lat_window: deque[float] = deque(maxlen=5000)   # since the last diagnostics
@@ -153,8 +148,26 @@ class EstimatorNode(Node):
             f"{info['torque_names']} (warm-up {warm:.1f} s)")
 
     # ------------------------------------------------------------------ inputs
+    def open_inputs(self) -> None:
+        """Subscribe to the three measurement streams (once). Their appearance is what the
+        plant waits for before its clock starts (``wait_for_subscribers``), so a live node
+        opens them in :meth:`start`, after main() has set its real-time priority and frozen
+        its heap: a full GC at FIFO priority once the plant runs would hold a core (and this
+        node's GIL) for ~0.1 s. The offline re-estimation opens them without a pump."""
+        if self._inputs_open:
+            return
+        self._inputs_open = True
+        # taken raw and read by cdr.py (cheaper than building rclpy messages)
+        for kind, mtype, topic, parser, field in (
+                ("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0),
+                ("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0),
+                ("torques", JointState, TORQUE_TOPICS[self.p["torque_input"]], StampedArrays(3), 2)):
+            self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
+                                          self._sensor_qos, raw=True)
+
     def start(self) -> None:
-        """Start taking measurements (the pump thread)."""
+        """Open the inputs and start taking measurements (the pump thread)."""
+        self.open_inputs()
         self.pump.start()
 
     def stop(self) -> None:

@@ -57,6 +57,27 @@ def test_bad_parameter_rejected_naming_it(ctx, name, value):
     assert f"'{name}'" in str(e.value) and e.value.name == name
 
 
+def test_measurement_subscriptions_appear_only_on_start(ctx):
+    """The estimator's measurement subscriptions are what the plant waits for before its clock
+    starts: they exist only after start() (main() calls it once the real-time priority is set
+    and the heap frozen) or open_inputs() (the offline re-estimation)."""
+    node = make(ctx)
+    probe = rclpy.create_node("estimator_start_probe", context=ctx)
+    topics = ("/flexobs/joint_angles", "/flexobs/curvatures", "/flexobs/measured_torques")
+    try:
+        assert not {s.topic_name for s in node.subscriptions} & set(topics)
+        assert all(probe.count_subscribers(t) == 0 for t in topics)
+        node.open_inputs()
+        node.open_inputs()                             # idempotent
+        end = time.monotonic() + 10
+        while any(probe.count_subscribers(t) != 1 for t in topics) and time.monotonic() < end:
+            time.sleep(0.01)
+        assert all(probe.count_subscribers(t) == 1 for t in topics)
+    finally:
+        node.destroy_node()
+        probe.destroy_node()
+
+
 def test_bad_parameter_exits_non_zero_with_its_name():
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
     r = subprocess.run([sys.executable, "-m", "flexobs_estimator.estimator_node", "--ros-args",

@@ -105,8 +105,9 @@ def main(argv=None) -> int:
     _warm_up(plant)
     freeze_startup_heap()   # no full-heap GC pauses while it must stay ahead of the clock
     # external input: the integration of [t_k, t_k+1) starts only when command k arrives, so
-    # the worker is on the closed loop's critical path: SCHED_FIFO one below the node's
-    # threads; reference input (computes `lead` samples ahead): normal scheduler
+    # the worker is on the closed loop's critical path: SCHED_FIFO one above the nodes'
+    # threads (flexobs_ros.realtime.worker_priority); reference input (computes `lead` samples
+    # ahead): normal scheduler
     why = apply_worker_priority(int(cfg.get("realtime_priority", 0)), cfg["input_mode"] == "external")
     if why:
         print(f"flexobs_plant.sim_worker: realtime priority: {why}; normal scheduler", file=sys.stderr,

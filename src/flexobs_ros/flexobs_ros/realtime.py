@@ -65,10 +65,13 @@ def reset_scheduling() -> None:
 def worker_priority(node_priority: int, critical: bool) -> int:
     """Scheduling of a worker process started by a node at ``node_priority``: on the loop's
     critical path (``critical``: e.g. the plant's integrator in closed loop, which computes
-    sample k+1 only once the command answering k arrived) it runs SCHED_FIFO one below the
-    node (its wakeups still preempt the worker, the worker preempts everything normal);
-    otherwise (computing ahead) the normal scheduler.  Returns the priority to use (0 = normal)."""
-    return max(1, node_priority - 1) if critical and node_priority > 0 else 0
+    sample k+1 only once the command answering k arrived) it runs SCHED_FIFO one *above* the
+    nodes, so that no node's thread (nor its DDS threads, FIFO at the nodes' priority too)
+    delays it: at one below, the wall-clock closed loop's plant was late by 5-25 ms on 9-13 %
+    of its samples (seeds 0-3), one above 0 late, max lateness <= 1.7 ms.  The worker blocks
+    on its pipe between samples, so it never starves the nodes.  Otherwise (computing ahead)
+    the normal scheduler.  Returns the priority to use (0 = normal)."""
+    return min(98, node_priority + 1) if critical and node_priority > 0 else 0
 
 
 def apply_worker_priority(node_priority: int, critical: bool) -> str:

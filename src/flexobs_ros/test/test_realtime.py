@@ -62,7 +62,7 @@ def test_reset_on_a_normal_process_is_a_no_op():
 
 def test_worker_priority_only_on_the_critical_path():
     from flexobs_ros.realtime import worker_priority
-    assert worker_priority(40, critical=True) == 39
-    assert worker_priority(1, critical=True) == 1
+    assert worker_priority(40, critical=True) == 41    # above the nodes: nothing delays it
+    assert worker_priority(98, critical=True) == 98
     assert worker_priority(40, critical=False) == 0
     assert worker_priority(0, critical=True) == 0

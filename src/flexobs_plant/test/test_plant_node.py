@@ -150,3 +150,43 @@ def test_wrong_size_command_rejected_node_alive(ctx):
         node.destroy_node()
     assert node.commands_rejected >= 1 and node.commands_accepted >= 1
     assert node.failed is None and node.n_published > n0 > 0   # still publishing
+
+
+def test_external_input_waits_for_the_commander(ctx):
+    """input_mode external + wait_for_subscribers: with the measurement subscribers matched but
+    no command publisher, the clock does not start (a sample before the commander is there
+    would go unanswered); once a commander appears, the plant publishes."""
+    node = make(ctx, input_mode="external", wait_for_subscribers=1, wait_timeout=WAIT_S,
+                duration=0.2)
+    sub = rclpy.create_node("plant_test_meas", context=ctx)
+    be = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
+    got = []
+    sub.create_subscription(JointState, "/flexobs/joint_angles", got.append, be)
+    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", lambda m: None, be)
+    sub.create_subscription(JointState, "/flexobs/measured_torques", lambda m: None, be)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(sub)
+    nodes = [None]
+    node.start()
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3.0:       # subscribers matched within this, commander not
+            ex.spin_once(timeout_sec=0.05)
+        assert node.n_published == 0 and not got and not node.finished.is_set()
+        assert node.pub_angles.get_subscription_count() >= 1
+        pubnode = nodes[0] = rclpy.create_node("plant_test_commander", context=ctx)
+        pubnode.create_publisher(Float64MultiArray, "/flexobs/torque_commands", 10)
+        ex.add_node(pubnode)
+        t0 = time.monotonic()
+        while not node.finished.is_set() and time.monotonic() - t0 < WAIT_S:
+            ex.spin_once(timeout_sec=0.05)
+        assert node.finished.is_set() and node.failed is None
+        assert node.n_published == 101 and got
+    finally:
+        node.stop()
+        ex.shutdown()
+        sub.destroy_node()
+        if nodes[0] is not None:
+            nodes[0].destroy_node()
+        node.destroy_node()

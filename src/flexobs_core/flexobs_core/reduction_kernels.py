@@ -427,6 +427,17 @@ def _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c):
 
 
 @njit_in
+def _link_coeff(Y, l, bG, bP, nboff, nq, nmu, ne):
+    """(k_l, c_l) of link l: its basis size and dense coefficient (see _coeff)."""
+    b0 = nboff[l]
+    nbl = nboff[l + 1] - b0
+    kp = 3 + 2 * nbl + ne
+    c = np.empty((kp, nq + nmu + ne))
+    _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c)
+    return kp, c
+
+
+@njit_in
 def _view(ff, fo, field, off, n, m):
     o = fo[field] + off
     return ff[o:o + n * m].reshape((n, m))
@@ -504,11 +515,7 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
     A1 = np.empty((3, nqq))
     A2 = np.empty((3, nqq))
     for l in range(L):
-        b0 = nboff[l]
-        nbl = nboff[l + 1] - b0
-        kp = 3 + 2 * nbl + ne
-        c = np.empty((kp, r))
-        _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c)
+        kp, c = _link_coeff(Y, l, bG, bP, nboff, nq, nmu, ne)
         if ncol > 0:
             X = np.dot(_view(ff, fo, F_MKW, 3 * off[l, 0], nblk * kp, kp), c)
             B = np.empty((kp, ncol))
@@ -570,16 +577,11 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
 def curvature_rows(Y, bG, bP, ff, fo, fi, io, dims, CK):
     """C_kappa~ = sum_l Ck_l c_l (ns x r) from the state's Y, bG, bP (see evaluate)."""
     L, nq, nmu, ne, ns = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE], dims[D_NS]
-    r = nq + nmu + ne
     nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
     off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
     CK[:, :] = 0.0
     for l in range(L):
-        b0 = nboff[l]
-        nbl = nboff[l + 1] - b0
-        kp = 3 + 2 * nbl + ne
-        c = np.empty((kp, r))
-        _coeff(Y, l, bG, bP, b0, nbl, nq, nmu, ne, c)
+        kp, c = _link_coeff(Y, l, bG, bP, nboff, nq, nmu, ne)
         _add(CK, np.dot(_view(ff, fo, F_CK, off[l, 3], ns, kp), c))
 
 

@@ -538,24 +538,26 @@ class AtomicBag:
 _MCAP_MESSAGE = struct.Struct("<BQHIQQ")  # opcode 0x05, record length, channel, seq, times
 
 
+def _widen(span, ts: int) -> None:
+    """Extend an mcap storage's or chunk's [message_start_time, message_end_time] to ts."""
+    if ts < span.message_start_time:
+        span.message_start_time = ts
+    if ts > span.message_end_time:
+        span.message_end_time = ts
+
+
 def _fast_mcap_write_many(writer: Writer, items, ts: int) -> None:
     """Writer.write + McapWriter.write of rosbags 0.11.9 (no message compression), inlined,
     for each (connection, data) at one log time: the same bytes and chunk boundaries as
     writing them one by one, the chunk buffer written once per chunk."""
     storage = writer.storage
-    if ts < storage.message_start_time:
-        storage.message_start_time = ts
-    if ts > storage.message_end_time:
-        storage.message_end_time = ts
+    _widen(storage, ts)
     stats, counts = storage.channel_stats, writer.counts
     chunk = None
     for conn, data in items:
         if chunk is None:
             chunk = storage.chunk
-            if ts < chunk.message_start_time:
-                chunk.message_start_time = ts
-            if ts > chunk.message_end_time:
-                chunk.message_end_time = ts
+            _widen(chunk, ts)
             bio, msgs = chunk.bio, chunk.msgs
             pos = bio.tell()
             parts = []

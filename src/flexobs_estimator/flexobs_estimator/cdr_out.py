@@ -4,10 +4,10 @@ The live node and re-estimation both publish these bytes (rclpy ``publish(bytes)
 writer takes them as they are), instead of building rclpy message objects and serialising
 them (~0.4 ms a sample for the four messages; this: ~15 us).  Every per-sample output has a
 fixed shape for a given node (names, frame ids, array sizes, filter type), so its bytes are
-laid out once as a template (:class:`Layout`) and only the stamp and the numbers are patched
-per sample, through a float64 view of the buffer (numpy) and ``struct.pack_into``.  A sample
-whose shape differs from the template's (it does not happen with one observer, but costs
-nothing to handle) gets a new template.
+laid out once as a template (:class:`Layout`, from flexobs_ros.cdr_layout) and only the stamp
+and the numbers are patched per sample, through a float64 view of the buffer (numpy) and
+``struct.pack_into``.  A sample whose shape differs from the template's (it does not happen
+with one observer, but costs nothing to handle) gets a new template.
 
 Plain little-endian CDR as rosbags' typestore writes it (``serialize_cdr``): a 4-byte
 encapsulation header ``00 01 00 00``, then the fields, each primitive aligned to its size
@@ -32,79 +32,16 @@ import struct
 
 import numpy as np
 
-_STAMP = struct.Struct("<iI")
+# the generic template machinery lives in flexobs_ros (shared with the plant's encoder);
+# Layout, Template and split_stamp stay importable from here
+from flexobs_ros.cdr_layout import STAMP as _STAMP
+from flexobs_ros.cdr_layout import Layout, Template, split_stamp
+
+__all__ = ["Layout", "OutputEncoder", "Template", "split_stamp"]
+
 _POSE = struct.Struct("<7d")
 # EstimatorStatus from nis to diverged: all 8-byte fields, then the bool (no padding inside)
 _STATUS = struct.Struct("<2d6Q2d?")
-
-
-def split_stamp(stamp_ns: int) -> tuple[int, int]:
-    """(sec, nanosec) of a stamp in ns, as builtin_interfaces/Time (nanosec in [0, 1e9))."""
-    return divmod(int(stamp_ns), 1_000_000_000)
-
-
-class Layout:
-    """Builder of one fixed-shape CDR message: constant fields are written as they are,
-    the variable ones as zeros whose place is returned (byte offset, or float64 index into
-    :attr:`Template.f`)."""
-
-    def __init__(self):
-        self.buf = bytearray(b"\x00\x01\x00\x00")
-
-    def _align(self, size: int) -> None:
-        self.buf += bytes(-(len(self.buf) - 4) % size)
-
-    def _put(self, fmt: str, value) -> int:
-        s = struct.Struct(fmt)
-        self._align(s.size)
-        off = len(self.buf)
-        self.buf += s.pack(value)
-        return off
-
-    def uint32(self, value: int = 0) -> int:
-        return self._put("<I", value)
-
-    def header(self, frame_id: str) -> int:
-        """std_msgs/Header; returns the byte offset of the stamp (int32 sec, uint32 nanosec)."""
-        off = self._put("<i", 0)
-        self._put("<I", 0)
-        self.string(frame_id)
-        return off
-
-    def string(self, text: str) -> None:
-        data = text.encode("utf-8") + b"\0"
-        self._put("<I", len(data))
-        self.buf += data
-
-    def strings(self, items) -> None:
-        self._put("<I", len(items))
-        for s in items:
-            self.string(s)
-
-    def float64s(self, n: int, sequence: bool = True) -> slice:
-        """float64[] (sequence) or float64[n] (fixed array): its slice of the float64 view."""
-        if sequence:
-            self._put("<I", n)
-        if n:
-            self._align(8)
-        i = (len(self.buf) - 4) // 8
-        self.buf += bytes(8 * n)
-        return slice(i, i + n)
-
-    def here(self, size: int) -> int:
-        """Aligned offset of the next field of ``size`` bytes (written by the caller's pack)."""
-        self._align(size)
-        return len(self.buf)
-
-
-class Template:
-    """A finished layout: the buffer, a float64 view of it (index i = bytes 4 + 8 i)."""
-
-    def __init__(self, layout: Layout, key):
-        self.key = key
-        self.buf = buf = layout.buf   # a view is exported below: the buffer cannot grow now
-        n = (len(buf) - 4) // 8
-        self.f = np.frombuffer(memoryview(buf)[4:4 + 8 * n], dtype="<f8")
 
 
 class OutputEncoder:

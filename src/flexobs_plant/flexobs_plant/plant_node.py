@@ -55,6 +55,7 @@ from flexobs_ros.params import ParameterError, Spec, declare_all
 from flexobs_ros.realtime import freeze_startup_heap, set_realtime_priority
 
 from . import sim_worker
+from .cdr_plant import PlantEncoder
 
 SENSOR_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
                         depth=10)
@@ -150,6 +151,9 @@ class PlantNode(Node):
         self.q_names = list(mech.q_names)
         self.p_names = self.q_names + list(mech.u_labels)
         self.period_ns = int(round(1e9 / p["publish_rate"]))
+        # every per-sample message written straight as CDR bytes (cdr_plant.py)
+        self.encoder = PlantEncoder(self.angle_names, self.curv_names, self.torque_names,
+                                    self.mech_name, self.p_names, self.q_names, p["frame_id"])
         self.pub_angles = self.create_publisher(JointState, "/flexobs/joint_angles", SENSOR_QOS)
         self.pub_curv = self.create_publisher(CurvatureArray, "/flexobs/curvatures", SENSOR_QOS)
         self.pub_torque = self.create_publisher(JointState, "/flexobs/measured_torques", SENSOR_QOS)
@@ -375,51 +379,17 @@ class PlantNode(Node):
             k += 1
 
     def _publish(self, s, stamp_ns: int) -> None:
-        sec, nsec = divmod(stamp_ns, 1_000_000_000)
-        ja = JointState()
-        ja.header.stamp.sec, ja.header.stamp.nanosec = sec, nsec
-        ja.name = self.angle_names
-        ja.position = s["angles"].tolist()
-        cu = CurvatureArray()
-        cu.header.stamp = ja.header.stamp
-        cu.header.frame_id = self.mech_name
-        cu.names = self.curv_names
-        cu.curvature = s["curvatures"].tolist()
-        tq = JointState()
-        tq.header.stamp = ja.header.stamp
-        tq.name = self.torque_names
-        tq.effort = s["torques"].tolist()
-        self.pub_angles.publish(ja)
-        self.pub_curv.publish(cu)
-        self.pub_torque.publish(tq)
-        ap = JointState()
-        ap.header.stamp = ja.header.stamp
-        ap.name = self.torque_names
-        ap.effort = s["applied_torques"].tolist()
-        self.pub_applied.publish(ap)
+        # written straight as CDR bytes (cdr_plant.py: templates patched per sample), the same
+        # bytes as rosbags' serialize_cdr of the messages built field by field
+        enc = self.encoder
+        self.pub_angles.publish(enc.joint_angles(s, stamp_ns))
+        self.pub_curv.publish(enc.curvatures(s, stamp_ns))
+        self.pub_torque.publish(enc.measured_torques(s, stamp_ns))
+        self.pub_applied.publish(enc.applied_torques(s, stamp_ns))
         if not self.p["publish_truth"]:
             return
-        nq = len(self.q_names)
-        tr = FlexState()
-        tr.header.stamp = ja.header.stamp
-        tr.header.frame_id = self.p["frame_id"]
-        tr.p_names = self.p_names
-        tr.p = s["x"].tolist()
-        tr.p_dot = s["v"].tolist()
-        tr.q_names = self.q_names
-        tr.q = tr.p[:nq]
-        tr.q_dot = tr.p_dot[:nq]
-        tr.tip_names = ["tip_x", "tip_y"]
-        tr.tip_elastic = s["tip_elastic"].tolist()
-        tr.tip_elastic_velocity = s["tip_elastic_velocity"].tolist()
-        tr.state_dim = 2 * len(self.p_names)   # covariance left empty: this is the truth
-        self.pub_truth.publish(tr)
-        tp = PoseStamped()
-        tp.header = tr.header
-        tp.pose.position.x, tp.pose.position.y = float(s["tip"][0]), float(s["tip"][1])
-        o = tp.pose.orientation
-        o.x, o.y, o.z, o.w = _yaw_quaternion(float(s["x"][nq - 1]))
-        self.pub_tip.publish(tp)
+        self.pub_truth.publish(enc.truth(s, stamp_ns))
+        self.pub_tip.publish(enc.truth_tip_pose(s, stamp_ns))
 
     def summary(self) -> str:
         out = (f"published {self.n_published} samples; {self.n_late} later than one period "

@@ -1,0 +1,189 @@
+"""The plant node's per-sample messages written straight as CDR bytes.
+
+The node publishes these bytes (rclpy ``publish(bytes)``) instead of building rclpy message
+objects per sample, as the estimator does with its outputs (flexobs_estimator.cdr_out).
+Every message of the plant has a fixed shape for a given mechanism (names, frame ids, array
+sizes), so its bytes are laid out once as a template (flexobs_ros.cdr_layout) and only the
+stamp and the numbers are patched per sample; values are copied bit for bit (NaN as they
+are).  A sample whose array sizes differ from the template's (it does not happen with one
+mechanism) gets a new template, so the bytes always follow the arrays as given.  The bytes
+equal rosbags' ``serialize_cdr`` of the messages the node built field by field before, and
+rclpy deserialises them (src/flexobs_plant/test/test_cdr_plant.py).
+
+  /flexobs/joint_angles      JointState      Header(""), name, position = angles
+  /flexobs/curvatures        CurvatureArray  Header(mechanism name), names, curvature
+  /flexobs/measured_torques  JointState      Header(""), name, effort = torques
+  /flexobs/applied_torques   JointState      Header(""), name, effort = applied_torques
+  /flexobs/truth             FlexState       Header(frame_id), p_names, p = x, p_dot = v,
+                                             q_names, q = x[:nq], q_dot = v[:nq],
+                                             tip_names ["tip_x", "tip_y"], tip_elastic,
+                                             tip_elastic_velocity, covariance empty (truth),
+                                             state_dim = 2 len(p_names)
+  /flexobs/truth/tip_pose    PoseStamped     Header(frame_id), position (tip x, tip y, 0),
+                                             orientation = yaw x[nq - 1] about z
+
+(JointState: Header, string[] name, float64[] position, velocity, effort; CurvatureArray:
+Header, string[] names, float64[] curvature; PoseStamped: Header, Point xyz, Quaternion xyzw.)
+"""
+from __future__ import annotations
+
+import math
+import struct
+
+from flexobs_ros.cdr_layout import STAMP, Layout, Template, split_stamp
+
+_POSE = struct.Struct("<7d")
+TIP_NAMES = ("tip_x", "tip_y")
+
+
+class PlantEncoder:
+    """The plant node's per-sample messages as CDR bytes, one method per topic.
+
+    ``s``: one sample dict of the simulation worker (numpy float64 arrays ``angles``,
+    ``curvatures``, ``torques``, ``applied_torques``, ``x``, ``v``, ``tip``, ``tip_elastic``,
+    ``tip_elastic_velocity``); ``stamp_ns``: its stamp [ns].  Each method returns ``bytes``
+    (what rclpy's ``Publisher.publish`` takes raw)."""
+
+    def __init__(self, angle_names, curv_names, torque_names, mech_name: str, p_names,
+                 q_names, frame_id: str):
+        self.angle_names = list(angle_names)
+        self.curv_names = list(curv_names)
+        self.torque_names = list(torque_names)
+        self.mech_name = mech_name
+        self.p_names = list(p_names)
+        self.q_names = list(q_names)
+        self.nq = len(self.q_names)
+        self.frame_id = frame_id
+        self.state_dim = 2 * len(self.p_names)
+        # built once here for the sizes the names imply (patched per sample from then on)
+        na, nc, nt, r = (len(self.angle_names), len(self.curv_names), len(self.torque_names),
+                         len(self.p_names))
+        self._t: dict[str, Template] = {}
+        self._get("angles", na, self._build_angles)
+        self._get("curv", nc, self._build_curv)
+        self._get("torques", nt, self._build_effort)
+        self._get("applied", nt, self._build_effort)
+        nt2 = len(TIP_NAMES)                          # tip_elastic(_velocity): x, y
+        self._get("truth", (r, r, nt2, nt2), self._build_truth)
+        self._get("tip", None, self._build_tip)
+
+    def _get(self, kind: str, key, build) -> Template:
+        t = self._t.get(kind)
+        if t is None or t.key != key:
+            t = self._t[kind] = build(key)
+        return t
+
+    @staticmethod
+    def _finish(t: Template, stamp_ns: int) -> bytes:
+        STAMP.pack_into(t.buf, 4, *split_stamp(stamp_ns))
+        return bytes(t.buf)
+
+    # -------------------------------------------------------------- sensor_msgs/JointState
+    def _build_angles(self, n: int) -> Template:
+        lay = Layout()
+        lay.header("")
+        lay.strings(self.angle_names)
+        pos = lay.float64s(n)
+        lay.float64s(0)                               # velocity
+        lay.float64s(0)                               # effort
+        t = Template(lay, n)
+        t.sl = pos
+        return t
+
+    def _build_effort(self, n: int) -> Template:
+        lay = Layout()
+        lay.header("")
+        lay.strings(self.torque_names)
+        lay.float64s(0)                               # position
+        lay.float64s(0)                               # velocity
+        eff = lay.float64s(n)
+        t = Template(lay, n)
+        t.sl = eff
+        return t
+
+    def joint_angles(self, s: dict, stamp_ns: int) -> bytes:
+        """/flexobs/joint_angles: the measured angles (position)."""
+        a = s["angles"]
+        t = self._get("angles", a.size, self._build_angles)
+        t.f[t.sl] = a
+        return self._finish(t, stamp_ns)
+
+    def measured_torques(self, s: dict, stamp_ns: int) -> bytes:
+        """/flexobs/measured_torques: the measured torques (effort)."""
+        a = s["torques"]
+        t = self._get("torques", a.size, self._build_effort)
+        t.f[t.sl] = a
+        return self._finish(t, stamp_ns)
+
+    def applied_torques(self, s: dict, stamp_ns: int) -> bytes:
+        """/flexobs/applied_torques: the torques applied over the next interval (effort)."""
+        a = s["applied_torques"]
+        t = self._get("applied", a.size, self._build_effort)
+        t.f[t.sl] = a
+        return self._finish(t, stamp_ns)
+
+    # ------------------------------------------------------- flexobs_msgs/CurvatureArray
+    def _build_curv(self, n: int) -> Template:
+        lay = Layout()
+        lay.header(self.mech_name)
+        lay.strings(self.curv_names)
+        curv = lay.float64s(n)
+        t = Template(lay, n)
+        t.sl = curv
+        return t
+
+    def curvatures(self, s: dict, stamp_ns: int) -> bytes:
+        """/flexobs/curvatures: the measured curvatures."""
+        a = s["curvatures"]
+        t = self._get("curv", a.size, self._build_curv)
+        t.f[t.sl] = a
+        return self._finish(t, stamp_ns)
+
+    # -------------------------------------------------------------- flexobs_msgs/FlexState
+    def _build_truth(self, key) -> Template:
+        n_x, n_v, n_te, n_tv = key
+        lay = Layout()
+        lay.header(self.frame_id)
+        lay.strings(self.p_names)
+        sl = [lay.float64s(n_x), lay.float64s(n_v)]
+        lay.strings(self.q_names)
+        sl += [lay.float64s(min(self.nq, n_x)), lay.float64s(min(self.nq, n_v))]
+        lay.strings(TIP_NAMES)
+        sl += [lay.float64s(n_te), lay.float64s(n_tv)]
+        lay.float64s(0)                               # covariance: none, this is the truth
+        lay.uint32(self.state_dim)
+        t = Template(lay, key)
+        t.slices = sl
+        return t
+
+    def truth(self, s: dict, stamp_ns: int) -> bytes:
+        """/flexobs/truth: the simulator's ground truth (no covariance)."""
+        x, v, te, tv = s["x"], s["v"], s["tip_elastic"], s["tip_elastic_velocity"]
+        t = self._get("truth", (x.size, v.size, te.size, tv.size), self._build_truth)
+        f, (sp, spd, sq, sqd, ste, stv), nq = t.f, t.slices, self.nq
+        f[sp] = x
+        f[spd] = v
+        f[sq] = x[:nq]
+        f[sqd] = v[:nq]
+        f[ste] = te
+        f[stv] = tv
+        return self._finish(t, stamp_ns)
+
+    # ------------------------------------------------------------ geometry_msgs/PoseStamped
+    def _build_tip(self, key) -> Template:
+        lay = Layout()
+        lay.header(self.frame_id)
+        pose = lay.here(8)
+        lay.float64s(7, sequence=False)               # position xyz, orientation xyzw
+        t = Template(lay, key)
+        t.pose = pose
+        return t
+
+    def truth_tip_pose(self, s: dict, stamp_ns: int) -> bytes:
+        """/flexobs/truth/tip_pose: the true tip position (z = 0), yaw = last joint angle."""
+        t = self._get("tip", None, self._build_tip)
+        tip = s["tip"]
+        half = 0.5 * float(s["x"][self.nq - 1])
+        _POSE.pack_into(t.buf, t.pose, float(tip[0]), float(tip[1]), 0.0,
+                        0.0, 0.0, math.sin(half), math.cos(half))
+        return self._finish(t, stamp_ns)

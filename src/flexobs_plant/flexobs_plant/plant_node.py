@@ -33,7 +33,6 @@ sample in lock-step (counted as ``unmatched``).
 """
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import threading
@@ -122,10 +121,6 @@ def command_stamp(msg) -> int | None:
         return int(dims[0].label[len(STAMP_LABEL):])
     except ValueError:
         return None
-
-
-def _yaw_quaternion(yaw: float):
-    return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
 
 
 class PlantNode(Node):

@@ -45,6 +45,20 @@ def test_bad_arguments_exit_2(tmp_path):
     assert r.returncode == 2 and "--motion" in r.stderr
     r = _run(["--realtime-priority", "99"], tmp_path, 120)
     assert r.returncode == 2 and "--realtime-priority" in r.stderr
+    r = _run(["--payload-factor", "-0.5"], tmp_path, 120)
+    assert r.returncode == 2 and "--payload-factor" in r.stderr
+
+
+def test_offline_payload_mismatch_changes_only_the_plant(tmp_path):
+    """--payload-factor: the truth's payload only (the controller and observer keep the nominal
+    model): the open loop, which feeds the nominal computed torques, misses the path by far
+    more than with the nominal payload (0.341 mm)."""
+    r = _run(["--offline", "--motion", "1.0", "--settle", "0.5", "--payload-factor", "1.2"],
+             tmp_path, 600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout)
+    assert res["open_loop"]["tip_tracking_rms_m"] > 5e-3
+    assert res["closed_loop"]["tip_tracking_rms_m"] < res["open_loop"]["tip_tracking_rms_m"]
 
 
 @pytest.mark.slow

@@ -150,6 +150,7 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
                  "-p", f"pacing:={'lockstep' if lockstep else 'wallclock'}",
                  "-p", f"motion_duration:={float(a.motion)}", "-p", f"duration:={float(dur)}",
                  "-p", f"seed:={int(a.seed)}", "-p", "end_mode:=hold",
+                 *(["-p", f"payload_factor:={float(a.payload_factor)}"] if a.payload_factor is not None else []),
                  "-p", "wait_for_subscribers:=2", "-p", f"wait_timeout:={float(a.startup_timeout)}"]
     ctl_cmd = [py, "-m", "flexobs_controller.controller_node", "--ros-args",
                "--params-file", str(a.controller_params), "-p", f"motion_duration:={float(a.motion)}",
@@ -273,13 +274,14 @@ def run_offline(a) -> dict:
     ccfg = dataclasses.replace(ecfg, torque_input=a.torque_input)
     obs = make_core_observer(ccfg)
     ctl = TrackingController(model, ref, gains, observer=make_core_observer(ccfg), modal_model=obs.model)
-    closed = closed_loop_run(ctl, obs, FullModel(cp.get("mechanism") or None), a.motion, settle=a.settle,
+    pf = 1.0 if a.payload_factor is None else a.payload_factor   # the truth's; the models stay nominal
+    closed = closed_loop_run(ctl, obs, FullModel(cp.get("mechanism") or None, payload_factor=pf), a.motion, settle=a.settle,
                              seed=a.seed, delay=a.delay, torque_input=a.torque_input)
     out = {"closed_loop": _offline_result(closed, commands=len(closed["t"]), saturated=ctl.n_saturated,
                                           estimate_tip_elastic_rms_error_m=_est_error(closed)),
            "delay_samples": a.delay}
     if not a.closed_only:
-        open_ = closed_loop_run(None, make_core_observer(ecfg), FullModel(cp.get("mechanism") or None),
+        open_ = closed_loop_run(None, make_core_observer(ecfg), FullModel(cp.get("mechanism") or None, payload_factor=pf),
                                 a.motion, settle=a.settle, seed=a.seed, closed=False, ref=ref)
         out["open_loop"] = _offline_result(open_)
     else:
@@ -380,6 +382,10 @@ def main(argv=None) -> int:
                     "keeps up)")
     ap.add_argument("--lockstep-stale-timeout", type=float, default=0.5,
                     help="lockstep: the controller's stale_timeout [s] (default 0.5)")
+    ap.add_argument("--payload-factor", type=float, default=None,
+                    help="payload mass factor of the plant (the truth) only: the controller's and "
+                    "the estimator's models stay nominal (model mismatch; default: the plant "
+                    "parameter file's, 1)")
     ap.add_argument("--torque-input", choices=("applied", "measured"), default="applied",
                     help="torques fed to the closed loop's estimator: 'applied' (the plant's applied "
                     "torques = the commands, default) or 'measured' (the torque sensors, the paper's)")
@@ -398,6 +404,8 @@ def main(argv=None) -> int:
         ap.error("--motion must be in [0.1, 60] s")
     if not (0 <= a.settle <= 60):
         ap.error("--settle must be in [0, 60] s")
+    if a.payload_factor is not None and not (math.isfinite(a.payload_factor) and 0 <= a.payload_factor <= 100):
+        ap.error("--payload-factor must be in [0, 100]")
     if a.log_dir is None:
         base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
         a.log_dir = base / "demo" / time.strftime("closed-loop-%Y%m%d-%H%M%S")

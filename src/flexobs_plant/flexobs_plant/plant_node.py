@@ -171,6 +171,7 @@ class PlantNode(Node):
             raise ParameterError("pacing", "'lockstep' needs input_mode 'external'")
         self._awaiting: int | None = None     # lockstep: stamp whose answer is awaited
         self._answered = threading.Event()
+        self._await_lock = threading.Lock()
         self._fresh = False
         self.failed: Exception | None = None
         self.finished = threading.Event()
@@ -197,13 +198,14 @@ class PlantNode(Node):
             return
         if self.lockstep:
             stamp = command_stamp(msg)
-            if stamp is None or stamp != self._awaiting:
-                self.commands_unmatched += 1
-                return
-            self._command = np.array(msg.data, float)
-            self._awaiting = None
-            self.commands_accepted += 1
-            self._answered.set()
+            with self._await_lock:   # against the loop's timeout: an answer is taken or missed
+                if stamp is None or stamp != self._awaiting:
+                    self.commands_unmatched += 1
+                    return
+                self._command = np.array(msg.data, float)
+                self._awaiting = None
+                self.commands_accepted += 1
+                self._answered.set()
             return
         self._command = np.array(msg.data, float)   # latched at the next sample
         self._fresh = True
@@ -369,8 +371,10 @@ class PlantNode(Node):
                 self.get_logger().info(f"duration {self.p['duration']:g} s reached")
                 break
             if not self._answered.wait(timeout):
-                self._awaiting = None
-                self.commands_missed += 1   # hold the last command
+                with self._await_lock:
+                    if not self._answered.is_set():   # no answer came in the meantime
+                        self._awaiting = None
+                        self.commands_missed += 1     # hold the last command
             k += 1
 
     def _publish(self, s, stamp_ns: int) -> None:

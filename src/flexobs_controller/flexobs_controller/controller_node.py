@@ -45,7 +45,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayou
 
 from flexobs_msgs.msg import FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
-from flexobs_ros.realtime import freeze_startup_heap, set_realtime_priority
+from flexobs_ros.realtime import go_realtime
 
 IN_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
 CMD_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
@@ -429,10 +429,7 @@ def main(args=None) -> int:
     rc = 0
     try:
         node = ControllerNode()
-        why = set_realtime_priority(node.p["realtime_priority"])
-        if why:
-            node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
-        freeze_startup_heap()   # no full-heap GC pauses in the command path (flexobs_ros.realtime)
+        go_realtime(node)   # priority + frozen heap, before start() (flexobs_ros.realtime)
         node.start()            # only now the command publisher: the plant's start signal
         rclpy.spin(node)
     except ParameterError as e:

@@ -36,7 +36,7 @@ from std_srvs.srv import Trigger
 from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
-from flexobs_ros.realtime import freeze_startup_heap, set_realtime_priority
+from flexobs_ros.realtime import go_realtime
 
 from .cdr import CdrError, StampedArrays
 from .cdr_out import OutputEncoder
@@ -298,10 +298,7 @@ def main(args=None) -> int:
     rc = 0
     try:
         node = EstimatorNode()
-        why = set_realtime_priority(node.p["realtime_priority"])
-        if why:
-            node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
-        freeze_startup_heap()   # no full-heap GC pauses in the sample path (flexobs_ros.realtime)
+        go_realtime(node)   # priority + frozen heap, before start() (flexobs_ros.realtime)
         node.start()
         while rclpy.ok() and node.pump.thread.is_alive():
             rclpy.spin_once(node, timeout_sec=0.2)

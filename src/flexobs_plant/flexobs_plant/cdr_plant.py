@@ -90,6 +90,12 @@ class PlantEncoder:
         t.sl = pos
         return t
 
+    def _array(self, kind: str, a, build, stamp_ns: int) -> bytes:
+        """A message whose only number field is the array ``a`` (template ``kind``)."""
+        t = self._get(kind, a.size, build)
+        t.f[t.sl] = a
+        return self._finish(t, stamp_ns)
+
     def _build_effort(self, n: int) -> Template:
         lay = Layout()
         lay.header("")
@@ -103,24 +109,15 @@ class PlantEncoder:
 
     def joint_angles(self, s: dict, stamp_ns: int) -> bytes:
         """/flexobs/joint_angles: the measured angles (position)."""
-        a = s["angles"]
-        t = self._get("angles", a.size, self._build_angles)
-        t.f[t.sl] = a
-        return self._finish(t, stamp_ns)
+        return self._array("angles", s["angles"], self._build_angles, stamp_ns)
 
     def measured_torques(self, s: dict, stamp_ns: int) -> bytes:
         """/flexobs/measured_torques: the measured torques (effort)."""
-        a = s["torques"]
-        t = self._get("torques", a.size, self._build_effort)
-        t.f[t.sl] = a
-        return self._finish(t, stamp_ns)
+        return self._array("torques", s["torques"], self._build_effort, stamp_ns)
 
     def applied_torques(self, s: dict, stamp_ns: int) -> bytes:
         """/flexobs/applied_torques: the torques applied over the next interval (effort)."""
-        a = s["applied_torques"]
-        t = self._get("applied", a.size, self._build_effort)
-        t.f[t.sl] = a
-        return self._finish(t, stamp_ns)
+        return self._array("applied", s["applied_torques"], self._build_effort, stamp_ns)
 
     # ------------------------------------------------------- flexobs_msgs/CurvatureArray
     def _build_curv(self, n: int) -> Template:
@@ -134,10 +131,7 @@ class PlantEncoder:
 
     def curvatures(self, s: dict, stamp_ns: int) -> bytes:
         """/flexobs/curvatures: the measured curvatures."""
-        a = s["curvatures"]
-        t = self._get("curv", a.size, self._build_curv)
-        t.f[t.sl] = a
-        return self._finish(t, stamp_ns)
+        return self._array("curv", s["curvatures"], self._build_curv, stamp_ns)
 
     # -------------------------------------------------------------- flexobs_msgs/FlexState
     def _build_truth(self, key) -> Template:

@@ -51,7 +51,7 @@ from std_msgs.msg import Float64MultiArray
 
 from flexobs_msgs.msg import CurvatureArray, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
-from flexobs_ros.realtime import freeze_startup_heap, set_realtime_priority
+from flexobs_ros.realtime import go_realtime
 
 from . import sim_worker
 from .cdr_plant import PlantEncoder
@@ -407,10 +407,7 @@ def main(args=None) -> int:
     rc = 0
     try:
         node = PlantNode()
-        why = set_realtime_priority(node.p["realtime_priority"])
-        if why:
-            node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
-        freeze_startup_heap()   # no full-heap GC pauses in the sample path (flexobs_ros.realtime)
+        go_realtime(node)   # priority + frozen heap, before start() (flexobs_ros.realtime)
         node.start()
         # spin until Ctrl-C / external shutdown, or the loop thread is done
         while rclpy.ok() and not node.finished.is_set():

@@ -21,6 +21,19 @@ def freeze_startup_heap() -> int:
     return gc.get_freeze_count()
 
 
+def go_realtime(node) -> None:
+    """What every 500 Hz node's main() does between building the node and ``node.start()``:
+    SCHED_FIFO at the node's ``realtime_priority`` parameter (a warning on the node's logger,
+    and the normal scheduler, without the privilege), then :func:`freeze_startup_heap`.  Before
+    ``start()``, because start() creates what tells the other nodes this one is ready (the
+    estimator's subscriptions, the controller's command publisher, the plant's clock): the
+    full collection at FIFO priority would otherwise hold a core while the loop runs."""
+    why = set_realtime_priority(node.p["realtime_priority"])
+    if why:
+        node.get_logger().warning(f"realtime_priority: {why}; running on the normal scheduler")
+    freeze_startup_heap()   # no full-heap GC pauses in the sample path
+
+
 def set_realtime_priority(priority: int) -> str:
     """Run every thread of this process under SCHED_FIFO at ``priority`` (1-98; 0 = leave the
     normal scheduler); threads created afterwards inherit it.  The 500 Hz threads block on

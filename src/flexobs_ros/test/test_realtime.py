@@ -24,6 +24,25 @@ def test_freeze_moves_the_startup_heap_out_of_the_collector():
         gc.unfreeze()
 
 
+def test_go_realtime_sets_the_priority_parameter_then_freezes():
+    """go_realtime(node): the node's realtime_priority (a bad one: the warning on the node's
+    logger, normal scheduler), then the heap frozen."""
+    import gc
+    from types import SimpleNamespace
+
+    from flexobs_ros.realtime import go_realtime
+    warnings = []
+    logger = SimpleNamespace(warning=warnings.append)
+    try:
+        go_realtime(SimpleNamespace(p={"realtime_priority": 0}, get_logger=lambda: logger))
+        assert warnings == [] and gc.get_freeze_count() > 1000
+        gc.unfreeze()
+        go_realtime(SimpleNamespace(p={"realtime_priority": 99}, get_logger=lambda: logger))
+        assert len(warnings) == 1 and "normal scheduler" in warnings[0] and "1..98" in warnings[0]
+    finally:
+        gc.unfreeze()
+
+
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux only")
 def test_every_thread_and_later_threads_get_fifo_and_workers_can_reset():
     """In a child process (not to change the test runner): threads started before and after

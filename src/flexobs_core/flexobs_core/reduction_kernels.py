@@ -226,6 +226,8 @@ def closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv):
     r = np.empty(nz)
     dmax = 0.0
     for k in range(nq):
+        if not math.isfinite(q[k]):
+            return NOT_CONVERGED      # and the warm start stays as it was
         dmax = max(dmax, abs(q[k] - ql[k]))
     nsub = max(1, int(math.ceil(dmax / 0.2)))
     q0 = ql.copy()
@@ -251,8 +253,8 @@ def closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv):
             for i in range(nz):
                 z[i] -= r[i]
         if not conv:
-            if _residual(z, qk, tl, tp, ts, tg, const, drv, ref, npair, nq, r) >= 1e-9:
-                return NOT_CONVERGED
+            if not _residual(z, qk, tl, tp, ts, tg, const, drv, ref, npair, nq, r) < 1e-9:
+                return NOT_CONVERGED  # (NaN included)
         _jacobian(z, tl, tp, ts, tg, J0, LU)
         lu_factor(LU, piv)
         for i in range(nz):

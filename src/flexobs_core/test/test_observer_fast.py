@@ -255,3 +255,21 @@ def test_nonfinite_prediction_diverges_on_both_paths(pair):
             o.predict(2e-3, np.array([0.1, 0.2, 0.3]))
         assert o.ekf.diverged and o.ekf.n_predict == n0
         np.testing.assert_array_equal(o.ekf.x, x0)
+
+
+def test_nonfinite_configuration_is_refused_and_leaves_the_warm_start(pair):
+    """A NaN configuration (a state written past the EKF's checks) makes estimate() raise, and
+    the loop-closure warm start shared by the kernels is left as it was: the next finite state
+    estimates as before."""
+    from flexobs_core.reduction import ReductionError
+    _, nb = _twins(pair)
+    e0 = nb.estimate()
+    st0 = nb._nb[0].copy()
+    x = nb.ekf._x
+    nb.ekf._x = x.copy()
+    nb.ekf._x[1] = np.nan
+    with pytest.raises(ReductionError, match="loop closure"):
+        nb.estimate()
+    np.testing.assert_array_equal(nb._nb[0], st0)
+    nb.ekf._x = x
+    np.testing.assert_allclose(nb.estimate()["tip_position"], e0["tip_position"], rtol=0, atol=1e-12)

@@ -11,9 +11,9 @@ samples therefore give the same estimates as the live node; the only fields that
 wall-clock ones (EstimatorStatus.step_time_ms and latency_ms), written as 0 offline so that
 re-estimation is deterministic (byte-identical output for the same input).
 
-Per sample, besides the estimator core (~0.1-0.2 ms with the numba kernels): ~0.06-0.08 ms
-for reading (zstd chunks), parsing, encoding the four outputs and writing them
-(bench/bench_bags.py).
+Per sample, besides the estimator core (~0.12 ms with the numba kernels): ~0.06 ms for
+reading (zstd chunks, the next one decompressed in a helper thread meanwhile), parsing,
+encoding the four outputs and writing them (bench/bench_bags.py: ~11.5x real time).
 
 Each output is logged at the log time of the input message that completed its sample (the
 moment the live node could have produced it), so the output bag lines up with the input.

@@ -47,6 +47,8 @@ def test_bad_arguments_exit_2(tmp_path):
     assert r.returncode == 2 and "--realtime-priority" in r.stderr
     r = _run(["--payload-factor", "-0.5"], tmp_path, 120)
     assert r.returncode == 2 and "--payload-factor" in r.stderr
+    r = _run(["--run-in", "-1"], tmp_path, 120)
+    assert r.returncode == 2 and "--run-in" in r.stderr
 
 
 def test_offline_payload_mismatch_changes_only_the_plant(tmp_path):
@@ -89,3 +91,30 @@ def test_live_closed_loop_over_ros(tmp_path):
     assert c["tip_tracking_rms_m"] < res["open_loop"]["tip_tracking_rms_m"]
     assert c["tip_residual_vibration_rms_m"] <= 0.5 * res["open_loop"]["tip_residual_vibration_rms_m"]
     print(json.dumps({k: {m: res[k][m] for m in KEYS} for k in ("open_loop", "closed_loop")}))
+
+
+def test_analyse_starts_the_metrics_after_the_run_in():
+    """analyse(run_in=...): the run-in's samples (at rest) only give run_in_max_motion_m; the
+    path is compared from the motion's start, t = stamp - first stamp - run_in."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from flexobs_controller.closed_loop_demo import analyse
+    from flexobs_core.full_model import FullModel
+    from flexobs_core.trajectory import ReferenceMotion
+
+    ref = ReferenceMotion(FullModel(), duration=1.0)
+    s0, dt = 10**18, 2_000_000
+    truth, tip = {}, {}
+    for k in range(50 + 501):                       # 0.1 s at rest, then 1 s along the path
+        t = max(0.0, (k - 50) * 2e-3)
+        truth[s0 + k * dt] = ([0.0] * 3, [0.0, 0.0])
+        tip[s0 + k * dt] = tuple(ref.tip(t) + (1e-4 if k >= 50 else 0.0))  # 0.1 mm off the path
+    rec = SimpleNamespace(truth=truth, tip=tip, est={})
+    out = analyse(rec, ref, window=0.5, run_in=0.1)
+    assert out["samples"] == 501 and out["run_in_max_motion_m"] == 0.0
+    assert abs(out["tip_tracking_rms_m"] - np.sqrt(2) * 1e-4) < 1e-9
+    assert abs(out["duration_s"] - 1.0) < 1e-9
+    shifted = analyse(rec, ref, window=0.5)         # without the run-in: 0.1 s behind the path
+    assert shifted["tip_tracking_rms_m"] > 10 * out["tip_tracking_rms_m"]

@@ -100,12 +100,14 @@
     nominal_ff: true
     # add the estimator's own (noise-free) error along the plan to the target
     nominal_estimate: false
-    # estimates older than this [s] stop the commands (NaN) [range 0.001 .. 60]
+    # no usable estimate for this long [s] stops the commands (NaN); until then the plant holds
+    # the last one [range 0.001 .. 60]
     stale_timeout: 0.05
     # period of the staleness check and of the NaN commands while stale [s] [range 0.001 .. 10]
     watchdog_period: 0.01
-    # an estimate whose stamp is older than this on arrival (node clock) is not used: the loop
-    # cannot be compensated for more [s]; 0 = off [range 0 .. 60]
+    # an estimate whose stamp is older than this on arrival (node clock) is not used (no command:
+    # the plant holds the last one; stale_timeout without a usable one stops the commands): the
+    # loop cannot be compensated for more [s]; 0 = off [range 0 .. 60]
     max_estimate_age: 0.02
     # latency compensation never assumes more than this many samples [range 1 .. 1000]
     max_latency_samples: 10

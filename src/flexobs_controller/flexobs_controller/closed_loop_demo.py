@@ -97,6 +97,8 @@ class Recorder:
         from rclpy.serialization import deserialize_message
         from std_msgs.msg import Float64MultiArray
 
+        from flexobs_plant.plant_node import command_stamp
+
         def ns(h):
             return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
         dec = {t: [deserialize_message(b, self._types[t]) for b in self.raw[t]] for t in self.TOPICS}
@@ -104,18 +106,30 @@ class Recorder:
         self.tip = {ns(m.header): (m.pose.position.x, m.pose.position.y) for m in dec["/flexobs/truth/tip_pose"]}
         self.est = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec["/flexobs/state"]}
         msgs = [(t, deserialize_message(b, Float64MultiArray)) for t, b in self.cmds]
-        # (time, data, answers a sample: labelled with its stamp; watchdog NaN are not)
-        self.commands = [(t, list(m.data), bool(m.layout.dim) and m.layout.dim[0].label.startswith("stamp_ns="))
-                         for t, m in msgs]
+        # (time, data, the stamp of the sample it answers: from its label; None for the
+        # watchdog's NaN, which answer no sample)
+        self.commands = [(t, list(m.data), command_stamp(m)) for t, m in msgs]
 
 
-def analyse(rec: Recorder, ref, window: float = 1.0) -> dict:
-    """Metrics of one run from the truth, against the path (t = stamp - first stamp)."""
+def analyse(rec: Recorder, ref, window: float = 1.0, run_in: float = 0.0) -> dict:
+    """Metrics of one run from the truth, against the path (t = stamp - first stamp - run_in;
+    the run-in's samples, at rest before the motion, are only checked: ``run_in_max_motion_m``,
+    how far the tip moved from its start)."""
     from flexobs_core.control import tracking_metrics
     stamps = sorted(set(rec.truth) & set(rec.tip))
     if len(stamps) < 10:
         return {"samples": len(stamps)}
     s0 = stamps[0]
+    extra = {}
+    if run_in > 0:
+        before = [s for s in stamps if (s - s0) * 1e-9 < run_in - 1e-6]
+        start = np.array(rec.tip[s0])
+        extra["run_in_max_motion_m"] = float(max(np.linalg.norm(np.array(rec.tip[s]) - start)
+                                                 for s in before)) if before else 0.0
+        stamps = stamps[len(before):]
+        s0 += int(round(run_in * 1e9))
+        if len(stamps) < 10:
+            return {"samples": len(stamps), **extra}
     t = np.array([(s - s0) * 1e-9 for s in stamps])
     tip = np.array([rec.tip[s] for s in stamps])
     el = np.array([rec.truth[s][1] for s in stamps])
@@ -123,7 +137,7 @@ def analyse(rec: Recorder, ref, window: float = 1.0) -> dict:
     out = tracking_metrics(t, tip, path, el, window=window)
     est = [s for s in stamps if s in rec.est]
     out.update({"samples": len(stamps), "samples_estimated": len(est),
-                "duration_s": float(t[-1])})
+                "duration_s": float(t[-1]), **extra})
     if est:
         e = np.array([np.array(rec.est[s][1]) - np.array(rec.truth[s][1]) for s in est])
         out["estimate_tip_elastic_rms_error_m"] = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
@@ -138,7 +152,10 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
     from rclpy.signals import SignalHandlerOptions
 
     py = sys.executable
-    dur = a.motion + a.settle
+    # closed loop in wall-clock time: the motion starts run_in after the first estimate (the
+    # controller's start_delay), the plant's clock runs that much longer, the metrics start there
+    run_in = a.run_in if closed and a.pacing == "wallclock" else 0.0
+    dur = run_in + a.motion + a.settle
     # the controller needs no covariance: 400 doubles less to serialise per sample, for
     # the estimator and the controller (the closed loop is on the critical path)
     est_params = a.closed_estimator_params if closed else a.estimator_params
@@ -154,7 +171,7 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
                  "-p", "wait_for_subscribers:=2", "-p", f"wait_timeout:={float(a.startup_timeout)}"]
     ctl_cmd = [py, "-m", "flexobs_controller.controller_node", "--ros-args",
                "--params-file", str(a.controller_params), "-p", f"motion_duration:={float(a.motion)}",
-               "-p", f"nominal_settle:={float(a.settle)}",
+               "-p", f"nominal_settle:={float(a.settle)}", "-p", f"start_delay:={float(run_in)}",
                "-p", f"estimator_params_file:={est_params}"]
     rt = ["-p", f"realtime_priority:={int(a.realtime_priority)}"]   # every node, both runs
     est_cmd, plant_cmd, ctl_cmd = est_cmd + rt, plant_cmd + rt, ctl_cmd + rt
@@ -219,12 +236,18 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
     from flexobs_core.trajectory import ReferenceMotion
     ref = ReferenceMotion(FullModel(), duration=a.motion)
     rec.decode()
-    res = analyse(rec, ref, window=min(1.0, a.settle) if a.settle > 0 else 1.0)
+    res = analyse(rec, ref, window=min(1.0, a.settle) if a.settle > 0 else 1.0, run_in=run_in)
+    if run_in > 0:
+        res["run_in_s"] = run_in
     if closed:
-        c = [x for x in rec.commands if x[2]]      # the commands answering an estimate
+        # the commands answering an estimate, from the motion's start (before it, in the
+        # run-in, the controller answers with NaN: nothing to command yet)
+        start = (min(rec.truth) + int(round(run_in * 1e9))) if rec.truth else 0
+        c = [x for x in rec.commands if x[2] is not None and x[2] >= start]
         res["commands"] = len(c)
         res["nan_commands"] = sum(1 for _, d, _ in c if not all(math.isfinite(x) for x in d))
-        res["watchdog_nan_commands"] = len(rec.commands) - len(c)   # includes the stop after the run
+        # includes the stop after the run
+        res["watchdog_nan_commands"] = sum(1 for x in rec.commands if x[2] is None)
         res["plant_summary"] = _node_summary(procs["plant"].text(), "published ")
         if not c or res["nan_commands"] > 0.05 * len(c):
             errors.append(f"{name}: the loop did not keep real time: {res['nan_commands']} of {len(c)} "
@@ -380,6 +403,10 @@ def main(argv=None) -> int:
                     "answering each sample; deterministic, = --offline --delay 1, not real time) or "
                     "'wallclock' (500 Hz real time, newest command latched; needs a machine that "
                     "keeps up)")
+    ap.add_argument("--run-in", type=float, default=0.1,
+                    help="pacing wallclock: the closed loop holds the mechanism at rest this long "
+                    "[s] before the motion (the controller's start_delay; the loop's start-up "
+                    "hiccups fall there), metrics from the motion's start (default 0.1; 0 = off)")
     ap.add_argument("--lockstep-stale-timeout", type=float, default=0.5,
                     help="lockstep: the controller's stale_timeout [s] (default 0.5)")
     ap.add_argument("--payload-factor", type=float, default=None,
@@ -404,6 +431,8 @@ def main(argv=None) -> int:
         ap.error("--motion must be in [0.1, 60] s")
     if not (0 <= a.settle <= 60):
         ap.error("--settle must be in [0, 60] s")
+    if not (math.isfinite(a.run_in) and 0 <= a.run_in <= 10):
+        ap.error("--run-in must be in [0, 10] s")
     if a.payload_factor is not None and not (math.isfinite(a.payload_factor) and 0 <= a.payload_factor <= 100):
         ap.error("--payload-factor must be in [0, 100]")
     if a.log_dir is None:

@@ -144,13 +144,14 @@ def _specs():
              "(rigid torques of the joint shift)"),
         Spec("nominal_estimate", bool(g.nominal_estimate), "add the estimator's own (noise-free) error "
              "along the plan to the target"),
-        Spec("stale_timeout", 0.05, "estimates older than this [s] stop the commands (NaN)",
-             1e-3, 60.0),
+        Spec("stale_timeout", 0.05, "no usable estimate for this long [s] stops the commands "
+             "(NaN); until then the plant holds the last one", 1e-3, 60.0),
         Spec("watchdog_period", 0.01, "period of the staleness check and of the NaN commands "
              "while stale [s]", 1e-3, 10.0),
         Spec("max_estimate_age", 0.02, "an estimate whose stamp is older than this on arrival "
-             "(node clock) is not used: the loop cannot be compensated for more [s]; 0 = off",
-             0.0, 60.0),
+             "(node clock) is not used (no command: the plant holds the last one; stale_timeout "
+             "without a usable one stops the commands): the loop cannot be compensated for more "
+             "[s]; 0 = off", 0.0, 60.0),
         Spec("fixed_latency_samples", 0, "compensate exactly this many samples of latency instead of "
              "the estimate's age on the clock (1 with the plant's pacing=lockstep, whose stamps are "
              "not wall-clock); 0 = from the clock", 0, 1000),
@@ -385,8 +386,10 @@ class ControllerNode(Node):
     def _watchdog(self) -> None:
         with self.lock:
             now = time.monotonic()
-            fresh = (self.last_rx is not None and now - self.last_rx <= self.p["stale_timeout"]
-                     and not self._too_old(self.last_stamp_ns))
+            # last_rx is the arrival of the newest *used* estimate (too old ones are skipped:
+            # no command, the plant holds the last one), so a lagging estimator stops the
+            # commands only after stale_timeout, not at max_estimate_age
+            fresh = self.last_rx is not None and now - self.last_rx <= self.p["stale_timeout"]
             if fresh:
                 return
             if not self.stale:

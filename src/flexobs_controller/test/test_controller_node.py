@@ -158,6 +158,44 @@ def test_old_stamps_are_stale(ctx):
         rig.close()
 
 
+def test_late_estimates_hold_the_command_until_the_stale_timeout(ctx):
+    """Estimates that arrive older than max_estimate_age are not used (no command: the plant
+    holds the last one); NaN only once no usable estimate came for stale_timeout."""
+    rig = Rig(ctx, stale_timeout=0.4, watchdog_period=0.01, max_estimate_age=0.05)
+    clock = rig.t.get_clock()
+
+    def publish_old(age_s):
+        old = clock.now().nanoseconds - int(age_s * 1e9)
+        js = JointState()
+        js.header.stamp.sec, js.header.stamp.nanosec = divmod(old, 1_000_000_000)
+        js.name, js.position, js.velocity = ["q1", "q2", "q3"], list(map(float, rig.q0)), [0.0] * 3
+        fs = FlexState()
+        fs.header.stamp = js.header.stamp
+        fs.tip_elastic, fs.tip_elastic_velocity = [0.0, 0.0], [0.0, 0.0]
+        rig.pub_js.publish(js)
+        rig.pub_fs.publish(fs)
+
+    try:
+        rig.wait_matched()
+        rig.spin_for(0.3, publish_every=0.002)          # fresh: commanding
+        assert rig.cmds and all(math.isfinite(x) for _, d in rig.cmds for x in d)
+        n0, t_last_fresh = len(rig.cmds), time.monotonic()
+        while time.monotonic() - t_last_fresh < 0.15:   # late estimates, within stale_timeout
+            publish_old(0.2)
+            rig.spin_for(0.002)
+        held = rig.cmds[n0:]
+        assert not [d for _, d in held if any(math.isnan(x) for x in d)]   # no stop yet
+        assert len(held) <= 5                            # (a few in flight), then nothing
+        while time.monotonic() - t_last_fresh < 0.8:     # still late: past stale_timeout
+            publish_old(0.2)
+            rig.spin_for(0.002)
+        late = rig.cmds[n0 + len(held):]
+        assert late and all(all(math.isnan(x) for x in d) for _, d in late)
+        assert rig.node.n_too_old > 50
+    finally:
+        rig.close()
+
+
 def test_modal_damping_and_rigid_pd_use_the_reduced_state(ctx):
     rig = Rig(ctx, modal_gain=30.0, rigid_filter=True, stale_timeout=0.2)
     try:

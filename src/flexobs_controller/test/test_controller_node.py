@@ -69,10 +69,12 @@ class Rig:
                 return
         raise AssertionError("no DDS match within the timeout")
 
-    def publish_estimate(self, p=None):
-        stamp = self.t.get_clock().now().to_msg()
+    def publish_estimate(self, p=None, age_s: float = 0.0):
+        """An estimate at q0, at rest, stamped ``age_s`` in the past."""
+        old = self.t.get_clock().now().nanoseconds - int(age_s * 1e9)
         js = JointState()
-        js.header.stamp = stamp
+        js.header.stamp.sec, js.header.stamp.nanosec = divmod(old, 1_000_000_000)
+        stamp = js.header.stamp
         js.name = ["q1", "q2", "q3"]
         js.position = [float(x) for x in self.q0]
         js.velocity = [0.0, 0.0, 0.0]
@@ -140,17 +142,8 @@ def test_old_stamps_are_stale(ctx):
     rig = Rig(ctx, stale_timeout=0.05, watchdog_period=0.01, max_estimate_age=0.05)
     try:
         rig.wait_matched()
-        clock = rig.t.get_clock()
         for _ in range(50):        # estimates stamped 1 s in the past: never used
-            old = clock.now().nanoseconds - 1_000_000_000
-            js = JointState()
-            js.header.stamp.sec, js.header.stamp.nanosec = divmod(old, 1_000_000_000)
-            js.name, js.position, js.velocity = ["q1", "q2", "q3"], list(map(float, rig.q0)), [0.0] * 3
-            fs = FlexState()
-            fs.header.stamp = js.header.stamp
-            fs.tip_elastic, fs.tip_elastic_velocity = [0.0, 0.0], [0.0, 0.0]
-            rig.pub_js.publish(js)
-            rig.pub_fs.publish(fs)
+            rig.publish_estimate(age_s=1.0)
             rig.spin_for(0.002)
         rig.spin_for(0.1)
         assert not [d for _, d in rig.cmds if any(math.isfinite(x) for x in d)]
@@ -162,32 +155,19 @@ def test_late_estimates_hold_the_command_until_the_stale_timeout(ctx):
     """Estimates that arrive older than max_estimate_age are not used (no command: the plant
     holds the last one); NaN only once no usable estimate came for stale_timeout."""
     rig = Rig(ctx, stale_timeout=0.4, watchdog_period=0.01, max_estimate_age=0.05)
-    clock = rig.t.get_clock()
-
-    def publish_old(age_s):
-        old = clock.now().nanoseconds - int(age_s * 1e9)
-        js = JointState()
-        js.header.stamp.sec, js.header.stamp.nanosec = divmod(old, 1_000_000_000)
-        js.name, js.position, js.velocity = ["q1", "q2", "q3"], list(map(float, rig.q0)), [0.0] * 3
-        fs = FlexState()
-        fs.header.stamp = js.header.stamp
-        fs.tip_elastic, fs.tip_elastic_velocity = [0.0, 0.0], [0.0, 0.0]
-        rig.pub_js.publish(js)
-        rig.pub_fs.publish(fs)
-
     try:
         rig.wait_matched()
         rig.spin_for(0.3, publish_every=0.002)          # fresh: commanding
         assert rig.cmds and all(math.isfinite(x) for _, d in rig.cmds for x in d)
         n0, t_last_fresh = len(rig.cmds), time.monotonic()
         while time.monotonic() - t_last_fresh < 0.15:   # late estimates, within stale_timeout
-            publish_old(0.2)
+            rig.publish_estimate(age_s=0.2)
             rig.spin_for(0.002)
         held = rig.cmds[n0:]
         assert not [d for _, d in held if any(math.isnan(x) for x in d)]   # no stop yet
         assert len(held) <= 5                            # (a few in flight), then nothing
         while time.monotonic() - t_last_fresh < 0.8:     # still late: past stale_timeout
-            publish_old(0.2)
+            rig.publish_estimate(age_s=0.2)
             rig.spin_for(0.002)
         late = rig.cmds[n0 + len(held):]
         assert late and all(all(math.isnan(x) for x in d) for _, d in late)

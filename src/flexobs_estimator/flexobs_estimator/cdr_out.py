@@ -32,19 +32,15 @@ import struct
 
 import numpy as np
 
-# the generic template machinery lives in flexobs_ros (shared with the plant's encoder);
-# Layout, Template and split_stamp stay importable from here
-from flexobs_ros.cdr_layout import STAMP as _STAMP
-from flexobs_ros.cdr_layout import Layout, Template, split_stamp
-
-__all__ = ["Layout", "OutputEncoder", "Template", "split_stamp"]
+# the generic template machinery lives in flexobs_ros (shared with the plant's encoder)
+from flexobs_ros.cdr_layout import Layout, Template, TemplateEncoder
 
 _POSE = struct.Struct("<7d")
 # EstimatorStatus from nis to diverged: all 8-byte fields, then the bool (no padding inside)
 _STATUS = struct.Struct("<2d6Q2d?")
 
 
-class OutputEncoder:
+class OutputEncoder(TemplateEncoder):
     """The four per-sample outputs of the estimator node, as CDR bytes.
 
     ``info``: :meth:`EstimatorCore.info` (names, state_dim); ``out``: one output dict of
@@ -62,13 +58,7 @@ class OutputEncoder:
         self.nq = len(self.q_names)
         self.publish_covariance = publish_covariance
         self.wall_clock = wall_clock
-        self._t: dict[str, Template] = {}
-
-    def _get(self, kind: str, key, build) -> Template:
-        t = self._t.get(kind)
-        if t is None or t.key != key:
-            t = self._t[kind] = build(key)
-        return t
+        super().__init__()
 
     # -------------------------------------------------------------- flexobs_msgs/FlexState
     def _build_state(self, key) -> Template:
@@ -94,8 +84,7 @@ class OutputEncoder:
         f = t.f
         for sl, a in zip(t.slices, arrays, strict=True):
             f[sl] = a.ravel()
-        _STAMP.pack_into(t.buf, 4, *split_stamp(out["stamp_ns"]))
-        return bytes(t.buf)
+        return self._finish(t, out["stamp_ns"])
 
     # -------------------------------------------------------------- sensor_msgs/JointState
     def _build_joints(self, key) -> Template:
@@ -114,8 +103,7 @@ class OutputEncoder:
         t = self._get("joints", (q.size, qd.size), self._build_joints)
         t.f[t.slices[0]] = q
         t.f[t.slices[1]] = qd
-        _STAMP.pack_into(t.buf, 4, *split_stamp(out["stamp_ns"]))
-        return bytes(t.buf)
+        return self._finish(t, out["stamp_ns"])
 
     # -------------------------------------------------- geometry_msgs/PoseWithCovarianceStamped
     def _build_tip(self, key) -> Template:
@@ -140,8 +128,7 @@ class OutputEncoder:
                         0.0, 0.0, math.sin(half), math.cos(half))
         t.cov[:2, :2] = e["tip_position_cov"]
         t.cov[5, 5] = e["P"][self.nq - 1, self.nq - 1]
-        _STAMP.pack_into(t.buf, 4, *split_stamp(out["stamp_ns"]))
-        return bytes(t.buf)
+        return self._finish(t, out["stamp_ns"])
 
     # ---------------------------------------------------------- flexobs_msgs/EstimatorStatus
     def _build_status(self, key) -> Template:
@@ -168,8 +155,7 @@ class OutputEncoder:
             s["late_parts"] + s["duplicate_parts"], s["incomplete_dropped"],
             float(out["step_ms"]) if clock else 0.0, float(latency_ms) if clock else 0.0,
             bool(s["diverged"]))
-        _STAMP.pack_into(t.buf, 4, *split_stamp(out["stamp_ns"]))
-        return bytes(t.buf)
+        return self._finish(t, out["stamp_ns"])
 
 
 _EMPTY = np.zeros(0)

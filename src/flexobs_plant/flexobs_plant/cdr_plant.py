@@ -30,13 +30,13 @@ from __future__ import annotations
 import math
 import struct
 
-from flexobs_ros.cdr_layout import STAMP, Layout, Template, split_stamp
+from flexobs_ros.cdr_layout import Layout, Template, TemplateEncoder
 
 _POSE = struct.Struct("<7d")
 TIP_NAMES = ("tip_x", "tip_y")
 
 
-class PlantEncoder:
+class PlantEncoder(TemplateEncoder):
     """The plant node's per-sample messages as CDR bytes, one method per topic.
 
     ``s``: one sample dict of the simulation worker (numpy float64 arrays ``angles``,
@@ -58,7 +58,7 @@ class PlantEncoder:
         # built once here for the sizes the names imply (patched per sample from then on)
         na, nc, nt, r = (len(self.angle_names), len(self.curv_names), len(self.torque_names),
                          len(self.p_names))
-        self._t: dict[str, Template] = {}
+        super().__init__()
         self._get("angles", na, self._build_angles)
         self._get("curv", nc, self._build_curv)
         self._get("torques", nt, self._build_effort)
@@ -66,17 +66,6 @@ class PlantEncoder:
         nt2 = len(TIP_NAMES)                          # tip_elastic(_velocity): x, y
         self._get("truth", (r, r, nt2, nt2), self._build_truth)
         self._get("tip", None, self._build_tip)
-
-    def _get(self, kind: str, key, build) -> Template:
-        t = self._t.get(kind)
-        if t is None or t.key != key:
-            t = self._t[kind] = build(key)
-        return t
-
-    @staticmethod
-    def _finish(t: Template, stamp_ns: int) -> bytes:
-        STAMP.pack_into(t.buf, 4, *split_stamp(stamp_ns))
-        return bytes(t.buf)
 
     # -------------------------------------------------------------- sensor_msgs/JointState
     def _build_angles(self, n: int) -> Template:

@@ -91,3 +91,23 @@ class Template:
         self.buf = buf = layout.buf   # a view is exported below: the buffer cannot grow now
         n = (len(buf) - 4) // 8
         self.f = np.frombuffer(memoryview(buf)[4:4 + 8 * n], dtype="<f8")
+
+
+class TemplateEncoder:
+    """Base of a node's per-sample encoders: one template per message kind, rebuilt only when
+    the message's shape key changes, and the stamp patched in at the end."""
+
+    def __init__(self):
+        self._t: dict[str, Template] = {}
+
+    def _get(self, kind: str, key, build) -> Template:
+        t = self._t.get(kind)
+        if t is None or t.key != key:
+            t = self._t[kind] = build(key)
+        return t
+
+    @staticmethod
+    def _finish(t: Template, stamp_ns: int) -> bytes:
+        """The template's bytes with the header stamp ``stamp_ns`` [ns]."""
+        STAMP.pack_into(t.buf, 4, *split_stamp(stamp_ns))
+        return bytes(t.buf)

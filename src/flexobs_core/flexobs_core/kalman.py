@@ -51,6 +51,29 @@ naming the argument and the expected shape; non-finite measurements and
 measurements failing the NIS gate are rejected (counted, the state untouched);
 a non-finite predicted or corrected state raises :class:`FilterDivergedError`
 and sets ``diverged`` (further calls raise until :meth:`reset`).
+
+The covariance promise
+----------------------
+Every ``P`` the filter commits (after a prediction or a correction, on the
+numpy path and on a compiled kernel's) is
+
+* exactly symmetric (``P == P.T`` bit for bit), with a positive diagonal, and
+* positive definite in floating point: its Cholesky factorisation (LAPACK
+  ``dpotrf``) succeeds.
+
+Cholesky's backward error is componentwise relative to ``sqrt(P_ii P_jj)``
+(Demmel 1989), so this is a property of the *correlation* matrix
+``C = D^-1 P D^-1`` (``D = diag(sqrt(P_ii))``), and it holds however far apart
+the variances are (the six-bar's span ~10 orders of magnitude).  The smallest
+eigenvalue of ``P`` itself is *not* a usable test: ``eigvalsh`` computes it
+with an absolute error of order ``n eps max|P|``, so a covariance with
+variances 1e-15 and 1e6 can show a "negative" eigenvalue of -3e-10 on one
+CPU and +1e-14 on another.  A ``P`` that fails the check (round-off in the
+Joseph form can do it once ``C`` itself is nearly singular) is repaired before
+it is committed: ``C``'s eigenvalues are floored at :data:`CORR_EIG_FLOOR`
+and ``P`` is rebuilt on its own variances (:func:`repair_covariance`); each
+repair is counted in ``n_cov_repaired``.  A negative variance can therefore
+never leave the filter (cf. robot_localization issue #388).
 """
 
 from __future__ import annotations
@@ -73,7 +96,9 @@ __all__ = [
     "LinearKalmanFilter",
     "UpdateResult",
     "chi2_gate",
+    "is_cholesky_pd",
     "numerical_jacobian",
+    "repair_covariance",
     "rk4_integrate",
     "rk4_step_transition",
     "rk4_transition_matrix",
@@ -91,6 +116,9 @@ SYM_RTOL = 1e-9
 #: relative tolerance for "positive semi-definite":
 #: smallest eigenvalue >= -PSD_RTOL * largest |eigenvalue|
 PSD_RTOL = 1e-12
+#: eigenvalue floor of the correlation matrix D^-1 P D^-1 in :func:`repair_covariance`
+#: (a correlation of at most 1 - 5e-11 between any two state combinations)
+CORR_EIG_FLOOR = 1e-10
 
 
 class FilterDivergedError(RuntimeError):
@@ -205,6 +233,46 @@ def _validate_cov(m: Any, n: int, name: str, *, psd_ok: bool) -> np.ndarray:
                 f"(smallest eigenvalue {w0:.3g})"
             )
     return a
+
+
+def is_cholesky_pd(P: np.ndarray) -> bool:
+    """The covariance promise's test: ``dpotrf(P)`` succeeds (P PD in floating point)."""
+    _, info = dpotrf(P, lower=1, clean=0, overwrite_a=0)
+    return info == 0
+
+
+def repair_covariance(P: np.ndarray, floor: float = CORR_EIG_FLOOR) -> np.ndarray:
+    """Nearest-in-spirit PD covariance of a symmetric ``P`` that failed Cholesky.
+
+    Works on the correlation matrix ``C = D^-1 P D^-1`` (``D = diag(sqrt(P_ii))``) so
+    that small variances are not swamped by large ones: ``C = V diag(w) V^T`` with
+    ``w <- max(w, floor)``, then ``P' = D C' D``, symmetrised exactly.  A non-positive
+    variance (impossible, but round-off) is replaced by the smallest positive one (or
+    1 if there is none) and decorrelated.  ``P'`` passes :func:`is_cholesky_pd`;
+    every variance of ``P'`` is >= that of ``P`` up to round-off (a floor only adds).
+    """
+    P = 0.5 * (P + P.T)
+    d2 = np.diagonal(P).copy()
+    bad = ~(d2 > 0.0)
+    if bad.all():
+        d2[:] = 1.0
+    elif bad.any():
+        d2[bad] = d2[~bad].min()
+    d = np.sqrt(d2)
+    C = P / np.outer(d, d)
+    C[bad, :] = 0.0
+    C[:, bad] = 0.0
+    np.fill_diagonal(C, 1.0)
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    w = np.maximum(w, floor)
+    for k in range(8):  # the floor holds to round-off; grow it until Cholesky agrees
+        Cr = (V * w) @ V.T
+        Pr = Cr * np.outer(d, d)
+        Pr = 0.5 * (Pr + Pr.T)
+        if is_cholesky_pd(Pr):
+            return Pr
+        w = np.maximum(w, floor * 10.0 ** (k + 1))
+    raise FloatingPointError("repair_covariance: no PD covariance found (P too far from PSD)")
 
 
 def numerical_jacobian(
@@ -383,6 +451,9 @@ class ExtendedKalmanFilter:
         number of predict intervals / *accepted* corrections.
     n_rejected_nan, n_rejected_gated, n_rejected_singular:
         rejected measurements by cause.
+    n_cov_repaired:
+        committed covariances that failed the covariance promise (module docstring)
+        and were repaired by :func:`repair_covariance`.
     diverged:
         True after a :class:`FilterDivergedError`; cleared by :meth:`reset`.
     """
@@ -504,6 +575,7 @@ class ExtendedKalmanFilter:
         self.n_rejected_nan = 0
         self.n_rejected_gated = 0
         self.n_rejected_singular = 0
+        self.n_cov_repaired = 0
 
     def reset(self, x0: Any, P0: Any, *, clear_counters: bool = True) -> None:
         """Restart from ``x0``, ``P0`` (validated); clears ``diverged``."""
@@ -521,6 +593,14 @@ class ExtendedKalmanFilter:
             raise FilterDivergedError(
                 "filter has diverged; call reset(x0, P0) before using it again"
             )
+
+    def _keep_promise(self, P: np.ndarray) -> np.ndarray:
+        """The covariance promise (module docstring) on a finite ``P`` about to be committed:
+        returned as is when it passes Cholesky, else repaired and counted."""
+        if is_cholesky_pd(P):
+            return P
+        self.n_cov_repaired += 1
+        return repair_covariance(P)
 
     def _diverge(self, what: str) -> None:
         self.diverged = True
@@ -647,6 +727,7 @@ class ExtendedKalmanFilter:
             self._diverge("predicted state x")
         if not checked and not _finite(P):
             self._diverge("predicted covariance P")
+        P = self._keep_promise(P)
         self._x, self._P = x_new, P
         self.F = F
         if A is not None:
@@ -740,6 +821,7 @@ class ExtendedKalmanFilter:
             self._diverge("corrected state x")
         if not checked and not _finite(P_new):
             self._diverge("corrected covariance P")
+        P_new = self._keep_promise(P_new)
         self._x, self._P = x_new, P_new
         self.x_post = x_new.copy()
         self.P_post = P_new.copy()

@@ -332,7 +332,21 @@ def _ill_conditioned_case():
     return A, F, H, R
 
 
+def _correlation(P):
+    d = np.sqrt(np.diag(P))
+    return P / np.outer(d, d)
+
+
 def test_joseph_form_keeps_P_symmetric_pd_with_tiny_R():
+    """The covariance promise (kalman module docstring) in the hardest case we know.
+
+    Checked every step: P exactly symmetric, positive variances, Cholesky succeeds, no
+    repair was needed (the Joseph form alone keeps it), and the correlation matrix's
+    smallest eigenvalue stays far from 0.  What is *not* asserted: the smallest
+    eigenvalue of P itself.  Its variances span 1e-15..1e6, so eigvalsh returns it with
+    an absolute error ~n eps max|P| ~ 1e-9: measured -3.1e-10 with OpenBLAS' Haswell
+    kernels, +1e-14 with Sandybridge, on the same P.  It is only bounded by that error.
+    """
     rng = np.random.default_rng(7)
     A, F, H, R = _ill_conditioned_case()
     Qc = np.diag([0.0, 0.0, 1e-8, 1e-8])
@@ -342,22 +356,63 @@ def test_joseph_form_keeps_P_symmetric_pd_with_tiny_R():
     jac = lambda x, u: A  # noqa: E731
     hz = lambda x: H @ x  # noqa: E731
     Hj = lambda x: H  # noqa: E731
-    min_eig = np.inf
+    min_corr_eig, min_rel_eig = np.inf, np.inf
+    eps = np.finfo(float).eps
     for k in range(10_000):
         ekf.predict(f, None, 2e-3, 1, jac=jac)
         z = H @ ekf.x + rng.standard_normal(2) * np.sqrt(np.diag(R))
         assert ekf.update(z, hz, Hj).accepted
         P = ekf.P
         assert np.array_equal(P, P.T)
+        assert np.all(np.diag(P) > 0.0)
+        np.linalg.cholesky(P)  # raises if not PD in floating point
         if k % 10 == 0 or k > 9990:
-            np.linalg.cholesky(P)  # raises if not PD
-            min_eig = min(min_eig, np.linalg.eigvalsh(P)[0])
-    assert min_eig > 0.0
+            min_corr_eig = min(min_corr_eig, np.linalg.eigvalsh(_correlation(P))[0])
+            w = np.linalg.eigvalsh(P)
+            min_rel_eig = min(min_rel_eig, w[0] / w[-1])
+    assert ekf.n_cov_repaired == 0
+    # measured 0.197 on both kernels: the correlation matrix is well conditioned
+    assert min_corr_eig > 0.05
+    # eigvalsh's own error bound (n eps, with a factor 10 of slack), not a sign test
+    assert min_rel_eig > -10 * 4 * eps
     assert np.all(np.isfinite(ekf.P))
     # the hard part: the measured variances fall ~17 orders of magnitude below
     # P0 (catastrophic cancellation in P - K S K^T), and stay at the R level
     assert ekf.P[0, 0] < 1e-13 and ekf.P[1, 1] < 1e-13
     assert ekf.P_prior[0, 0] > ekf.P[0, 0]
+
+
+def test_covariance_promise_repairs_an_indefinite_P_and_counts_it():
+    """A committed P that fails Cholesky is repaired (correlation floor) and counted;
+    the small variances survive the repair (a floor on P's own eigenvalues would lift
+    them to ~1e-10 * 1e6)."""
+    from flexobs_core.kalman import CORR_EIG_FLOOR, is_cholesky_pd, repair_covariance
+
+    ekf = ExtendedKalmanFilter(3, 1)
+    d = np.array([1e-12, 1.0, 1e6])
+    C = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 1.0 + 1e-6], [0.0, 1.0 + 1e-6, 1.0]])
+    P = C * np.outer(np.sqrt(d), np.sqrt(d))  # indefinite: |corr(2, 3)| > 1
+    assert not is_cholesky_pd(P)
+    ekf.commit_prediction(np.zeros(3), P, np.eye(3))
+    assert ekf.n_cov_repaired == 1
+    Pr = ekf.P
+    assert np.array_equal(Pr, Pr.T) and is_cholesky_pd(Pr)
+    assert np.linalg.eigvalsh(_correlation(Pr))[0] >= 0.5 * CORR_EIG_FLOOR
+    # variances kept to their scale (the floor only adds, by ~ the violation)
+    assert np.all(np.diag(Pr) >= d * (1 - 1e-9))
+    assert np.all(np.diag(Pr) <= d * (1 + 1e-5))
+    # a healthy P is committed untouched, bit for bit
+    ok = np.diag(d)
+    ekf.commit_prediction(np.zeros(3), ok, np.eye(3))
+    assert ekf.n_cov_repaired == 1 and np.array_equal(ekf.P, ok)
+    # a negative variance can never leave the filter
+    bad = np.diag([1.0, -1e-3, 2.0])
+    ekf.record_correction(np.zeros(1), np.eye(1), np.ones(1), 0.0, np.zeros((3, 1)),
+                          np.zeros(3), bad)
+    assert ekf.n_cov_repaired == 2
+    assert np.all(np.diag(ekf.P) > 0.0) and is_cholesky_pd(ekf.P)
+    # the repair is the same function the filter uses
+    assert np.array_equal(repair_covariance(bad), ekf.P)
 
 
 def test_standard_form_is_fragile_in_the_same_case():

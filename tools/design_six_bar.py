@@ -76,9 +76,10 @@ def mechanism_dict(p=DESIGN):
             {"name": "q3", "type": "absolute", "link": "link5", "point": "D"},
         ],
         "actuators": [
-            {"name": "T1", "link": "link1", "point": "O1"},
-            {"name": "T2", "link": "link2", "point": "O2"},
-            {"name": "T3", "link": "link5", "point": "D", "reaction_link": "link4"},
+            # drive saturation [N m]: see six_bar.md "Torque limits"
+            {"name": "T1", "link": "link1", "point": "O1", "torque_limit": 20.0},
+            {"name": "T2", "link": "link2", "point": "O2", "torque_limit": 20.0},
+            {"name": "T3", "link": "link5", "point": "D", "reaction_link": "link4", "torque_limit": 2.0},
         ],
         "masses": [],  # filled below from Table 1
         "payload": {"link": "link5", "point": "E", "mass": 0.046},

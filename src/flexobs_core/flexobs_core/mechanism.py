@@ -35,7 +35,7 @@ _TOP_KEYS = {"name", "description", "material", "points", "links", "joints", "co
 _LINK_KEYS = {"name", "points", "elements", "diameter", "E", "rho"}
 _JOINT_KEYS = {"name", "point", "links", "ground"}
 _COORD_KEYS = {"name", "type", "link", "point", "relative_to"}
-_ACT_KEYS = {"name", "link", "point", "reaction_link"}
+_ACT_KEYS = {"name", "link", "point", "reaction_link", "torque_limit"}
 _MASS_KEYS = {"link", "point", "mass", "inertia", "label"}
 _SENSOR_KEYS = {"name", "type", "coordinate", "link", "at"}
 _DAMP_KEYS = {"type", "zeta", "f_low_hz", "f_high_hz", "alpha", "beta"}
@@ -80,6 +80,9 @@ class Actuator:
     link: str
     point: str
     reaction_link: str | None
+    #: saturation of the drive [N m] (|T| <= this); None = not given: the plant uses the full
+    #: scale of its torque sensor channel (``plant.Plant.torque_limits``, SCHEMA.md)
+    torque_limit: float | None = None
 
 
 @dataclass
@@ -305,8 +308,14 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
         where = f"{source}: actuators[{i}]"
         _check_keys(ad, _ACT_KEYS, where)
         rl = ad.get("reaction_link")
-        acts.append(Actuator(str(_req(ad, "name", where)), _link(_req(ad, "link", where), where),
-                             str(_req(ad, "point", where)), _link(rl, where) if rl else None))
+        name = str(_req(ad, "name", where))
+        limit = ad.get("torque_limit")
+        if limit is not None:
+            if isinstance(limit, bool):   # YAML true/false would pass float() as 1/0
+                raise MechanismError(f"{where} ({name}): torque_limit: expected a number, got {limit!r}")
+            limit = _positive(limit, f"{where} ({name}): torque_limit")
+        acts.append(Actuator(name, _link(_req(ad, "link", where), where),
+                             str(_req(ad, "point", where)), _link(rl, where) if rl else None, limit))
 
     # mobility (Gruebler) must equal the number of ERLS coordinates and of actuators
     mobility = 3 * len(links) - 2 * sum(len(j.links) - (0 if j.ground else 1) for j in joints)

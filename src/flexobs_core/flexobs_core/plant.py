@@ -20,6 +20,21 @@ the commands (``torque_input="applied"``).
 ``end_mode`` after the motion: ``"hold"`` (zero torque, the mechanism rings down) or
 ``"repeat"`` (the motion is played backwards, then forwards again, ...: rest-to-rest, and
 the rigid torques of a time-reversed motion are the time-reversed torques).
+
+Actuator limits (a real drive saturates): every torque applied, commanded or reference, is
+clipped to +-``torque_limits`` (the mechanism's ``torque_limit`` per actuator; where absent,
+the full scale of the torque sensor channel, ``adc_range / gains["torque"]``: SCHEMA.md);
+``saturated`` counts, per actuator, the sample intervals integrated with a clipped torque.
+A command entry of +-inf is rejected (zero torque on that motor, counted in
+``rejected_commands``), as NaN is "no command"; no non-finite torque is ever integrated.
+
+Simulation failures: when the integration of an interval still fails (``KinematicsError``: the
+loop closure leaves its assembly branch, ``FloatingPointError``: diverged, a singular
+iteration matrix, ...), ``advance()`` does not raise: the state goes back to the last good
+sample (t_k: x, v and the loop-closure warm start), ``failure`` records when and why
+(:class:`SimulationFailure`) and from then on the plant *holds* that state: ``t`` moves on,
+``measure()`` reads the held state (fresh sensor noise), nothing is integrated again.  The
+caller decides (the plant node: report, keep publishing the held state or exit).
 """
 from __future__ import annotations
 
@@ -37,6 +52,26 @@ from .trajectory import ReferenceMotion
 #: (no offset), curvatures +-0.1 1/m.  The LSB is 1.19 uV, i.e. 6e-7 N m, 8e-7 rad and
 #: 1.2e-8 1/m: far below Table 3's sigma (quantisation is visible only with noise off).
 DEFAULT_GAINS = {"torque": 0.5, "angle": 1.5, "curvature": 100.0}
+
+
+#: what an integration interval may raise when the mechanism leaves its model's validity
+#: (KinematicsError is a RuntimeError, LinAlgError a ValueError, FloatingPointError an
+#: ArithmeticError); anything else is a bug and propagates
+SIMULATION_ERRORS = (ArithmeticError, RuntimeError, ValueError)
+
+
+@dataclass(frozen=True)
+class SimulationFailure:
+    """An integration interval that failed: the plant holds the state of ``held_t``."""
+
+    t: float        # integrator time at the failing step [s]
+    held_t: float   # time of the last good sample, the state held from then on [s]
+    cause: str      # "ExceptionType: message"
+
+    @property
+    def message(self) -> str:
+        return (f"simulation failed at t={self.t:.6f} s ({self.cause}); holding the state of "
+                f"t={self.held_t:.6f} s")
 
 
 @dataclass
@@ -95,6 +130,13 @@ class Plant:
         self.sensors = SensorChain(names, sigma, gain, bits=adc_bits, v_range=adc_range, seed=seed,
                                    noise=noise)
         self.sensor_names = names
+        # drive saturation per actuator [N m]: the mechanism's, else the torque channel's full scale
+        full_scale = float(adc_range) / float(g["torque"])
+        self.torque_limits = np.array([a.torque_limit if a.torque_limit is not None else full_scale
+                                       for a in mech.actuators], float)
+        self.saturated = np.zeros(len(act), np.int64)          # intervals clipped, per actuator
+        self.rejected_commands = np.zeros(len(act), np.int64)  # +-inf command entries, per actuator
+        self.failure: SimulationFailure | None = None
         x0 = np.zeros(model.n)
         x0[: model.n_q] = self.ref.q(0.0)
         self._cmd = np.zeros(len(act))
@@ -106,13 +148,21 @@ class Plant:
         return self.k * self.sample_dt
 
     def command(self, tau) -> None:
-        """External torque command (input_mode='external'); NaN = no command (zero torque)."""
+        """External torque command (input_mode='external'); NaN = no command (zero torque),
+        +-inf rejected (zero torque, counted in ``rejected_commands``); applied clipped to
+        +-``torque_limits``."""
         tau = np.asarray(tau, float)
         if tau.shape != self._cmd.shape:
             raise ValueError(f"torque command must have {self._cmd.size} values, got shape {tau.shape}")
+        self.rejected_commands += np.isinf(tau)
         self._cmd = np.where(np.isfinite(tau), tau, 0.0)
 
     def _torque(self, t: float) -> np.ndarray:
+        """The torque applied over [t, t + dt): the input, clipped to the drives' limits."""
+        return np.clip(self._input(t), -self.torque_limits, self.torque_limits)
+
+    def _input(self, t: float) -> np.ndarray:
+        """The torque asked for over [t, t + dt) (command or reference), before saturation."""
         if self.input_mode == "external":
             return self._cmd.copy()
         T = self.ref.duration
@@ -149,6 +199,26 @@ class Plant:
         return self._torque(self.t)
 
     def advance(self) -> None:
-        """Integrate one sample period with the torque held (ZOH) from the current sample."""
-        self.integ.advance(self._torque(self.t), self.ratio)  # = ratio step() calls, one kernel call
+        """Integrate one sample period with the torque held (ZOH) from the current sample.
+
+        Never raises for a failing simulation: see the module docstring (``failure``)."""
+        wanted = self._input(self.t)
+        self.saturated += np.abs(wanted) > self.torque_limits
+        if self.failure is None:
+            self._integrate(np.clip(wanted, -self.torque_limits, self.torque_limits))
         self.k += 1
+
+    def _integrate(self, tau: np.ndarray) -> None:
+        integ, kin, nq = self.integ, self.model.kin, self.model.n_q
+        # the last good state, to hold on a failure: a cache hit after measure(); the closure's
+        # warm start is shared with the integrator, which leaves it wherever it failed
+        z = kin.state(integ.x[:nq]).z.copy()
+        good = (integ.x.copy(), integ.v.copy(), integ.a.copy(), integ.t)
+        try:
+            integ.advance(tau, self.ratio)  # = ratio step() calls, one kernel call
+            kin.state(integ.x[:nq])         # the new state must close too (measure() needs it)
+        except SIMULATION_ERRORS as e:
+            t_fail = integ.t
+            integ.x, integ.v, integ.a, integ.t = good
+            kin.solve(good[0][:nq], z_guess=z)   # warm start back at the held state (from its solution)
+            self.failure = SimulationFailure(t_fail, self.t, f"{type(e).__name__}: {e}")

@@ -62,9 +62,9 @@ coordinates:
 - {name: q2, type: absolute, link: link2, point: O2}
 - {name: q3, type: absolute, link: link5, point: D}
 actuators:
-- {name: T1, link: link1, point: O1}
-- {name: T2, link: link2, point: O2}
-- {name: T3, link: link5, point: D, reaction_link: link4}
+- {name: T1, link: link1, point: O1, torque_limit: 20.0}
+- {name: T2, link: link2, point: O2, torque_limit: 20.0}
+- {name: T3, link: link5, point: D, reaction_link: link4, torque_limit: 2.0}
 masses:
 - {link: link1, point: O1, mass: 7.644, inertia: 0.013, label: 'Table 1 node 1: motor
     1'}

@@ -13,11 +13,13 @@
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from .cache import cached_arrays
 from .full_model import FullModel
 
 
@@ -88,6 +90,17 @@ def inverse_kinematics(model: FullModel, tip: np.ndarray, hold_value: float, hol
     raise RuntimeError(f"inverse kinematics did not converge for tip {tip}")
 
 
+def _model_fingerprint(model: FullModel, q: np.ndarray) -> tuple:
+    """What the reference motion depends on, as numbers: the model's matrices and tip at ``q``
+    (geometry, masses, stiffness, closure all enter them) and its tip definition.  Evaluated on
+    a copy: the model's loop-closure warm start (and so the last bits of what it computes next)
+    stays as the caller left it."""
+    model = copy.deepcopy(model)
+    qd = np.full(model.n_q, 0.1)
+    M, C, K, F = model.matrices(q, qd)
+    return (model.n_q, model.n, model.tip_link, float(model.tip_s), M, C, K, F, rigid_tip(model, q))
+
+
 class ReferenceMotion:
     """Semicircle reference: joint trajectories and rigid computed torques (Figs. 3, 4)."""
 
@@ -103,10 +116,25 @@ class ReferenceMotion:
         self.hold, self.hold_value = hold, self.q_star[hold]
         n = int(round(duration / dt_grid)) + 1
         self.t = np.linspace(0.0, duration, n)
+        # the grid is the same numbers for the same model and motion: computed once per
+        # machine (flexobs_core.cache; ~2.7 s for the six-bar), loaded bit for bit after
+        key = ("ReferenceMotion", _model_fingerprint(model, self.q_star), radius, duration, hold,
+               dt_grid, self.q_star)
+        g = cached_arrays("reference-motion", key, lambda: self._solve_grid(n, hold))
+        self.Q, self.Qd, self.Qdd, self.Tau = g["Q"], g["Qd"], g["Qdd"], g["Tau"]
+        #: condition numbers of the task Jacobian [J_tip; e_hold] and of Phi_z along the grid
+        self.cond_task, self.cond_closure = g["cond_task"], g["cond_closure"]
+        Q, Qd, Tau = self.Q, self.Qd, self.Tau
+        self._sq = CubicSpline(self.t, Q)
+        self._sqd = CubicSpline(self.t, Qd)
+        self._stau = CubicSpline(self.t, Tau)
+
+    def _solve_grid(self, n: int, hold: int) -> dict[str, np.ndarray]:
+        """IK along the path, joint rates/accelerations and rigid computed torques on the grid."""
+        model = self.model
         nq = model.n_q
         Q, Qd, Qdd, Tau = (np.zeros((n, nq)) for _ in range(4))
-        self.cond_task = np.zeros(n)     # condition number of the task Jacobian [J_tip; e_hold]
-        self.cond_closure = np.zeros(n)  # condition number of the loop-closure Jacobian Phi_z
+        cond_task, cond_closure = np.zeros(n), np.zeros(n)
         # march backwards from the apex to the start, then forward: stays on the q* branch
         order = list(range(n // 2, -1, -1)) + list(range(n // 2 + 1, n))
         q = self.q_star.copy()
@@ -117,17 +145,15 @@ class ReferenceMotion:
             q = inverse_kinematics(model, p, self.hold_value, hold, q)
             st, J = tip_jacobian(model, q)
             Jt = np.vstack([J, np.eye(nq)[hold]])
-            self.cond_task[k], self.cond_closure[k] = np.linalg.cond(Jt), np.linalg.cond(st.Phi_z)
+            cond_task[k], cond_closure[k] = np.linalg.cond(Jt), np.linalg.cond(st.Phi_z)
             qd = np.linalg.solve(Jt, np.r_[v, 0.0])
             st = model.kin.state(q)
             qdd = np.linalg.solve(Jt, np.r_[a - tip_convective(model, st, qd), 0.0])
             M, C, _, F = model.matrices(q, qd)
             Tau[k] = np.linalg.solve(F[:nq], M[:nq, :nq] @ qdd + C[:nq, :nq] @ qd)
             Q[k], Qd[k], Qdd[k] = q, qd, qdd
-        self.Q, self.Qd, self.Qdd, self.Tau = Q, Qd, Qdd, Tau
-        self._sq = CubicSpline(self.t, Q)
-        self._sqd = CubicSpline(self.t, Qd)
-        self._stau = CubicSpline(self.t, Tau)
+        return {"Q": Q, "Qd": Qd, "Qdd": Qdd, "Tau": Tau, "cond_task": cond_task,
+                "cond_closure": cond_closure}
 
     def q(self, t):
         return self._sq(np.clip(t, 0, self.duration))

@@ -12,7 +12,8 @@ timers (/diagnostics) never fire offline.
 
 The two wall-clock fields of EstimatorStatus (step_time_ms, latency_ms) are written as 0
 offline (the node's encoder with ``wall_clock=False``), so that re-estimation is
-deterministic.
+deterministic. Input bytes the node's parser cannot read are counted and skipped as live
+(``undecodable_parts``); bag_reestimate reports such damage.
 """
 
 from __future__ import annotations
@@ -23,11 +24,6 @@ from .bag_common import BagError, ros_typename, serialize_rclpy_fast
 
 # Publications of the node that are not per-sample estimator outputs.
 NOT_OUTPUTS = {"/diagnostics", "/rosout", "/parameter_events"}
-
-
-class CorruptInput(BagError):
-    """An input message the node's parser cannot read (live: counted and skipped; offline:
-    the bag is corrupt)."""
 
 
 class OfflineEstimator:
@@ -73,7 +69,6 @@ class OfflineEstimator:
             self.close()
             raise
         self.node.encoder.wall_clock = False   # EstimatorStatus step_time_ms, latency_ms = 0
-        self.node._undecodable = self._undecodable
         self.node.open_inputs()      # the subscriptions, never spun: their callbacks are fed
         self.sink: list[tuple[str, bytes]] = []
         self.callbacks = {}         # topic -> (callback, takes raw CDR bytes?)
@@ -101,17 +96,13 @@ class OfflineEstimator:
 
         return publish
 
-    @staticmethod
-    def _undecodable(kind: str, exc: Exception) -> None:
-        raise CorruptInput(f"{kind}: {exc}")
-
     def wants_raw(self, topic: str) -> bool:
         return self.callbacks[topic][1]
 
     def feed(self, topic: str, msg) -> list[tuple[str, bytes]]:
         """Hand one input message (rclpy message, or CDR bytes for a raw subscription) to the
         node's callback for ``topic``; return what the node published (topic, CDR).
-        Raises :class:`CorruptInput` for bytes the node's parser cannot read."""
+        Bytes the node's parser cannot read are counted (``undecodable_parts``), as live."""
         self.callbacks[topic][0](msg)
         out = list(self.sink)
         self.sink.clear()

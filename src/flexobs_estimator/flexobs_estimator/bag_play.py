@@ -3,6 +3,10 @@
 Messages are published as the bag's CDR bytes (rclpy ``publish(bytes)``), with each topic's
 QoS taken from the recorded offered profiles. ``--clock`` also publishes /clock
 (rosgraph_msgs/Clock) at a fixed wall rate with the playback time, for use_sim_time nodes.
+
+A message whose CDR bytes do not hold a whole message of its type (a damaged bag) is never
+sent to a subscriber: it is skipped and counted (``undecodable`` per topic); the count is one
+stderr line at the end, and an error (exit 1) with ``--strict``.
 """
 
 from __future__ import annotations
@@ -13,7 +17,15 @@ import threading
 import time
 from pathlib import Path
 
-from .bag_common import BagError, BagReader, cdr_end, check_known, playback_qos, rclpy_class
+from .bag_common import (
+    BagError,
+    BagReader,
+    cdr_end,
+    check_known,
+    playback_qos,
+    rclpy_class,
+    report_damage,
+)
 
 
 class Player:
@@ -48,6 +60,7 @@ class Player:
         self.t0 = start + int(round(start_offset * 1e9))
         self._stop = threading.Event()
         self.published: dict[str, int] = {t: 0 for t in self.topics}
+        self.undecodable: dict[str, int] = {t: 0 for t in self.topics}   # skipped, never sent
         self._own_context = context is None
         if context is None:
             from rclpy.signals import SignalHandlerOptions
@@ -114,8 +127,9 @@ class Player:
                 break
             try:
                 cdr_end(raw, conn.msgtype)   # never send a subscriber a broken message
-            except BagError as exc:
-                raise BagError(f"bag {self.reader.path}: message at {ts} on {conn.topic}: {exc}") from None
+            except BagError:
+                self.undecodable[conn.topic] += 1
+                continue
             pubs[conn.topic].publish(bytes(raw))
             self.published[conn.topic] += 1
             n += 1
@@ -133,7 +147,8 @@ class Player:
                     break
             wall = time.monotonic() - t0
             self._drain()
-            return {"published": dict(self.published), "loops": loops, "wall_s": wall}
+            return {"published": dict(self.published), "loops": loops, "wall_s": wall,
+                    "undecodable": {t: n for t, n in self.undecodable.items() if n}}
         finally:
             self.close()
 
@@ -162,7 +177,7 @@ class Player:
 
 
 def play_cli(bag: str, rate: float, loop: bool, start_offset: float, topics, clock_hz,
-             wait_subscribers: float, as_json: bool = False) -> int:
+             wait_subscribers: float, as_json: bool = False, strict: bool = False) -> int:
     player = Player(bag, rate=rate, loop=loop, start_offset=start_offset, topics=topics,
                     clock_hz=clock_hz, wait_subscribers=wait_subscribers)
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -177,4 +192,7 @@ def play_cli(bag: str, rate: float, loop: bool, start_offset: float, topics, clo
         import json
 
         print(json.dumps(result, indent=2, sort_keys=True))
-    return 0
+    per_topic = ", ".join(f"{t} {n}" for t, n in sorted(result["undecodable"].items()))
+    bad = {"undecodable": sum(result["undecodable"].values())}
+    return 1 if report_damage("flexobs play", bad, strict,
+                              f"skipped, not published ({per_topic})") else 0

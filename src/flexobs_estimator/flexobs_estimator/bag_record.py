@@ -12,8 +12,15 @@ How it stays cheap and loses nothing:
   ``reserialize=True`` (``--reserialize``) instead decodes and re-encodes every sample with
   rosbags (canonical bytes, zeroed padding; ~1.5-2x the recorder's CPU);
 - the DDS publication sequence numbers count samples lost on the way (reported; 0 expected).
-SIGINT/SIGTERM stop the loop, the remaining queue is taken and the bag is closed and only
-then renamed to its final name.
+SIGINT/SIGTERM stop the loop, the remaining queue is taken and the bag is closed.
+
+Crash safety: the bag is written at its final name from the start (``AtomicBag(in_place=True)``:
+DIR/DIR.mcap, plus a lock file naming the recorder's pid, metadata.yaml only at the close), and
+every ``flush_period`` (0.5 s) the open mcap chunk is closed and written out (sqlite3: the
+transaction committed). A recorder killed with SIGKILL (or dying on an error) leaves DIR without
+metadata.yaml holding every message received up to the last flush, at most ``flush_period`` +
+one poll before the kill; readers then point to ``./flexobs recover DIR`` (bag_recover), which
+turns it into a bag. DDS samples still queued in the killed process are lost with it.
 """
 
 from __future__ import annotations
@@ -65,7 +72,7 @@ class Recorder:
                  *, context=None, node_name: str = "flexobs_recorder",
                  poll_period: float = 0.01, discovery_period: float = 0.1,
                  depth: int = 1000, reserialize: bool = False, compress: bool = False,
-                 log=None):
+                 flush_period: float = 0.5, log=None):
         import rclpy
 
         self.out = Path(out)
@@ -74,6 +81,7 @@ class Recorder:
         self.discovery_period = discovery_period
         self.depth = depth
         self.reserialize = reserialize
+        self.flush_period = flush_period
         self.log = log or (lambda text: print(f"flexobs record: {text}", file=sys.stderr, flush=True))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -81,7 +89,9 @@ class Recorder:
         self._subs = []   # (topic, subscription, stats)
         self._pending: list = []   # (received ns, n, stats, raw) not yet written
         self._seq = 0
-        self.bag = AtomicBag(self.out, storage, compress)  # fails early on a bad output path
+        # at its final name from the start, found and recoverable if the recorder is killed;
+        # fails early on a bad output path
+        self.bag = AtomicBag(self.out, storage, compress, in_place=True)
         _raise_priority()
         self._own_context = context is None
         try:
@@ -189,7 +199,7 @@ class Recorder:
         try:
             self.t_start_ns = time.time_ns()
             t0 = time.monotonic()
-            next_disc = t0
+            next_disc = next_save = t0
             while not self._stop.is_set():
                 now = time.monotonic()
                 if duration is not None and now - t0 >= duration:
@@ -200,6 +210,9 @@ class Recorder:
                 cut = time.time_ns()
                 self._take_all()
                 self._flush(cut)
+                if now >= next_save:
+                    self.bag.flush()        # what is written survives a SIGKILL
+                    next_save = now + self.flush_period
                 self._stop.wait(self.poll_period)
             self._take_all()
             self._flush(None)
@@ -207,10 +220,18 @@ class Recorder:
             return self.finish()
         except BaseException as exc:
             self.error = exc
-            self.bag.abort()
+            self._save()
             raise
         finally:
             self._shutdown_ros()
+
+    def _save(self) -> None:
+        """On an error: close the bag as it is if possible, else keep it for recover (the
+        messages written so far are not thrown away with the error)."""
+        try:
+            self.finish()
+        except BaseException:  # noqa: BLE001 - the original error is raised by the caller
+            self.bag.abort()   # keeps a bag that holds messages (no metadata.yaml)
 
     def finish(self) -> dict:
         summary = self.summary()
@@ -365,12 +386,16 @@ def _yamlish(summary: dict) -> str:
 
 
 def record_cli(out: str, topics: list[str] | None, storage: str, duration: float | None,
-               as_json: bool = False, reserialize: bool = False, compress: bool = False) -> int:
-    rec = Recorder(out, topics, storage, reserialize=reserialize, compress=compress)
+               as_json: bool = False, reserialize: bool = False, compress: bool = False,
+               flush_period: float = 0.5) -> int:
+    rec = Recorder(out, topics, storage, reserialize=reserialize, compress=compress,
+                   flush_period=flush_period)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, rec.request_stop)
     rec.log(f"writing {out} ({storage}); Ctrl-C to stop"
-            + (f", or after {duration:g} s" if duration else ""))
+            + (f", or after {duration:g} s" if duration else "")
+            + f". Saved every {flush_period:g} s: if the recorder is killed, "
+              f"./flexobs recover {out} turns what it wrote into a bag")
     summary = rec.run(duration)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_DFL)

@@ -17,6 +17,11 @@ encoding the four outputs and writing them (bench/bench_bags.py: ~11.5x real tim
 
 Each output is logged at the log time of the input message that completed its sample (the
 moment the live node could have produced it), so the output bag lines up with the input.
+
+Damage is loud: the input parts the estimator skipped (:data:`DAMAGE_COUNTERS`: undecodable
+bytes, wrong size/names/kind, non-finite, late, duplicate) and the samples left incomplete by
+them are counted (``damage`` in the summary) and printed as one stderr line; with ``strict``
+(``--strict``) any of them is an error: OUT is not written, exit 1.
 """
 
 from __future__ import annotations
@@ -30,13 +35,24 @@ import time
 from operator import itemgetter
 from pathlib import Path
 
-from .bag_codec import CorruptInput, OfflineEstimator
-from .bag_common import AtomicBag, BagError, BagReader, cdr_end, decode_cdr, qos_from_rclpy
+from .bag_codec import OfflineEstimator
+from .bag_common import (
+    AtomicBag,
+    BagError,
+    BagReader,
+    cdr_end,
+    decode_cdr,
+    qos_from_rclpy,
+    report_damage,
+)
 from .estimator_node import TORQUE_TOPICS
 from .estimator_node import input_topics as node_input_topics
 
 _STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
 INPUT_TOPICS = node_input_topics("measured")   # the default (the paper's) measurement topics
+# EstimatorCore counters of input parts it skipped, and of samples they left incomplete
+DAMAGE_COUNTERS = ("undecodable_parts", "bad_size_parts", "bad_name_parts", "bad_kind_parts",
+                   "nonfinite_parts", "late_parts", "duplicate_parts", "incomplete_dropped")
 
 
 def input_topics(params: dict | None) -> dict[str, str]:
@@ -214,8 +230,9 @@ def load_params(path: str | None) -> dict:
 
 
 def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
-               storage: str = "mcap", rclpy_decode: bool = False) -> dict:
-    """Run the estimator node's code over ``bag``'s measurements, write its outputs to ``out``."""
+               storage: str = "mcap", rclpy_decode: bool = False, strict: bool = False) -> dict:
+    """Run the estimator node's code over ``bag``'s measurements, write its outputs to ``out``
+    (with ``strict``, only if no input was damaged: ``output`` None in the summary otherwise)."""
     import rclpy.serialization as rser
 
     t_wall = time.perf_counter()
@@ -248,7 +265,7 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
             try:
                 for topic, (typename, qos) in est.outputs.items():
                     writer.add_topic(topic, typename, [qos_from_rclpy(qos)])
-                n_in = 0
+                n_in = undecodable = 0
                 t_first = t_last = None
                 write_many = writer.write_many
                 t_loop, cpu_loop = time.perf_counter(), time.thread_time()
@@ -267,35 +284,41 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                         elif stamp > t_last:
                             t_last = stamp
                     if raw_topics[topic]:
-                        # the node's own parser checks the structure (CorruptInput offline)
+                        # the node's own parser checks the structure (counts and skips)
                         msg = raw if type(raw) is bytes else bytes(raw)
                     else:
                         # rclpy's decoder accepts some garbage: check the CDR structure first
                         try:
                             cdr_end(raw, inputs[topic])
                             msg = decode(raw, topic)
-                        except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
-                            raise _corrupt(bag, n_in, topic, exc) from None
-                    try:
-                        outs = est.feed(topic, msg)
-                    except CorruptInput as exc:
-                        raise _corrupt(bag, n_in, topic, exc) from None
+                        except Exception:  # noqa: BLE001 - rclpy raises several kinds
+                            undecodable += 1     # skipped, as the node's parser does
+                            continue
+                    outs = est.feed(topic, msg)
                     if outs:
                         write_many(ts, outs)
                 loop_s = time.perf_counter() - t_loop
                 loop_cpu_s = time.thread_time() - cpu_loop
                 status = est.status()
+                damage = {k: int(status.get(k, 0)) for k in DAMAGE_COUNTERS}
+                damage["undecodable_parts"] += undecodable
                 n_out = writer.counts()
                 writer.set_custom_data("flexobs.reestimate", json.dumps(
-                    {"source": str(bag), "params": params or {}}, sort_keys=True, default=str))
-                writer.close()
+                    {"source": str(bag), "params": params or {}, "damage": damage},
+                    sort_keys=True, default=str))
+                if strict and any(damage.values()):
+                    writer.abort()
+                    out = None
+                else:
+                    writer.close()
             except BaseException:
                 writer.abort()
                 raise
     wall = time.perf_counter() - t_wall
     span = (t_last - t_first) / 1e9 if t_first is not None else 0.0
     return {
-        "input": str(bag), "output": str(out), "input_messages": n_in, "outputs": n_out,
+        "input": str(bag), "output": None if out is None else str(out),
+        "input_messages": n_in, "outputs": n_out, "damage": damage,
         "samples_estimated": int(status.get("samples_estimated", 0)),
         "bag_span_s": span,   # header stamps of the measurements, last - first
         "wall_s": wall, "setup_s": t_setup, "loop_s": loop_s,
@@ -306,17 +329,15 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
     }
 
 
-def _corrupt(bag, n: int, topic: str, exc: Exception) -> BagError:
-    return BagError(f"bag {bag}: corrupt message #{n} on {topic} "
-                    f"({' '.join(str(exc).split())[:120]})")
-
-
 def reestimate_cli(bag: str, out: str, params_file: str | None, storage: str,
-                   as_json: bool) -> int:
+                   as_json: bool, strict: bool = False) -> int:
     params = load_params(params_file)
-    summary = reestimate(bag, out, params, storage)
+    summary = reestimate(bag, out, params, storage, strict=strict)
     if as_json:
         print(json.dumps(summary, indent=2, sort_keys=True, default=_jsonable))
+    if report_damage("flexobs reestimate", summary["damage"], strict,
+                     f"{out} not written" if strict else "those parts were skipped"):
+        return 1
     print(f"flexobs reestimate: wrote {out}: {summary['samples_estimated']} estimates from "
           f"{summary['input_messages']} measurement messages in {summary['wall_s']:.2f} s "
           f"(estimation {summary['speed_x_realtime']:.1f}x real time, setup "

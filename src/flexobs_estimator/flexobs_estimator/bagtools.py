@@ -4,11 +4,15 @@
                                                 [--duration S] -o DIR
     python -m flexobs_estimator.bagtools play DIR [--rate R] [--loop] [--start-offset S]
                                               [--topics T ...] [--clock [HZ]]
-    python -m flexobs_estimator.bagtools reestimate DIR -o OUT [--params FILE] [--json]
+    python -m flexobs_estimator.bagtools reestimate DIR -o OUT [--params FILE] [--json] [--strict]
+    python -m flexobs_estimator.bagtools recover DIR_OR_PARTIAL [-o OUT] [--json]
 
-(`./flexobs record|play|reestimate ...`). Errors in the input (missing or corrupt bag,
+(`./flexobs record|play|reestimate|recover ...`). Errors in the input (missing or corrupt bag,
 missing topics, unknown types, bad options) print one line and exit 1; an output bag is
-written to a hidden temp dir next to its final name and renamed only once complete.
+written to a hidden temp dir next to its final name and renamed only once complete (the
+recorder's bag is written at its final name, see bag_record, and recovered by recover).
+Damaged messages that play and reestimate skip are counted on one stderr line; --strict
+makes them an error (exit 1).
 """
 
 from __future__ import annotations
@@ -52,7 +56,8 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     top = _Parser(prog="flexobs bagtools", description=__doc__.split("\n\n")[0], epilog=EPILOG)
-    subs = top.add_subparsers(dest="cmd", required=True, metavar="{record,play,reestimate}",
+    subs = top.add_subparsers(dest="cmd", required=True,
+                              metavar="{record,play,reestimate,recover}",
                               parser_class=_Parser)
 
     rec = subs.add_parser(
@@ -62,7 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "topic is recorded, including topics that appear later; each is subscribed "
                     "with a QoS matching its publishers (best-effort publishers -> best-effort). "
                     "Stops on Ctrl-C (SIGINT/SIGTERM) or after --duration; the bag is then "
-                    "closed and moved to DIR. Metadata has message counts, offered QoS, types.")
+                    "closed (metadata.yaml written). Metadata has message counts, offered QoS, "
+                    "types. DIR is written from the start and saved every --flush-period: a "
+                    "recorder killed (SIGKILL, a crash) leaves DIR without metadata.yaml, which "
+                    "'./flexobs recover DIR' turns into a bag.")
     rec.add_argument("-o", "--output", required=True, metavar="DIR",
                      help="bag directory to create (must not exist)")
     rec.add_argument("--topics", nargs="+", metavar="T",
@@ -78,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "zeroed padding; about 1.5-2x the recorder's CPU). Default: check each "
                           "message's CDR "
                           "structure and cut trailing bytes strict readers reject")
+    rec.add_argument("--flush-period", type=_positive, default=0.5, metavar="S",
+                     help="write the recorded messages out every S seconds (default 0.5): a "
+                          "killed recorder loses at most the last S seconds")
     rec.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
     play = subs.add_parser(
@@ -97,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("--wait-for-subscribers", type=_nonneg, default=0.0, metavar="S",
                       help="wait up to S seconds for a subscriber on every played topic "
                            "before starting (default 0: start at once)")
+    play.add_argument("--strict", action="store_true",
+                      help="exit 1 if any message was damaged (undecodable: skipped, never "
+                           "published); without it their count is a warning on stderr")
     play.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
     ree = subs.add_parser(
@@ -117,6 +131,30 @@ def build_parser() -> argparse.ArgumentParser:
     ree.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
                      help="storage plugin of OUT (default: mcap)")
     ree.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    ree.add_argument("--strict", action="store_true",
+                     help="exit 1, and write no OUT, if any input message was damaged: skipped "
+                          "by the estimator (undecodable, bad size/names/kind, non-finite, late, "
+                          "duplicate) or a sample left incomplete by one; without it their counts "
+                          "are one warning line on stderr (and 'damage' in --json)")
+
+    rcv = subs.add_parser(
+        "recover", help="turn an unfinished bag (killed recorder) into a bag", epilog=EPILOG,
+        prog="flexobs recover",
+        description="Read the files of an unfinished bag (no metadata.yaml: a recorder killed "
+                    "with SIGKILL, a crash; or a hidden .NAME.partial-* directory) as a stream, "
+                    "keep every complete message (a file cut in a record ends at the last whole "
+                    "one; messages whose CDR does not hold a whole message of their type are "
+                    "dropped and counted) and write them into a new bag with the recorded types "
+                    "and QoS. Reports the counts per topic. The source is not modified.")
+    rcv.add_argument("bag", metavar="DIR_OR_PARTIAL",
+                     help="the unfinished bag directory, its .NAME.partial-* directory, a .mcap "
+                          "or .db3 file, or a missing NAME whose .NAME.partial-* exists")
+    rcv.add_argument("-o", "--output", metavar="OUT",
+                     help="bag directory to create (must not exist; default NAME.recovered "
+                          "beside the bag)")
+    rcv.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
+                     help="storage plugin of OUT (default: mcap)")
+    rcv.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     return top
 
 
@@ -125,16 +163,21 @@ def run(args: argparse.Namespace) -> int:
         from .bag_record import record_cli
 
         return record_cli(args.output, args.topics, args.storage, args.duration, args.json,
-                          args.reserialize, args.compress)
+                          args.reserialize, args.compress, args.flush_period)
     if args.cmd == "play":
         from .bag_play import play_cli
 
         return play_cli(args.bag, args.rate, args.loop, args.start_offset, args.topics,
-                        args.clock, args.wait_for_subscribers, args.json)
+                        args.clock, args.wait_for_subscribers, args.json, args.strict)
     if args.cmd == "reestimate":
         from .bag_reestimate import reestimate_cli
 
-        return reestimate_cli(args.bag, args.output, args.params, args.storage, args.json)
+        return reestimate_cli(args.bag, args.output, args.params, args.storage, args.json,
+                              args.strict)
+    if args.cmd == "recover":
+        from .bag_recover import recover_cli
+
+        return recover_cli(args.bag, args.output, args.storage, args.json)
     raise AssertionError(args.cmd)
 
 

@@ -54,6 +54,11 @@
     # pacing=lockstep: wait at most this for the command answering a sample, then hold the
     # last one (a miss) [s] [range 0.001 .. 3600]
     lockstep_timeout: 1.0
+    # when the simulation fails (the mechanism leaves its model: loop closure, divergence):
+    # 'hold' = log it, /diagnostics ERROR, keep publishing the last good state; 'exit' = log it
+    # and exit with code 2 [hold | exit]. Torques are clipped to the mechanism's torque_limit
+    # per actuator first (SCHEMA.md), so only a mechanism driven out of its model fails.
+    on_failure: "hold"
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): samples leave on
     # time on a busy machine; its simulation worker runs at this - 1 with input_mode external (on
     # the loop's critical path), normally in reference mode [range 0 .. 98]

@@ -18,7 +18,21 @@ Topics (frames and QoS: README "ROS interface"):
   /flexobs/truth             flexobs_msgs/FlexState      simulator ground truth (evaluation only)
   /flexobs/truth/tip_pose    geometry_msgs/PoseStamped   true tip pose (evaluation only)
   /flexobs/torque_commands   std_msgs/Float64MultiArray  (sub) input_mode=external: one value
-                             per actuator, NaN = no command (zero torque), wrong size rejected
+                             per actuator, NaN = no command (zero torque), +-inf rejected (zero
+                             torque, counted), clipped to the actuators' torque limits (counted),
+                             wrong size rejected (counted, logged at most once a second)
+  /diagnostics               diagnostic_msgs/DiagnosticArray  1 Hz, status "<node>: simulation":
+                             OK / WARN (new saturations or rejections) / ERROR (simulation
+                             failed) / STALE (clock not started), every counter as a value
+
+Actuator limits and failures (:mod:`flexobs_core.plant`): the core plant clips every torque to
+the mechanism's ``torque_limit`` per actuator and counts it; the node logs saturation (at most
+once a second) and shows the counts in /diagnostics.  If the simulation still fails (the
+mechanism leaves its model: loop closure, divergence), the worker does not die: the plant holds
+its last good state and the node logs the time and cause once and reports ERROR in
+/diagnostics.  ``on_failure: hold`` (default) keeps publishing the held state at the same
+rate and stamps (subscribers keep a consistent time axis; the state no longer moves, the
+sensors keep their noise); ``on_failure: exit`` stops instead: exit code 2, the same message.
 
 Pacing (``pacing``): ``wallclock`` publishes sample k at start + k / rate on the monotonic clock
 (external input: the newest command is latched at each sample, zero-order hold).  ``lockstep``
@@ -33,6 +47,7 @@ sample in lock-step (counted as ``unmatched``).
 """
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
@@ -41,6 +56,7 @@ from collections import deque
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rclpy.executors import ExternalShutdownException
 from rclpy.logging import get_logger
@@ -95,10 +111,21 @@ PARAMS = (
          "sample, then hold the last one (a miss) [s]", 1e-3, 3600.0),
     Spec("lead", 500, "input_mode=reference: samples the simulation may run ahead of publication "
          "(absorbs integrator jitter; external mode is strictly causal)", 1, 10000),
+    Spec("on_failure", "hold", "when the simulation fails (the mechanism leaves its model: loop "
+         "closure, divergence): 'hold' = log it, /diagnostics ERROR, keep publishing the last good "
+         "state; 'exit' = log it and exit with code 2", choices=("hold", "exit")),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
          "scheduler): samples leave on time on a busy machine; its simulation worker runs at this "
          "- 1 with input_mode external (on the loop's critical path), normally in reference mode", 0, 98),
 )
+
+
+#: period of the /diagnostics status [s]
+DIAGNOSTICS_PERIOD = 1.0
+
+
+class SimulationFailed(RuntimeError):
+    """The plant's simulation failed and ``on_failure`` is 'exit' (the node exits 2)."""
 
 
 #: label prefix of ``layout.dim[0]`` naming the sample a command answers (lock-step)
@@ -158,6 +185,16 @@ class PlantNode(Node):
             self.pub_tip = self.create_publisher(PoseStamped, "/flexobs/truth/tip_pose", TRUTH_QOS)
         self.sub_cmd = self.create_subscription(Float64MultiArray, "/flexobs/torque_commands",
                                                 self._on_command, COMMAND_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.torque_limits = np.array([np.nan] * len(self.torque_names))   # from the worker's header
+        n_act = len(self.torque_names)
+        self.saturated = np.zeros(n_act, np.int64)   # per actuator: intervals clipped at the limit
+        self.rejected = np.zeros(n_act, np.int64)    # per actuator: +-inf command entries rejected
+        self.sim_failure: str | None = None          # the failure's message, once published
+        self._failure_pending: str | None = None     # read with its frame, reported at its publication
+        self._diag_last: dict[str, int] = {}
+        self.sim_time = 0.0
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
         self.n_published = 0
         self.n_late = 0               # samples published more than one period after their time
         self.max_lateness_ms = 0.0
@@ -213,7 +250,6 @@ class PlantNode(Node):
 
     # ------------------------------------------------------------------ worker + loop
     def _start_worker(self) -> None:
-        import json
         p = self.p
         self.external = p["input_mode"] == "external"
         self._command = np.full(len(self.torque_names), np.nan)
@@ -229,6 +265,7 @@ class PlantNode(Node):
         if "ready" not in head:
             self._kill_worker()
             raise ParameterError("mechanism", f"plant simulation failed to start: {head.get('error')}")
+        self.torque_limits = np.array(head["torque_limits"], float)
         self._unpack = sim_worker.unpacker(head["ready"])
         self._frame = 8 * sum(head["ready"].values())
         self._credit = np.zeros(len(self.torque_names)).tobytes()
@@ -239,7 +276,37 @@ class PlantNode(Node):
         b = sim_worker._read_exact(self._proc.stdout, self._frame)
         if b is None:
             raise EOFError("plant simulation process exited")
-        return self._unpack(b)
+        s = self._unpack(b)
+        if s["sim_status"][0] and self._failure_pending is None and self.sim_failure is None:
+            # the first held frame is followed by the failure's message
+            line = self._proc.stdout.readline()
+            try:
+                self._failure_pending = json.loads(line)["failure"]
+            except (ValueError, KeyError, TypeError):
+                self._failure_pending = f"simulation failed (unreadable report {line[:200]!r})"
+        return s
+
+    def _account(self, s) -> None:
+        """Bookkeeping of the sample about to be published: counters, saturation log, failure."""
+        self.sim_time = float(s["t"])
+        sat, rej = s["saturated"].astype(np.int64), s["rejected"].astype(np.int64)
+        if np.any(sat > self.saturated):
+            self.get_logger().warning(
+                "torque saturated at the actuator limits: " + ", ".join(
+                    f"{n} (+-{lim:g} N m) {c} samples" for n, lim, c in
+                    zip(self.torque_names, self.torque_limits, sat, strict=True) if c)
+                + f" (totals, t = {self.sim_time:.3f} s)", throttle_duration_sec=1.0)
+        if np.any(rej > self.rejected):
+            self.get_logger().warning(
+                "non-finite torque command entries rejected (zero torque applied): " + ", ".join(
+                    f"{n} {c}" for n, c in zip(self.torque_names, rej, strict=True) if c)
+                + " (totals)", throttle_duration_sec=1.0)
+        self.saturated, self.rejected = sat, rej
+        if s["sim_status"][0] and self.sim_failure is None:
+            self.sim_failure = msg = self._failure_pending or "simulation failed"
+            if self.p["on_failure"] == "exit":
+                raise SimulationFailed(f"{msg}; on_failure 'exit': stopping")
+            self.get_logger().error(f"{msg}; on_failure 'hold': publishing the held state from now on")
 
     def _read_torques(self):
         """(measured, applied) torques of the command just sent (external mode)."""
@@ -301,6 +368,9 @@ class PlantNode(Node):
         try:
             self._wait_for_subscribers()
             self._loop()
+        except SimulationFailed as e:
+            self.get_logger().fatal(str(e))
+            self.failed = e
         except Exception as e:  # noqa: BLE001
             if self.context.ok() and not self._stop.is_set():
                 self.get_logger().fatal(f"plant loop failed: {type(e).__name__}: {e}")
@@ -338,6 +408,7 @@ class PlantNode(Node):
                 stdin.write(cmd.tobytes())
                 meas, applied = self._read_torques()
                 s = dict(s, torques=meas, applied_torques=applied)
+            self._account(s)
             self._publish(s, start_ros + k * period)
             if not self.external:
                 stdin.write(self._credit)
@@ -365,6 +436,7 @@ class PlantNode(Node):
             self._awaiting = stamp          # answers may arrive as soon as sample k is out
             stdin.write(cmd.tobytes())
             meas, applied = self._read_torques()
+            self._account(s)
             self._publish(dict(s, torques=meas, applied_torques=applied), stamp)
             self.n_published += 1
             if k == n_stop:
@@ -398,7 +470,52 @@ class PlantNode(Node):
             out += f", missed {self.commands_missed} (held), NaN {self.commands_nan}"
         if self.lockstep:
             out += f", unmatched {self.commands_unmatched} (pacing lockstep)"
+        out += "; saturated " + ", ".join(f"{n} {c}" for n, c in zip(self.torque_names, self.saturated,
+                                                                     strict=True))
+        if self.rejected.any():
+            out += "; rejected non-finite " + ", ".join(
+                f"{n} {c}" for n, c in zip(self.torque_names, self.rejected, strict=True))
+        if self.sim_failure:
+            out += f"; {self.sim_failure}"
         return out
+
+    # ------------------------------------------------------------------ diagnostics
+    def diagnostic_status(self) -> DiagnosticStatus:
+        """The plant's /diagnostics status now (level, message, every counter as a value)."""
+        names = self.torque_names
+        counts = {"commands_rejected": self.commands_rejected,
+                  **{f"saturated_{n}": int(c) for n, c in zip(names, self.saturated, strict=True)},
+                  **{f"rejected_nonfinite_{n}": int(c) for n, c in zip(names, self.rejected, strict=True)}}
+        new = {k: v - self._diag_last.get(k, 0) for k, v in counts.items()}
+        self._diag_last = counts
+        d = DiagnosticStatus(name=f"{self.get_name()}: simulation", hardware_id=self.mech_name)
+        if self.sim_failure:
+            level, d.message = DiagnosticStatus.ERROR, self.sim_failure
+        elif self.n_published == 0:
+            level, d.message = DiagnosticStatus.STALE, "clock not started"
+        elif any(new.values()):
+            level = DiagnosticStatus.WARN
+            d.message = ", ".join(f"{k} +{v}" for k, v in new.items() if v)
+        else:
+            level, d.message = DiagnosticStatus.OK, "running"
+        d.level = bytes([level]) if isinstance(level, int) else level
+        values = {"sim_time_s": f"{self.sim_time:.6f}", "samples_published": str(self.n_published),
+                  "late_samples": str(self.n_late), "max_lateness_ms": f"{self.max_lateness_ms:.3f}",
+                  "commands_accepted": str(self.commands_accepted),
+                  "commands_missed": str(self.commands_missed), "commands_nan": str(self.commands_nan),
+                  "commands_unmatched": str(self.commands_unmatched),
+                  **{k: str(v) for k, v in counts.items()},
+                  **{f"torque_limit_{n}_nm": f"{v:g}" for n, v in zip(names, self.torque_limits, strict=True)},
+                  "simulation_failed": str(bool(self.sim_failure)).lower(),
+                  "failure": self.sim_failure or "", "on_failure": self.p["on_failure"]}
+        d.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        return d
+
+    def _publish_diagnostics(self) -> None:
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [self.diagnostic_status()]
+        self.pub_diag.publish(arr)
 
 
 def main(args=None) -> int:
@@ -413,7 +530,7 @@ def main(args=None) -> int:
         while rclpy.ok() and not node.finished.is_set():
             rclpy.spin_once(node, timeout_sec=0.1)
         if node.failed is not None:
-            rc = 1
+            rc = 2 if isinstance(node.failed, SimulationFailed) else 1
     except ParameterError as e:
         get_logger("flexobs_plant").fatal(str(e))
         rc = 2

@@ -6,9 +6,15 @@ started with subprocess: nothing of the node is re-imported) and keeps its own p
 pacing and publishing, where the GIL never waits on the integrator.
 
 Protocol over the child's stdin/stdout (binary, native float64):
-- child -> node: one JSON line ``{"ready": {field: size}}`` (or ``{"error": text}``), then one
+- child -> node: one JSON line ``{"ready": {field: size}, "torque_limits": [N m per actuator]}``
+  (or ``{"error": text}``), then one
   frame per sample, the float64 vector ``[t, angles, curvatures, torques, applied_torques, x, v,
-  tip, tip_elastic, tip_elastic_velocity]`` (sizes from the header), sample 0 first;
+  tip, tip_elastic, tip_elastic_velocity, sim_status, saturated, rejected]`` (sizes from the
+  header), sample 0 first.  ``sim_status`` = [failed (0/1), failure time, held time] (the
+  core's ``Plant.failure``), ``saturated`` / ``rejected`` the plant's per-actuator counters
+  (intervals clipped at the torque limit, +-inf command entries rejected) up to that sample.
+  The first frame with failed = 1 is followed by one JSON line ``{"failure": message}``
+  (``SimulationFailure.message``: time and cause); the frames after it carry the held state;
 - node -> child: one *credit* per sample to compute, each the n_act float64 torque command
   to apply over the next interval (used in ``input_mode="external"``, ignored otherwise).
   In reference mode the node grants ``lead`` credits up front, so the simulation may run up to
@@ -30,7 +36,7 @@ if __name__ == "__main__":   # the node handles Ctrl-C and stops us: ignore it f
 import numpy as np  # noqa: E402
 
 FIELDS = ("t", "angles", "curvatures", "torques", "applied_torques", "x", "v", "tip", "tip_elastic",
-          "tip_elastic_velocity")
+          "tip_elastic_velocity", "sim_status", "saturated", "rejected")
 
 
 def build_plant(cfg: dict):
@@ -45,15 +51,22 @@ def build_plant(cfg: dict):
                  adc_range=cfg["adc_range"], input_mode=cfg["input_mode"], end_mode=cfg["end_mode"])
 
 
-def pack(s) -> bytes:
+def status(plant) -> np.ndarray:
+    """``sim_status`` of a frame: [failed (0/1), failure time, held time] (NaN times: none)."""
+    f = plant.failure
+    return np.array([0.0, np.nan, np.nan] if f is None else [1.0, f.t, f.held_t])
+
+
+def pack(s, plant) -> bytes:
     return np.concatenate([[s.t], s.angles, s.curvatures, s.torques, s.true_torques, s.x, s.v, s.tip, s.tip_elastic,
-                           s.tip_elastic_velocity]).astype(float).tobytes()
+                           s.tip_elastic_velocity, status(plant), plant.saturated,
+                           plant.rejected_commands]).astype(float).tobytes()
 
 
 def unpacker(sizes: dict):
-    """A function bytes -> dict of the FIELDS (views into one array)."""
+    """A function bytes -> dict of the FIELDS that ``sizes`` lists (views into one array)."""
     bounds, i = [], 0
-    for f in FIELDS:
+    for f in (f for f in FIELDS if f in sizes):
         bounds.append((f, i, i + sizes[f]))
         i += sizes[f]
 
@@ -115,13 +128,15 @@ def main(argv=None) -> int:
     s = plant.measure()
     sizes = {"t": 1, "angles": s.angles.size, "curvatures": s.curvatures.size,
              "torques": s.torques.size, "applied_torques": s.true_torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,
-             "tip_elastic_velocity": 2}
+             "tip_elastic_velocity": 2, "sim_status": 3, "saturated": len(plant.torque_names),
+             "rejected": len(plant.torque_names)}
     n_act = len(plant.torque_names)
     external = cfg["input_mode"] == "external"
     try:
-        out.write((json.dumps({"ready": sizes}) + "\n").encode())
-        out.write(pack(s))
+        out.write((json.dumps({"ready": sizes, "torque_limits": plant.torque_limits.tolist()}) + "\n").encode())
+        out.write(pack(s, plant))
         out.flush()
+        reported = False
         while True:
             credit = _read_exact(inp, 8 * n_act)
             if credit is None:
@@ -130,8 +145,11 @@ def main(argv=None) -> int:
                 plant.command(np.frombuffer(credit, dtype=float))
                 out.write(np.concatenate([plant.measure_torques(), plant.applied_torques()]).astype(float).tobytes())
                 out.flush()
-            plant.advance()
-            out.write(pack(plant.measure()))
+            plant.advance()   # a failing simulation does not raise: the plant holds (Plant.failure)
+            out.write(pack(plant.measure(), plant))
+            if plant.failure is not None and not reported:
+                out.write((json.dumps({"failure": plant.failure.message}) + "\n").encode())
+                reported = True
             out.flush()
     except (BrokenPipeError, ConnectionResetError):
         return 0

@@ -190,3 +190,85 @@ def test_external_input_waits_for_the_commander(ctx):
         if nodes[0] is not None:
             nodes[0].destroy_node()
         node.destroy_node()
+
+
+def _diag_values(arr) -> tuple[int, str, dict]:
+    d = next(d for d in arr.status if d.name.endswith(": simulation"))
+    return d.level[0] if isinstance(d.level, bytes) else int(d.level), d.message, \
+        {kv.key: kv.value for kv in d.values}
+
+
+@pytest.mark.parametrize("command", [[1e6, 1e6, -1e6], [1e308, 1e308, -1e308]])
+def test_huge_commands_saturate_and_a_failed_simulation_is_held(ctx, command):
+    """External mode, torques far beyond the drives: they are applied clipped at the mechanism's
+    limits (20, 20, 2 N m) and counted; held at the limits the five-bar still leaves its
+    assembly branch (~0.2 s of simulated time): the node stays up, reports the failure (time,
+    cause) in /diagnostics and keeps publishing the held state."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    node = make(ctx, input_mode="external", wait_for_subscribers=0)
+    t = rclpy.create_node("plant_test_huge", context=ctx)
+    pub = t.create_publisher(Float64MultiArray, "/flexobs/torque_commands", 10)
+    be = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
+    rel = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
+    diag, applied, truth = [], [], []
+    t.create_subscription(DiagnosticArray, "/diagnostics", diag.append, 10)
+    t.create_subscription(JointState, "/flexobs/applied_torques", applied.append, be)
+    t.create_subscription(FlexState, "/flexobs/truth", truth.append, rel)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(t)
+    node.start()
+    t0 = time.monotonic()
+    try:
+        errors = lambda: [v for v in map(_diag_values, diag) if v[0] == 2]  # noqa: E731 - ERROR
+        while time.monotonic() - t0 < WAIT_S and not (errors() and node.sim_failure):
+            pub.publish(Float64MultiArray(data=command))
+            ex.spin_once(timeout_sec=0.01)
+        n0 = node.n_published
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 0.5:        # still publishing after the failure
+            ex.spin_once(timeout_sec=0.02)
+        alive = not node.finished.is_set()
+    finally:
+        node.stop()
+        ex.shutdown()
+        t.destroy_node()
+        node.destroy_node()
+    assert node.failed is None and alive
+    assert node.n_published > n0 > 0
+    assert errors(), f"no ERROR status in {len(diag)} diagnostics"
+    level, message, values = errors()[-1]
+    assert message.startswith("simulation failed at t=") and "KinematicsError" in message, message
+    assert "holding the state of t=" in message and values["simulation_failed"] == "true"
+    assert float(values["saturated_T1"]) > 50 and float(values["saturated_T3"]) > 50
+    assert values["torque_limit_T1_nm"] == "20" and values["torque_limit_T3_nm"] == "2"
+    assert values["rejected_nonfinite_T1"] == "0"
+    saturated = [list(m.effort) for m in applied if any(m.effort)]
+    assert saturated and all(e == [20.0, 20.0, -2.0] for e in saturated), saturated[:3]
+    # the held state: the last truth messages (after the failure) are all the same state
+    tail = [list(m.p) + list(m.p_dot) for m in truth[-10:]]
+    assert len(tail) == 10 and all(x == tail[0] for x in tail)
+
+
+def test_on_failure_exit_stops_with_code_2_and_the_message():
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    proc = subprocess.Popen([sys.executable, "-m", "flexobs_plant.plant_node", "--ros-args", "-p",
+                             "input_mode:=external", "-p", "on_failure:=exit", "-p", "publish_truth:=false"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    c = rclpy.Context()
+    rclpy.init(context=c, domain_id=DOMAIN)
+    n = rclpy.create_node("plant_test_exit", context=c)
+    pub = n.create_publisher(Float64MultiArray, "/flexobs/torque_commands", 10)
+    try:
+        t0 = time.monotonic()
+        while proc.poll() is None and time.monotonic() - t0 < WAIT_S:
+            pub.publish(Float64MultiArray(data=[1e6, 1e6, 1e6]))
+            time.sleep(0.005)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        out, err = proc.communicate(timeout=30)
+        n.destroy_node()
+        rclpy.try_shutdown(context=c)
+    assert proc.returncode == 2, err[-2000:]
+    assert "simulation failed at t=" in err and "on_failure 'exit'" in err and "Traceback" not in err, err[-2000:]

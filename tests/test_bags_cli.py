@@ -7,8 +7,10 @@ Bags are small synthetic ones written with the project's own writer (bag_common.
 
 from __future__ import annotations
 
+import json
 import os
 import random
+import re
 import shutil
 import subprocess
 import sys
@@ -91,7 +93,7 @@ def leftovers(d: Path, name: str):
     return [p.name for p in d.iterdir() if p.name == name or p.name.startswith(f".{name}.partial")]
 
 
-@pytest.mark.parametrize("cmd", ["record", "play", "reestimate"])
+@pytest.mark.parametrize("cmd", ["record", "play", "reestimate", "recover"])
 def test_help(cmd):
     rc, out, err = run(cmd, "--help")
     assert rc == 0 and "usage:" in out and err == ""
@@ -152,11 +154,73 @@ def test_sqlite_truncated(tmp_path):
     assert_one_line_error(rc, err, "bag")
 
 
-def test_corrupt_message_midway_leaves_no_output(tmp_path):
+def _one_line(err: str, prefix: str) -> str:
+    lines = [x for x in err.splitlines() if x.startswith(prefix)]
+    assert len(lines) == 1, f"expected one {prefix!r} line, got:\n{err}"
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_corrupt_message_midway_is_loud(tmp_path):
+    """An undecodable part is skipped (as the live node does) and counted on one stderr line,
+    with the sample it left incomplete; --strict makes it an error and writes no OUT."""
     bag = make_bag(tmp_path / "meas", n=60, corrupt_at=40)
-    rc, _out, err = run("reestimate", bag, "-o", tmp_path / "out")
-    assert_one_line_error(rc, err, "corrupt", "/flexobs/curvatures")
-    assert leftovers(tmp_path, "out") == []
+    rc, out, err = run("reestimate", bag, "-o", tmp_path / "out", "--json")
+    assert rc == 0, err
+    line = _one_line(err, "flexobs reestimate: warning: damaged input:")
+    assert "undecodable_parts 1" in line and "incomplete_dropped 1" in line, line
+    summary = json.loads(out)
+    assert summary["samples_estimated"] == 59
+    assert summary["damage"]["undecodable_parts"] == 1
+    assert summary["damage"]["incomplete_dropped"] == 1
+    assert sum(summary["damage"].values()) == 2       # nothing else counted as damage
+    assert (tmp_path / "out" / "metadata.yaml").exists()
+    rc, _out, err = run("reestimate", bag, "-o", tmp_path / "strict", "--strict")
+    assert_one_line_error(rc, err, "--strict", "undecodable_parts 1", "not written")
+    assert leftovers(tmp_path, "strict") == []
+    # play: the broken message is never published, counted, an error with --strict
+    rc, out, err = run("play", bag, "--rate", "10", "--json")
+    assert rc == 0, err
+    line = _one_line(err, "flexobs play: warning: damaged input:")
+    assert "undecodable 1" in line and "/flexobs/curvatures 1" in line, line
+    res = json.loads(out)
+    assert res["published"]["/flexobs/curvatures"] == 59 and res["published"]["/flexobs/joint_angles"] == 60
+    rc, _out, err = run("play", bag, "--rate", "10", "--strict")
+    assert rc == 1 and "flexobs play: error: damaged input (--strict): undecodable 1" in err, err
+
+
+def test_clean_bag_is_quiet_under_strict(tmp_path, good_bag):
+    rc, out, err = run("reestimate", good_bag, "-o", tmp_path / "out", "--strict", "--json")
+    assert rc == 0, err
+    assert "damaged" not in err
+    assert not any(json.loads(out)["damage"].values())
+    rc, _out, err = run("play", good_bag, "--rate", "10", "--strict")
+    assert rc == 0 and "damaged" not in err, err
+
+
+def test_flipped_name_bytes_are_loud(tmp_path, good_bag):
+    """Bytes flipped inside names (valid CDR, wrong content): the estimator skips those parts
+    (bad_name_parts) and the samples they belonged to (incomplete_dropped): a warning line, an
+    error with --strict. Two parts hit: sample 10's angles, sample 30's torques."""
+    bag = tmp_path / "flipped"
+    shutil.copytree(good_bag, bag)
+    data = bag / "meas.mcap"
+    raw = bytearray(data.read_bytes())   # uncompressed chunks: names are plain bytes
+    hits = [m.start() for m in re.finditer(rb"q1\x00", raw)]
+    assert len(hits) == 60
+    raw[hits[10]] ^= 0x20                # q1 -> Q1 in sample 10's joint angles
+    hits = [m.start() for m in re.finditer(rb"T3\x00", raw)]
+    raw[hits[30] + 1] ^= 0x01            # T3 -> T2 in sample 30's torques: a duplicate name
+    data.write_bytes(bytes(raw))
+    rc, out, err = run("reestimate", bag, "-o", tmp_path / "out", "--json")
+    assert rc == 0, err
+    damage = json.loads(out)["damage"]
+    assert damage["bad_name_parts"] == 2 and damage["incomplete_dropped"] == 2, damage
+    line = _one_line(err, "flexobs reestimate: warning: damaged input:")
+    assert "bad_name_parts 2" in line and "incomplete_dropped 2" in line, line
+    rc, _out, err = run("reestimate", bag, "-o", tmp_path / "strict", "--strict")
+    assert_one_line_error(rc, err, "bad_name_parts 2", "incomplete_dropped 2")
+    assert leftovers(tmp_path, "strict") == []
 
 
 def test_missing_topics(tmp_path):
@@ -236,10 +300,9 @@ def test_reestimate_small_bag(tmp_path, good_bag):
     t0 = time.monotonic()
     rc, out, err = run("reestimate", good_bag, "-o", tmp_path / "out", "--json")
     assert rc == 0, err
-    import json
-
     summary = json.loads(out)
     assert summary["samples_estimated"] == 60
+    assert not any(summary["damage"].values())
     assert summary["outputs"] == {"/flexobs/state": 60, "/flexobs/joint_states": 60,
                                   "/flexobs/tip_pose": 60, "/flexobs/estimator_status": 60}
     assert time.monotonic() - t0 < 100

@@ -92,7 +92,20 @@ class EstimatorConfig:
     p0_q: float = _OC.p0_q
     p0_u: float = _OC.p0_u
     p0_rate: float = _OC.p0_rate
-    gate: float = 0.0                  # NIS gate (chi-square); 0 = off
+    gate: float = 1000.0               # NIS (chi-square, dof 6) gate on updates; 0 = off.  The
+    #                                    six-bar's clean NIS peaks at 27 (1501 samples, seed 0);
+    #                                    P(chi2_6 > 1000) ~ 1e-200: no clean sample is ever gated
+    max_joint_rate: float = 50.0       # [rad/s] angle plausibility: |angle - q| over one period
+    #                                    <= this x dt + angle_gate_sigma x sqrt(P_qq + R_qq); 0 = off.
+    #                                    The six-bar's semicircle moves < 3 rad/s: >15x margin
+    angle_gate_sigma: float = 10.0     # k of that k-sigma term (P of the estimate + R of the sensor)
+    max_torque: float = 20.0           # [N m] torque plausibility bound of an actuator whose
+    #                                    mechanism entry has no torque_limit (with one: that limit
+    #                                    + 6 Table-3 sigma_T); a torque part beyond its bound is not
+    #                                    taken (the last good torque stays held); 0 = no bound there
+    max_rejections: int = 10           # consecutive rejected samples (gate or plausibility) after
+    #                                    which the filter re-initialises from the measurement (20 ms:
+    #                                    the mechanism really is elsewhere)
     max_gap: float = _OC.max_gap       # [s] longer gap between samples: re-initialise
     torque_filter_hz: float = getattr(_OC, "torque_filter_hz", 0.0)  # torque low-pass, 0 = off
     torque_input: str = "measured"     # "measured" (the torque sensors, paper) | "applied" (the
@@ -135,11 +148,12 @@ class EstimatorConfig:
                 bad(name, "must be a finite number > 0")
         if self.torque_input not in ("measured", "applied"):
             bad("torque_input", "must be 'measured' or 'applied'")
-        for name in ("gate", "torque_filter_hz", "applied_torque_sigma_scale"):
+        for name in ("gate", "torque_filter_hz", "applied_torque_sigma_scale", "max_joint_rate",
+                     "angle_gate_sigma", "max_torque"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, "must be a finite number >= 0 (0 = off)")
-        for name, lo in (("n_substeps", 1), ("max_pending", 1), ("time_jump_parts", 1),
+        for name, lo in (("n_substeps", 1), ("max_pending", 1), ("time_jump_parts", 1), ("max_rejections", 1),
                          ("converged_window", 1), ("timing_window", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
@@ -182,13 +196,65 @@ def make_core_observer(cfg: EstimatorConfig) -> Observer:
         raise ConfigError(name, str(e)) from e
 
 
-_COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
-             "incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
-             "bad_size_parts", "bad_name_parts", "bad_kind_parts", "undecodable_parts",
-             "initializations",
-             "stale_resets", "divergences", "time_jump_resets", "step_errors",
-             "ahead_predictions", "ahead_undone")
-_EKF_COUNTERS = ("n_update", "n_predict", "n_rejected_nan", "n_rejected_gated", "n_rejected_singular")
+# The estimator's counters, the one list (name: meaning).  status() holds every one, each
+# EstimatorStatus message carries each as a uint64 field of the same name, /diagnostics as a
+# key of the same name, `./flexobs reestimate --json` under "status"; the estimator YAML
+# repeats the meanings.  All count from construction or the last reset() (~/reset).
+COUNTERS: dict[str, str] = {
+    # stream bookkeeping (parts are the per-topic messages of one stamp)
+    "parts_received": "measurement parts received (every kind, decodable or not)",
+    "parts_accepted": "parts taken into a pending sample",
+    "samples_complete": "samples whose three parts all arrived",
+    "samples_estimated": "samples that produced an estimate (one output each)",
+    "incomplete_dropped": "samples dropped with a part missing (too old, buffer full, or overtaken)",
+    "late_parts": "parts not newer than the last filtered sample (skipped)",
+    "duplicate_parts": "a second part of one kind for a pending stamp (skipped)",
+    "nonfinite_parts": "parts holding NaN/Inf (skipped: the sample stays incomplete)",
+    "bad_size_parts": "parts with the wrong number of values or unreadable values/stamp",
+    "bad_name_parts": "parts whose names do not match the mechanism's",
+    "bad_kind_parts": "parts of an unknown kind",
+    "undecodable_parts": "messages whose bytes could not be decoded",
+    # gating: a rejected sample never touches the filter state (the filter predicts through it)
+    "rejected_implausible": "samples whose angles moved more than max_joint_rate x dt + "
+                            "angle_gate_sigma x sigma from the estimate (predicted through), or "
+                            "an initialisation refused (an angle > 100 rad from q*)",
+    "rejected_torque": "torque parts beyond an actuator's bound (its torque_limit + 6 sigma_T, or "
+                       "max_torque): the last good torque stays held",
+    "rejected_gated": "updates rejected by the NIS gate `gate` (predicted through)",
+    "rejected_nan": "updates the EKF rejected as non-finite (the core drops such parts first)",
+    "rejected_singular": "updates rejected for a singular innovation covariance",
+    # re-initialisations: each restores the observer and the model (warm starts, caches,
+    # kernel work arrays) to their state at construction, then starts at rest at the angles
+    "initializations": "filter (re-)initialisations, the first included",
+    "stale_resets": "re-initialisations after a gap > max_gap",
+    "divergences": "steps where the filter diverged (non-finite state); re-initialises",
+    "step_errors": "steps that failed otherwise (e.g. loop closure); re-initialises",
+    "time_jump_resets": "resets after time_jump_parts consecutive late parts (time went back)",
+    "rejection_resets": "re-initialisations from the measurement after max_rejections "
+                        "consecutive rejected samples (or a rejection right after an initialisation)",
+    # filter
+    "updates": "measurement updates applied",
+    "predictions": "prediction (time-propagation) steps kept",
+    "out_of_order": "samples the observer refused as not newer than its time",
+    "ahead_predictions": "predictions made ahead of the next sample (predict_ahead)",
+    "ahead_undone": "predictions ahead undone (the next sample had another stamp)",
+    "resets": "reset() calls (~/reset) since construction (not zeroed by reset)",
+    # sums kept for EstimatorStatus's earlier fields
+    "rejected_stale": "late_parts + duplicate_parts",
+    "incomplete_samples": "= incomplete_dropped",
+}
+_STREAM_COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
+                    "incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
+                    "bad_size_parts", "bad_name_parts", "bad_kind_parts", "undecodable_parts",
+                    "rejected_implausible", "rejected_torque", "initializations", "stale_resets",
+                    "divergences", "step_errors", "time_jump_resets", "rejection_resets",
+                    "ahead_predictions", "ahead_undone")
+_EKF_COUNTERS = ("n_update", "n_predict", "n_rejected_nan", "n_rejected_gated", "n_rejected_singular",
+                 "n_out_of_order")
+# an initialisation from angles farther than this from q* [rad] is refused: the loop-closure
+# warm start walks there from q* in 0.2 rad steps (<= 500 solves), and no glitch (1e308 rad)
+# may start an unbounded walk
+MAX_INIT_OFFSET = 100.0
 
 
 class EstimatorCore:
@@ -204,10 +270,32 @@ class EstimatorCore:
         self.expected = {"angles": list(o.y_names[:na]), "curvatures": list(o.curv_names),
                          "torques": list(o.torque_names)}
         self._dt_ns = int(round(cfg.sample_dt * 1e9))
+        # the known-good state every re-initialisation returns to (see _init_at); an injected
+        # observer without snapshot/restore (a test double) is only reset()
+        self._pristine = o.snapshot() if hasattr(o, "snapshot") else None
+        self._angle_R = np.diag(o.R)[:na].copy() if hasattr(o, "R") else np.zeros(na)
+        q_star = getattr(getattr(o.full, "mech", None), "q_star", None)
+        self._angle_star = None if q_star is None else np.asarray(q_star, float)[o.angle_idx]
+        self._torque_bound = self._torque_bounds()
         self.resets = 0
         self.last_error = ""
         self.reset()
         self.resets = 0
+
+    def _torque_bounds(self) -> np.ndarray:
+        """Per actuator: the drive cannot exceed the mechanism's ``torque_limit``, the sensor adds
+        its noise (6 x Table 3's sigma_T: a saturated drive's sample is rejected with odds 2e-9,
+        and then only held over); without a limit ``max_torque`` (inf when 0: no bound)."""
+        from .sensors import TABLE3_SIGMA
+        acts = {a.name: a for a in getattr(getattr(self.obs.full, "mech", None), "actuators", [])}
+        out = []
+        for n in self.expected["torques"]:
+            lim = getattr(acts.get(n), "torque_limit", None)
+            if lim is not None:
+                out.append(float(lim) + 6.0 * TABLE3_SIGMA.get(n, 0.0))
+            else:
+                out.append(self.cfg.max_torque if self.cfg.max_torque > 0 else math.inf)
+        return np.array(out)
 
     # ------------------------------------------------------------------ info
     def info(self) -> dict:
@@ -225,7 +313,7 @@ class EstimatorCore:
         sample initialises the filter."""
         self.resets += 1
         self._reset_stream()
-        self.counters = dict.fromkeys(_COUNTERS, 0)
+        self.counters = dict.fromkeys(_STREAM_COUNTERS, 0)
         self._nis_win: deque[float] = deque(maxlen=self.cfg.converged_window)
         self._nis_win_sum, self._nis_win_n = 0.0, 0   # running sum, re-summed every window
         self._nis_sum, self._nis_n = 0.0, 0
@@ -235,7 +323,6 @@ class EstimatorCore:
         self.ever_converged = False
         self._ekf_acc = dict.fromkeys(_EKF_COUNTERS, 0)
         self._ekf_base = self._ekf_now()
-        self._out_of_order_base = self.obs.n_out_of_order
 
     def _reset_stream(self) -> None:
         self._pending: dict[int, dict[str, np.ndarray]] = {}
@@ -245,9 +332,15 @@ class EstimatorCore:
         self._need_init = True
         self._late_streak = 0
         self._ahead = None   # (stamp predicted to, snapshot before the prediction)
+        self._rejected_streak = 0     # consecutive samples rejected by a gate
+        self._since_init = 0          # samples filtered since the last initialisation
+        self._q_ref = None            # angles, their variances: the last estimate's (plausibility)
 
     def _ekf_now(self) -> dict:
-        return {k: int(getattr(self.obs.ekf, k, 0)) for k in _EKF_COUNTERS}
+        e = self.obs.ekf
+        d = {k: int(getattr(e, k, 0)) for k in _EKF_COUNTERS}
+        d["n_out_of_order"] = int(self.obs.n_out_of_order)
+        return d
 
     # ------------------------------------------------------------------ input
     def add(self, kind: str, stamp_ns: int, names, values) -> list[dict]:
@@ -328,16 +421,52 @@ class EstimatorCore:
         self.counters["time_jump_resets"] += 1
 
     # ------------------------------------------------------------------ filter
-    def _init_at(self, stamp: int, parts) -> None:
+    def _init_at(self, stamp: int, parts) -> bool:
+        """Re-initialise at this sample: the observer and its model back to the known-good
+        state taken at construction (EKF, Jacobian memos, the loop-closure warm starts, LRU
+        caches and kernel work arrays: whatever the last run left there), then at rest at the
+        measured angles.  A fresh core fed the same samples from here gives the same outputs,
+        bit for bit.  False (nothing touched) for angles too far from q* to start from."""
+        ang = parts["angles"]
+        if self._angle_star is not None and not np.all(np.abs(ang - self._angle_star) <= MAX_INIT_OFFSET):
+            self.counters["rejected_implausible"] += 1
+            self._need_init = True
+            return False
         # the EKF zeroes its counters on reset: fold them in first, so ours stay cumulative
         now = self._ekf_now()
         for k in _EKF_COUNTERS:
             self._ekf_acc[k] += now[k] - self._ekf_base[k]
-        self.obs.reset(0.0, parts["angles"])
+        if self._pristine is not None:
+            self.obs.restore(self._pristine)
+        self._ahead = None
+        self.obs.reset(0.0, ang)
         self._ekf_base = self._ekf_now()
         self._t0_ns = stamp
         self._need_init = False
+        self._rejected_streak = 0
+        self._since_init = 0
         self.counters["initializations"] += 1
+        return True
+
+    def _plausible(self, angles, dt: float) -> bool:
+        """The angles are within max_joint_rate x dt + angle_gate_sigma x sqrt(P_qq + R_qq) of
+        the last estimate (a move no mechanism within its joint-rate limit makes in dt)."""
+        cfg = self.cfg
+        if cfg.max_joint_rate <= 0 or self._q_ref is None:
+            return True
+        q, var = self._q_ref
+        bound = cfg.max_joint_rate * dt + cfg.angle_gate_sigma * np.sqrt(var + self._angle_R)
+        return bool(np.all(np.abs(angles - q) <= bound))
+
+    def _take_torques(self, tau) -> None:
+        """Hold this sample's torques over the next interval, unless one is beyond its bound
+        (:meth:`_torque_bounds`; then the last good ones stay held; zeros if there are none yet)."""
+        if not np.all(np.abs(tau) <= self._torque_bound):
+            self.counters["rejected_torque"] += 1
+            if self._held is None:
+                self._held = np.zeros_like(tau)
+            return
+        self._held = tau
 
     def _filter(self, stamp: int, parts) -> dict | None:
         o, c = self.obs, self.counters
@@ -347,12 +476,26 @@ class EstimatorCore:
         ahead_ms = 0.0
         try:
             if self._need_init:
-                self._init_at(stamp, parts)
+                if not self._init_at(stamp, parts):
+                    self._take_torques(parts["torques"])
+                    return None
                 initialized = True
             else:
                 t = (stamp - self._t0_ns) * 1e-9
                 ahead, self._ahead = self._ahead, None
-                if ahead is not None and ahead[0] == stamp:   # predicted already: correct only
+                dt_s = (stamp - self._last_stamp) * 1e-9
+                gated = dt_s <= self.cfg.max_gap and not self._plausible(parts["angles"], dt_s)
+                if gated:                       # predict through it, no correction
+                    c["rejected_implausible"] += 1
+                    if ahead is None or ahead[0] != stamp:
+                        if ahead is not None:
+                            self._restore(ahead[1])
+                            c["ahead_undone"] += 1
+                        o.time_update(t, self._held)
+                    else:
+                        ahead_ms = ahead[2]
+                    res = {"accepted": False, "reason": "implausible", "nis": math.nan}
+                elif ahead is not None and ahead[0] == stamp:   # predicted already: correct only
                     ahead_ms = ahead[2]
                     r = o.update(np.concatenate((parts["angles"], parts["curvatures"])))
                     res = {"accepted": r.accepted, "reason": r.reason, "nis": r.nis}
@@ -363,25 +506,44 @@ class EstimatorCore:
                     res = o.step(t, parts["angles"], parts["curvatures"], self._held)
                 if res["reason"] == "stale":
                     c["stale_resets"] += 1
-                    self._init_at(stamp, parts)
+                    if not self._init_at(stamp, parts):
+                        self._take_torques(parts["torques"])
+                        return None
                     initialized = True
                     res = {"accepted": False, "reason": "stale_reset", "nis": math.nan}
+                elif res["reason"] in ("implausible", "gated"):
+                    self._rejected_streak += 1
+                    # a rejection right after an initialisation: that sample was the bad one
+                    if self._rejected_streak >= self.cfg.max_rejections or self._since_init == 1:
+                        c["rejection_resets"] += 1
+                        if not self._init_at(stamp, parts):
+                            self._take_torques(parts["torques"])
+                            return None
+                        initialized = True
+                        res = {"accepted": False, "reason": "rejection_reset", "nis": math.nan}
+                else:
+                    self._rejected_streak = 0
             est = o.estimate()
         except Exception as e:  # noqa: BLE001 - the live estimator must not die on one sample
             if isinstance(e, FilterDivergedError):
                 c["divergences"] += 1
                 if self.cfg.reset_on_divergence:
                     self._need_init = True
-            else:
+            else:    # the state is unusable (e.g. no loop closure there): start again
                 c["step_errors"] += 1
+                self._need_init = True
             self.last_error = f"{type(e).__name__}: {e}"
             self._last_stamp = stamp
-            self._held = parts["torques"]
+            self._take_torques(parts["torques"])
             return None
         correction_ms = 1e3 * (time.perf_counter() - t_start)
         step_ms = correction_ms + ahead_ms   # the whole predict + update of this sample
         self._last_stamp = stamp
-        self._held = parts["torques"]
+        self._take_torques(parts["torques"])
+        self._since_init += 1
+        P = est.get("P")
+        ia = o.angle_idx
+        self._q_ref = (est["q"][ia], np.diag(P)[ia] if P is not None else np.zeros(len(ia)))
         self._step_ms.append(step_ms)
         nis = float(res["nis"])
         accepted = bool(res["accepted"])
@@ -430,7 +592,7 @@ class EstimatorCore:
         tests check both against ``step``.  Returns True if a prediction was made."""
         o = self.obs
         if (self._need_init or self._ahead is not None or self._last_stamp is None
-                or self._held is None or not hasattr(o, "predict") or o.ekf.diverged):
+                or self._held is None or not hasattr(o, "time_update") or o.ekf.diverged):
             return False
         nxt = self._last_stamp + self._dt_ns
         t = (nxt - self._t0_ns) * 1e-9
@@ -439,19 +601,12 @@ class EstimatorCore:
             return False
         t_start = time.perf_counter()
         snap = (o.ekf._x.copy(), o.ekf._P.copy(), o.t, getattr(o, "_tau_f", None))
-        tau = np.asarray(self._held, float)
         try:
-            fc = getattr(o.cfg, "torque_filter_hz", 0.0)
-            if fc > 0:
-                a = 1.0 - np.exp(-2 * np.pi * fc * dt)
-                o._tau_f = tau if o._tau_f is None else o._tau_f + a * (tau - o._tau_f)
-                tau = o._tau_f
-            o.predict(dt, tau)
+            o.time_update(t, self._held)
         except Exception as e:  # noqa: BLE001 - leave it to the regular step on the sample
             self._restore(snap)
             self.last_error = f"{type(e).__name__}: {e}"
             return False
-        o.t = float(t)
         self._ahead = (nxt, snap, 1e3 * (time.perf_counter() - t_start))
         self.counters["ahead_predictions"] += 1
         return True
@@ -483,31 +638,34 @@ class EstimatorCore:
             return False
         return self._nis_win_sum / len(w) < self.cfg.converged_nis_factor * self.obs.ny
 
+    def counter_values(self) -> dict[str, int]:
+        """Every counter of :data:`COUNTERS`, by name (cheap enough for every sample)."""
+        c = dict(self.counters)
+        acc, base, now = self._ekf_acc, self._ekf_base, self._ekf_now()
+        e = {k: int(acc[k] + now[k] - base[k]) for k in _EKF_COUNTERS}
+        c["updates"] = e["n_update"]
+        c["predictions"] = e["n_predict"] - c["ahead_undone"] - (self._ahead is not None)
+        c["rejected_nan"] = e["n_rejected_nan"]
+        c["rejected_gated"] = e["n_rejected_gated"]
+        c["rejected_singular"] = e["n_rejected_singular"]
+        c["out_of_order"] = e["n_out_of_order"]
+        c["resets"] = self.resets
+        c["rejected_stale"] = c["late_parts"] + c["duplicate_parts"]
+        c["incomplete_samples"] = c["incomplete_dropped"]
+        return {k: c[k] for k in COUNTERS}
+
     def status_brief(self) -> dict:
         """The entries of :meth:`status` that an EstimatorStatus message carries (nis,
-        nis_mean, updates, predictions, rejected_nan, rejected_gated, nonfinite_parts,
-        late_parts, duplicate_parts, incomplete_dropped, diverged, filter_type): the same
-        values, built cheaply enough for every sample."""
-        ekf, acc, base, c = self.obs.ekf, self._ekf_acc, self._ekf_base, self.counters
-        return {
-            "nis": self._last_nis,
-            "nis_mean": self._nis_sum / self._nis_n if self._nis_n else math.nan,
-            "updates": acc["n_update"] + ekf.n_update - base["n_update"],
-            "predictions": acc["n_predict"] + ekf.n_predict - base["n_predict"] - c["ahead_undone"]
-            - (self._ahead is not None),
-            "rejected_nan": acc["n_rejected_nan"] + ekf.n_rejected_nan - base["n_rejected_nan"],
-            "rejected_gated": acc["n_rejected_gated"] + ekf.n_rejected_gated - base["n_rejected_gated"],
-            "nonfinite_parts": c["nonfinite_parts"], "late_parts": c["late_parts"],
-            "duplicate_parts": c["duplicate_parts"], "incomplete_dropped": c["incomplete_dropped"],
-            "diverged": bool(ekf.diverged), "filter_type": self.obs.filter_type,
-        }
+        nis_mean, every counter of :data:`COUNTERS`, diverged, filter_type): the same values,
+        built cheaply enough for every sample."""
+        return {"nis": self._last_nis,
+                "nis_mean": self._nis_sum / self._nis_n if self._nis_n else math.nan,
+                **self.counter_values(),
+                "diverged": bool(self.obs.ekf.diverged), "filter_type": self.obs.filter_type}
 
     def status(self, timing: bool = True) -> dict:
-        """Counters since the last reset (see the module docstring), NIS and timing
+        """Every counter of :data:`COUNTERS` (since the last reset), NIS, convergence, timing
         (``timing=False``: without the step-time statistics, cheap enough for every sample)."""
-        ekf = self.obs.ekf
-        now = self._ekf_now()
-        ekf_now = {k: self._ekf_acc[k] + now[k] - self._ekf_base[k] for k in _EKF_COUNTERS}
         w = self._nis_win
         if timing:
             sm = np.array(self._step_ms) if self._step_ms else np.array([math.nan])
@@ -516,21 +674,12 @@ class EstimatorCore:
         else:
             tm = {"step_ms": self._step_ms[-1] if self._step_ms else math.nan}
         return {
-            **self.counters,
+            **self.status_brief(),
             "pending": len(self._pending),
-            "updates": int(ekf_now["n_update"]), "predictions": int(ekf_now["n_predict"]) - self.counters["ahead_undone"]
-            - (self._ahead is not None),
-            "rejected_nan": int(ekf_now["n_rejected_nan"]),
-            "rejected_gated": int(ekf_now["n_rejected_gated"]),
-            "rejected_singular": int(ekf_now["n_rejected_singular"]),
-            "out_of_order": int(self.obs.n_out_of_order - self._out_of_order_base),
-            "nis": self._last_nis,
-            "nis_mean": self._nis_sum / self._nis_n if self._nis_n else math.nan,
             "nis_window_mean": self._nis_win_sum / len(w) if w else math.nan,
             "converged": self.converged, "ever_converged": self.ever_converged,
-            "diverged": bool(ekf.diverged), "initialized": not self._need_init,
-            **tm, "last_stamp_ns": self._last_stamp, "resets": self.resets, "last_error": self.last_error,
-            "filter_type": self.obs.filter_type,
+            "initialized": not self._need_init,
+            **tm, "last_stamp_ns": self._last_stamp, "last_error": self.last_error,
         }
 
 

@@ -30,6 +30,7 @@ input is the *applied* (commanded) torque of a closed loop, known up to the actu
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -404,6 +405,16 @@ class Observer:
         if dt > self.cfg.max_gap:
             self.n_stale += 1
             return {"accepted": False, "reason": "stale", "nis": float("nan")}
+        self.time_update(t, tau)
+        res = self.update(y)
+        return {"accepted": bool(res), "reason": res.reason, "nis": float(res.nis)}
+
+    def time_update(self, t: float, torques_held) -> None:
+        """The prediction half of :meth:`step`: from the last time to t with the torques
+        held (non-finite entries as 0), through the optional torque low-pass; sets ``t``.
+        Also what a caller runs alone to predict through a sample it rejected."""
+        tau = np.asarray(torques_held, float)
+        dt = t - self.t
         if not np.all(np.isfinite(tau)):
             tau = np.where(np.isfinite(tau), tau, 0.0)
         if self.cfg.torque_filter_hz > 0:
@@ -412,8 +423,19 @@ class Observer:
             tau = self._tau_f
         self.predict(dt, tau)
         self.t = float(t)
-        res = self.update(y)
-        return {"accepted": bool(res), "reason": res.reason, "nis": float(res.nis)}
+
+    # ---------------------------------------------------------------- snapshots
+    def snapshot(self) -> dict:
+        """Everything this observer holds, copied: the EKF (state, covariance, counters), the
+        Jacobian and curvature memos, the torque low-pass, and the model's loop-closure warm
+        starts, LRU caches and compiled-kernel work arrays (``model._st`` is the warm start
+        the kernels update in place; one deep copy keeps ``_nb`` aliasing it)."""
+        return copy.deepcopy(self.__dict__)
+
+    def restore(self, snap: dict) -> None:
+        """Back to the state of :meth:`snapshot` (``snap`` stays reusable): the outputs after a
+        restore are bit-for-bit those of an observer in that state, whatever ran since."""
+        self.__dict__.update(copy.deepcopy(snap))
 
     # ---------------------------------------------------------------- outputs
     def estimate(self) -> dict:

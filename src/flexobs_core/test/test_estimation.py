@@ -73,6 +73,7 @@ def feed(core, parts):
 
 def make(**kw):
     obs = StubObserver()
+    kw.setdefault("max_joint_rate", 0.0)   # the stub's angles jump by 1 rad a sample: no gate
     return EstimatorCore(EstimatorConfig(filter="full", **kw), observer=obs), obs
 
 

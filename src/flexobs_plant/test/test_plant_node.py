@@ -37,6 +37,17 @@ def ctx():
     rclpy.try_shutdown(context=c)
 
 
+BE = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
+REL = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def executor(ctx, *nodes) -> SingleThreadedExecutor:
+    ex = SingleThreadedExecutor(context=ctx)
+    for n in nodes:
+        ex.add_node(n)
+    return ex
+
+
 def make(ctx, **params):
     return PlantNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
@@ -77,17 +88,13 @@ def test_every_parameter_documented_in_the_shipped_yaml():
 def test_run_publishes_every_topic_with_one_stamp_per_sample(ctx):
     node = make(ctx, duration=0.4, wait_for_subscribers=1, wait_timeout=WAIT_S)
     sub = rclpy.create_node("plant_test_sub", context=ctx)
-    be = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
-    rel = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
     got = {t: [] for t in ("angles", "curv", "torque", "truth", "tip")}
-    sub.create_subscription(JointState, "/flexobs/joint_angles", got["angles"].append, be)
-    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", got["curv"].append, be)
-    sub.create_subscription(JointState, "/flexobs/measured_torques", got["torque"].append, be)
-    sub.create_subscription(FlexState, "/flexobs/truth", got["truth"].append, rel)
-    sub.create_subscription(PoseStamped, "/flexobs/truth/tip_pose", got["tip"].append, rel)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    ex.add_node(sub)
+    sub.create_subscription(JointState, "/flexobs/joint_angles", got["angles"].append, BE)
+    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", got["curv"].append, BE)
+    sub.create_subscription(JointState, "/flexobs/measured_torques", got["torque"].append, BE)
+    sub.create_subscription(FlexState, "/flexobs/truth", got["truth"].append, REL)
+    sub.create_subscription(PoseStamped, "/flexobs/truth/tip_pose", got["tip"].append, REL)
+    ex = executor(ctx, node, sub)
     node.start()
     t0 = time.monotonic()
     try:
@@ -126,9 +133,7 @@ def test_wrong_size_command_rejected_node_alive(ctx):
     node = make(ctx, input_mode="external", wait_for_subscribers=0)
     pubnode = rclpy.create_node("plant_test_cmd", context=ctx)
     pub = pubnode.create_publisher(Float64MultiArray, "/flexobs/torque_commands", 10)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    ex.add_node(pubnode)
+    ex = executor(ctx, node, pubnode)
     node.start()
     t0 = time.monotonic()
     try:
@@ -159,14 +164,11 @@ def test_external_input_waits_for_the_commander(ctx):
     node = make(ctx, input_mode="external", wait_for_subscribers=1, wait_timeout=WAIT_S,
                 duration=0.2)
     sub = rclpy.create_node("plant_test_meas", context=ctx)
-    be = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
     got = []
-    sub.create_subscription(JointState, "/flexobs/joint_angles", got.append, be)
-    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", lambda m: None, be)
-    sub.create_subscription(JointState, "/flexobs/measured_torques", lambda m: None, be)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    ex.add_node(sub)
+    sub.create_subscription(JointState, "/flexobs/joint_angles", got.append, BE)
+    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", lambda m: None, BE)
+    sub.create_subscription(JointState, "/flexobs/measured_torques", lambda m: None, BE)
+    ex = executor(ctx, node, sub)
     nodes = [None]
     node.start()
     try:
@@ -208,15 +210,11 @@ def test_huge_commands_saturate_and_a_failed_simulation_is_held(ctx, command):
     node = make(ctx, input_mode="external", wait_for_subscribers=0)
     t = rclpy.create_node("plant_test_huge", context=ctx)
     pub = t.create_publisher(Float64MultiArray, "/flexobs/torque_commands", 10)
-    be = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
-    rel = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
     diag, applied, truth = [], [], []
     t.create_subscription(DiagnosticArray, "/diagnostics", diag.append, 10)
-    t.create_subscription(JointState, "/flexobs/applied_torques", applied.append, be)
-    t.create_subscription(FlexState, "/flexobs/truth", truth.append, rel)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    ex.add_node(t)
+    t.create_subscription(JointState, "/flexobs/applied_torques", applied.append, BE)
+    t.create_subscription(FlexState, "/flexobs/truth", truth.append, REL)
+    ex = executor(ctx, node, t)
     node.start()
     t0 = time.monotonic()
     try:

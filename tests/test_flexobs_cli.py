@@ -37,7 +37,7 @@ def test_help_lists_every_subcommand():
     assert r.returncode == 0, r
     listed = {line.split()[0] for line in r.stdout.splitlines() if line.startswith("  ")}
     for sub in ("setup", "test", "exec", "demo", "modes", "simulate", "reduce", "study",
-                "sensitivity", "record", "play", "reestimate"):
+                "sensitivity", "record", "play", "reestimate", "recover"):
         assert sub in listed, f"{sub} missing from ./flexobs --help"
 
 

@@ -31,8 +31,11 @@
     p0_u: 0.0001
     # initial std of the rates [range 1e-12 .. 100]
     p0_rate: 0.01
-    # NIS (chi-square) gate on updates; 0 = off [range 0 .. 1e+09]
-    gate: 0.0
+    # NIS (chi-square, dof 6) gate on updates: a sample whose NIS exceeds it is not used (the
+    # filter predicts through it); 0 = off. 1000: the six-bar's clean NIS peaks at 27 (1501
+    # samples), so no clean sample is gated; a 10 1/m curvature glitch has NIS ~1e10
+    # [range 0 .. 1e+09]
+    gate: 1000.0
     # a longer gap between samples [s] re-initialises the filter [range 0.0001 .. 3600]
     max_gap: 0.1
     # low-pass of the measured torques [Hz]; 0 = off (paper) [range 0 .. 10000]
@@ -54,6 +57,19 @@
     converged_window: 250
     # converged: window mean NIS < factor x dim(y) [range 0.001 .. 1e+06]
     converged_nis_factor: 2.0
+    # angle plausibility gate [rad/s]: a sample whose angles moved more than this x dt +
+    # angle_gate_sigma x sqrt(P_qq + R_qq) from the estimate is not used (predicted through,
+    # counted rejected_implausible); 0 = off. 50: the semicircle moves < 3 rad/s [range 0 .. 1e+06]
+    max_joint_rate: 50.0
+    # k of the plausibility gate's k-sigma term (estimate covariance + sensor noise) [range 0 .. 1e+06]
+    angle_gate_sigma: 10.0
+    # torque bound [N m] of actuators without a mechanism torque_limit (with one: that limit + 6
+    # Table-3 sigma_T); a torque beyond it is not taken, the last good torque stays held
+    # (rejected_torque); 0 = no bound [range 0 .. 1e+09]
+    max_torque: 20.0
+    # consecutive rejected samples (either gate) after which the filter re-initialises from the
+    # measurement (rejection_resets): the mechanism really is elsewhere [range 1 .. 100000]
+    max_rejections: 10
     # fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose
     frame_id: "world"
     # keep-last depth of the best-effort measurement subscriptions (absorbs bursts of a late
@@ -66,6 +82,46 @@
     # after publishing a sample, predict to the next nominal stamp (the next sample then only
     # needs the correction: lower latency, same numbers)
     predict_ahead: true
+    # no ~/reset service: nobody can reset this estimator (e.g. a monitoring instance)
+    read_only: false
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): wakeups preempt
     # other work at once (flexobs_ros.realtime) [range 0 .. 98]
     realtime_priority: 0
+
+# Counters (flexobs_core.estimation.COUNTERS): the same names and values in every
+# /flexobs/estimator_status (EstimatorStatus fields), /diagnostics (keys) and
+# `./flexobs reestimate --json` ("status"); all count since start or the last ~/reset.
+#   parts_received       measurement parts received (every kind, decodable or not)
+#   parts_accepted       parts taken into a pending sample
+#   samples_complete     samples whose three parts all arrived
+#   samples_estimated    samples that produced an estimate (one output each)
+#   incomplete_dropped   samples dropped with a part missing (too old, buffer full, overtaken)
+#   late_parts           parts not newer than the last filtered sample (skipped)
+#   duplicate_parts      a second part of one kind for a pending stamp (skipped)
+#   nonfinite_parts      parts holding NaN/Inf (skipped: the sample stays incomplete)
+#   bad_size_parts       parts with the wrong number of values or unreadable values/stamp
+#   bad_name_parts       parts whose names do not match the mechanism's
+#   bad_kind_parts       parts of an unknown kind
+#   undecodable_parts    messages whose bytes could not be decoded
+#   rejected_implausible samples beyond the angle plausibility gate (predicted through), or an
+#                        initialisation refused (an angle > 100 rad from q*)
+#   rejected_torque      torque parts beyond their bound (the last good torque stays held)
+#   rejected_gated       updates rejected by the NIS gate (predicted through)
+#   rejected_nan         updates the EKF rejected as non-finite (NaN parts are dropped first)
+#   rejected_singular    updates rejected for a singular innovation covariance
+#   initializations      filter (re-)initialisations, the first included; every one restores
+#                        the observer and model (warm starts, caches) to their start-up state
+#   stale_resets         re-initialisations after a gap > max_gap
+#   divergences          steps where the filter diverged (non-finite state); re-initialises
+#   step_errors          steps that failed otherwise (e.g. loop closure); re-initialises
+#   time_jump_resets     resets after time_jump_parts consecutive late parts
+#   rejection_resets     re-initialisations after max_rejections consecutive rejected samples
+#                        (or a rejection right after an initialisation)
+#   updates              measurement updates applied
+#   predictions          prediction (time-propagation) steps kept
+#   out_of_order         samples the observer refused as not newer than its time
+#   ahead_predictions    predictions made ahead of the next sample (predict_ahead)
+#   ahead_undone         predictions ahead undone (the next sample had another stamp)
+#   resets               ~/reset calls since start (not zeroed by a reset)
+#   rejected_stale       late_parts + duplicate_parts
+#   incomplete_samples   = incomplete_dropped

@@ -22,8 +22,9 @@ message, and rclpy deserialises them (src/flexobs_estimator/test/test_cdr_out.py
                             tip_elastic_velocity, covariance, uint32 state_dim
   JointState                Header, string[] name, float64[] position, velocity, effort
   PoseWithCovarianceStamped Header, Pose (Point xyz, Quaternion xyzw), float64[36] covariance
-  EstimatorStatus           Header, float64[] innovation, float64 nis, nis_mean, uint64 x 6,
-                            float64 step_time_ms, latency_ms, bool diverged, string filter_type
+  EstimatorStatus           Header, float64[] innovation, float64 nis, nis_mean, uint64 x 31
+                            (STATUS_COUNTERS), float64 step_time_ms, latency_ms, bool diverged,
+                            string filter_type
 """
 from __future__ import annotations
 
@@ -32,12 +33,19 @@ import struct
 
 import numpy as np
 
+from flexobs_core.estimation import COUNTERS
+
 # the generic template machinery lives in flexobs_ros (shared with the plant's encoder)
 from flexobs_ros.cdr_layout import Layout, Template, TemplateEncoder
 
 _POSE = struct.Struct("<7d")
+# EstimatorStatus's uint64 counters in message order: its first six fields, then the rest of
+# the core's COUNTERS in their order (EstimatorStatus.msg lists them so; test_cdr_out checks)
+_FIRST = ("updates", "predictions", "rejected_nan", "rejected_gated", "rejected_stale",
+          "incomplete_samples")
+STATUS_COUNTERS = _FIRST + tuple(k for k in COUNTERS if k not in _FIRST)
 # EstimatorStatus from nis to diverged: all 8-byte fields, then the bool (no padding inside)
-_STATUS = struct.Struct("<2d6Q2d?")
+_STATUS = struct.Struct(f"<2d{len(STATUS_COUNTERS)}Q2d?")
 
 
 class OutputEncoder(TemplateEncoder):
@@ -144,15 +152,13 @@ class OutputEncoder(TemplateEncoder):
         return t
 
     def status(self, out: dict, s: dict, latency_ms: float) -> bytes:
-        """``s``: :meth:`EstimatorCore.status` (``timing=False`` is enough)."""
+        """``s``: :meth:`EstimatorCore.status_brief` (or ``status``)."""
         inn = out["innovation"]
         t = self._get("status", (inn.size, str(s["filter_type"])), self._build_status)
         t.f[t.inn] = inn
         clock = self.wall_clock
         _STATUS.pack_into(
-            t.buf, t.rest, float(s["nis"]), float(s["nis_mean"]), s["updates"], s["predictions"],
-            s["rejected_nan"] + s["nonfinite_parts"], s["rejected_gated"],
-            s["late_parts"] + s["duplicate_parts"], s["incomplete_dropped"],
+            t.buf, t.rest, float(s["nis"]), float(s["nis_mean"]), *[s[k] for k in STATUS_COUNTERS],
             float(out["step_ms"]) if clock else 0.0, float(latency_ms) if clock else 0.0,
             bool(s["diverged"]))
         return self._finish(t, out["stamp_ns"])

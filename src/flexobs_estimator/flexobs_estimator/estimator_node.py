@@ -9,7 +9,10 @@ converts messages).  Per filtered sample it publishes, stamped with the measurem
   /flexobs/tip_pose         geometry_msgs/PoseWithCovarianceStamped  end effector (rigid + elastic)
   /flexobs/estimator_status flexobs_msgs/EstimatorStatus    counters, NIS, step time, latency
 and at ``diagnostics_period``: /diagnostics (diagnostic_msgs/DiagnosticArray).
-Service ~/reset (std_srvs/Trigger): the filter re-initialises on the next complete sample.
+Service ~/reset (std_srvs/Trigger): the filter re-initialises on the next complete sample
+(not created with ``read_only: true``: a monitoring instance nobody may reset).
+Counters: flexobs_core.estimation.COUNTERS, the same names and values in EstimatorStatus and
+/diagnostics.
 Inputs (best effort, keep last ``sensor_qos_depth``): /flexobs/joint_angles (JointState,
 position), /flexobs/curvatures (CurvatureArray), /flexobs/measured_torques (JointState, effort;
 or /flexobs/applied_torques with ``torque_input: applied``).
@@ -33,7 +36,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
+from flexobs_core.estimation import COUNTERS, ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
 from flexobs_ros.realtime import go_realtime
@@ -89,6 +92,16 @@ CORE_PARAMS = (
          "window", 1, 100000),
     Spec("converged_nis_factor", float(_D.converged_nis_factor), "converged: window mean NIS < "
          "factor x dim(y)", 1e-3, 1e6),
+    Spec("max_joint_rate", float(_D.max_joint_rate), "angle plausibility gate [rad/s]: a sample whose "
+         "angles moved more than this x dt + angle_gate_sigma x sqrt(P_qq + R_qq) from the estimate "
+         "is not used (predicted through); 0 = off", 0.0, 1e6),
+    Spec("angle_gate_sigma", float(_D.angle_gate_sigma), "k of the plausibility gate's k-sigma term",
+         0.0, 1e6),
+    Spec("max_torque", float(_D.max_torque), "torque bound [N m] of actuators without a mechanism "
+         "torque_limit (with one: that + 6 Table-3 sigma_T); beyond it the last good torque stays "
+         "held; 0 = no bound", 0.0, 1e9),
+    Spec("max_rejections", int(_D.max_rejections), "consecutive rejected samples (gates) after "
+         "which the filter re-initialises from the measurement", 1, 100000),
 )
 NODE_PARAMS = (
     Spec("frame_id", "world", "fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose"),
@@ -98,6 +111,7 @@ NODE_PARAMS = (
     Spec("publish_covariance", True, "fill FlexState.covariance (state_dim^2 values)"),
     Spec("predict_ahead", True, "after publishing a sample, predict to the next nominal stamp "
          "(the next sample then only needs the correction: lower latency, same numbers)"),
+    Spec("read_only", False, "no ~/reset service: nobody can reset this estimator (a monitor)"),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
          "scheduler): wakeups preempt other work at once (flexobs_ros.realtime)", 0, 98),
 )
@@ -134,7 +148,7 @@ class EstimatorNode(Node):
         self.pump = SubscriptionPump(self)
         self._sensor_qos = sensor_qos
         self._inputs_open = False
-        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.reset_service = None if p["read_only"] else self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(p["diagnostics_period"], self._publish_diagnostics)
         self._lat_window: deque[float] = deque(maxlen=5000)   # since the last diagnostics
         self._n_out_window = 0
@@ -243,7 +257,8 @@ class EstimatorNode(Node):
             self._n_out_window, self._t_window = 0, now
         watch = ("incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
                  "bad_size_parts", "bad_name_parts", "undecodable_parts", "divergences", "step_errors",
-                 "stale_resets")
+                 "stale_resets", "rejected_implausible", "rejected_torque", "rejected_gated",
+                 "rejection_resets")
         new = {k: s[k] - self._last_counts.get(k, 0) for k in watch}
         self._last_counts = {k: s[k] for k in watch}
         d = DiagnosticStatus(name=f"{self.get_name()}: filter", hardware_id=self.info["filter_type"])
@@ -271,11 +286,7 @@ class EstimatorNode(Node):
                   "ever_converged": str(s["ever_converged"]).lower(),
                   "diverged": str(s["diverged"]).lower(),
                   "filter_type": s["filter_type"]}
-        for k in ("samples_estimated", "samples_complete", "parts_received", "incomplete_dropped",
-                  "late_parts", "duplicate_parts", "nonfinite_parts", "bad_size_parts",
-                  "bad_name_parts", "bad_kind_parts", "undecodable_parts", "updates", "rejected_nan", "rejected_gated",
-                  "rejected_singular", "initializations", "stale_resets", "divergences",
-                  "time_jump_resets", "step_errors", "resets", "pending"):
+        for k in (*COUNTERS, "pending"):   # every counter, the names of EstimatorStatus
             values[k] = str(s[k])
         d.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr = DiagnosticArray()

@@ -13,8 +13,9 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
+from flexobs_core.estimation import COUNTERS
 from flexobs_estimator.bag_common import rclpy_to_rosbags, typestore
-from flexobs_estimator.cdr_out import OutputEncoder
+from flexobs_estimator.cdr_out import STATUS_COUNTERS, OutputEncoder
 from flexobs_msgs.msg import EstimatorStatus, FlexState
 
 TYPES = {"state": (FlexState, "flexobs_msgs/msg/FlexState"),
@@ -51,9 +52,7 @@ def make_out(rng, info, stamp_ns, special=(), n_inn=6):
 
 def make_status(rng, big=False, filter_type="reduced"):
     top = 2**64 - 1 if big else 1000
-    s = {k: int(rng.integers(0, top // 2, dtype=np.uint64)) for k in (
-        "updates", "predictions", "rejected_nan", "nonfinite_parts", "rejected_gated",
-        "late_parts", "duplicate_parts", "incomplete_dropped")}
+    s = {k: int(rng.integers(0, top // 2, dtype=np.uint64)) for k in COUNTERS}
     if big:
         s["updates"] = 2**64 - 1
         s["predictions"] = 0
@@ -96,11 +95,8 @@ def reference(info, frame_id, out, s, lat, cov=True, wall_clock=True):
     m.header.stamp = st.header.stamp
     m.innovation = out["innovation"].tolist()
     m.nis, m.nis_mean = float(s["nis"]), float(s["nis_mean"])
-    m.updates, m.predictions = s["updates"], s["predictions"]
-    m.rejected_nan = s["rejected_nan"] + s["nonfinite_parts"]
-    m.rejected_gated = s["rejected_gated"]
-    m.rejected_stale = s["late_parts"] + s["duplicate_parts"]
-    m.incomplete_samples = s["incomplete_dropped"]
+    for k in COUNTERS:              # every counter, by name (rclpy checks each exists)
+        setattr(m, k, s[k])
     m.step_time_ms = float(out["step_ms"]) if wall_clock else 0.0
     m.latency_ms = float(lat) if wall_clock else 0.0
     m.diverged = bool(s["diverged"])
@@ -175,3 +171,10 @@ def test_no_covariance_wall_clock_off_and_shape_changes():
               wall_clock=False)
     enc.publish_covariance, enc.wall_clock = True, True
     check(enc, info, "", make_out(rng, info, 3 * 10**9), make_status(rng), 3.0)
+
+
+def test_status_carries_every_core_counter_by_name_in_message_order():
+    """EstimatorStatus has one uint64 field per counter of flexobs_core.estimation.COUNTERS
+    (the one counter list), in the order the encoder writes them."""
+    fields = [n for n, t in EstimatorStatus.get_fields_and_field_types().items() if t == "uint64"]
+    assert fields == list(STATUS_COUNTERS) and sorted(fields) == sorted(COUNTERS)

@@ -22,6 +22,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
+from flexobs_core.estimation import COUNTERS
 from flexobs_estimator.estimator_node import PARAMS, EstimatorNode
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError
@@ -189,7 +190,13 @@ def test_malformed_measurements_counted_and_skipped_node_alive(ctx):
         assert d["incomplete_dropped"] == "3"   # samples 5, 6, 7 never completed
         assert d["undecodable_parts"] == "1"
         assert d["samples_estimated"] == str(5 + 1 + 5) == str(len(rig.states))
-        assert st.rejected_stale == 7 and st.rejected_nan == 1 and st.incomplete_samples == 3
+        assert st.rejected_stale == 7 and st.nonfinite_parts == 1 and st.incomplete_samples == 3
+        assert st.rejected_nan == 0           # NaN parts never reach the EKF
+        # one counter set: every counter in EstimatorStatus and /diagnostics, same names and
+        # values (the status went out before the prediction ahead of the next sample was made)
+        for k in COUNTERS:
+            if k != "ahead_predictions":
+                assert d[k] == str(getattr(st, k)), k
         assert not st.diverged and st.filter_type == "reduced"
         assert rig.node.pump.thread.is_alive()
         # outputs are named and sized
@@ -224,3 +231,35 @@ def test_reset_service_reinitialises(ctx):
         assert rig.status[n].rejected_stale == 0
     finally:
         rig.close()
+
+
+def test_a_glitched_angle_is_gated_and_counted_estimates_go_on(ctx):
+    """Issue #14: one sample with an angle of 1000 rad is rejected before it touches the
+    filter (rejected_implausible, in EstimatorStatus and /diagnostics); the next samples are
+    estimated as usual."""
+    rig = Rig(ctx)
+    try:
+        for k in range(5):
+            rig.send(k)
+        rig.send(5, angles=[1000.0, Q_STAR[1], Q_STAR[2]])
+        for k in range(6, 12):
+            rig.send(k)
+        rig.wait(lambda: len(rig.status) >= 12, "12 statuses")
+        rig.spin(0.5)
+        st, d = rig.status[-1], rig.last_diag()
+        assert st.rejected_implausible == 1 and d["rejected_implausible"] == "1"
+        assert st.step_errors == 0 and st.rejection_resets == 0 and st.updates == 12 - 2
+        assert abs(rig.joints[-1].position[0] - Q_STAR[0]) < 0.05
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("read_only", [False, True])
+def test_read_only_has_no_reset_service(ctx, read_only):
+    node = make(ctx, read_only=read_only)
+    try:
+        resets = [s.srv_name for s in node.services if s.srv_name.endswith("/reset")]
+        assert resets == ([] if read_only else ["~/reset"])
+        assert (node.reset_service is None) == read_only
+    finally:
+        node.destroy_node()

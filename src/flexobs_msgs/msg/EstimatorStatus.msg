@@ -11,13 +11,40 @@ float64 nis
 # [-] running mean of nis over the accepted updates.
 float64 nis_mean
 
-# Counters since start (or since the last filter reset).
+# Counters since start (or since the last filter reset): flexobs_core.estimation.COUNTERS, the
+# one list (the same names and values in /diagnostics and `./flexobs reestimate --json`;
+# meanings there and in the estimator YAML).
 uint64 updates             # measurement updates applied
-uint64 predictions         # prediction (time-propagation) steps
-uint64 rejected_nan        # measurements dropped because they held NaN/Inf
-uint64 rejected_gated      # measurements dropped by the NIS (chi-square) gate
-uint64 rejected_stale      # measurements dropped as older than the filter time
-uint64 incomplete_samples  # samples missing some sensors (processed with what arrived or dropped)
+uint64 predictions         # prediction (time-propagation) steps kept
+uint64 rejected_nan        # updates the EKF rejected as non-finite (NaN/Inf parts: nonfinite_parts)
+uint64 rejected_gated      # updates dropped by the NIS (chi-square) gate
+uint64 rejected_stale      # late_parts + duplicate_parts
+uint64 incomplete_samples  # = incomplete_dropped (samples dropped with a part missing)
+uint64 parts_received
+uint64 parts_accepted
+uint64 samples_complete
+uint64 samples_estimated
+uint64 incomplete_dropped
+uint64 late_parts
+uint64 duplicate_parts
+uint64 nonfinite_parts
+uint64 bad_size_parts
+uint64 bad_name_parts
+uint64 bad_kind_parts
+uint64 undecodable_parts
+uint64 rejected_implausible
+uint64 rejected_torque
+uint64 rejected_singular
+uint64 initializations
+uint64 stale_resets
+uint64 divergences
+uint64 step_errors
+uint64 time_jump_resets
+uint64 rejection_resets
+uint64 out_of_order
+uint64 ahead_predictions
+uint64 ahead_undone
+uint64 resets
 
 float64 step_time_ms   # [ms] wall-clock time of the last predict+update step
 float64 latency_ms     # [ms] filter output time minus measurement stamp (wall clock)

@@ -36,7 +36,14 @@ from pathlib import Path
 import numpy as np
 
 # the live demo's process tools and real-time set-up (nice, DDS queues) are the bringup's
-from flexobs_estimator.bringup import _NICE, Proc, _config, _dds_profile, _raise_priority  # noqa: E402
+from flexobs_estimator.bringup import (  # noqa: E402
+    _NICE,
+    Proc,
+    _config,
+    _dds_profile,
+    _raise_priority,
+    waiting_line,
+)
 
 
 def _tracebacks(text: str) -> list[str]:
@@ -197,10 +204,15 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
         if not closed:
             rec.subscribe_measurements()
         rec.start()
-        t0 = time.monotonic()
+        t0 = t_said = time.monotonic()
         subscribed = False
         while STOP["sig"] is None:
             ex.spin_once(timeout_sec=0.01)
+            if time.monotonic() - t_said > 5.0:   # never silent for long at start-up
+                t_said = time.monotonic()
+                line = waiting_line(procs, t_said - t0)
+                if line:
+                    print(f"flexobs demo --closed-loop: {name}: {line}", file=sys.stderr, flush=True)
             dead = [n for n, p in procs.items() if not p.alive() and n != "plant"]
             if dead:
                 errors.append(f"{name}: node(s) exited during the run: {', '.join(dead)}")

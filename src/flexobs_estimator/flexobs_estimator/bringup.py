@@ -217,6 +217,32 @@ class Monitor:
         return cb
 
 
+READY_MARK = {"plant": "plant ready", "estimator": "estimator ready", "controller": "controller ready"}
+
+
+def kernels_stale() -> list[str]:
+    """The numba kernel modules whose compiled cache is missing or older than their source
+    (then the nodes compile them at start: ``./flexobs setup`` does it ahead, issue #13)."""
+    from .precompile import KERNEL_MODULES
+    spec = importlib.util.find_spec("flexobs_core")
+    if spec is None or not spec.origin:
+        return []
+    root = Path(spec.origin).resolve().parent
+    stale = []
+    for mod in KERNEL_MODULES:
+        src = root / f"{mod}.py"
+        idx = list((root / "__pycache__").glob(f"{mod}.*.nbi"))
+        if src.is_file() and (not idx or min(f.stat().st_mtime for f in idx) < src.stat().st_mtime):
+            stale.append(mod)
+    return stale
+
+
+def waiting_line(procs: dict, elapsed: float) -> str | None:
+    """'waiting for plant, estimator (12 s)': the started nodes that have not said ready."""
+    waiting = [n for n, p in procs.items() if n in READY_MARK and READY_MARK[n] not in p.text()]
+    return f"waiting for {', '.join(waiting)} ({elapsed:.0f} s)" if waiting else None
+
+
 def _rms(a) -> float:
     a = np.asarray(a, float)
     return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
@@ -410,6 +436,11 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
+    stale = kernels_stale()
+    if stale:
+        print(f"flexobs demo: compiling the kernels {', '.join(stale)} in the nodes (first run after "
+              "a change only, ~1.5-3 min on 2 cores; `./flexobs setup` compiles them ahead)",
+              file=sys.stderr, flush=True)
     profile = _dds_profile(a.log_dir)
     est_env = dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=profile) if profile else env
     py = sys.executable
@@ -454,6 +485,7 @@ def main(argv=None) -> int:
         ex.add_node(node)
         mon = Monitor(node)
         t0 = time.monotonic()
+        t_said = t0
         phase = "startup"
         while stop["sig"] is None:
             ex.spin_once(timeout_sec=0.02)
@@ -476,6 +508,11 @@ def main(argv=None) -> int:
                 elif now - t0 > a.startup_timeout:
                     errors.append(f"no estimate within --startup-timeout {a.startup_timeout:g} s")
                     break
+                elif now - t_said > 5.0:   # never silent for long: say what it waits for
+                    t_said = now
+                    line = waiting_line(procs, now - t0)
+                    if line:
+                        print(f"flexobs demo: {line}", file=sys.stderr, flush=True)
             elif now >= t_end:
                 break
         if stop["sig"] is not None:

@@ -218,7 +218,9 @@ class PlantNode(Node):
         self.get_logger().info(
             f"plant ready: {self.mech_name}, {len(self.p_names)} dof, payload x{p['payload_factor']}, "
             f"{p['publish_rate']:g} Hz, input {p['input_mode']}, end {p['end_mode']}, "
-            f"noise {'on (seed %d)' % p['seed'] if p['noise'] else 'off'}")
+            f"noise {'on (seed %d)' % p['seed'] if p['noise'] else 'off'}, torque limits "
+            + ", ".join(f"{n} {v:g}" for n, v in zip(self.torque_names, self.torque_limits, strict=True))
+            + f" N m, on_failure {p['on_failure']}")
 
     # ------------------------------------------------------------------ commands
     def _on_command(self, msg: Float64MultiArray) -> None:

@@ -504,25 +504,24 @@ class EstimatorCore:
                         self._restore(ahead[1])
                         c["ahead_undone"] += 1
                     res = o.step(t, parts["angles"], parts["curvatures"], self._held)
+                again = None                    # re-initialise at this sample, and why
                 if res["reason"] == "stale":
                     c["stale_resets"] += 1
-                    if not self._init_at(stamp, parts):
-                        self._take_torques(parts["torques"])
-                        return None
-                    initialized = True
-                    res = {"accepted": False, "reason": "stale_reset", "nis": math.nan}
+                    again = "stale_reset"
                 elif res["reason"] in ("implausible", "gated"):
                     self._rejected_streak += 1
                     # a rejection right after an initialisation: that sample was the bad one
                     if self._rejected_streak >= self.cfg.max_rejections or self._since_init == 1:
                         c["rejection_resets"] += 1
-                        if not self._init_at(stamp, parts):
-                            self._take_torques(parts["torques"])
-                            return None
-                        initialized = True
-                        res = {"accepted": False, "reason": "rejection_reset", "nis": math.nan}
+                        again = "rejection_reset"
                 else:
                     self._rejected_streak = 0
+                if again is not None:
+                    if not self._init_at(stamp, parts):
+                        self._take_torques(parts["torques"])
+                        return None
+                    initialized = True
+                    res = {"accepted": False, "reason": again, "nis": math.nan}
             est = o.estimate()
         except Exception as e:  # noqa: BLE001 - the live estimator must not die on one sample
             if isinstance(e, FilterDivergedError):

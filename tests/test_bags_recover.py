@@ -221,6 +221,42 @@ def test_corrupt_message_dropped_and_counted(tmp_path, plain_bag):
     assert summary["complete_files"] == 1        # the rest of the file was intact
 
 
+def test_recorded_definitions_are_kept(tmp_path):
+    """A type flexobs does not know, and a known name whose definition changed since the
+    recording: recover keeps their messages, checked and written with the recorded
+    definitions (same RIHS01 hashes as recorded), nothing dropped."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg("float64 x\nstring label", "nosuch_msgs/msg/Thing"))
+    store.register(get_types_from_msg("std_msgs/Header header\nuint32 old_field",
+                                      "flexobs_msgs/msg/EstimatorStatus"))   # an old layout
+    with Writer(tmp_path / "odd", version=9, storage_plugin=bc.STORAGES["mcap"]) as w:
+        c1 = w.add_connection("/x/thing", "nosuch_msgs/msg/Thing", typestore=store)
+        c2 = w.add_connection("/flexobs/estimator_status", "flexobs_msgs/msg/EstimatorStatus",
+                              typestore=store)
+        T = store.types
+        for k in range(50):
+            w.write(c1, k, store.serialize_cdr(T["nosuch_msgs/msg/Thing"](x=k, label="a" * k),
+                                               "nosuch_msgs/msg/Thing"))
+            head = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=k, nanosec=0),
+                                            frame_id="")
+            w.write(c2, k, store.serialize_cdr(T["flexobs_msgs/msg/EstimatorStatus"](
+                header=head, old_field=k), "flexobs_msgs/msg/EstimatorStatus"))
+    assert store.hash_rihs01(c2.msgtype) != bc.typestore().hash_rihs01(c2.msgtype)
+    src = tmp_path / "odd" / "odd.mcap"
+    src.write_bytes(src.read_bytes()[:-200])          # no footer: unfinished
+    summary = recover(src, tmp_path / "fixed")
+    assert summary["messages"] == 100 and summary["dropped"] == 0, summary
+    with Reader(tmp_path / "fixed") as r:
+        assert {c.topic: c.digest for c in r.connections} == {
+            c1.topic: store.hash_rihs01(c1.msgtype), c2.topic: store.hash_rihs01(c2.msgtype)}
+        xs = [store.deserialize_cdr(raw, c.msgtype) for c, _t, raw in r.messages()]
+    assert sorted(m.x for m in xs if hasattr(m, "x")) == list(range(50))
+    assert sorted(m.old_field for m in xs if hasattr(m, "old_field")) == list(range(50))
+
+
 def test_nothing_to_recover(tmp_path, plain_bag):
     src = _cut_copy(plain_bag, tmp_path / "head", 40)
     rc, _o, err = run("recover", src)

@@ -550,10 +550,17 @@ class AtomicBag:
             os.close(self._lock_fd)
             self._lock_fd = None
 
-    def add_topic(self, topic: str, typename: str, offered_qos: Sequence[Qos] = ()):
-        check_known(typename, topic)
-        conn = self.writer.add_connection(topic, typename, typestore=typestore(),
-                                          offered_qos_profiles=list(offered_qos))
+    def add_topic(self, topic: str, typename: str, offered_qos: Sequence[Qos] = (),
+                  msgdef: str | None = None, rihs01: str | None = None):
+        """A topic of the flexobs typestore's ``typename``; or, with ``msgdef`` and ``rihs01``
+        (a recovered recording's own definition of the type), of that definition."""
+        if msgdef is None:
+            check_known(typename, topic)
+            conn = self.writer.add_connection(topic, typename, typestore=typestore(),
+                                              offered_qos_profiles=list(offered_qos))
+        else:
+            conn = self.writer.add_connection(topic, typename, msgdef=msgdef, rihs01=rihs01,
+                                              offered_qos_profiles=list(offered_qos))
         self.connections[topic] = conn
         return conn
 

@@ -16,8 +16,12 @@ the data section. A file cut in the middle of a record (the kill) ends at the la
 one: a truncated chunk gives up the messages that are complete in its available bytes (an
 uncompressed chunk directly; a zstd chunk as far as its complete zstd blocks decompress).
 Each message is kept if its channel and schema were seen and its CDR bytes hold a whole
-message of its type (bag_common.strict_cdr); the others are counted (``undecodable``,
-``unknown_channel``, ``unknown_type``) and dropped. A chunk whose crc32 (when it has one; rosbags
+message of its type; the others are counted (``undecodable``, ``unknown_channel``,
+``unknown_type``) and dropped. The type is the one the file recorded: where the schema's
+definition differs from today's (a .msg file changed since, or a type flexobs does not know)
+the messages are checked against the recorded definition and written with it (its RIHS01
+hash), so that nothing recorded is lost to a later change; otherwise today's typestore and its
+fast structure walker (bag_common.strict_cdr). A chunk whose crc32 (when it has one; rosbags
 writes 0) does not match is counted (``crc_mismatch_chunks``); its messages are still checked
 one by one. sqlite3 bags (a .db3 whose writer died: only the committed transactions are in it,
 the recorder commits every flush period) are read from their topics/messages tables, on a copy
@@ -31,6 +35,7 @@ types and offered QoS from the channel records and the counts in ``custom_data``
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import shutil
@@ -51,6 +56,7 @@ from .bag_common import (
     check_known,
     find_partials,
     strict_cdr,
+    typestore,
     writer_pid,
 )
 
@@ -69,8 +75,44 @@ MAX_RECORD = 1 << 32
 @dataclass
 class Channel:
     topic: str
-    typename: str
+    typename: str | None          # None: no usable definition (its messages are dropped)
     qos: list
+    store: object = None          # a typestore of the recorded definition; None: flexobs's
+    msgdef: str | None = None     # the recorded definition and hash (with ``store``)
+    rihs01: str | None = None
+
+
+@functools.lru_cache(maxsize=64)
+def _recorded_type(typename: str, encoding: str, text: str):
+    """(store, msgdef, rihs01) of a recorded ros2msg definition that differs from the flexobs
+    typestore's (or names a type it lacks); None where they are the same, or the recorded one
+    is unusable (then the typestore's, if it knows the type)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    if encoding != "ros2msg" or not text.strip():
+        return None
+    try:
+        store = get_typestore(Stores.ROS2_JAZZY)
+        store.register(get_types_from_msg(text, typename))
+        rihs = store.hash_rihs01(typename)
+    except Exception:  # noqa: BLE001 - an unparsable definition: the typestore's, if any
+        return None
+    ours = typestore()
+    if typename in ours.fielddefs and ours.hash_rihs01(typename) == rihs:
+        return None
+    return store, text, rihs
+
+
+def _make_channel(topic: str, typename: str | None, encoding: str, text: str, qos) -> Channel:
+    rec = _recorded_type(typename, encoding, text) if typename else None
+    if rec is not None:
+        return Channel(topic, typename, qos, *rec)
+    if typename is not None:
+        try:
+            check_known(typename, topic)
+        except BagError:
+            typename = None
+    return Channel(topic, typename, qos)
 
 
 @dataclass
@@ -115,7 +157,7 @@ class _McapFile:
 
     def __init__(self, path: Path, scan: Scan):
         self.path, self.scan = path, scan
-        self.schemas: dict[int, str] = {}        # id -> type name
+        self.schemas: dict[int, tuple[str, str, str]] = {}   # id -> type name, encoding, text
         self.channels: dict[int, Channel] = {}
 
     def _records(self, b, p: int, end: int, where: str) -> Iterator[tuple[int, int, memoryview]]:
@@ -172,7 +214,10 @@ class _McapFile:
                     yield ch, log_time, bytes(body[_MSG.size:])
             elif op == OP_SCHEMA:
                 (sid,) = _U16.unpack_from(body, 0)
-                self.schemas[sid], _p = _string(body, 2)
+                name, p = _string(body, 2)
+                encoding, p = _string(body, p)
+                (n,) = _U32.unpack_from(body, p)
+                self.schemas[sid] = (name, encoding, bytes(body[p + 4:p + 4 + n]).decode())
             elif op == OP_CHANNEL:
                 self._channel(body)
         except (struct.error, ValueError, UnicodeDecodeError) as exc:
@@ -185,19 +230,14 @@ class _McapFile:
         topic, p = _string(body, 4)
         _encoding, p = _string(body, p)
         meta = _metadata_map(body, p)
-        typename = self.schemas.get(sid)
-        if typename is not None:
-            try:
-                check_known(typename, topic)
-            except BagError:
-                typename = None
-        if typename is None:
-            self.scan.unknown_type.setdefault(topic, 0)
+        typename, encoding, text = self.schemas.get(sid, (None, "", ""))
         try:
             qos = parse_qos(meta.get("offered_qos_profiles", ""))
         except Exception:  # noqa: BLE001 - unparsable QoS text: none recorded
             qos = []
-        self.channels[cid] = Channel(topic, typename, qos)
+        ch = self.channels[cid] = _make_channel(topic, typename, encoding, text, qos)
+        if ch.typename is None:
+            self.scan.unknown_type.setdefault(topic, 0)
 
     def _chunk(self, body, cut: bool, where: str) -> Iterator[tuple[Channel, int, bytes]]:
         scan = self.scan
@@ -280,18 +320,22 @@ def _read_db3(path: Path, scan: Scan) -> Iterator[tuple[Channel, int, bytes]]:
             db = sqlite3.connect(copy)
             try:
                 rows = db.execute("SELECT id, name, type, offered_qos_profiles FROM topics").fetchall()
+                try:
+                    defs = {t: (e, d) for t, e, d in db.execute(
+                        "SELECT topic_type, encoding, encoded_message_definition "
+                        "FROM message_definitions")}
+                except sqlite3.DatabaseError:   # an older rosbag2 schema: no definitions
+                    defs = {}
                 channels = {}
                 for tid, topic, typename, qos_text in rows:
-                    try:
-                        check_known(typename, topic)
-                    except BagError:
-                        typename = None
-                        scan.unknown_type.setdefault(topic, 0)
                     try:
                         qos = parse_qos(qos_text or "")
                     except Exception:  # noqa: BLE001
                         qos = []
-                    channels[tid] = Channel(topic, typename, qos)
+                    ch = channels[tid] = _make_channel(topic, typename,
+                                                       *defs.get(typename, ("", "")), qos)
+                    if ch.typename is None:
+                        scan.unknown_type.setdefault(topic, 0)
                 for tid, ts, data in db.execute(
                         "SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id"):
                     ch = channels.get(tid)
@@ -369,12 +413,15 @@ def recover(src: str | Path, out: str | Path | None = None, storage: str = "mcap
             stream = _read_db3(f, scan) if f.suffix == ".db3" else _McapFile(f, scan).read()
             for ch, ts, data in stream:
                 try:
-                    data = strict_cdr(data, ch.typename)
-                except BagError:
+                    if ch.store is None:
+                        data = strict_cdr(data, ch.typename)
+                    else:   # the recorded definition: rosbags' strict decoder checks it
+                        ch.store.deserialize_cdr(data, ch.typename)
+                except Exception:  # noqa: BLE001 - BagError, rosbags' SerdeError
                     scan.undecodable[ch.topic] += 1
                     continue
                 if ch.topic not in bag.connections:
-                    bag.add_topic(ch.topic, ch.typename, ch.qos)
+                    bag.add_topic(ch.topic, ch.typename, ch.qos, ch.msgdef, ch.rihs01)
                     scan.types[ch.topic] = ch.typename
                 bag.write(ch.topic, ts, data)
                 scan.recovered[ch.topic] += 1
@@ -411,7 +458,7 @@ def recover_cli(src: str, out: str | None, storage: str, as_json: bool) -> int:
     s = recover(src, out, storage)
     say = lambda text: print(f"flexobs recover: {text}", file=sys.stderr)  # noqa: E731
     state = ("closed cleanly" if s["complete_files"] == len(s["files"]) else
-             f"unfinished: {s['truncated_bytes']} bytes at the end not in a complete record")
+             f"unfinished: no index, {s['truncated_bytes']} bytes of cut records at the end")
     say(f"wrote {s['output']}: {s['messages']} messages on {len(s['topics'])} topics from "
         f"{s['bag_dir']} ({state}; {s['dropped']} messages dropped)")
     for topic, t in s["topics"].items():

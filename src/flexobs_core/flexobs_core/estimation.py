@@ -34,6 +34,18 @@ the new sample (``stale_resets``); a diverged filter (non-finite state) is re-in
 next sample when ``reset_on_divergence`` (``divergences``); a run of late parts longer than
 ``time_jump_parts`` (time went backwards, e.g. a bag played again) resets (``time_jump_resets``).
 
+Robustness (issue #14).  A sample passes three gates before it touches the filter: its
+angles within ``max_joint_rate`` x dt + ``angle_gate_sigma`` x sqrt(P_qq + R_qq) of the last
+estimate (else ``rejected_implausible``), the EKF's NIS gate ``gate`` (``rejected_gated``);
+both predict through the sample without a correction.  Torques beyond an actuator's bound
+(its mechanism ``torque_limit`` + 6 sigma_T, else ``max_torque``) are not held
+(``rejected_torque``: the last good ones stay).  ``max_rejections`` consecutive rejections (or
+one right after an initialisation) re-initialise from the measurement (``rejection_resets``);
+a step that raises re-initialises too.  Every (re-)initialisation first restores the observer,
+its EKF and its model (loop-closure warm starts, LRU caches, kernel work arrays) from the
+snapshot taken at construction (``Observer.snapshot``), so the outputs from there on are bit
+for bit those of a fresh core fed the same samples.  Counters: :data:`COUNTERS`, the one list.
+
 Latency.  A live caller may call :meth:`EstimatorCore.predict_ahead` after publishing the
 outputs of a sample: the next sample then needs only the correction (see the method).
 

@@ -11,12 +11,16 @@ then the estimator, with SIGINT (then SIGTERM, SIGKILL after timeouts), and repo
 - ``latency_ms``: {median, p99, max} of the estimator's publication latency (EstimatorStatus
   ``latency_ms``: publication time of /flexobs/state minus the measurement stamp);
   ``receive_latency_ms``: the same at the monitor, one more DDS hop;
-- ``rms_error``: estimate against /flexobs/truth joined by stamp, the keys of
+- ``rms_error``: estimate against /flexobs/truth joined by stamp, over the whole run, the keys of
   ``./flexobs study`` (q1, q1_dot, ..., tip_x, tip_x_dot, tip_y, tip_y_dot, tip_position);
 - ``samples_published`` (truth stamps received), ``samples_estimated`` (of those, estimated),
   ``dropped`` (the difference);
 - ``converged`` (the estimator's diagnostics said so at least once), ``nodes`` (exit codes,
-  log files, tracebacks found in the logs).
+  log files, tracebacks found in the logs);
+- ``monitor_overflow``: messages the monitor could not keep (0 expected).
+
+The monitor (:mod:`flexobs_estimator.demo_monitor`) keeps bounded memory for any duration:
+running sums, stamp joins of a few seconds, histograms.
 
 Exit status: 0 on success; 1 if a node died or exited non-zero, a log holds a traceback, the
 estimator never converged or estimated nothing; 2 on bad arguments; 130 on Ctrl-C.
@@ -31,36 +35,14 @@ import json
 import math
 import os
 import signal
-import struct
 import subprocess
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
-import numpy as np
-
-TOPICS = {  # topic: (type path, reliable?)
-    "/flexobs/joint_angles": ("sensor_msgs.msg.JointState", False),
-    "/flexobs/curvatures": ("flexobs_msgs.msg.CurvatureArray", False),
-    "/flexobs/measured_torques": ("sensor_msgs.msg.JointState", False),
-    "/flexobs/truth": ("flexobs_msgs.msg.FlexState", True),
-    "/flexobs/truth/tip_pose": ("geometry_msgs.msg.PoseStamped", True),
-    "/flexobs/state": ("flexobs_msgs.msg.FlexState", True),
-    "/flexobs/joint_states": ("sensor_msgs.msg.JointState", True),
-    "/flexobs/tip_pose": ("geometry_msgs.msg.PoseWithCovarianceStamped", True),
-    "/flexobs/estimator_status": ("flexobs_msgs.msg.EstimatorStatus", True),
-}
-KEEP = ("/flexobs/truth", "/flexobs/truth/tip_pose", "/flexobs/state", "/flexobs/tip_pose",
-        "/flexobs/estimator_status")   # kept as bytes, decoded after the run
+from .demo_monitor import DIGEST_S, Monitor
 
 _PR_SET_PDEATHSIG = 1
-EVAL_KEEP_S = 300.0   # RMS errors and latency are over at most the last 5 minutes
-
-
-def _msg_type(path: str):
-    mod, name = path.rsplit(".", 1)
-    return getattr(importlib.import_module(mod), name)
 
 
 def _config(pkg: str, name: str) -> Path:
@@ -184,39 +166,6 @@ class Proc:
             return ""
 
 
-class Monitor:
-    """Subscribes every flexobs topic raw (cheap), keeps stamps, receive times and some bytes."""
-
-    def __init__(self, node):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-        self.node = node
-        self.recv: dict[str, list] = {t: [] for t in TOPICS}
-        # raw messages for the evaluation, decoded after the run: the last EVAL_KEEP_S seconds
-        self.raw: dict[str, deque] = {t: deque(maxlen=int(EVAL_KEEP_S * 500)) for t in KEEP}
-        self.diag: list = []
-        from .pump import SubscriptionPump
-        self.pump = SubscriptionPump(node)
-        for topic, (tpath, reliable) in TOPICS.items():
-            qos = QoSProfile(depth=500, history=HistoryPolicy.KEEP_LAST,
-                             reliability=ReliabilityPolicy.RELIABLE if reliable
-                             else ReliabilityPolicy.BEST_EFFORT)
-            self.pump.create_subscription(_msg_type(tpath), topic, self._cb(topic), qos, raw=True)
-        node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 50)
-        self.pump.start()
-
-    def _cb(self, topic):
-        rec, keep = self.recv[topic], self.raw.get(topic)
-
-        def cb(b: bytes):
-            now = time.time_ns()
-            sec, nsec = struct.unpack_from("<iI", b, 4)   # CDR: 4-byte encapsulation, header.stamp
-            rec.append((sec * 1_000_000_000 + nsec, now))
-            if keep is not None:
-                keep.append(b)
-        return cb
-
-
 READY_MARK = {"plant": "plant ready", "estimator": "estimator ready", "controller": "controller ready"}
 
 
@@ -241,70 +190,6 @@ def waiting_line(procs: dict, elapsed: float) -> str | None:
     """'waiting for plant, estimator (12 s)': the started nodes that have not said ready."""
     waiting = [n for n, p in procs.items() if n in READY_MARK and READY_MARK[n] not in p.text()]
     return f"waiting for {', '.join(waiting)} ({elapsed:.0f} s)" if waiting else None
-
-
-def _rms(a) -> float:
-    a = np.asarray(a, float)
-    return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
-
-
-def analyse(mon: Monitor, t_window: tuple[int, int]) -> dict:
-    from rclpy.serialization import deserialize_message
-    lo, hi = t_window
-    rates = {}
-    for topic, rec in mon.recv.items():
-        r = np.array([t for _, t in rec if lo <= t <= hi], dtype=np.int64)
-        rates[topic] = float((r.size - 1) / ((r[-1] - r[0]) * 1e-9)) if r.size > 1 else 0.0
-    dec = {t: [deserialize_message(b, _msg_type(TOPICS[t][0])) for b in mon.raw[t]] for t in KEEP}
-    st = lambda m: m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec  # noqa: E731
-    truth = {st(m): m for m in dec["/flexobs/truth"]}
-    est = {st(m): m for m in dec["/flexobs/state"]}
-    ttip = {st(m): m for m in dec["/flexobs/truth/tip_pose"]}
-    etip = {st(m): m for m in dec["/flexobs/tip_pose"]}
-    common = sorted(set(truth) & set(est))
-    rms: dict[str, float] = {}
-    if common:
-        names = list(truth[common[0]].q_names)
-        for i, n in enumerate(names):
-            rms[n] = _rms([est[s].q[i] - truth[s].q[i] for s in common])
-            rms[f"{n}_dot"] = _rms([est[s].q_dot[i] - truth[s].q_dot[i] for s in common])
-        for i, a in enumerate("xy"):
-            rms[f"tip_{a}"] = _rms([est[s].tip_elastic[i] - truth[s].tip_elastic[i] for s in common])
-            rms[f"tip_{a}_dot"] = _rms([est[s].tip_elastic_velocity[i] - truth[s].tip_elastic_velocity[i]
-                                        for s in common])
-        both = sorted(set(ttip) & set(etip))
-        rms["tip_position"] = _rms([math.hypot(etip[s].pose.pose.position.x - ttip[s].pose.position.x,
-                                               etip[s].pose.pose.position.y - ttip[s].pose.position.y)
-                                    for s in both])
-    status = dec["/flexobs/estimator_status"]
-    lat = np.array([m.latency_ms for m in status]) if status else np.array([math.nan])
-    rstate = {s: t for s, t in mon.recv["/flexobs/state"]}
-    rlat = np.array([(t - s) * 1e-6 for s, t in rstate.items()]) if rstate else np.array([math.nan])
-    step = np.array([m.step_time_ms for m in status]) if status else np.array([math.nan])
-    pub = {s for t in ("/flexobs/truth", "/flexobs/joint_angles") for s, _ in mon.recv[t]}
-    estimated = {s for s, _ in mon.recv["/flexobs/state"]} & pub
-    diag = {}
-    converged = False
-    for arr in mon.diag:
-        for d in arr.status:
-            if d.name.endswith(": filter"):
-                diag = {kv.key: kv.value for kv in d.values}
-                converged |= diag.get("ever_converged") == "true"
-    pct = lambda a, q: float(np.nanpercentile(a, q)) if np.isfinite(a).any() else math.nan  # noqa: E731
-    return {
-        "rates_hz": rates,
-        "latency_ms": {"median": pct(lat, 50), "p99": pct(lat, 99), "max": float(np.nanmax(lat))},
-        "receive_latency_ms": {"median": pct(rlat, 50), "p99": pct(rlat, 99)},
-        "step_ms": {"median": pct(step, 50), "p99": pct(step, 99)},
-        "rms_error": rms,
-        "samples_published": len(pub),
-        "samples_estimated": len(estimated),
-        "dropped": len(pub) - len(estimated),
-        "samples_with_truth": len(common),
-        "converged": converged,
-        "diverged": bool(status[-1].diverged) if status else False,
-        "estimator_diagnostics": diag,
-    }
 
 
 def group_cpu_s(pgid: int) -> float:
@@ -485,7 +370,7 @@ def main(argv=None) -> int:
         ex.add_node(node)
         mon = Monitor(node)
         t0 = time.monotonic()
-        t_said = t0
+        t_said = t_digest = t0
         phase = "startup"
         while stop["sig"] is None:
             ex.spin_once(timeout_sec=0.02)
@@ -496,15 +381,18 @@ def main(argv=None) -> int:
                     procs[n].died_early = procs[n].p.returncode
                 errors.append(f"node(s) exited during the run: {', '.join(dead)}")
                 break
+            if now - t_digest > DIGEST_S:    # bounded memory: fold the queues in as we go
+                t_digest = now
+                mon.digest()
             if phase == "startup":
-                if mon.recv["/flexobs/state"]:
+                if mon.estimates_seen():
                     phase, t_first = "run", now
                     t_end = now + a.duration
                     print(f"flexobs demo: running ({a.duration:g} s)", file=sys.stderr, flush=True)
                     cpu0 = {n: group_cpu_s(p.p.pid) for n, p in procs.items()}
                     cpu0["monitor"] = self_cpu_s()
-                    first_ns = mon.recv["/flexobs/truth"][0][1] if mon.recv["/flexobs/truth"] \
-                        else time.time_ns()
+                    first_ns = min((q[0][1] for q in mon.queue.values() if q), default=time.time_ns())
+                    mon.window[0] = first_ns
                 elif now - t0 > a.startup_timeout:
                     errors.append(f"no estimate within --startup-timeout {a.startup_timeout:g} s")
                     break
@@ -519,6 +407,7 @@ def main(argv=None) -> int:
             errors.append("interrupted")
         # stop the plant first, let the estimator finish its queue, then the rest
         last_ns = time.time_ns()
+        mon.window[1] = last_ns
         if t_first is not None:
             span = time.monotonic() - t_first
             cpu = {n: group_cpu_s(p.p.pid) for n, p in procs.items()}
@@ -527,9 +416,12 @@ def main(argv=None) -> int:
         for name in ("plant", "estimator", "recorder"):
             if name in procs:
                 if name == "estimator":
-                    t_drain = time.monotonic() + 0.5
-                    while time.monotonic() < t_drain:
-                        ex.spin_once(timeout_sec=0.02)
+                    # its queue is done when no estimate came for 0.1 s (at most 0.5 s)
+                    t_drain, last = time.monotonic() + 0.5, (mon.seen["/flexobs/state"], time.monotonic())
+                    while time.monotonic() < min(t_drain, last[1] + 0.1):
+                        ex.spin_once(timeout_sec=0.01)
+                        if mon.seen["/flexobs/state"] != last[0]:
+                            last = (mon.seen["/flexobs/state"], time.monotonic())
                 procs[name].stop()
         for _ in range(10):
             ex.spin_once(timeout_sec=0.01)
@@ -546,7 +438,7 @@ def main(argv=None) -> int:
 
     res: dict = {"duration_s": 0.0, "payload_factor": 1.0 if a.payload_factor is None else a.payload_factor}
     if t_first is not None:
-        res.update(analyse(mon, (first_ns, last_ns)))
+        res.update(mon.results())
         res["duration_s"] = (last_ns - first_ns) * 1e-9
         res["filter_type"] = res["estimator_diagnostics"].get("filter_type", "?")
         res["cpu_percent"] = cpu_pct   # of one core, per process group, over the run

@@ -160,11 +160,17 @@ class PlantNode(Node):
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ParameterError("publish_rate", f"1/publish_rate ({1 / p['publish_rate']:g} s) must be "
                                  f"an integer multiple of integration_step ({p['integration_step']:g} s)")
-        from flexobs_core.full_model import FullModel
+        if p["pacing"] == "lockstep" and p["input_mode"] != "external":
+            raise ParameterError("pacing", "'lockstep' needs input_mode 'external'")
+        # the worker builds the plant (seconds: imports, model, reference motion) while this
+        # node loads the mechanism and sets itself up; its header is awaited at the end
+        self._spawn_worker()
+        from flexobs_core.mechanism import load_mechanism
         from flexobs_core.plant import sensor_layout
         try:  # validate the mechanism here (fast); the worker builds the plant itself
-            mech = FullModel(p["mechanism"] or None, payload_factor=p["payload_factor"]).mech
+            mech = load_mechanism(p["mechanism"] or None)
         except (OSError, ValueError) as e:
+            self._kill_worker()
             raise ParameterError("mechanism", f"cannot load {p['mechanism'] or 'six-bar'!r}: {e}") from e
         angles, self.curv_names = sensor_layout(mech)
         self.angle_names = [n for n, _ in angles]
@@ -204,8 +210,6 @@ class PlantNode(Node):
         self.commands_nan = 0         # external: samples latched with a NaN entry (zero torque there)
         self.commands_unmatched = 0   # lockstep: commands answering no awaited sample (no/old label)
         self.lockstep = p["pacing"] == "lockstep"
-        if self.lockstep and p["input_mode"] != "external":
-            raise ParameterError("pacing", "'lockstep' needs input_mode 'external'")
         self._awaiting: int | None = None     # lockstep: stamp whose answer is awaited
         self._answered = threading.Event()
         self._await_lock = threading.Lock()
@@ -251,13 +255,16 @@ class PlantNode(Node):
         self.commands_accepted += 1
 
     # ------------------------------------------------------------------ worker + loop
+    def _spawn_worker(self) -> None:
+        cfg = json.dumps({s.name: self.p[s.name] for s in PARAMS})
+        self._proc = subprocess.Popen([sys.executable, "-m", "flexobs_plant.sim_worker", cfg],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+
     def _start_worker(self) -> None:
+        """Wait for the worker spawned in ``__init__`` to report ready (its header)."""
         p = self.p
         self.external = p["input_mode"] == "external"
         self._command = np.full(len(self.torque_names), np.nan)
-        cfg = json.dumps({s.name: p[s.name] for s in PARAMS})
-        self._proc = subprocess.Popen([sys.executable, "-m", "flexobs_plant.sim_worker", cfg],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
         line = self._proc.stdout.readline()   # blocks until the plant is built (seconds)
         try:
             head = json.loads(line)

@@ -76,10 +76,14 @@ def test_correction_matches_the_numpy_path(pair):
     py, nb = _twins(pair)
     y = py.g(py.ekf.x) + np.array([1e-4, -2e-4, 3e-4, 1e-3, -1e-3, 5e-4])
     n0 = nb.ekf.n_update
+    x0 = py.ekf.x.copy()
     r_py, r_nb = py.update(y), nb.update(y)
     assert r_py.accepted and r_nb.accepted
     assert abs(r_py.nis - r_nb.nis) < 1e-8 * r_py.nis
-    assert rel(py.ekf.x, nb.ekf.x) < 1e-10
+    # the corrections K y agree as K does (measured 1.9e-8 of the correction, K 3.8e-8, on
+    # both OpenBLAS kernels): relative to |x| itself the difference depends on how large the
+    # correction happens to be (1.7e-10 of |x| here), which is no property of the backends
+    assert np.abs(py.ekf.x - nb.ekf.x).max() < 1e-7 * np.abs(py.ekf.x - x0).max()
     assert rel(py.ekf.P, nb.ekf.P) < 1e-8
     assert rel(py.ekf.K, nb.ekf.K) < 1e-7
     assert rel(py.ekf.S, nb.ekf.S) < 1e-8

@@ -42,6 +42,8 @@ from flexobs_estimator.bringup import (  # noqa: E402
     _config,
     _dds_profile,
     _raise_priority,
+    announce_domain,
+    choose_domain,
     waiting_line,
 )
 
@@ -396,7 +398,8 @@ def main(argv=None) -> int:
     ap.add_argument("--log-dir", type=Path, help="node logs (default log/demo/closed-loop-<time>)")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="seconds to wait for the nodes before the plant starts anyway (default 180)")
-    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor")
+    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor "
+                    "(default: $ROS_DOMAIN_ID if set, else a random private one in 100..232)")
     ap.add_argument("--nice", type=int, default=-10,
                     help="CPU priority (nice) of the nodes and the monitor (default -10, as the demo)")
     ap.add_argument("--realtime-priority", type=int, default=40,
@@ -451,8 +454,10 @@ def main(argv=None) -> int:
         base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
         a.log_dir = base / "demo" / time.strftime("closed-loop-%Y%m%d-%H%M%S")
     a.log_dir.mkdir(parents=True, exist_ok=True)
-    if a.domain_id is not None and not (0 <= a.domain_id <= 232):
-        ap.error("--domain-id must be in 0..232 (Fast DDS port range)")
+    try:
+        domain, how = choose_domain(a.domain_id)
+    except ValueError as e:
+        ap.error(str(e))
     if not 0 <= a.realtime_priority <= 98:
         ap.error("--realtime-priority must be in 0..98")
     if not (-20 <= a.nice <= 19):
@@ -460,9 +465,8 @@ def main(argv=None) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
     for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         env.setdefault(v, "1")   # small matrices: BLAS threads only compete for the 2 cores
-    if a.domain_id is not None:
-        env["ROS_DOMAIN_ID"] = str(a.domain_id)
-        os.environ["ROS_DOMAIN_ID"] = str(a.domain_id)
+    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"] = str(domain)
+    announce_domain("flexobs demo --closed-loop", domain, how)
     _NICE["value"] = a.nice
     if a.nice and not _raise_priority(a.nice):
         print(f"flexobs demo --closed-loop: warning: cannot set nice {a.nice}: normal priority",

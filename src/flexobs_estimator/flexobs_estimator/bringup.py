@@ -166,6 +166,37 @@ class Proc:
             return ""
 
 
+#: the demo's own domains when none is given: two users' demos on one host never cross (#14)
+PRIVATE_DOMAINS = range(100, 233)   # 0..232 is Fast DDS's port range; 0 (the default) avoided
+
+
+def choose_domain(arg: int | None, env=None) -> tuple[int, str]:
+    """The demo's ROS_DOMAIN_ID and where it came from: ``--domain-id``, else the caller's
+    ``ROS_DOMAIN_ID`` (to join a domain on purpose, e.g. with RViz), else a random private
+    one from :data:`PRIVATE_DOMAINS`.  ValueError on a bad value."""
+    env = os.environ if env is None else env
+    if arg is not None:
+        d, how = arg, "--domain-id"
+    elif env.get("ROS_DOMAIN_ID", "").strip():
+        try:
+            d, how = int(env["ROS_DOMAIN_ID"]), "ROS_DOMAIN_ID"
+        except ValueError:
+            raise ValueError(f"ROS_DOMAIN_ID must be an integer, got {env['ROS_DOMAIN_ID']!r}") from None
+    else:
+        import random
+        return random.SystemRandom().choice(PRIVATE_DOMAINS), "private"
+    if not 0 <= d <= 232:
+        raise ValueError(f"{how} must be in 0..232 (Fast DDS port range), got {d}")
+    return d, how
+
+
+def announce_domain(prog: str, domain: int, how: str) -> None:
+    if how == "private":
+        print(f"{prog}: ROS domain {domain} (private to this demo; to watch it from another "
+              f"terminal: ROS_DOMAIN_ID={domain}, or choose one with --domain-id)",
+              file=sys.stderr, flush=True)
+
+
 READY_MARK = {"plant": "plant ready", "estimator": "estimator ready", "controller": "controller ready"}
 
 
@@ -265,7 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--log-dir", type=Path, help="node logs (default log/demo/<time> or a temp dir)")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="seconds to wait for the first estimate (default 180)")
-    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor")
+    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor "
+                    "(default: $ROS_DOMAIN_ID if set, else a random private one in 100..232)")
     ap.add_argument("--nice", type=int, default=-10,
                     help="CPU priority (nice) of the nodes and the monitor, as a real-time setup "
                     "would give them on a shared machine (default -10; 0 = unchanged; needs "
@@ -302,12 +334,12 @@ def main(argv=None) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
     for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         env.setdefault(v, "1")   # small matrices: BLAS threads only compete for the 2 cores
-    if a.domain_id is not None:
-        env["ROS_DOMAIN_ID"] = str(a.domain_id)
-        os.environ["ROS_DOMAIN_ID"] = str(a.domain_id)
-
-    if a.domain_id is not None and not (0 <= a.domain_id <= 232):
-        ap.error("--domain-id must be in 0..232 (Fast DDS port range)")
+    try:
+        domain, how = choose_domain(a.domain_id)
+    except ValueError as e:
+        ap.error(str(e))
+    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"] = str(domain)
+    announce_domain("flexobs demo", domain, how)
     if not (-20 <= a.nice <= 19):
         ap.error("--nice must be in -20..19")
     _NICE["value"] = a.nice   # children: their autogroup's nice (and this process's, inherited)

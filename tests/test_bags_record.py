@@ -249,14 +249,18 @@ def test_play_clock_and_offset(recorded, domain):
     try:
         play = _Tool("play", str(recorded["bag"]), "--topics", "/flexobs/curvatures",
                      "--start-offset", "1.0", "--clock", "100", "--rate", "2",
-                     "--wait-for-subscribers", "20", env=_env(domain))
+                     "--wait-for-subscribers", "20", "--json", env=_env(domain))
         lst.spin_while(play.proc, 60)
-        rc, _out, err = play.finish()
+        rc, out, err = play.finish()
     finally:
         lst.close()
     assert rc == 0, err
+    published = json.loads(out)["published"]["/flexobs/curvatures"]
+    assert abs(published - N / 2) <= 5, published   # the first second (half) skipped
+    # best effort (the recorded QoS) over DDS: a loaded 2-core machine may drop a few samples
+    # on the way (seen 1 of 3 runs at load 3); the player's own count above is exact
     got = len(lst.got["/flexobs/curvatures"])
-    assert abs(got - N / 2) <= 5, got   # the first second (half) skipped
+    assert 0.8 * published <= got <= published, (got, published)
     with Reader(recorded["bag"]) as reader:
         start = reader.start_time
     assert len(lst.clock) >= 30     # 100 Hz over ~0.5 s of playback

@@ -47,6 +47,12 @@ SAMPLE = ROOT / "bags" / "semicircle_3s"
 OUTPUTS = ("/flexobs/state", "/flexobs/joint_states", "/flexobs/tip_pose",
            "/flexobs/estimator_status")
 WALL_CLOCK = {"step_time_ms", "latency_ms"}
+# counted when a part *arrives*: at the instant a live status is published they may include
+# parts of the next samples (another topic's part came first: seen live 403 vs offline 402
+# parts_received); offline, every part is in before the next sample is filtered
+ARRIVAL_COUNTERS = {"parts_received", "parts_accepted", "late_parts", "duplicate_parts",
+                    "nonfinite_parts", "bad_size_parts", "bad_name_parts", "bad_kind_parts",
+                    "undecodable_parts", "pending"}
 DROP_COUNTERS = {"incomplete_samples", "rejected_stale"}
 
 
@@ -130,7 +136,8 @@ def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
             if topic != "/flexobs/estimator_status" and lraw == oraw:
                 n_bytes_equal += 1
                 continue
-            skip = (WALL_CLOCK | set(ignore)) if topic == "/flexobs/estimator_status" else set()
+            skip = (WALL_CLOCK | ARRIVAL_COUNTERS | set(ignore)) \
+                if topic == "/flexobs/estimator_status" else set()
             lf, of = _fields(lmsg), _fields(omsg)
             for name in lf:
                 if name in skip:

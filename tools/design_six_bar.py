@@ -77,20 +77,21 @@ def mechanism_dict(p=DESIGN):
         ],
         "actuators": [
             # drive saturation [N m]: see six_bar.md "Torque limits"
-            {"name": "T1", "link": "link1", "point": "O1", "torque_limit": 20.0},
-            {"name": "T2", "link": "link2", "point": "O2", "torque_limit": 20.0},
-            {"name": "T3", "link": "link5", "point": "D", "reaction_link": "link4", "torque_limit": 2.0},
+            {"name": "T1", "link": "link1", "point": "O1", "torque_limit": 20.0, "sigma": 0.2},
+            {"name": "T2", "link": "link2", "point": "O2", "torque_limit": 20.0, "sigma": 0.4},
+            {"name": "T3", "link": "link5", "point": "D", "reaction_link": "link4", "torque_limit": 2.0,
+             "sigma": 0.001},
         ],
         "masses": [],  # filled below from Table 1
         "payload": {"link": "link5", "point": "E", "mass": 0.046},
         "tip": {"link": "link5", "point": "E"},
         "sensors": [
-            {"name": "q1", "type": "angle", "coordinate": "q1"},
-            {"name": "q2", "type": "angle", "coordinate": "q2"},
-            {"name": "q3", "type": "angle", "coordinate": "q3"},
-            {"name": "gamma1", "type": "curvature", "link": "link1", "at": 0.5},
-            {"name": "gamma2", "type": "curvature", "link": "link2", "at": 0.5},
-            {"name": "gamma4", "type": "curvature", "link": "link4", "at": 0.5},
+            {"name": "q1", "type": "angle", "coordinate": "q1", "sigma": 0.0031},
+            {"name": "q2", "type": "angle", "coordinate": "q2", "sigma": 0.0035},
+            {"name": "q3", "type": "angle", "coordinate": "q3", "sigma": 0.01},
+            {"name": "gamma1", "type": "curvature", "link": "link1", "at": 0.5, "sigma": 5e-5},
+            {"name": "gamma2", "type": "curvature", "link": "link2", "at": 0.5, "sigma": 8e-5},
+            {"name": "gamma4", "type": "curvature", "link": "link4", "at": 0.5, "sigma": 1.5e-4},
         ],
         "damping": {"type": "rayleigh", "zeta": 0.01, "f_low_hz": 13.28, "f_high_hz": 159.36},
         "q_star": [float(v) for v in Q_STAR],
@@ -99,6 +100,11 @@ def mechanism_dict(p=DESIGN):
             {"link": "link4", "point": "D", "dofs": ["theta"]},
             {"link": "link5", "point": "E", "dofs": ["x", "y"]},
         ],
+        # Table 3 sits in the sensors' and actuators' sigma above; the paper's ADC, motion
+        # (sec. 4.2) and our reduction band (six_bar.md)
+        "adc": {"bits": 24, "range_v": 10.0, "gains": {"torque": 0.5, "angle": 1.5, "curvature": 100.0}},
+        "motion": {"type": "task", "duration": 3.0, "path": "semicircle", "radius": 0.15, "hold": ["q3"]},
+        "reduction": {"band_hz": 180.0, "nco_min": 0.99, "eps_max": 2.0},
     }
 
 

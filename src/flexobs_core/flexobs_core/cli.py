@@ -29,13 +29,29 @@ def _floats(n):
     return parse
 
 
-def _load(args, **kw):
-    from .full_model import FullModel
+def load_user_mechanism(args):
+    """The ``--mechanism`` file, validated (UserError naming the file and item)."""
     from .mechanism import MechanismError, load_mechanism
     try:
-        mech = load_mechanism(args.mechanism)
-        return FullModel(mech, **kw)
+        return load_mechanism(args.mechanism)
     except MechanismError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _load(args, **kw):
+    from .full_model import FullModel
+    return FullModel(load_user_mechanism(args), **kw)
+
+
+def make_reference(args, model):
+    """The reference motion of a tool: ``--motion FILE`` (else the mechanism's ``motion:``, else
+    the default excursion), ``--duration`` if given; UserError naming the file and item."""
+    from .mechanism import MechanismError, load_motion
+    from .trajectory import MotionError, ReferenceMotion
+    try:
+        spec = load_motion(args.motion, model.mech) if getattr(args, "motion", None) else None
+        return ReferenceMotion(model, duration=getattr(args, "duration", None), motion=spec)
+    except (MechanismError, MotionError) as exc:
         raise UserError(str(exc)) from None
 
 
@@ -74,13 +90,14 @@ def cmd_modes(args) -> int:
 def cmd_simulate(args) -> int:
     from .plots import plot_open_loop
     from .simulate import simulate_open_loop
-    from .trajectory import ReferenceMotion
     if not (args.payload_factor >= 0):
         raise UserError("--payload-factor must be >= 0")
+    if args.duration is not None and not args.duration > 0:
+        raise UserError(f"--duration must be > 0, got {args.duration}")
     fm = _load(args, payload_factor=args.payload_factor)
     nominal = _load(args)
-    ref = ReferenceMotion(nominal, duration=args.duration)
-    run = simulate_open_loop(fm, ref, t_end=args.duration + args.settle)
+    ref = make_reference(args, nominal)
+    run = simulate_open_loop(fm, ref, t_end=ref.duration + args.settle)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "simulation.npz", t=run.t, x=run.x, v=run.v, tau=run.tau, tip=run.tip,
@@ -108,12 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="flexobs", description="flexobs core tools")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    def common(p):
+    def common(p, motion: bool = True):
         p.add_argument("--mechanism", metavar="FILE", default=None,
                        help="mechanism YAML (default: the paper's six-bar, data/six_bar.yaml)")
+        if motion:
+            p.add_argument("--motion", metavar="FILE", default=None,
+                           help="motion YAML (SCHEMA.md 'Motion'; default: the mechanism's motion:, "
+                                "else the default excursion)")
         return p
 
-    p = common(sub.add_parser("modes", help="dof counts and natural frequencies at a configuration"))
+    p = common(sub.add_parser("modes", help="dof counts and natural frequencies at a configuration"),
+               motion=False)
     p.add_argument("--q", nargs="+", type=float, metavar="Q", help="configuration (default q*)")
     p.add_argument("--n", type=int, default=10, help="number of modes to print (default 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -121,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = common(sub.add_parser("simulate", help="open-loop motion of the full model under computed torques"))
     p.add_argument("--payload-factor", type=float, default=1.0, help="plant tip payload x F (default 1)")
-    p.add_argument("--duration", type=float, default=3.0, help="motion time [s] (default 3)")
+    p.add_argument("--duration", type=float, default=None, help="motion time [s] (default: the motion's)")
     p.add_argument("--settle", type=float, default=0.0, help="extra time after the motion [s]")
     p.add_argument("--out", default="out/simulate", help="output directory (npz + PNG)")
     p.add_argument("--json", action="store_true")

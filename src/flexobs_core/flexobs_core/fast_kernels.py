@@ -346,7 +346,8 @@ def _solve(q, W, WP, z_guess, use_guess, tol, max_iter, tp, tl, ts, tg, const, d
                 z[i] -= r[i]
         st, res = _newton(q, z, tol, max_iter, tp, tl, ts, tg, const, dl, dr, r, J, piv, cz, sz)
         return z, st, res, q.copy()
-    nsub = max(1, int(math.ceil(dmax / 0.2)))
+    # at most 64 continuation steps (kinematics.MAX_CONTINUATION): bounded after a divergence
+    nsub = min(64, max(1, int(math.ceil(min(dmax, 1e6) / 0.2))))
     z = wz.copy()
     qk = np.empty(nq)
     res = 0.0

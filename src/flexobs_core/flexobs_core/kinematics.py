@@ -24,6 +24,9 @@ import numpy as np
 from . import fast_kernels as fk
 from .mechanism import Mechanism
 
+#: most continuation substeps of one closure solve (``Kinematics.solve``)
+MAX_CONTINUATION = 64
+
 
 class KinematicsError(RuntimeError):
     """Loop closure failed (singular or unreachable configuration)."""
@@ -164,7 +167,9 @@ class Kinematics:
             return z
         if z_guess is None:
             dq = q - self._last_q
-            nsub = max(1, int(np.ceil(np.max(np.abs(dq)) / 0.2)))
+            # continuation in steps of <= 0.2 rad, at most MAX_CONTINUATION of them: a jump of
+            # more than 12.8 rad (a diverged state) fails in bounded time, not in ceil(|dq|/0.2)
+            nsub = min(MAX_CONTINUATION, max(1, int(np.ceil(np.max(np.abs(dq)) / 0.2))))
             z = self._last_z.copy()
             for k in range(1, nsub + 1):
                 z = self._newton(self._last_q + dq * k / nsub, z, tol, max_iter)

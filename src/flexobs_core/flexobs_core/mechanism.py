@@ -31,15 +31,27 @@ class MechanismError(ValueError):
 
 
 _TOP_KEYS = {"name", "description", "material", "points", "links", "joints", "coordinates",
-             "actuators", "masses", "payload", "tip", "sensors", "damping", "q_star", "masters"}
+             "actuators", "masses", "payload", "tip", "sensors", "damping", "q_star", "masters",
+             "adc", "motion", "reduction"}
 _LINK_KEYS = {"name", "points", "elements", "diameter", "E", "rho"}
 _JOINT_KEYS = {"name", "point", "links", "ground"}
 _COORD_KEYS = {"name", "type", "link", "point", "relative_to"}
-_ACT_KEYS = {"name", "link", "point", "reaction_link", "torque_limit"}
+_ACT_KEYS = {"name", "link", "point", "reaction_link", "torque_limit", "sigma", "gain"}
 _MASS_KEYS = {"link", "point", "mass", "inertia", "label"}
-_SENSOR_KEYS = {"name", "type", "coordinate", "link", "at"}
+_SENSOR_KEYS = {"name", "type", "coordinate", "link", "at", "sigma", "gain"}
 _DAMP_KEYS = {"type", "zeta", "f_low_hz", "f_high_hz", "alpha", "beta"}
 _MASTER_KEYS = {"link", "point", "dofs"}
+_ADC_KEYS = {"bits", "range_v", "gains"}
+_GAIN_KINDS = {"torque", "angle", "curvature"}
+#: the ADC of the paper (sec. 4.2: 24 bit over +-10 V) and the default gains to volts per kind
+#: (V per SI unit: torques +-20 N m, angles +-6.67 rad, curvatures +-0.1 1/m full scale)
+DEFAULT_ADC = {"bits": 24, "range_v": 10.0, "gains": {"torque": 0.5, "angle": 1.5, "curvature": 100.0}}
+_REDUCTION_KEYS = {"band_hz", "nco_min", "eps_max", "n_interior"}
+#: keys of each motion type (SCHEMA.md "Motion"); every type takes ``duration`` [s]
+MOTION_TYPES = {"task": {"path", "radius", "delta", "hold"},
+                "joint": {"waypoints"},
+                "periodic": {"amplitude", "frequency_hz"}}
+TASK_PATHS = ("semicircle", "line")
 
 
 @dataclass
@@ -83,6 +95,10 @@ class Actuator:
     #: saturation of the drive [N m] (|T| <= this); None = not given: the plant uses the full
     #: scale of its torque sensor channel (``plant.Plant.torque_limits``, SCHEMA.md)
     torque_limit: float | None = None
+    #: noise std of the torque measurement [N m]; None: the default rule (sensors.noise_sigma)
+    sigma: float | None = None
+    #: gain of the torque channel to volts [V/(N m)]; None: adc.gains.torque
+    gain: float | None = None
 
 
 @dataclass
@@ -92,6 +108,8 @@ class Sensor:
     coordinate: str | None = None
     link: str | None = None
     at: float | None = None  # fraction of the link length
+    sigma: float | None = None  # noise std [rad or 1/m]; None: the default rule (sensors.noise_sigma)
+    gain: float | None = None   # V per unit; None: adc.gains of its kind
 
 
 @dataclass
@@ -112,6 +130,13 @@ class Mechanism:
     q_star: np.ndarray
     masters: list[dict]
     source: str = "<dict>"
+    #: ADC: bits, range_v, gains per kind (DEFAULT_ADC where absent)
+    adc: dict = field(default_factory=lambda: {**DEFAULT_ADC, "gains": dict(DEFAULT_ADC["gains"])})
+    #: the reference motion (validated spec, SCHEMA.md "Motion"); None: the default excursion
+    motion: dict | None = None
+    #: reduction settings given in the file (band_hz, nco_min, eps_max, n_interior); missing
+    #: ones follow reduction.reduction_settings' rules
+    reduction: dict = field(default_factory=dict)
     # derived
     n_nodes: int = 0
     node_link: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
@@ -315,7 +340,8 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
                 raise MechanismError(f"{where} ({name}): torque_limit: expected a number, got {limit!r}")
             limit = _positive(limit, f"{where} ({name}): torque_limit")
         acts.append(Actuator(name, _link(_req(ad, "link", where), where),
-                             str(_req(ad, "point", where)), _link(rl, where) if rl else None, limit))
+                             str(_req(ad, "point", where)), _link(rl, where) if rl else None, limit,
+                             *_noise_fields(ad, f"{where} ({name})")))
 
     # mobility (Gruebler) must equal the number of ERLS coordinates and of actuators
     mobility = 3 * len(links) - 2 * sum(len(j.links) - (0 if j.ground else 1) for j in joints)
@@ -358,12 +384,13 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
             c = _req(sd, "coordinate", where)
             if c not in cnames:
                 raise MechanismError(f"{where}: coordinate '{c}' is not an ERLS coordinate")
-            sensors.append(Sensor(name, "angle", coordinate=c))
+            sensors.append(Sensor(name, "angle", coordinate=c, **_noise_kw(sd, f"{where} ({name})")))
         elif typ == "curvature":
             at = float(_req(sd, "at", where))
             if not 0.0 <= at <= 1.0:
                 raise MechanismError(f"{where}: 'at' is a fraction of the link length in [0, 1]")
-            sensors.append(Sensor(name, "curvature", link=_link(_req(sd, "link", where), where), at=at))
+            sensors.append(Sensor(name, "curvature", link=_link(_req(sd, "link", where), where), at=at,
+                                  **_noise_kw(sd, f"{where} ({name})")))
         else:
             raise MechanismError(f"{where}: sensor type must be 'angle' or 'curvature', got {typ!r}")
 
@@ -377,8 +404,19 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
         _check_keys(md, _MASTER_KEYS, f"{source}: masters[{i}]")
         _link(_req(md, "link", f"masters[{i}]"), f"{source}: masters[{i}]")
 
+    names = [a.name for a in acts] + [s.name for s in sensors]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise MechanismError(f"{source}: actuator/sensor name(s) {dup} used twice (each names one "
+                             "measured channel)")
+    adc = _parse_adc(data.get("adc", {}), f"{source}: adc")
+    reduction = _parse_reduction(data.get("reduction", {}), f"{source}: reduction")
+    motion = None
+    if data.get("motion") is not None:
+        motion = parse_motion(data["motion"], [c.name for c in coords], f"{source}: motion")
     mech = Mechanism(str(data.get("name", "mechanism")), points, links, joints, coords, acts, masses,
-                     payload, tip, sensors, damping, q_star, masters, source=source)
+                     payload, tip, sensors, damping, q_star, masters, source=source, adc=adc,
+                     motion=motion, reduction=reduction)
     _number(mech)
     for j in mech.joints:  # validate point lookups early
         for ln in j.links:
@@ -395,6 +433,137 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
         mech.node_at(payload["link"], payload["point"])
     mech.node_at(*tip)
     return mech
+
+
+def _number_or_none(d: dict, key: str, where: str) -> float | None:
+    v = d.get(key)
+    if v is None:
+        return None
+    if isinstance(v, bool):
+        raise MechanismError(f"{where}: {key}: expected a number, got {v!r}")
+    return _positive(v, f"{where}: {key}")
+
+
+def _noise_fields(d: dict, where: str) -> tuple[float | None, float | None]:
+    """(sigma, gain) of a measured channel: sigma > 0 [unit], gain > 0 [V/unit], or None."""
+    return _number_or_none(d, "sigma", where), _number_or_none(d, "gain", where)
+
+
+def _noise_kw(d: dict, where: str) -> dict:
+    sigma, gain = _noise_fields(d, where)
+    return {"sigma": sigma, "gain": gain}
+
+
+def _parse_adc(d, where: str) -> dict:
+    _check_keys(d, _ADC_KEYS, where)
+    bits = d.get("bits", DEFAULT_ADC["bits"])
+    if isinstance(bits, bool) or not isinstance(bits, int) or not 1 <= bits <= 32:
+        raise MechanismError(f"{where}: bits must be an integer in 1..32, got {bits!r}")
+    rng = _positive(d.get("range_v", DEFAULT_ADC["range_v"]), f"{where}: range_v")
+    g = d.get("gains", {})
+    _check_keys(g, _GAIN_KINDS, f"{where}: gains")
+    gains = {k: _positive(g.get(k, v), f"{where}: gains: {k}") for k, v in DEFAULT_ADC["gains"].items()}
+    return {"bits": int(bits), "range_v": rng, "gains": gains}
+
+
+def _parse_reduction(d, where: str) -> dict:
+    _check_keys(d, _REDUCTION_KEYS, where)
+    out = {}
+    for k in ("band_hz", "eps_max"):
+        if d.get(k) is not None:
+            out[k] = _positive(d[k], f"{where}: {k}")
+    if d.get("nco_min") is not None:
+        v = _positive(d["nco_min"], f"{where}: nco_min")
+        if v > 1:
+            raise MechanismError(f"{where}: nco_min must be in (0, 1], got {v}")
+        out["nco_min"] = v
+    if d.get("n_interior") is not None:
+        v = d["n_interior"]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise MechanismError(f"{where}: n_interior must be an integer >= 0, got {v!r}")
+        out["n_interior"] = v
+    return out
+
+
+def _vector(v, n: int, where: str, positive: bool = False) -> list[float]:
+    try:
+        a = np.asarray(v, float)
+    except (TypeError, ValueError):
+        raise MechanismError(f"{where}: expected {n} numbers, got {v!r}") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)) or (positive and np.any(a <= 0)):
+        kind = "positive finite" if positive else "finite"
+        raise MechanismError(f"{where}: expected {n} {kind} numbers (one per coordinate), got {v!r}")
+    return a.tolist()
+
+
+def parse_motion(d, q_names: list[str], where: str) -> dict:
+    """Validate a motion spec (SCHEMA.md "Motion") against the coordinates ``q_names``;
+    returns a plain dict (type, duration and the type's keys, held coordinates as indices)."""
+    if not isinstance(d, dict):
+        raise MechanismError(f"{where}: expected a mapping, got {type(d).__name__}")
+    typ = d.get("type")
+    if typ not in MOTION_TYPES:
+        raise MechanismError(f"{where}: type must be one of {sorted(MOTION_TYPES)}, got {typ!r}")
+    _check_keys(d, MOTION_TYPES[typ] | {"type", "duration"}, f"{where} (type {typ})")
+    out = {"type": typ, "duration": _positive(_req(d, "duration", where), f"{where}: duration")}
+    n = len(q_names)
+    if typ == "task":
+        path = d.get("path", "semicircle")
+        if path not in TASK_PATHS:
+            raise MechanismError(f"{where}: path must be one of {list(TASK_PATHS)}, got {path!r}")
+        hold = d.get("hold", [])
+        if isinstance(hold, str) or not isinstance(hold, list):
+            raise MechanismError(f"{where}: hold must be a list of coordinate names, got {hold!r}")
+        for h in hold:
+            if h not in q_names:
+                raise MechanismError(f"{where}: hold: '{h}' is not an ERLS coordinate ({q_names})")
+        if len(set(hold)) != len(hold):
+            raise MechanismError(f"{where}: hold: a coordinate is listed twice: {hold}")
+        if n - len(hold) != 2:
+            raise MechanismError(f"{where}: a tip (x, y) path needs exactly 2 free coordinates: "
+                                 f"{n} coordinates - {len(hold)} held = {n - len(hold)}; hold "
+                                 f"{n - 2} of {q_names}" if n >= 2 else
+                                 f"{where}: a tip (x, y) path needs >= 2 coordinates, the mechanism "
+                                 f"has {n}: use a 'joint' or 'periodic' motion")
+        out.update(path=path, hold=[q_names.index(h) for h in hold])
+        if path == "semicircle":
+            out["radius"] = _positive(_req(d, "radius", where), f"{where}: radius")
+            if "delta" in d:
+                raise MechanismError(f"{where}: 'delta' belongs to path 'line', not 'semicircle'")
+        else:
+            out["delta"] = _vector(_req(d, "delta", where), 2, f"{where}: delta")
+            if not np.hypot(*out["delta"]) > 0:
+                raise MechanismError(f"{where}: delta must not be zero")
+            if "radius" in d:
+                raise MechanismError(f"{where}: 'radius' belongs to path 'semicircle', not 'line'")
+    elif typ == "joint":
+        wp = _req(d, "waypoints", where)
+        if not isinstance(wp, list) or len(wp) < 2:
+            raise MechanismError(f"{where}: waypoints must be a list of >= 2 configurations")
+        out["waypoints"] = [_vector(w, n, f"{where}: waypoints[{i}]") for i, w in enumerate(wp)]
+    else:
+        out["amplitude"] = _vector(_req(d, "amplitude", where), n, f"{where}: amplitude")
+        out["frequency_hz"] = _vector(_req(d, "frequency_hz", where), n, f"{where}: frequency_hz",
+                                      positive=True)
+        periods = np.asarray(out["frequency_hz"]) * out["duration"]
+        if np.any(np.abs(periods - np.round(periods)) > 1e-9 * np.maximum(1.0, periods)):
+            raise MechanismError(f"{where}: duration x frequency_hz must be whole numbers of periods "
+                                 f"(rest at q* at both ends), got {periods.tolist()}")
+    return out
+
+
+def load_motion(path: str | Path, mech: Mechanism) -> dict:
+    """A motion file (``--motion FILE``): a YAML mapping, the spec itself or ``{motion: spec}``."""
+    path = Path(path)
+    if not path.is_file():
+        raise MechanismError(f"motion file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise MechanismError(f"{path}: not valid YAML: {exc}") from None
+    if isinstance(data, dict) and set(data) == {"motion"}:
+        data = data["motion"]
+    return parse_motion(data, mech.q_names, f"{path}: motion")
 
 
 def _number(mech: Mechanism) -> None:

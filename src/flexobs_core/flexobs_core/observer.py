@@ -20,7 +20,8 @@ Backends: ``"numba"`` runs the rk4 interval of a numba ReducedModel as two compi
 (and the only path of the full-order baseline and of ``"ll"``); ``"auto"`` picks numba when
 it can.  Both agree to the loop-closure tolerance (test_observer_fast.py).
 
-Noise: R = diag(Table 3 sigma^2) (+ the ADC's LSB^2/12).  Q is built per interval from the
+Noise: R = diag(sigma^2) of the outputs, the sigma of the mechanism file (the six-bar's: Table 3;
+``sensors.noise_sigma``, the same numbers the plant draws).  Q is built per interval from the
 physics of the input: the measured torques carry white noise of Table 3's sigma_T, held over
 the interval, so  Q_d = G Sigma_T G^T + q_model * diag(0, I_p_dot) dt  with
 G = [dt^2/2; dt] M~^-1 F~ (the response of z to a held torque error), plus a model-error
@@ -41,8 +42,8 @@ from . import observer_kernels as ok
 from .full_model import FullModel
 from .kalman import REJECTED_SINGULAR, ExtendedKalmanFilter, UpdateResult
 from .plant import sensor_layout
-from .reduction import ReductionError
-from .sensors import TABLE3_SIGMA
+from .reduction import RK4_LIMIT, ReductionError, describe_plan, rk4_plan
+from .sensors import noise_sigma
 
 
 @dataclass
@@ -113,18 +114,27 @@ class Observer:
         self.y_names = [n for n, _ in ang] + self.curv_names
         self.ny = len(self.y_names)
         self.torque_names = [a.name for a in mech.actuators]
-        sig_y = np.array([TABLE3_SIGMA[n] for n in self.y_names]) * cfg.sigma_scale_R
+        #: noise std of every channel by name (the mechanism's, as the plant's)
+        self.sigma = noise_sigma(mech, self.full)
+        sig_y = np.array([self.sigma[n] for n in self.y_names]) * cfg.sigma_scale_R
         self.R = np.diag(sig_y**2)
         if not (math.isfinite(cfg.torque_sigma_scale) and cfg.torque_sigma_scale >= 0):
             raise ValueError(f"torque_sigma_scale must be a finite number >= 0, got {cfg.torque_sigma_scale!r}")
         # both backends read Sigma_T (the numba kernels as an array): scaled here for both
-        self.Sigma_T = np.diag([(cfg.torque_sigma_scale * TABLE3_SIGMA[n]) ** 2 for n in self.torque_names])
+        self.Sigma_T = np.diag([(cfg.torque_sigma_scale * self.sigma[n]) ** 2 for n in self.torque_names])
         if cfg.dt <= 0 or cfg.n_substeps < 1:
             raise ValueError("dt must be > 0 and n_substeps >= 1")
         self.h = cfg.dt / cfg.n_substeps
         self.f_max = model.max_frequency_hz()
         stable = 2 * np.pi * self.f_max * self.h <= 2.78
-        if cfg.predictor == "auto":
+        #: what the predictor does, in words (EstimatorCore.info, study): see reduction.rk4_plan
+        self.predictor_detail = "ll: local linearisation (matrix exponential, A-stable)"
+        if cfg.predictor == "auto" and self.filter_type == "reduced":
+            # RK4 with enough substeps for the reduced model's highest mode (a stiff mechanism's
+            # reaches kHz: 20 x 0.1 ms would be unstable); the six-bar keeps 20 x 0.1 ms
+            self.h = cfg.dt / rk4_plan(self.f_max, cfg.dt, cfg.n_substeps)["substeps"]
+            self.predictor = "rk4"
+        elif cfg.predictor == "auto":
             self.predictor = "rk4" if stable else "ll"
         elif cfg.predictor in ("rk4", "ll"):
             self.predictor = cfg.predictor
@@ -133,6 +143,11 @@ class Observer:
                                  f"is {self.f_max:.0f} Hz (omega h > 2.78): use predictor 'll'")
         else:
             raise ValueError(f"predictor must be 'rk4', 'll' or 'auto', got {cfg.predictor!r}")
+        if self.predictor == "rk4":
+            w_h = 2 * np.pi * self.f_max * self.h
+            self.predictor_detail = describe_plan({"method": "rk4", "substeps": int(round(cfg.dt / self.h)),
+                                                   "h_s": self.h, "omega_h": w_h, "limit": RK4_LIMIT,
+                                                   "dt_s": cfg.dt})
         self.ekf = ExtendedKalmanFilter(self.nz, self.ny, q_mode="discrete", R=self.R,
                                         gate_threshold=cfg.gate)
         self.t = None

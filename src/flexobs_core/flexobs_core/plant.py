@@ -3,12 +3,15 @@
 Paper sec. 4.2: measurements at 500 Hz of the three ERLS angles q1, q2, q3 and of the
 curvatures at the midpoints of links 1, 2, 4 (the mechanism's ``sensors``), plus the applied
 torques, all with Gaussian noise of Table 3's sigma and a 24-bit ADC over +-10 V
-(``sensors.SensorChain``; gains below).  No ROS, no clock: ``advance()`` moves the time
+(``sensors.SensorChain``).  Any mechanism: the noise, the gains and the ADC come from its file
+(``sensors.noise_sigma``, ``sensors.mechanism_gains``, ``adc``; SCHEMA.md).  No ROS, no clock: ``advance()`` moves the time
 ``t`` (float seconds) by one sample period.
 
-Inputs: ``input_mode="reference"`` applies the rigid computed torques of the semicircle
-(zero-order hold at the sample rate, evaluated at the sample instant); ``"external"``
-applies the last ``command()`` (NaN entries = no command = zero torque on that motor).
+Inputs: ``input_mode="reference"`` applies the rigid computed torques of the reference motion
+(the mechanism's ``motion:``, the six-bar's semicircle; zero-order hold at the sample rate,
+evaluated at the sample instant); ``"external"`` applies the last ``command()`` (NaN entries =
+no command = zero torque on that motor) and needs no motion: it starts at rest at ``ref.q(0)``
+when a ``ref`` is given, else at ``q0`` (default q*).
 Sample order in a closed loop (``"external"``): ``s = measure()`` (angles, curvatures and
 truth at t), then ``command(tau)`` (the command that holds over [t, t + dt)), then
 ``measure_torques()`` (the measured torques *of that command*, with the noise this sample's
@@ -44,14 +47,16 @@ import numpy as np
 
 from .full_model import FullModel
 from .integrators import Newmark
-from .sensors import TABLE3_SIGMA, SensorChain
+from .mechanism import DEFAULT_ADC
+from .sensors import SensorChain, mechanism_gains, noise_sigma
 from .trajectory import ReferenceMotion
 
-#: Sensor gains to volts of the 24-bit ADC (+-10 V). Chosen so the signals of the default
-#: motion use a good part of the range without clipping: torques +-20 N m, angles +-6.6 rad
-#: (no offset), curvatures +-0.1 1/m.  The LSB is 1.19 uV, i.e. 6e-7 N m, 8e-7 rad and
-#: 1.2e-8 1/m: far below Table 3's sigma (quantisation is visible only with noise off).
-DEFAULT_GAINS = {"torque": 0.5, "angle": 1.5, "curvature": 100.0}
+#: Sensor gains to volts of the 24-bit ADC (+-10 V) when a file gives none (its ``adc.gains``).
+#: Chosen so the signals of the six-bar's motion use a good part of the range without clipping:
+#: torques +-20 N m, angles +-6.6 rad (no offset), curvatures +-0.1 1/m.  The LSB is 1.19 uV,
+#: i.e. 6e-7 N m, 8e-7 rad and 1.2e-8 1/m: far below Table 3's sigma (quantisation is visible
+#: only with noise off).
+DEFAULT_GAINS = DEFAULT_ADC["gains"]
 
 
 #: what an integration interval may raise when the mechanism leaves its model's validity
@@ -102,9 +107,9 @@ class Plant:
     """Full-order truth + sensors, stepped one sample at a time (see module docstring)."""
 
     def __init__(self, model: FullModel, ref: ReferenceMotion | None = None, sample_dt: float = 2e-3,
-                 h: float = 1e-4, noise: bool = True, seed: int | None = 0, adc_bits: int = 24,
-                 adc_range: float = 10.0, input_mode: str = "reference", end_mode: str = "hold",
-                 gains: dict | None = None):
+                 h: float = 1e-4, noise: bool = True, seed: int | None = 0, adc_bits: int | None = None,
+                 adc_range: float | None = None, input_mode: str = "reference", end_mode: str = "hold",
+                 gains: dict | None = None, sigma: dict | None = None, q0=None):
         if input_mode not in ("reference", "external"):
             raise ValueError(f"input_mode must be 'reference' or 'external', got {input_mode!r}")
         if end_mode not in ("hold", "repeat"):
@@ -113,32 +118,42 @@ class Plant:
         if ratio < 1 or abs(ratio * h - sample_dt) > 1e-12:
             raise ValueError(f"sample_dt ({sample_dt}) must be an integer multiple of h ({h})")
         self.model = model
-        self.ref = ref if ref is not None else ReferenceMotion(model)
+        mech = model.mech
+        if ref is None and input_mode == "reference":
+            ref = ReferenceMotion(model)
+        self.ref = ref      # None in external mode without a motion
         self.sample_dt, self.h, self.ratio = float(sample_dt), float(h), ratio
         self.input_mode, self.end_mode = input_mode, end_mode
-        mech = model.mech
         self.angle_sensors, self.curv_names = sensor_layout(mech)
-        g = dict(DEFAULT_GAINS, **(gains or {}))
         act = [a.name for a in mech.actuators]
         self.torque_names = act
         names = act + [n for n, _ in self.angle_sensors] + self.curv_names
-        sigma = ([TABLE3_SIGMA.get(n, 0.0) for n in act]
-                 + [TABLE3_SIGMA.get(n, 0.0) for n, _ in self.angle_sensors]
-                 + [TABLE3_SIGMA.get(n, 0.0) for n in self.curv_names])
-        gain = ([g["torque"]] * len(act) + [g["angle"]] * len(self.angle_sensors)
-                + [g["curvature"]] * len(self.curv_names))
-        self.sensors = SensorChain(names, sigma, gain, bits=adc_bits, v_range=adc_range, seed=seed,
-                                   noise=noise)
+        # noise of the *nominal* mechanism (the observer's too): the payload factor of the truth
+        # must not change the sensors.  An explicit ``sigma`` must name every channel
+        if sigma is None:
+            nominal = model.payload_factor == 1.0 and getattr(model, "E_scale", 1.0) == 1.0
+            sigma = noise_sigma(mech, model if nominal else None)
+        unknown = sorted(set(sigma) - set(names))
+        if unknown:
+            raise ValueError(f"sigma names unknown channel(s) {unknown}; the channels are {names}")
+        gain_by_name = mechanism_gains(mech, gains)
+        adc_bits = mech.adc["bits"] if adc_bits is None else adc_bits
+        adc_range = mech.adc["range_v"] if adc_range is None else adc_range
+        self.sensors = SensorChain(names, dict(sigma), gain_by_name, bits=adc_bits, v_range=adc_range,
+                                   seed=seed, noise=noise)
         self.sensor_names = names
         # drive saturation per actuator [N m]: the mechanism's, else the torque channel's full scale
-        full_scale = float(adc_range) / float(g["torque"])
-        self.torque_limits = np.array([a.torque_limit if a.torque_limit is not None else full_scale
+        self.torque_limits = np.array([a.torque_limit if a.torque_limit is not None
+                                       else float(adc_range) / gain_by_name[a.name]
                                        for a in mech.actuators], float)
         self.saturated = np.zeros(len(act), np.int64)          # intervals clipped, per actuator
         self.rejected_commands = np.zeros(len(act), np.int64)  # +-inf command entries, per actuator
         self.failure: SimulationFailure | None = None
         x0 = np.zeros(model.n)
-        x0[: model.n_q] = self.ref.q(0.0)
+        if self.ref is not None:
+            x0[: model.n_q] = self.ref.q(0.0)
+        else:
+            x0[: model.n_q] = mech.q_star if q0 is None else np.asarray(q0, float)
         self._cmd = np.zeros(len(act))
         self.integ = Newmark(model, h, x0=x0, tau0=self._torque(0.0))
         self.k = 0

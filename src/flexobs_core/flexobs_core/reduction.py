@@ -65,6 +65,56 @@ from .mechanism import Mechanism
 METHODS = ("modified", "constant", "guyan")
 BACKENDS = ("numpy", "numba")
 RK4_LIMIT = 2.785  # omega h stability limit of classic RK4 on the imaginary axis
+#: the EKF's RK4 predictor aims at omega_max h <= RK4_TARGET: 28 % below RK4_LIMIT, room for the
+#: highest reduced mode to rise along the motion (the six-bar's: 324 Hz at q*, at most 1.05x
+#: that on its path) and for the q-dependence the frozen-coefficient step ignores
+RK4_TARGET = 2.0
+
+
+#: default reduction settings (a file's ``reduction:`` overrides each): every full free mode at
+#: q* below DEFAULT_BAND_HZ (0.8 x the 250 Hz Nyquist frequency of the 500 Hz measurements: a
+#: faster mode cannot be followed from the samples), widened to DEFAULT_BAND_FIRST x the first
+#: free mode when that lies above (a stiff mechanism keeps its first mode); the thresholds of
+#: the IMR selection as for the six-bar (NCO >= 0.99, eps_f <= 2 %)
+DEFAULT_BAND_HZ = 200.0
+DEFAULT_BAND_FIRST = 1.2
+DEFAULT_NCO_MIN = 0.99
+DEFAULT_EPS_MAX = 2.0
+
+
+def reduction_settings(full: FullModel, band_hz=None, nco_min=None, eps_max=None, n_interior=None) -> dict:
+    """band_hz, nco_min, eps_max, n_interior: the argument, else the file's ``reduction:``, else
+    the defaults above (n_interior None = automatic IMR selection); ``band_source`` says which."""
+    f = full.mech.reduction
+    out = {"nco_min": nco_min if nco_min is not None else f.get("nco_min", DEFAULT_NCO_MIN),
+           "eps_max": eps_max if eps_max is not None else f.get("eps_max", DEFAULT_EPS_MAX),
+           "n_interior": n_interior if n_interior is not None else f.get("n_interior")}
+    if band_hz is not None:
+        out["band_hz"], out["band_source"] = float(band_hz), "argument"
+    elif "band_hz" in f:
+        out["band_hz"], out["band_source"] = float(f["band_hz"]), "file"
+    else:
+        f1 = float(full.modes(full.mech.q_star)[0][0])
+        out["band_hz"] = max(DEFAULT_BAND_HZ, DEFAULT_BAND_FIRST * f1)
+        out["band_source"] = (f"default: free modes below {DEFAULT_BAND_HZ:g} Hz, at least "
+                              f"{DEFAULT_BAND_FIRST:g} x the first ({f1:.1f} Hz)")
+    return out
+
+
+def rk4_plan(f_max_hz: float, dt: float = 2e-3, n_substeps: int = 20) -> dict:
+    """Substeps of the EKF's RK4 predictor over a measurement interval ``dt`` for a model whose
+    highest mode is ``f_max_hz``: the configured ``n_substeps`` when that keeps omega h <=
+    RK4_TARGET, else the fewest that do (the reduced model of a stiff mechanism)."""
+    w = 2 * np.pi * float(f_max_hz)
+    n = max(int(n_substeps), int(np.ceil(w * dt / RK4_TARGET)))
+    return {"method": "rk4", "substeps": n, "h_s": dt / n, "omega_h": w * dt / n,
+            "limit": RK4_LIMIT, "dt_s": dt}
+
+
+def describe_plan(plan: dict) -> str:
+    """One line of a predictor plan: 'rk4, 20 x 0.1 ms substeps (omega h 0.20 <= 2.785)'."""
+    return (f"{plan['method']}, {plan['substeps']} x {1e3 * plan['h_s']:.4g} ms substeps per "
+            f"{1e3 * plan['dt_s']:.4g} ms (omega_max h {plan['omega_h']:.2f}, limit {plan['limit']:.3f})")
 
 
 class ReductionError(ValueError):
@@ -268,10 +318,14 @@ class ReducedModel:
     """
 
     def __init__(self, full: FullModel, q_star=None, masters=None, n_interior=None,
-                 band_hz: float = 180.0, nco_min: float = 0.99, eps_max: float = 2.0,
+                 band_hz: float | None = None, nco_min: float | None = None, eps_max: float | None = None,
                  method: str = "modified", backend: str | None = None, cache_size: int = 8):
         if method not in METHODS:
             raise ReductionError(f"method must be one of {METHODS}, got {method!r}")
+        st = reduction_settings(full, band_hz, nco_min, eps_max, n_interior)
+        band_hz, nco_min, eps_max, n_interior = st["band_hz"], st["nco_min"], st["eps_max"], st["n_interior"]
+        #: where the band came from: "argument", "file" or the default rule (reduction_settings)
+        self.band_source = st["band_source"]
         if not (band_hz > 0 and 0 < nco_min <= 1 and eps_max > 0):
             raise ReductionError("band_hz and eps_max must be positive, 0 < nco_min <= 1")
         self.full, self.mech, self.method = full, full.mech, method
@@ -829,25 +883,26 @@ class ReducedModel:
 
 # --------------------------------------------------------------------------- accuracy report
 def path_configurations(full: FullModel, n: int = 25, ref=None) -> tuple[np.ndarray, np.ndarray]:
-    """(t, Q): n configurations of the semicircle reference (ReferenceMotion.Q), evenly in time."""
+    """(t, Q): n configurations of the reference motion (ReferenceMotion.Q: the mechanism's), evenly in time."""
     from .trajectory import ReferenceMotion
     ref = ReferenceMotion(full) if ref is None else ref
     idx = np.unique(np.linspace(0, len(ref.t) - 1, n).round().astype(int))
     return ref.t[idx], ref.Q[idx]
 
 
-def accuracy_report(full: FullModel, reduced: ReducedModel | None = None, band_hz: float = 180.0,
+def accuracy_report(full: FullModel, reduced: ReducedModel | None = None, band_hz: float | None = None,
                     n_path: int = 25, ref=None, methods=METHODS, png: str | Path | None = None,
-                    **kwargs) -> dict:
+                    dt: float = 2e-3, **kwargs) -> dict:
     """Table 2 at q*, the IMR ranking, sizes and the path indices of each method.
 
     ``reduced``: the modified model (built with ``kwargs`` if None).  The other methods use
     the same masters, q* and interior modes (Guyan: none).  Path: ``n_path`` configurations of
-    the semicircle; at each, every full mode below band_hz is paired with its best reduced mode
+    the reference motion; at each, every full mode below band_hz is paired with its best reduced mode
     (all indices from H^T M_bar H, H^T K_bar H at that q).
     """
     if reduced is None:
         reduced = ReducedModel(full, band_hz=band_hz, **kwargs)
+    band_hz = reduced.band_hz if band_hz is None else band_hz
     models = {}
     for meth in methods:
         if meth == reduced.method:
@@ -883,6 +938,7 @@ def accuracy_report(full: FullModel, reduced: ReducedModel | None = None, band_h
         "mechanism": full.mech.name,
         "q_star": reduced.q_star.tolist(),
         "band_hz": band_hz,
+        "band_source": reduced.band_source,
         "n_full": int(full.n),
         "n_reduced": int(reduced.r),
         "n_masters": int(reduced.m),
@@ -896,6 +952,8 @@ def accuracy_report(full: FullModel, reduced: ReducedModel | None = None, band_h
         "rk4": {"h": 1e-4, "omega_h": 2 * np.pi * max(fmax, fmax_path) * 1e-4, "limit": RK4_LIMIT,
                 "stable": bool(2 * np.pi * max(fmax, fmax_path) * 1e-4 <= RK4_LIMIT),
                 "h_max": RK4_LIMIT / (2 * np.pi * max(fmax, fmax_path))},
+        # the EKF's predictor for this model at a measurement interval dt (observer.Observer)
+        "predictor": rk4_plan(max(fmax, fmax_path), dt),
         "table": table,
         "ranking": [{"mode": int(k), "f_hz": float(reduced.interior_hz[k]),
                      "score": float(reduced.scores[k])} for k in reduced.ranking],
@@ -945,7 +1003,7 @@ def plot_path(rep: dict, png: str | Path) -> None:
     ax[0].set_ylabel("min NCO over band")
     ax[0].set_ylim(-0.05, 1.05)
     ax[1].set_ylabel("max eps_f over band [%]")
-    ax[1].set_xlabel("time along the semicircle [s]")
+    ax[1].set_xlabel("time along the motion [s]")
     ax[0].legend(loc="lower left", fontsize=8)
     ax[0].set_title(f"{rep['mechanism']}: modes below {rep['band_hz']:g} Hz, q* = "
                     + ", ".join(f"{x:.4f}" for x in rep["q_star"]), fontsize=9)
@@ -1003,7 +1061,7 @@ def add_reduce_parser(subparsers, common=None) -> argparse.ArgumentParser:
     p = subparsers.add_parser("reduce", help="modified Craig-Bampton reduced model and its accuracy",
                               description="Build the reduced model (paper sec. 2.2, 4.1) and print "
                                           "Table 2 at q*, the interior mode ranking, the sizes and "
-                                          "the accuracy along the semicircle for the modified CB, "
+                                          "the accuracy along the reference motion for the modified CB, "
                                           "the constant CB and Guyan.")
     if common is not None:
         common(p)
@@ -1012,13 +1070,14 @@ def add_reduce_parser(subparsers, common=None) -> argparse.ArgumentParser:
                        help="mechanism YAML (default: the paper's six-bar)")
     p.add_argument("--q-star", nargs="+", type=float, default=None, metavar="Q",
                    help="reduction configuration q* [rad] (default: the file's q_star)")
-    p.add_argument("--band", type=float, default=180.0, metavar="HZ", help="band [Hz] (default 180)")
+    p.add_argument("--band", type=float, default=None, metavar="HZ",
+                   help="band [Hz] (default: the file's reduction.band_hz, else the SCHEMA.md rule)")
     p.add_argument("--n-interior", type=int, default=None,
                    help="interior modes to keep (default: automatic IMR selection)")
-    p.add_argument("--nco-min", type=float, default=0.99, help="NCO threshold (default 0.99)")
-    p.add_argument("--eps-max", type=float, default=2.0, help="eps_f threshold [%%] (default 2)")
+    p.add_argument("--nco-min", type=float, default=None, help="NCO threshold (default: file, else 0.99)")
+    p.add_argument("--eps-max", type=float, default=None, help="eps_f threshold [%%] (default: file, else 2)")
     p.add_argument("--path-points", type=int, default=25,
-                   help="configurations along the semicircle (default 25)")
+                   help="configurations along the motion (default 25)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="also write DIR/reduction.json and DIR/reduction_path.png")
@@ -1035,7 +1094,8 @@ def cmd_reduce(args) -> int:
     import sys
 
     from .indices import PartitionError
-    from .mechanism import MechanismError, load_mechanism
+    from .mechanism import MechanismError, load_mechanism, load_motion
+    from .trajectory import MotionError, ReferenceMotion
     png = Path(args.out) / "reduction_path.png" if args.out else None
     try:
         mech = load_mechanism(args.mechanism)
@@ -1047,8 +1107,10 @@ def cmd_reduce(args) -> int:
             raise ReductionError("--path-points must be >= 2")
         red = ReducedModel(full, q_star=args.q_star, n_interior=args.n_interior,
                            band_hz=args.band, nco_min=args.nco_min, eps_max=args.eps_max)
-        rep = accuracy_report(full, red, band_hz=args.band, n_path=args.path_points, png=png)
-    except (MechanismError, ReductionError, PartitionError) as exc:
+        ref = ReferenceMotion(full, motion=load_motion(args.motion, mech) if getattr(args, "motion", None)
+                              else None)
+        rep = accuracy_report(full, red, n_path=args.path_points, png=png, ref=ref)
+    except (MechanismError, ReductionError, PartitionError, MotionError) as exc:
         print(f"flexobs reduce: error: {exc}", file=sys.stderr)
         return 2
     if args.out:
@@ -1074,7 +1136,7 @@ def format_report(rep: dict) -> str:
          f"{'met' if rep['selection_met'] else 'NOT met'})",
          "reduced coordinates p: " + ", ".join(rep["p_names"]),
          "",
-         f"Table 2 equivalent (full modes below {rep['band_hz']:g} Hz at q*):",
+         f"Table 2 equivalent (full modes below {rep['band_hz']:g} Hz at q*; band: {rep['band_source']}):",
          f"  {'f full [Hz]':>12} {'f reduced [Hz]':>15} {'NCO':>8} {'eps_f [%]':>10}"]
     for r in rep["table"]:
         L.append(f"  {r['f_full_hz']:12.2f} {r['f_reduced_hz']:15.2f} {r['nco']:8.4f} "
@@ -1089,7 +1151,8 @@ def format_report(rep: dict) -> str:
           f"{rep['max_frequency_path_hz']:.1f} Hz along the path "
           f"(RK4 at h = 0.1 ms: omega h = {rk['omega_h']:.3f}, limit {rk['limit']:.3f}: "
           f"{'stable' if rk['stable'] else 'UNSTABLE'}; max stable h = {1e3 * rk['h_max']:.3f} ms)",
-          "", f"along the semicircle ({len(rep['path_detail']['t'])} configurations):",
+          f"EKF predictor: {describe_plan(rep['predictor'])}",
+          "", f"along the motion ({len(rep['path_detail']['t'])} configurations):",
           f"  {'method':>9} {'r':>3} {'min NCO':>9} {'max eps_f [%]':>14}"]
     for meth, s in rep["path"].items():
         L.append(f"  {meth:>9} {rep['sizes'][meth]:3d} {s['min_nco']:9.4f} "

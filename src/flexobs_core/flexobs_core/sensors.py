@@ -61,6 +61,8 @@ __all__ = [
     "SensorChain",
     "adc_quantize",
     "lsb_volts",
+    "mechanism_gains",
+    "noise_sigma",
 ]
 
 #: Table 3 of the paper: standard deviation of each measurement noise (SI units).
@@ -107,6 +109,21 @@ SENSOR_NAMES: tuple[str, ...] = tuple(TABLE3_SIGMA)
 
 PAPER_ADC_BITS = 24
 PAPER_ADC_RANGE_V = 10.0
+
+# ---- default noise of a mechanism file's channels that give no ``sigma`` (SCHEMA.md "Noise")
+#: angle sensor: one step of a 12-bit absolute encoder, 2 pi / 4096 = 1.53e-3 rad, as the std
+#: (Table 3's angles: 3.1e-3 .. 1e-2 rad; a step is the coarsest reading a drive would use)
+DEFAULT_ANGLE_SIGMA = 2.0 * math.pi / 4096
+#: strain gauge: 0.5 microstrain of surface strain noise; on a solid circular section of
+#: diameter d the curvature is 2 eps / d, so sigma_kappa = 2 * 0.5e-6 / d.  Reproduces Table 3's
+#: gamma1, gamma2 of the six-bar within 6 % (d = 18.8, 12.7 mm: 5.3e-5, 7.9e-5 vs 5e-5, 8e-5 1/m)
+DEFAULT_STRAIN_SIGMA = 0.5e-6
+#: torque measurement: this fraction of the actuator's peak rigid computed torque along the
+#: mechanism's own motion (its file's ``motion:`` at its own duration, else the default one),
+#: never below TORQUE_SIGMA_FLOOR (an idle actuator).  A fixed value cannot fit every
+#: mechanism: Table 3's 0.2 N m is 40 % of the six-bar's peak T1 but 18x a small four-bar's.
+DEFAULT_TORQUE_SIGMA_FRACTION = 0.02
+TORQUE_SIGMA_FLOOR = 1e-6   # N m
 
 
 def lsb_volts(bits: int = PAPER_ADC_BITS, v_range: float = PAPER_ADC_RANGE_V) -> float:
@@ -321,6 +338,45 @@ class SensorChain:
 
     def __call__(self, true_values: Any) -> np.ndarray:
         return self.measure(true_values)
+
+
+def noise_sigma(mech, model=None) -> dict[str, float]:
+    """Noise std of every measured channel of a mechanism (actuators' torques, then sensors),
+    by name: the file's ``sigma``, else the default rules above.  ``model``: the *nominal*
+    FullModel whose motion sizes the default torque noise (built from ``mech`` if needed)."""
+    out: dict[str, float] = {}
+    need = [a.name for a in mech.actuators if a.sigma is None]
+    peak = None
+    if need:
+        import copy
+
+        from .full_model import FullModel
+        from .trajectory import ReferenceMotion
+        # on a copy: the caller's model keeps its loop-closure warm start (and its last bits)
+        nominal = FullModel(mech) if model is None else copy.deepcopy(model)
+        peak = np.max(np.abs(ReferenceMotion(nominal).Tau), axis=0)
+    for i, a in enumerate(mech.actuators):
+        out[a.name] = a.sigma if a.sigma is not None else max(
+            DEFAULT_TORQUE_SIGMA_FRACTION * float(peak[i]), TORQUE_SIGMA_FLOOR)
+    for sn in mech.sensors:
+        if sn.sigma is not None:
+            out[sn.name] = sn.sigma
+        elif sn.type == "angle":
+            out[sn.name] = DEFAULT_ANGLE_SIGMA
+        else:
+            d = mech.links[mech.link_index(sn.link)].diameter
+            out[sn.name] = 2.0 * DEFAULT_STRAIN_SIGMA / d
+    return out
+
+
+def mechanism_gains(mech, kind_gains: Mapping[str, float] | None = None) -> dict[str, float]:
+    """Gain to volts of every measured channel by name: the channel's ``gain``, else its kind's
+    (``kind_gains`` overrides the file's ``adc.gains``)."""
+    g = dict(mech.adc["gains"], **(kind_gains or {}))
+    out = {a.name: a.gain if a.gain is not None else g["torque"] for a in mech.actuators}
+    for sn in mech.sensors:
+        out[sn.name] = sn.gain if sn.gain is not None else g[sn.type]
+    return out
 
 
 def _per_channel(value: Any, names: tuple[str, ...], what: str) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Offline estimation study (paper sec. 4.2, Figs. 3-10): truth + sensors + observer.
 
-``run_study`` simulates the semicircle with the full model as the real mechanism
+``run_study`` simulates the reference motion (the mechanism file's ``motion:``; the six-bar's
+semicircle) with the full model as the real mechanism
 (payload x ``payload_factor`` in the plant only), feeds the noisy quantised measurements and
 the measured torques to the observer (nominal model), and returns the time histories and
 the error metrics: RMS errors per estimated quantity, the signal RMS of the true tip elastic
@@ -17,7 +18,6 @@ import numpy as np
 from .full_model import FullModel
 from .observer import Observer, ObserverConfig
 from .plant import Plant
-from .sensors import TABLE3_SIGMA
 from .trajectory import ReferenceMotion
 
 
@@ -44,14 +44,15 @@ def make_observer(kind: str = "reduced", mechanism=None, config: ObserverConfig 
     return Observer(ReducedModel(nominal, **(reduced_kwargs or {})), config)
 
 
-def run_study(observer: Observer, payload_factor: float = 1.0, seed: int = 0, duration: float = 3.0,
+def run_study(observer: Observer, payload_factor: float = 1.0, seed: int = 0, duration: float | None = None,
               settle: float = 0.5, mechanism=None, ref: ReferenceMotion | None = None,
               noise: bool = True) -> StudyResult:
-    """Simulate truth + sensors and run the observer over the motion (+ settle time)."""
+    """Simulate truth + sensors and run the observer over the motion (+ settle time).
+    ``duration``: the motion's (default: its own, the six-bar's 3 s); ignored with ``ref``."""
     truth_model = FullModel(mechanism, payload_factor=payload_factor)
     ref = ref or ReferenceMotion(FullModel(mechanism), duration=duration)
     plant = Plant(truth_model, ref, sample_dt=observer.cfg.dt, seed=seed, noise=noise)
-    n = int(round((duration + settle) / plant.sample_dt)) + 1
+    n = int(round((ref.duration + settle) / plant.sample_dt)) + 1
     s0 = plant.measure()
     observer.reset(s0.t, s0.angles)  # start from the measured angles, at rest
     keys = ("q", "q_dot", "tip_elastic", "tip_elastic_velocity", "tip", "curvatures")
@@ -123,9 +124,10 @@ def metrics(res: StudyResult, observer: Observer) -> dict:
     nis = res.nis[np.isfinite(res.nis)]
     sm = res.step_ms
     return {
-        "filter": observer.filter_type, "predictor": observer.predictor, "state_dim": observer.nz,
+        "filter": observer.filter_type, "predictor": observer.predictor,
+        "predictor_detail": observer.predictor_detail, "state_dim": observer.nz,
         "rms_error": rms, "rms_true_tip_elastic": sig,
-        "sigma": {k: TABLE3_SIGMA[k] for k in observer.torque_names + observer.y_names},
+        "sigma": {k: observer.sigma[k] for k in observer.torque_names + observer.y_names},
         "nis_mean": float(np.mean(nis)) if nis.size else float("nan"), "measurement_dim": observer.ny,
         "fft_peaks": peaks,
         "ekf_step_ms": {"median": float(np.median(sm)), "p99": float(np.percentile(sm, 99))},
@@ -174,18 +176,20 @@ def cmd_study(args) -> int:
     import json
     from pathlib import Path
 
-    from .cli import UserError, _dump
-    from .mechanism import MechanismError
+    from .cli import UserError, _dump, load_user_mechanism, make_reference
+    from .indices import PartitionError
     from .plots import plot_study
+    from .reduction import ReductionError
     if not args.payload_factor >= 0:
         raise UserError("--payload-factor must be >= 0")
+    mech = load_user_mechanism(args)
+    ref = make_reference(args, FullModel(mech))
     try:
-        obs = make_observer(args.filter, args.mechanism)
-    except MechanismError as exc:
-        raise UserError(str(exc)) from None
-    res = run_study(obs, payload_factor=args.payload_factor, seed=args.seed, duration=args.duration,
-                    settle=args.settle, mechanism=args.mechanism)
-    ref = ReferenceMotion(FullModel(args.mechanism), duration=args.duration)
+        obs = make_observer(args.filter, mech)
+    except (ReductionError, PartitionError) as exc:
+        raise UserError(f"{mech.source}: {exc}") from None
+    res = run_study(obs, payload_factor=args.payload_factor, seed=args.seed, settle=args.settle,
+                    mechanism=mech, ref=ref)
     ranks = observability_rank(obs, workspace_configurations(ref))
     m = res.metrics
     m["observability_rank_min"] = int(min(ranks))
@@ -199,7 +203,7 @@ def cmd_study(args) -> int:
         print(_dump(m))
     else:
         r = m["rms_error"]
-        print(f"{m['filter']} EKF ({m['state_dim']} states, predictor {m['predictor']}), seed {args.seed}, "
+        print(f"{m['filter']} EKF ({m['state_dim']} states, predictor {m['predictor_detail']}), seed {args.seed}, "
               f"payload x{args.payload_factor}")
         for k in obs.full.mech.q_names:
             print(f"  {k}: RMS error {r[k]:.2e} rad (sigma {m['sigma'][k]:.1e}), {k}_dot {r[k + '_dot']:.2e} rad/s")
@@ -218,7 +222,7 @@ def add_study_parser(sub, common) -> None:
     p.add_argument("--payload-factor", type=float, default=1.0, help="plant payload x F; the observer keeps 1")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument("--filter", choices=("reduced", "full"), default="reduced", help="observer model")
-    p.add_argument("--duration", type=float, default=3.0, help="motion time [s]")
+    p.add_argument("--duration", type=float, default=None, help="motion time [s] (default: the motion's)")
     p.add_argument("--settle", type=float, default=0.5, help="time after the motion [s]")
     p.add_argument("--out", default="out/study", help="output directory (PNG + study.json)")
     p.add_argument("--json", action="store_true")

@@ -305,4 +305,4 @@ def test_reestimate_small_bag(tmp_path, good_bag):
     assert not any(summary["damage"].values())
     assert summary["outputs"] == {"/flexobs/state": 60, "/flexobs/joint_states": 60,
                                   "/flexobs/tip_pose": 60, "/flexobs/estimator_status": 60}
-    assert time.monotonic() - t0 < 100
+    assert time.monotonic() - t0 < 100   # a hang guard (~1 s on this machine), not a speed figure

@@ -206,6 +206,10 @@ def acceptance_runs():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_closed_loop_halves_the_residual_vibration(acceptance_runs, seed):
     open_, closed, _, _ = acceptance_runs
+    # the acceptance ("halves"), kept as is: measured closed/open 0.446, 0.467, 0.404
+    # (seeds 0-2). The runs are seeded and offline, so another CPU or BLAS moves these by
+    # round-off (~1e-12 relative in this stable loop), far inside the 7 % left to the bound;
+    # what moves them is the noise draw, i.e. the seed, and each seed is its own case here
     assert closed[seed]["tip_residual_vibration_rms_m"] <= 0.5 * open_["tip_residual_vibration_rms_m"]
     assert closed[seed]["tip_tracking_max_m"] < open_["tip_tracking_max_m"]   # and stays on the path
 

@@ -214,6 +214,8 @@ class Monitor:
         lo, hi = self.window
         if lo is None:
             return
+        # the histograms take a digest's values at once (one numpy pass, not one per message)
+        self._buf = buf = ([], [], [])
         for topic, q in self.queue.items():
             n = len(q)
             for _ in range(n):
@@ -230,10 +232,12 @@ class Monitor:
                 if topic in ("/flexobs/truth", "/flexobs/joint_angles"):
                     self._published(st)
                 if topic == "/flexobs/state":
-                    self.rx_latency.add((rx - st) * 1e-6)
+                    buf[2].append((rx - st) * 1e-6)
                     self._estimated(st)
                 if topic in self._types:
                     self._fold(topic, st, deserialize_message(b, self._types[topic]))
+        for h, values in zip((self.latency, self.step, self.rx_latency), buf, strict=True):
+            h.add(values)
 
     def _published(self, st: int) -> None:
         """A published sample's stamp (truth and joint angles carry the same: counted once)."""
@@ -254,8 +258,8 @@ class Monitor:
 
     def _fold(self, topic: str, st: int, m) -> None:
         if topic == "/flexobs/estimator_status":
-            self.latency.add(m.latency_ms)
-            self.step.add(m.step_time_ms)
+            self._buf[0].append(m.latency_ms)
+            self._buf[1].append(m.step_time_ms)
             self.diverged = bool(m.diverged)
         elif topic in ("/flexobs/truth", "/flexobs/state"):
             pair = self.state_join.add(0 if topic == "/flexobs/truth" else 1, st, m)

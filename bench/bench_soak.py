@@ -25,13 +25,11 @@ ROLES = {  # cmdline fragment -> role
 }
 
 
-def rss_by_role() -> dict[str, float]:
-    """RSS [MB] of every running flexobs process, by role (summed if several)."""
+def rss_by_role(root: int) -> dict[str, float]:
+    """RSS [MB] of the demo's processes (``root`` = the bringup, and its descendants), by role."""
     out: dict[str, float] = {}
     page = os.sysconf("SC_PAGE_SIZE")
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
+    for d in descendants(root):
         try:
             cmd = Path(f"/proc/{d}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
             rss = int(Path(f"/proc/{d}/statm").read_text().split()[1]) * page / 1e6
@@ -40,6 +38,23 @@ def rss_by_role() -> dict[str, float]:
         for frag, role in ROLES.items():
             if frag in cmd and "bench_soak" not in cmd:
                 out[role] = out.get(role, 0.0) + rss
+    return out
+
+
+def descendants(root: int) -> list[int]:
+    """``root`` and every process below it (/proc parent links)."""
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                parent[int(d)] = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += [c for c, pp in parent.items() if pp == p]
     return out
 
 
@@ -56,17 +71,19 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=600.0)
     ap.add_argument("--every", type=float, default=5.0)
+    ap.add_argument("--domain-id", type=int, default=232,
+                    help="ROS domain (default 232: outside the test suites' 0..230)")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("results") / "soak.json")
     a = ap.parse_args()
     load0 = os.getloadavg()
     samples: list[tuple[float, dict]] = []
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--json", "--duration",
-               str(a.duration), "--log-dir", tmp]
+               str(a.duration), "--log-dir", tmp, "--domain-id", str(a.domain_id)]
         t0 = time.monotonic()
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         while p.poll() is None:
-            samples.append((time.monotonic() - t0, rss_by_role()))
+            samples.append((time.monotonic() - t0, rss_by_role(p.pid)))
             time.sleep(a.every)
         out, err = p.communicate()
     try:

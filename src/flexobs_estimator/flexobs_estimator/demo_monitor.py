@@ -42,7 +42,8 @@ DECODE = ("/flexobs/truth", "/flexobs/truth/tip_pose", "/flexobs/state", "/flexo
           "/flexobs/estimator_status")   # decoded by digest(); the others only counted
 JOIN_S = 5.0        # an estimate and its truth must arrive within this (stamp time) of each other
 DIGEST_S = 0.5      # the bringup folds the queues in this often
-QUEUE_MAX = 50_000  # per topic between two digests (100 s at 500 Hz): a stalled loop loses no data
+QUEUE_MAX = 10_000  # per topic between two digests (20 s at 500 Hz; <= ~70 MB in all): a
+                    # starved loop loses (and counts) messages rather than memory
 
 
 def msg_type(path: str):

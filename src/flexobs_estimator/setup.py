@@ -11,7 +11,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/config",
+         glob("config/*.yaml") + glob("config/*.rviz") + glob("config/*.json")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -22,5 +23,6 @@ setup(
     entry_points={"console_scripts": [
         "estimator_node = flexobs_estimator.estimator_node:main",
         "bringup = flexobs_estimator.bringup:main",
+        "marker_node = flexobs_estimator.marker_node:main",
     ]},
 )

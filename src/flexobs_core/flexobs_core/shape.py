@@ -133,6 +133,37 @@ class MechanismShape:
         return Shape(links=[pts[sl] for sl in self._slices], joints=nodes[self._joint_nodes, :2],
                      tip=nodes[self.tip_node, :2].copy(), nodes=nodes)
 
+    def tip_covariance(self, p, cov, scale: float = 1.0, where: str = "state") -> np.ndarray:
+        """Covariance (2x2, global axes) of the *drawn* tip, rigid(q) + scale x tip elastic, from
+        the covariance of p (``cov``: that of [p; p_dot] as FlexState carries it, or of p): J P J^T
+        with J = [d tip/dq, scale on the tip's elastic coordinates]. At scale 1 it is the tip
+        position's covariance, the estimator's /flexobs/tip_pose (observer.estimate); at scale S
+        the rigid part stays true size and the elastic part is magnified as in the drawing."""
+        from .trajectory import tip_jacobian
+        p = np.asarray(p, float).ravel()
+        n, nq, red = len(p), self.n_q, self.reduced
+        cov = np.asarray(cov, float).ravel()
+        for dim in (2 * n, n):
+            if cov.size == dim * dim:
+                P = cov.reshape(dim, dim)[:n, :n]
+                break
+        else:
+            raise ShapeError(f"{where}: covariance has {cov.size} values, not (2 x {n})^2 or {n}^2")
+        if n == self.n:
+            el = nq + np.asarray(self.full.tip_u)
+        elif red is not None and n == red.r:
+            el = np.asarray(red.tip_p)
+        else:
+            raise ShapeError(f"{where}: p has {n} coordinates; mechanism '{self.name}' has {self.n} (full)"
+                             + (f" or {red.r} (reduced)" if red is not None else ""))
+        if np.any(el < nq):
+            raise ShapeError(f"{where}: the tip of '{self.name}' has a fixed translation: no covariance")
+        J = np.zeros((2, n))
+        J[:, :nq] = tip_jacobian(self.full, p[:nq])[1]
+        J[0, el[0]] += scale
+        J[1, el[1]] += scale
+        return J @ P @ J.T
+
     def bounds(self, shapes, margin: float = 0.05) -> tuple[float, float, float, float]:
         """(xmin, xmax, ymin, ymax) around every point of ``shapes``, plus ``margin`` x the span."""
         pts = np.vstack([np.vstack(sh.links) for sh in shapes])

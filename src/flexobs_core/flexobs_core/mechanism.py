@@ -218,13 +218,17 @@ def load_mechanism(path: str | Path | None = None, refine: int = 1) -> Mechanism
     ``refine`` multiplies the number of elements of every segment (mesh refinement).
     """
     path = Path(path) if path is not None else DEFAULT_MECHANISM
+    return mechanism_from_dict(_read_yaml(path, "mechanism"), source=str(path), refine=refine)
+
+
+def _read_yaml(path: Path, what: str):
+    """The parsed YAML of ``path``; MechanismError naming the file when absent or malformed."""
     if not path.is_file():
-        raise MechanismError(f"mechanism file not found: {path}")
+        raise MechanismError(f"{what} file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise MechanismError(f"{path}: not valid YAML: {exc}") from None
-    return mechanism_from_dict(data, source=str(path), refine=refine)
 
 
 def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> Mechanism:
@@ -555,12 +559,7 @@ def parse_motion(d, q_names: list[str], where: str) -> dict:
 def load_motion(path: str | Path, mech: Mechanism) -> dict:
     """A motion file (``--motion FILE``): a YAML mapping, the spec itself or ``{motion: spec}``."""
     path = Path(path)
-    if not path.is_file():
-        raise MechanismError(f"motion file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise MechanismError(f"{path}: not valid YAML: {exc}") from None
+    data = _read_yaml(path, "motion")
     if isinstance(data, dict) and set(data) == {"motion"}:
         data = data["motion"]
     return parse_motion(data, mech.q_names, f"{path}: motion")

@@ -78,28 +78,42 @@ def _color(name: str) -> ColorRGBA:
     return ColorRGBA(r=r, g=g, b=b, a=a)
 
 
-def _points(xy: np.ndarray) -> list[Point]:
-    return [Point(x=float(x), y=float(y), z=0.0) for x, y in xy]
+def _set_points(m: Marker, xy: np.ndarray) -> None:
+    """m.points = xy (z = 0), updating the Point objects in place when the count is unchanged
+    (rclpy messages are slow to construct: ~3 us a Point, ~80 us a Marker)."""
+    rows = xy.tolist()
+    pts = m.points
+    if len(pts) == len(rows):
+        for pt, (x, y) in zip(pts, rows, strict=True):
+            pt.x = x
+            pt.y = y
+    else:
+        m.points = [Point(x=x, y=y, z=0.0) for x, y in rows]
 
 
 class MarkerBuilder:
-    """MarkerArray content from a MechanismShape (no node: also used by the tests)."""
+    """MarkerArray content from a MechanismShape. The Marker objects are made once per (ns, id)
+    and refreshed in place (header, points, pose): a list returned is valid until the next call
+    (publish it first: rclpy serialises on publish)."""
 
     def __init__(self, shape, p: dict):
         self.shape, self.p = shape, p
         self.scale = float(p["deformation_scale"])
         life = float(p["lifetime"])
         self.lifetime = Duration(sec=int(life), nanosec=int(round((life % 1.0) * 1e9)))
+        self._made: dict = {}
 
     def _marker(self, ns: str, mid: int, kind: int, header, color: str, width: float) -> Marker:
-        m = Marker()
+        m = self._made.get((ns, mid))
+        if m is None:
+            m = self._made[(ns, mid)] = Marker()
+            m.ns, m.id, m.type, m.action = ns, mid, kind, Marker.ADD
+            m.pose.orientation.w = 1.0
+            m.scale.x = m.scale.y = m.scale.z = float(width)
+            m.color = _color(color)
+            m.lifetime = self.lifetime
+            m.frame_locked = False
         m.header = header
-        m.ns, m.id, m.type, m.action = ns, mid, kind, Marker.ADD
-        m.pose.orientation.w = 1.0
-        m.scale.x = m.scale.y = m.scale.z = float(width)
-        m.color = _color(color)
-        m.lifetime = self.lifetime
-        m.frame_locked = False
         return m
 
     def mechanism(self, prefix: str, x: np.ndarray, header, color: str) -> list[Marker]:
@@ -109,11 +123,11 @@ class MarkerBuilder:
         out = []
         for li, pts in enumerate(sh.links):
             m = self._marker(f"{prefix}/links", li, Marker.LINE_STRIP, header, color, lw)
-            m.points = _points(pts)
+            _set_points(m, pts)
             out.append(m)
         m = self._marker(f"{prefix}/joints", 0, Marker.SPHERE_LIST, header, "joints" if prefix == "estimate"
                          else color, js)
-        m.points = _points(sh.joints)
+        _set_points(m, sh.joints)
         out.append(m)
         m = self._marker(f"{prefix}/tip", 0, Marker.SPHERE, header, color, 1.5 * js)
         m.pose.position.x, m.pose.position.y = float(sh.tip[0]), float(sh.tip[1])
@@ -126,7 +140,7 @@ class MarkerBuilder:
         out = []
         for li, pts in enumerate(sh.links):
             m = self._marker("estimate/erls", li, Marker.LINE_STRIP, header, "erls", 0.4 * self.p["line_width"])
-            m.points = _points(pts[[0, -1]])
+            _set_points(m, pts[[0, -1]])
             out.append(m)
         return out
 
@@ -141,7 +155,7 @@ class MarkerBuilder:
             return []
         m = self._marker("estimate/tip_covariance", 0, Marker.LINE_STRIP, header, "covariance",
                          0.3 * self.p["line_width"])
-        m.points = _points(e)
+        _set_points(m, e)
         return [m]
 
     def label(self, tip_xy: np.ndarray, header) -> list[Marker]:

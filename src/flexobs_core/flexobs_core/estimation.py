@@ -235,6 +235,8 @@ COUNTERS: dict[str, str] = {
     "rejected_gated": "updates rejected by the NIS gate `gate` (predicted through)",
     "rejected_nan": "updates the EKF rejected as non-finite (the core drops such parts first)",
     "rejected_singular": "updates rejected for a singular innovation covariance",
+    "cov_repaired": "covariances that failed the covariance promise (Cholesky) and were repaired "
+                    "on their correlation matrix (flexobs_core.kalman; 0 expected)",
     # re-initialisations: each restores the observer and the model (warm starts, caches,
     # kernel work arrays) to their state at construction, then starts at rest at the angles
     "initializations": "filter (re-)initialisations, the first included",
@@ -262,7 +264,7 @@ _STREAM_COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "sam
                     "divergences", "step_errors", "time_jump_resets", "rejection_resets",
                     "ahead_predictions", "ahead_undone")
 _EKF_COUNTERS = ("n_update", "n_predict", "n_rejected_nan", "n_rejected_gated", "n_rejected_singular",
-                 "n_out_of_order")
+                 "n_out_of_order", "n_cov_repaired")
 # an initialisation from angles farther than this from q* [rad] is refused: the loop-closure
 # warm start walks there from q* in 0.2 rad steps (<= 500 solves), and no glitch (1e308 rad)
 # may start an unbounded walk
@@ -659,6 +661,7 @@ class EstimatorCore:
         c["rejected_nan"] = e["n_rejected_nan"]
         c["rejected_gated"] = e["n_rejected_gated"]
         c["rejected_singular"] = e["n_rejected_singular"]
+        c["cov_repaired"] = e["n_cov_repaired"]
         c["out_of_order"] = e["n_out_of_order"]
         c["resets"] = self.resets
         c["rejected_stale"] = c["late_parts"] + c["duplicate_parts"]

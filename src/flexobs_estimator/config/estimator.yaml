@@ -109,6 +109,8 @@
 #   rejected_gated       updates rejected by the NIS gate (predicted through)
 #   rejected_nan         updates the EKF rejected as non-finite (NaN parts are dropped first)
 #   rejected_singular    updates rejected for a singular innovation covariance
+#   cov_repaired         covariances that failed the Cholesky check and were repaired on their
+#                        correlation matrix (flexobs_core.kalman's covariance promise; 0 expected)
 #   initializations      filter (re-)initialisations, the first included; every one restores
 #                        the observer and model (warm starts, caches) to their start-up state
 #   stale_resets         re-initialisations after a gap > max_gap

@@ -35,6 +35,7 @@ uint64 undecodable_parts
 uint64 rejected_implausible
 uint64 rejected_torque
 uint64 rejected_singular
+uint64 cov_repaired
 uint64 initializations
 uint64 stale_resets
 uint64 divergences

@@ -24,6 +24,7 @@ PLANT_TOPICS = ("/flexobs/joint_angles", "/flexobs/curvatures", "/flexobs/measur
                 "/flexobs/truth", "/flexobs/truth/tip_pose")
 OUT_TOPICS = ("/flexobs/state", "/flexobs/joint_states", "/flexobs/tip_pose",
               "/flexobs/estimator_status")
+ROOT_DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "src" / "flexobs_core" / "flexobs_core" / "data"
 STARTUP_S = 240.0   # model construction (numba caches cold on a fresh clone) on a loaded machine
 
 
@@ -142,3 +143,35 @@ def test_bad_arguments(argv, capsys):
     with pytest.raises(SystemExit) as e:
         bringup.main(argv)
     assert e.value.code == 2
+
+
+def test_demo_on_another_mechanism(tmp_path):
+    """`./flexobs demo --mechanism FILE` (issue #16): the live chain on the four-bar example,
+    its own motion, sensors and noise from the file; the joint error below its angle sensor's
+    sigma (measured 2.0e-4 rad against 1.0e-3: a 5x margin)."""
+    from flexobs_core.mechanism import load_mechanism
+    from flexobs_core.sensors import noise_sigma
+    mech_file = ROOT_DATA / "four_bar.yaml"
+    sigma = noise_sigma(load_mechanism(mech_file))
+    cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "3", "--json",
+           "--mechanism", str(mech_file), "--log-dir", str(tmp_path / "logs"),
+           "--domain-id", str(_domain(7))]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=STARTUP_S + 120)
+    res = json.loads(r.stdout)
+    assert r.returncode == 0, f"{res['errors']}\n{r.stderr[-2000:]}"
+    assert res["converged"] and not res["diverged"] and res["samples_estimated"] > 0
+    q_names = [k for k in res["rms_error"] if not k.endswith("_dot") and not k.startswith("tip")]
+    assert q_names == list(load_mechanism(mech_file).q_names)
+    for q in q_names:
+        assert res["rms_error"][q] < sigma[q], res["rms_error"]
+
+
+def test_demo_bad_mechanism_is_one_line(tmp_path, capsys):
+    from flexobs_estimator import bringup
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("links: 3\n")
+    with pytest.raises(SystemExit) as e:
+        bringup.main(["--mechanism", str(bad), "--duration", "1"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("flexobs demo: error: --mechanism") and str(bad) in err[-1]

@@ -298,15 +298,16 @@ class EstimatorCore:
 
     def _torque_bounds(self) -> np.ndarray:
         """Per actuator: the drive cannot exceed the mechanism's ``torque_limit``, the sensor adds
-        its noise (6 x Table 3's sigma_T: a saturated drive's sample is rejected with odds 2e-9,
-        and then only held over); without a limit ``max_torque`` (inf when 0: no bound)."""
-        from .sensors import TABLE3_SIGMA
+        its noise (6 x the channel's sigma_T from the mechanism file, ``Observer.sigma``: a
+        saturated drive's sample is rejected with odds 2e-9, and then only held over); without a
+        limit ``max_torque`` (inf when 0: no bound)."""
+        sigma = getattr(self.obs, "sigma", {})
         acts = {a.name: a for a in getattr(getattr(self.obs.full, "mech", None), "actuators", [])}
         out = []
         for n in self.expected["torques"]:
             lim = getattr(acts.get(n), "torque_limit", None)
             if lim is not None:
-                out.append(float(lim) + 6.0 * TABLE3_SIGMA.get(n, 0.0))
+                out.append(float(lim) + 6.0 * float(sigma.get(n, 0.0)))
             else:
                 out.append(self.cfg.max_torque if self.cfg.max_torque > 0 else math.inf)
         return np.array(out)
@@ -315,7 +316,8 @@ class EstimatorCore:
     def info(self) -> dict:
         """Static description: names of every vector in the outputs, filter type, sizes."""
         o = self.obs
-        return {"filter_type": o.filter_type, "predictor": o.predictor, "state_dim": int(o.nz),
+        return {"filter_type": o.filter_type, "predictor": o.predictor,
+                "predictor_detail": getattr(o, "predictor_detail", o.predictor), "state_dim": int(o.nz),
                 "p_names": list(o.model.p_names), "q_names": list(o.full.mech.q_names),
                 "tip_names": ["tip_x", "tip_y"], "y_names": list(o.y_names),
                 "angle_names": self.expected["angles"], "curvature_names": self.expected["curvatures"],

@@ -288,6 +288,9 @@ def main(argv=None) -> int:
     ap.add_argument("--payload-factor", type=float, default=None,
                     help="payload mass factor of the plant (model mismatch; default: the plant "
                     "parameter file's, 1)")
+    ap.add_argument("--mechanism", type=Path, metavar="FILE",
+                    help="mechanism YAML for the plant and the estimator (default: each parameter "
+                    "file's, the six-bar); its motion drives the plant")
     ap.add_argument("--record", metavar="DIR", help="also record the topics to a bag in DIR")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     ap.add_argument("--filter", choices=("reduced", "full"), help="override the estimator's filter")
@@ -328,9 +331,15 @@ def main(argv=None) -> int:
         return 2
     plant_yaml = a.plant_params or _config("flexobs_plant", "plant.yaml")
     est_yaml = a.estimator_params or _config("flexobs_estimator", "estimator.yaml")
-    for f in (plant_yaml, est_yaml):
+    for f in (plant_yaml, est_yaml, *([a.mechanism] if a.mechanism else [])):
         if not Path(f).is_file():
-            ap.error(f"parameter file not found: {f}")
+            ap.error(f"file not found: {f}")
+    if a.mechanism:
+        try:   # a bad file is one line here, not a node's traceback
+            from flexobs_core.mechanism import load_mechanism
+            load_mechanism(a.mechanism)
+        except (OSError, ValueError) as e:
+            ap.error(f"--mechanism {a.mechanism}: {e}")
     if a.log_dir is None:
         base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
         a.log_dir = base / "demo" / time.strftime("%Y%m%d-%H%M%S")
@@ -369,11 +378,13 @@ def main(argv=None) -> int:
     est_cmd = [py, "-m", "flexobs_estimator.estimator_node", "--ros-args", "--params-file", str(est_yaml)]
     if a.filter:
         est_cmd += ["-p", f"filter:={a.filter}"]
+    mech = ["-p", f"mechanism:={a.mechanism.resolve()}"] if a.mechanism else []
+    est_cmd += mech
     rt = ["-p", f"realtime_priority:={a.realtime_priority}"]
     est_cmd += rt
     plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(plant_yaml),
                  *(["-p", f"payload_factor:={float(a.payload_factor)}"] if a.payload_factor is not None else []),
-                 "-p", f"wait_for_subscribers:={n_subs}",
+                 *mech, "-p", f"wait_for_subscribers:={n_subs}",
                  "-p", f"wait_timeout:={float(a.startup_timeout)}", *rt]
     procs: dict[str, Proc] = {}
     errors: list[str] = []

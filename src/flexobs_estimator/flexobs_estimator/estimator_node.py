@@ -157,7 +157,7 @@ class EstimatorNode(Node):
         self._last_error_logged = ""
         self.latency_ms = math.nan
         self.get_logger().info(
-            f"estimator ready: filter {info['filter_type']} ({info['predictor']}), state dim "
+            f"estimator ready: filter {info['filter_type']} ({info['predictor_detail']}), state dim "
             f"{info['state_dim']}, inputs {info['angle_names']} {info['curvature_names']} "
             f"{info['torque_names']} (warm-up {warm:.1f} s)")
 

@@ -81,7 +81,7 @@ def test_drawn_tip_covariance_is_the_estimators_tip_pose_at_scale_one():
         big = shape.tip_covariance(s.p, s.covariance, 200.0)
         assert np.trace(big) > np.trace(got)
     # same formula, different code (numba kernel vs numpy, loop-closure tolerance ~1e-12):
-    # measured ~1e-13; 1e-8 leaves room for any BLAS
+    # measured 2e-12 at worst over all 1501 samples; 1e-8 leaves room for any BLAS
     assert worst < 1e-8
 
 

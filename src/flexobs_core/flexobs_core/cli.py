@@ -1,4 +1,4 @@
-"""Command-line tools of the ROS-free core: ``./flexobs modes|simulate|reduce|study|sensitivity``.
+"""Command-line tools of the ROS-free core: ``./flexobs modes|simulate|reduce|study|sensitivity|synth``.
 
 Each subcommand has ``--help``; those that report have ``--json`` (one JSON object on
 stdout, keys documented in the README).  Errors in the user's input (a bad mechanism file,
@@ -149,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
-    for name, mod in (("reduce", "reduction"), ("study", "study"), ("sensitivity", "sensitivity")):
+    for name, mod in (("reduce", "reduction"), ("study", "study"), ("sensitivity", "sensitivity"),
+                      ("synth", "synth")):
         try:
             m = __import__(f"flexobs_core.{mod}", fromlist=["x"])
             getattr(m, f"add_{name}_parser")(sub, common)

@@ -61,6 +61,7 @@ def test_end_loaded_cantilever_matches_beam_theory(n_el):
 
 
 def _six_bar_state(sh, rng):
+    """A state near q* (any mechanism) with random elastic coordinates of ~0.1 mm."""
     full = sh.full
     q = np.array(full.mech.q_star) + rng.uniform(-0.05, 0.05, full.n_q)
     u = rng.normal(0.0, 1e-4, full.n_u)
@@ -89,9 +90,12 @@ def test_nodes_are_the_full_models_nodal_positions(six_bar):
             assert np.allclose(sh.tip, full.tip_position(x), rtol=0, atol=1e-14)
 
 
-def test_links_meet_at_their_joints(six_bar):
+@pytest.mark.parametrize("name", ["six_bar", "four_bar", "two_link_arm"])
+def test_links_meet_at_their_joints(name):
     """Loop closure + shared joint translations: every link through a joint reaches it,
     deformed and magnified (the centre lines are drawn from each link's own nodes)."""
+    from flexobs_core.mechanism import DATA_DIR
+    six_bar = load_shape(str(DATA_DIR / f"{name}.yaml"), reduced=False)
     x = _six_bar_state(six_bar, np.random.default_rng(5))
     mech = six_bar.mech
     sh = six_bar.shape(x, 300.0)

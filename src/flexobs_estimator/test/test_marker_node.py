@@ -237,3 +237,29 @@ def test_shipped_yaml_documents_every_parameter():
     assert set(shipped) == {s.name for s in PARAMS}
     for s in PARAMS:
         assert shipped[s.name] == s.default, s.name
+
+
+@pytest.mark.parametrize("name", ["four_bar", "two_link_arm", "single_link"])
+def test_any_packaged_mechanism(ctx, name):
+    """The node draws whatever mechanism its `mechanism` parameter names (as the estimator)."""
+    from flexobs_core.mechanism import DATA_DIR
+    from flexobs_core.shape import load_shape
+    f = str(DATA_DIR / f"{name}.yaml")
+    shape = load_shape(f)
+    red, full = shape.reduced, shape.full
+    p = np.r_[full.mech.q_star, np.random.default_rng(1).normal(0.0, 1e-4, red.r - red.n_q)]
+    rig = Rig(ctx, mechanism=f, deformation_scale=SCALE, marker_rate=50.0)
+    try:
+        assert rig.run_until({"state": flex(p, red.p_names)},
+                             lambda: any("estimate/links" in by_ns(a) for a in rig.got))
+    finally:
+        rig.close()
+    ns = by_ns(next(a for a in rig.got if "estimate/links" in by_ns(a)))
+    x = red.expand(p)
+    b = (full.kin.nodal_positions(full.kin.state(x[: full.n_q]).z)
+         + SCALE * (full.P @ x[full.n_q:])).reshape(-1, 3)
+    assert sorted(ns["estimate/links"]) == list(range(len(full.mech.links)))
+    for li, lk in enumerate(full.mech.links):
+        pts = xy(ns["estimate/links"][li])
+        assert np.allclose(pts[::8], b[lk.nodes, :2], rtol=0, atol=1e-12), (name, lk.name)
+    assert len(ns["estimate/joints"][0].points) == len(full.mech.joints)

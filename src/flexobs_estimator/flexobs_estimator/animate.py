@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .bag_common import BagError, BagReader, decode_cdr
+from .bagtools import _Parser, _positive
 
 STATE, TRUTH = "/flexobs/state", "/flexobs/truth"
 PROG = "flexobs animate"
@@ -313,16 +314,6 @@ def run(a) -> int:
     return 0
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0: {text!r}")
-    return v
-
-
 def _finite(text: str) -> float:
     try:
         v = float(text)
@@ -331,11 +322,6 @@ def _finite(text: str) -> float:
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"must be finite: {text!r}")
     return v
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -205,7 +205,8 @@ def format_report(rep: dict) -> str:
           f"({rep['observability_configurations']} configurations)"
           + ("" if rep["observability_rank"] == rep["state_dim"] else "  WARNING: not fully observable"),
           f"predictor: {p['detail']} (path max omega h {p['omega_max_h']:.2f}); {p['backend']} backend, "
-          f"mean EKF step {rep['predictor_cost_ms']:.3f} ms",
+          f"EKF step {rep['predictor_cost_ms']:.3f} ms mean (median {c['ekf_step_ms']['median']:.3f}, "
+          f"p99 {c['ekf_step_ms']['p99']:.3f}; measured on this machine, its load included)",
           f"consistency run ({c['duration_s']:g} s of the {c['motion_duration_s']:g} s motion + "
           f"{SETTLE_S:g} s settle, seed {c['seed']}, {c['samples']} samples):"]
     for name, j in c["joints"].items():

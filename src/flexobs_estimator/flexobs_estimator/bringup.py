@@ -315,7 +315,7 @@ def main(argv=None) -> int:
     ap.add_argument("--markers", action="store_true",
                     help="also start the marker node (flexobs_estimator.marker_node): the deformed "
                     "mechanism on /flexobs/markers for RViz / Foxglove, config/markers.yaml, then the "
-                    "estimator's parameter file (its mechanism and frame_id)")
+                    "estimator's parameter file and --mechanism (the estimator's mechanism and frame_id)")
     a = ap.parse_args(argv)
     if not 0 <= a.realtime_priority <= 98:
         ap.error("--realtime-priority must be in 0..98")
@@ -401,10 +401,10 @@ def main(argv=None) -> int:
             rec_env = dict(env, FLEXOBS_RECORD_RTPRIO=str(a.realtime_priority))
             procs["recorder"] = Proc("recorder", [py, "-m", "flexobs_estimator.bagtools", "record",
                                                   "-o", str(a.record)], a.log_dir, rec_env)
-        if a.markers:   # issue 18; the estimator's file second: the same mechanism and frame
+        if a.markers:   # issue 18; the estimator's file and --mechanism after: its mechanism, frame
             procs["markers"] = Proc("markers", [
                 py, "-m", "flexobs_estimator.marker_node", "--ros-args", "--params-file",
-                str(_config("flexobs_estimator", "markers.yaml")), "--params-file", str(est_yaml)],
+                str(_config("flexobs_estimator", "markers.yaml")), "--params-file", str(est_yaml), *mech],
                 a.log_dir, env)
         procs["plant"] = Proc("plant", plant_cmd, a.log_dir, env)
         print("flexobs demo: started " + ", ".join(f"{n} (pid {p.p.pid})" for n, p in procs.items())

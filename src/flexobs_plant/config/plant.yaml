@@ -23,10 +23,12 @@
     # 'reference': computed torques of the semicircle; 'external': torques from
     # /flexobs/torque_commands [reference | external]
     input_mode: "reference"
-    # duration of the semicircle motion [s] [range 0.1 .. 3600]
-    motion_duration: 3.0
-    # radius of the semicircle of the tip [m] [range 0.001 .. 1]
-    motion_radius: 0.15
+    # duration of a semicircle motion [s]; 0 = the mechanism file's (six-bar: 3 s) [range 0 ..
+    # 3600]
+    motion_duration: 0.0
+    # radius of a semicircle motion of the tip [m]; 0 = the mechanism file's (six-bar: 0.15 m)
+    # [range 0 .. 1]
+    motion_radius: 0.0
     # after the motion: 'hold' (zero torque, rings down) or 'repeat' (back and forth) [hold |
     # repeat]
     end_mode: "hold"

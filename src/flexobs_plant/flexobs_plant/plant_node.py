@@ -91,8 +91,10 @@ PARAMS = (
     Spec("integration_step", 1e-4, "internal step of the truth integrator [s]", 1e-6, 1e-2),
     Spec("input_mode", "reference", "'reference': computed torques of the semicircle; 'external': "
          "torques from /flexobs/torque_commands", choices=("reference", "external")),
-    Spec("motion_duration", 3.0, "duration of the semicircle motion [s]", 0.1, 3600.0),
-    Spec("motion_radius", 0.15, "radius of the semicircle of the tip [m]", 1e-3, 1.0),
+    Spec("motion_duration", 0.0, "duration of a semicircle motion [s]; 0 = the mechanism file's "
+         "(six-bar: 3 s)", 0.0, 3600.0),
+    Spec("motion_radius", 0.0, "radius of a semicircle motion of the tip [m]; 0 = the mechanism "
+         "file's (six-bar: 0.15 m)", 0.0, 1.0),
     Spec("end_mode", "hold", "after the motion: 'hold' (zero torque, rings down) or 'repeat' "
          "(back and forth)", choices=("hold", "repeat")),
     Spec("duration", 0.0, "stop publishing and exit after this simulated time [s]; 0 = run "

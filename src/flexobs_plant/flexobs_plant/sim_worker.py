@@ -46,14 +46,14 @@ def build_plant(cfg: dict):
     truth = FullModel(cfg["mechanism"] or None, payload_factor=cfg["payload_factor"])
     nominal = FullModel(cfg["mechanism"] or None)
     motion = nominal.mech.motion
-    # motion_radius / motion_duration are the semicircle's (the six-bar's motion); any other
-    # motion is the mechanism file's own.  External mode needs no motion: the file's, if it has
+    # motion_radius / motion_duration override a semicircle's (the six-bar's motion) when > 0
+    # (0: the file's own); any other motion is the mechanism file's own.  External mode needs no motion: the file's, if it has
     # one, only gives the start configuration (else the plant starts at q*)
     semicircle = motion is not None and motion["type"] == "task" and motion["path"] == "semicircle"
     ref = None
     if cfg["input_mode"] == "reference" or motion is not None:
-        ref = ReferenceMotion(nominal, radius=cfg["motion_radius"] if semicircle else None,
-                              duration=cfg["motion_duration"] if semicircle else None)
+        ref = ReferenceMotion(nominal, radius=(cfg["motion_radius"] or None) if semicircle else None,
+                              duration=(cfg["motion_duration"] or None) if semicircle else None)
     return Plant(truth, ref, sample_dt=1.0 / cfg["publish_rate"], h=cfg["integration_step"],
                  noise=cfg["noise"], seed=cfg["seed"], adc_bits=cfg["adc_bits"],
                  adc_range=cfg["adc_range"], input_mode=cfg["input_mode"], end_mode=cfg["end_mode"])

@@ -219,9 +219,12 @@ def test_huge_commands_saturate_and_a_failed_simulation_is_held(ctx, command):
     t0 = time.monotonic()
     try:
         errors = lambda: [v for v in map(_diag_values, diag) if v[0] == 2]  # noqa: E731 - ERROR
+        t_pub = 0.0
         while time.monotonic() - t0 < WAIT_S and not (errors() and node.sim_failure):
-            pub.publish(Float64MultiArray(data=command))
-            ex.spin_once(timeout_sec=0.01)
+            if time.monotonic() - t_pub >= 2e-3:   # at the sample rate, as a controller would:
+                t_pub = time.monotonic()           # a busy loop of publishes holds the GIL from
+                pub.publish(Float64MultiArray(data=command))   # the node's loop thread
+            ex.spin_once(timeout_sec=0.002)
         n0 = node.n_published
         t1 = time.monotonic()
         while time.monotonic() - t1 < 0.5:        # still publishing after the failure

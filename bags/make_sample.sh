@@ -16,11 +16,9 @@ trap 'kill -INT "${rec:-}" 2>/dev/null || true; rm -rf "$tmp"' EXIT
 domain=$((150 + RANDOM % 50))
 ./flexobs setup
 # kernels compiled from the current sources, as on a fresh clone (numba's caches do not notice a
-# change in another module's kernels; a stale cache would give last-bit different estimates)
-find src -path '*__pycache__*' \( -name '*.nbi' -o -name '*.nbc' \) -delete
-# compile them once here (a study runs the plant's and the estimator's kernels), not in the
-# nodes while the plant's clock runs
-./flexobs exec python -c "from flexobs_core.study import make_observer, run_study; run_study(make_observer('reduced'), duration=3.0, settle=0.0)"
+# change in another module's kernels; a stale cache would give last-bit different estimates),
+# by the nodes' own warm-ups, not in the nodes while the plant's clock runs
+./flexobs exec -- python -m flexobs_estimator.precompile --fresh
 record_once() {
   rm -rf "$tmp/semicircle_3s"
   # own session (setsid): the recorder then raises its scheduler group's priority, as the demo

@@ -2,8 +2,8 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    flexobs.recorder: '{"bag": "/tmp/tmp.cioCwQosoH/semicircle_3s", "duration_s":
-      11.272296716, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
+    flexobs.recorder: '{"bag": "/tmp/tmp.NLrGL9FRsY/semicircle_3s", "duration_s":
+      11.558357864, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"},
       "/flexobs/curvatures": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
       "flexobs_msgs/msg/CurvatureArray"}, "/flexobs/estimator_status": {"lost": 0,
@@ -18,20 +18,20 @@ rosbag2_bagfile_information:
       "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"}, "/flexobs/truth/tip_pose":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "geometry_msgs/msg/PoseStamped"}}}'
   duration:
-    nanoseconds: 3000551581
+    nanoseconds: 3050135111
   files:
   - duration:
-      nanoseconds: 3000551581
+      nanoseconds: 3050135111
     message_count: 15010
     path: semicircle_3s.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797318683615035940
+      nanoseconds_since_epoch: 1797470923134822790
   message_count: 15010
   relative_file_paths:
   - semicircle_3s.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797318683615035940
+    nanoseconds_since_epoch: 1797470923134822790
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1501
@@ -194,7 +194,7 @@ rosbag2_bagfile_information:
       serialization_format: cdr
       type: flexobs_msgs/msg/EstimatorStatus
       type_description_hash: 
-        RIHS01_f63a91ef0e2a891e3437368d46780ea38be2655a9deaa39a34c654500c8113da
+        RIHS01_843675575b52e9011798fcbf31c744b0cbbddda5c4a8014540a1d15b163ffe81
   - message_count: 1501
     topic_metadata:
       name: /flexobs/joint_states

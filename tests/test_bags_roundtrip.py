@@ -269,8 +269,11 @@ def test_demo_record_option(tmp_path):
         assert n > 500 and set(counts) >= {*INPUT_TOPICS, *OUTPUTS}
         for t in INPUT_TOPICS:
             assert lost.get(t, 0) <= max(2, n // 100), lost
-            # the last sample may be cut by the stop
-            assert abs(counts[t] + lost.get(t, 0) - n) <= 1, (counts, lost)
+            # the last sample may be cut by the stop, and a best-effort topic's first samples
+            # can go before its reader matched the plant's writer (the plant waits for the
+            # match on its side only): seen once in a fresh-clone CI run, 9 of 1018 missing on
+            # /flexobs/curvatures, uncounted; 2 % (40 ms of this 2 s run) bounds both
+            assert abs(counts[t] + lost.get(t, 0) - n) <= max(1, n // 50), (counts, lost)
         store = bc.typestore()
         for conn, _ts, raw in reader.messages():
             store.deserialize_cdr(raw, conn.msgtype)

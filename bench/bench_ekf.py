@@ -4,8 +4,9 @@ One interval = prediction over 2 ms (20 RK4 substeps of 0.1 ms for the reduced m
 linearisation for the full one) + correction with 6 measurements.  The reduced EKF runs with
 its default numba kernels ("reduced") and with the numpy reference path ("reduced_python").  Runs the 3 s semicircle
 study (truth + sensors + observer) and times each observer step.  Single-threaded BLAS.
-Usage: python bench/bench_ekf.py [--duration S] [--skip-full]
-Writes bench/results/ekf.json.
+Usage: python bench/bench_ekf.py [--duration S] [--skip-full] [--mechanism FILE]
+Writes bench/results/ekf.json (the six-bar), or ekf_<file stem>.json with --mechanism (issue #16:
+one figure per shipped example; the duration then defaults to the file's motion).
 """
 import os
 
@@ -31,17 +32,19 @@ def stats(ms):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=3.0)
+    ap.add_argument("--duration", type=float, default=None, help="default: the motion's (3 s)")
     ap.add_argument("--skip-full", action="store_true")
+    ap.add_argument("--mechanism", type=Path, help="mechanism YAML (default: the six-bar)")
     a = ap.parse_args()
+    mech = str(a.mechanism) if a.mechanism else None
     out = {}
     for kind in ("reduced", "reduced_python") + (() if a.skip_full else ("full",)):
         if kind == "reduced_python":
-            obs = make_observer("reduced", config=ObserverConfig(backend="python"))
+            obs = make_observer("reduced", mechanism=mech, config=ObserverConfig(backend="python"))
         else:
-            obs = make_observer(kind)
+            obs = make_observer(kind, mechanism=mech)
         t0 = time.perf_counter()
-        res = run_study(obs, duration=a.duration, settle=0.0)
+        res = run_study(obs, duration=a.duration, settle=0.0, mechanism=mech)
         out[kind] = {"state_dim": obs.nz, "predictor": obs.predictor, "backend": obs.backend,
                      "step_ms": stats(res.step_ms),
                      "study_wall_s": time.perf_counter() - t0,
@@ -58,7 +61,9 @@ def main():
         out["full_over_reduced_cost"] = ratio
         print(f"reduced EKF is {ratio:.1f}x cheaper than the full-order EKF (median step)")
     out["real_time_budget_ms"] = 2.0
-    p = Path(__file__).resolve().parent / "results" / "ekf.json"
+    out["mechanism"] = mech or "six_bar"
+    name = f"ekf_{a.mechanism.stem}.json" if a.mechanism else "ekf.json"
+    p = Path(__file__).resolve().parent / "results" / name
     p.parent.mkdir(exist_ok=True)
     p.write_text(json.dumps(out, indent=2))
     print("wrote", p)

@@ -35,17 +35,18 @@ from pathlib import Path
 
 import numpy as np
 
-# the live demo's process tools and real-time set-up (nice, DDS queues) are the bringup's
 from flexobs_estimator.bringup import (  # noqa: E402
     _NICE,
     Proc,
-    _config,
     _dds_profile,
     _raise_priority,
     announce_domain,
     choose_domain,
     waiting_line,
 )
+
+# the live demo's process tools and real-time set-up (nice, DDS queues) are the bringup's
+from flexobs_estimator.paths import shipped_config  # noqa: E402
 
 
 def _tracebacks(text: str) -> list[str]:
@@ -432,9 +433,9 @@ def main(argv=None) -> int:
                     help="torques fed to the closed loop's estimator: 'applied' (the plant's applied "
                     "torques = the commands, default) or 'measured' (the torque sensors, the paper's)")
     a = ap.parse_args(argv)
-    a.plant_params = a.plant_params or _config("flexobs_plant", "plant.yaml")
-    a.estimator_params = a.estimator_params or _config("flexobs_estimator", "estimator.yaml")
-    a.controller_params = a.controller_params or _config("flexobs_controller", "controller.yaml")
+    a.plant_params = a.plant_params or shipped_config("flexobs_plant", "plant.yaml")
+    a.estimator_params = a.estimator_params or shipped_config("flexobs_estimator", "estimator.yaml")
+    a.controller_params = a.controller_params or shipped_config("flexobs_controller", "controller.yaml")
     for f in (a.plant_params, a.estimator_params, a.controller_params):
         if not Path(f).is_file():
             ap.error(f"parameter file not found: {f}")

@@ -41,22 +41,9 @@ import time
 from pathlib import Path
 
 from .demo_monitor import DIGEST_S, Monitor
+from .paths import shipped_config
 
 _PR_SET_PDEATHSIG = 1
-
-
-def _config(pkg: str, name: str) -> Path:
-    """The shipped parameter file: installed share/ dir, else the package's source tree."""
-    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-    try:
-        f = Path(get_package_share_directory(pkg)) / "config" / name
-        if f.is_file():
-            return f
-    except PackageNotFoundError:
-        pass
-    spec = importlib.util.find_spec(pkg)
-    src = Path(spec.origin).resolve().parents[1] if spec and spec.origin else Path(".")
-    return src / "config" / name
 
 
 # Fast DDS shared-memory transport with a deep port queue for the receiving participants (the
@@ -329,8 +316,8 @@ def main(argv=None) -> int:
         print("flexobs demo: recording not available (flexobs_estimator.bagtools missing)",
               file=sys.stderr)
         return 2
-    plant_yaml = a.plant_params or _config("flexobs_plant", "plant.yaml")
-    est_yaml = a.estimator_params or _config("flexobs_estimator", "estimator.yaml")
+    plant_yaml = a.plant_params or shipped_config("flexobs_plant", "plant.yaml")
+    est_yaml = a.estimator_params or shipped_config("flexobs_estimator", "estimator.yaml")
     for f in (plant_yaml, est_yaml, *([a.mechanism] if a.mechanism else [])):
         if not Path(f).is_file():
             ap.error(f"file not found: {f}")
@@ -404,7 +391,7 @@ def main(argv=None) -> int:
         if a.markers:   # issue 18; the estimator's file and --mechanism after: its mechanism, frame
             procs["markers"] = Proc("markers", [
                 py, "-m", "flexobs_estimator.marker_node", "--ros-args", "--params-file",
-                str(_config("flexobs_estimator", "markers.yaml")), "--params-file", str(est_yaml), *mech],
+                str(shipped_config("flexobs_estimator", "markers.yaml")), "--params-file", str(est_yaml), *mech],
                 a.log_dir, env)
         procs["plant"] = Proc("plant", plant_cmd, a.log_dir, env)
         print("flexobs demo: started " + ", ".join(f"{n} (pid {p.p.pid})" for n, p in procs.items())

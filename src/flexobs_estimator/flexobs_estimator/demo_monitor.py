@@ -157,6 +157,9 @@ class Monitor:
         self.names: list[str] = []
         self.published = self.estimated = 0
         self.latency, self.rx_latency, self.step = LogHistogram(), LogHistogram(), LogHistogram()
+        # a digest's latency, step and receive-latency values, added to the histograms at its end
+        # in one numpy pass each (one per message kept a loaded monitor behind its queues)
+        self._pending: tuple[list, list, list] = ([], [], [])
         self.diverged = False
         self.diag: dict = {}
         self.converged = False
@@ -215,8 +218,7 @@ class Monitor:
         lo, hi = self.window
         if lo is None:
             return
-        # the histograms take a digest's values at once (one numpy pass, not one per message)
-        self._buf = buf = ([], [], [])
+        buf = self._pending
         for topic, q in self.queue.items():
             n = len(q)
             for _ in range(n):
@@ -239,6 +241,7 @@ class Monitor:
                     self._fold(topic, st, deserialize_message(b, self._types[topic]))
         for h, values in zip((self.latency, self.step, self.rx_latency), buf, strict=True):
             h.add(values)
+            values.clear()
 
     def _published(self, st: int) -> None:
         """A published sample's stamp (truth and joint angles carry the same: counted once)."""
@@ -259,8 +262,8 @@ class Monitor:
 
     def _fold(self, topic: str, st: int, m) -> None:
         if topic == "/flexobs/estimator_status":
-            self._buf[0].append(m.latency_ms)
-            self._buf[1].append(m.step_time_ms)
+            self._pending[0].append(m.latency_ms)
+            self._pending[1].append(m.step_time_ms)
             self.diverged = bool(m.diverged)
         elif topic in ("/flexobs/truth", "/flexobs/state"):
             pair = self.state_join.add(0 if topic == "/flexobs/truth" else 1, st, m)

@@ -39,8 +39,8 @@ def _shipped_params(pkg: str, name: str) -> dict:
     """``ros__parameters`` of a shipped parameter file (first node entry)."""
     import yaml
 
-    from .bringup import _config
-    data = yaml.safe_load(_config(pkg, name).read_text()) or {}
+    from .paths import shipped_config
+    data = yaml.safe_load(shipped_config(pkg, name).read_text()) or {}
     for v in data.values():
         if isinstance(v, dict) and isinstance(v.get("ros__parameters"), dict):
             return v["ros__parameters"]
@@ -48,14 +48,12 @@ def _shipped_params(pkg: str, name: str) -> dict:
 
 
 def warm_plant() -> None:
-    import copy
-
     from flexobs_plant.plant_node import PARAMS
     from flexobs_plant.sim_worker import _warm_up, build_plant
     cfg = {s.name: s.default for s in PARAMS}
     cfg.update({k: v for k, v in _shipped_params("flexobs_plant", "plant.yaml").items() if k in cfg})
     for mode in ("reference", "external"):
-        _warm_up(build_plant(copy.deepcopy(dict(cfg, input_mode=mode))))
+        _warm_up(build_plant(dict(cfg, input_mode=mode)))
 
 
 def warm_estimator() -> None:

@@ -160,25 +160,36 @@ def check_against_live(bag: Path, tmp: Path) -> dict:
     # estimates whose four outputs are all in the bag (the last may be cut by the stop)
     live_stamps = sorted(set.intersection(*(set(live[t]) for t in OUTPUTS)))
     assert live_stamps, "the live estimator published nothing"
+    # one output per estimate on each topic: between the first and last estimate all four are in
+    # the bag, exactly; outside, a topic may hold a few more: the recorder's reader of another
+    # topic matched late (DDS discovery; 7 samples on a loaded CI machine), or the stop cut the
+    # last estimate's other outputs
+    lo, hi = live_stamps[0], live_stamps[-1]
     for topic in OUTPUTS:
-        assert len(live[topic]) - len(live_stamps) <= 1, f"{topic}: not one output per estimate"
-    unusable = sorted(set(live_stamps) - set(complete))
+        inside = [s for s in live[topic] if lo <= s <= hi]
+        assert len(inside) == len(live_stamps), f"{topic}: not one output per estimate"
+        after = sum(s > hi for s in live[topic])
+        assert after <= 1, f"{topic}: {after} outputs after the last complete estimate"
+    # the live node's estimates: any of its outputs in the bag (its inputs for (b))
+    estimated = sorted(set().union(*(set(live[t]) for t in OUTPUTS)))
+    unusable = sorted(set(estimated) - set(complete))
     horizon = unusable[0] if unusable else None
-    usable = [s for s in live_stamps if horizon is None or s < horizon]
+    inputs = [s for s in estimated if horizon is None or s < horizon]
+    usable = [s for s in live_stamps if horizon is None or s < horizon]    # all four outputs
     assert usable, "no live estimate whose sample is in the bag"
     # (a) whole bag: equal up to the first sample the live node missed
     whole = tmp / "whole"
     summary = reestimate(bag, whole)
     offline = by_stamp(whole, OUTPUTS)
     assert sorted(offline["/flexobs/state"]) == complete
-    missed = [s for s in complete if s not in live["/flexobs/state"]]
+    missed = [s for s in complete if s not in estimated]
     prefix = [s for s in usable if not missed or s < missed[0]]
     eq_a = assert_same_outputs(live, offline, prefix)
     # (b) exactly the live node's samples: equal everywhere
-    same = filtered_inputs(bag, set(usable), tmp / "same_in")
+    same = filtered_inputs(bag, set(inputs), tmp / "same_in")
     reestimate(same, tmp / "same_out")
     offline_same = by_stamp(tmp / "same_out", OUTPUTS)
-    assert sorted(offline_same["/flexobs/state"]) == usable
+    assert sorted(offline_same["/flexobs/state"]) == inputs
     eq_b = assert_same_outputs(live, offline_same, usable, ignore=DROP_COUNTERS)
     return {"equal_a": eq_a, "equal_b": eq_b, "samples": len(complete), "live": len(live_stamps), "prefix_equal": len(prefix),
             "all_equal_same_samples": len(usable), "live_not_in_bag": len(unusable),

@@ -13,8 +13,10 @@ then the estimator, with SIGINT (then SIGTERM, SIGKILL after timeouts), and repo
   ``receive_latency_ms``: the same at the monitor, one more DDS hop;
 - ``rms_error``: estimate against /flexobs/truth joined by stamp, over the whole run, the keys of
   ``./flexobs study`` (q1, q1_dot, ..., tip_x, tip_x_dot, tip_y, tip_y_dot, tip_position);
-- ``samples_published`` (truth stamps received), ``samples_estimated`` (of those, estimated),
-  ``dropped`` (the difference);
+- ``samples_published`` (truth stamps received from the first estimate's stamp on),
+  ``samples_estimated`` (of those, estimated), ``dropped`` (the difference);
+  ``samples_before_first_estimate`` (published before it: start-up, e.g. while the estimator's
+  DDS readers had not matched the plant's writers yet, which a loaded machine can take ~1 s for);
 - ``converged`` (the estimator's diagnostics said so at least once), ``nodes`` (exit codes,
   log files, tracebacks found in the logs);
 - ``monitor_overflow``: messages the monitor could not keep (0 expected).
@@ -40,7 +42,7 @@ import sys
 import time
 from pathlib import Path
 
-from .demo_monitor import DIGEST_S, Monitor
+from .demo_monitor import DIGEST_S, Monitor, stamp_ns
 from .paths import shipped_config
 
 _PR_SET_PDEATHSIG = 1
@@ -432,6 +434,7 @@ def main(argv=None) -> int:
                     cpu0["monitor"] = self_cpu_s()
                     first_ns = min((q[0][1] for q in mon.queue.values() if q), default=time.time_ns())
                     mon.window[0] = first_ns
+                    mon.start_stamp = stamp_ns(mon.queue["/flexobs/state"][0][0])
                 elif now - t0 > a.startup_timeout:
                     errors.append(f"no estimate within --startup-timeout {a.startup_timeout:g} s")
                     break

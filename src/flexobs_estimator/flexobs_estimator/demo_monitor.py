@@ -156,6 +156,11 @@ class Monitor:
         self.n_pairs = self.n_tip_pairs = 0
         self.names: list[str] = []
         self.published = self.estimated = 0
+        # the stamp of the first estimate (set by the bringup when the run starts): samples before
+        # it are start-up (the estimator's inputs not matched yet, or its first sample), counted
+        # apart in ``before_first_estimate``, not as dropped
+        self.start_stamp: int | None = None
+        self.before_first_estimate = 0
         self.latency, self.rx_latency, self.step = LogHistogram(), LogHistogram(), LogHistogram()
         # a digest's latency, step and receive-latency values, added to the histograms at its end
         # in one numpy pass each (one per message kept a loaded monitor behind its queues)
@@ -247,6 +252,10 @@ class Monitor:
         """A published sample's stamp (truth and joint angles carry the same: counted once)."""
         if st in self.recent_pub:
             return
+        if self.start_stamp is not None and st < self.start_stamp:
+            self.recent_pub[st] = True
+            self.before_first_estimate += 1
+            return
         self.published += 1
         matched = st in self.recent_state
         self.estimated += matched
@@ -317,6 +326,7 @@ class Monitor:
             "samples_published": self.published,
             "samples_estimated": self.estimated,
             "dropped": self.published - self.estimated,
+            "samples_before_first_estimate": self.before_first_estimate,
             "samples_with_truth": self.n_pairs,
             "converged": self.converged,
             "diverged": self.diverged,

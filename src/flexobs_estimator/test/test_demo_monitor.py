@@ -115,3 +115,23 @@ def test_messages_before_the_window_wait_and_after_it_count_but_not_in_rates():
     res = mon.results()
     assert res["samples_published"] == 10 and res["samples_estimated"] == 1
     assert res["rates_hz"]["/flexobs/state"] == 0.0            # received after the window closed
+
+
+def test_samples_before_the_first_estimate_are_start_up_not_drops():
+    """The run starts at the first estimate: the truth stamps before its stamp (the estimator's
+    readers not matched yet: a loaded CI machine took 0.8 s, 411 samples) are counted apart;
+    a sample missed after it is a drop."""
+    mon = Monitor()
+    t0 = 1_700_000_000 * 1_000_000_000
+    mon.window[0] = t0
+    first = 400                                    # the estimator's first estimate
+    mon.start_stamp = t0 + first * DT_NS
+    for k in range(1000):
+        st = t0 + k * DT_NS
+        mon.feed("/flexobs/truth", _flexstate(st, [0.0, 0.0]), st + 100_000)
+        if k >= first and k != 700:                 # one drop in the run
+            mon.feed("/flexobs/state", _flexstate(st, [0.0, 0.0]), st + 700_000)
+    r = mon.results()
+    assert r["samples_before_first_estimate"] == first
+    assert r["samples_published"] == 1000 - first
+    assert r["samples_estimated"] == 1000 - first - 1 and r["dropped"] == 1

@@ -129,7 +129,34 @@ class EstimatorConfig:
     #                                    delivery of the three topics can be skewed that much
     #                                    on a loaded machine)
     reset_on_divergence: bool = True
-    time_jump_parts: int = 30          # consecutive late parts that mean "time went back"
+    time_jump_parts: int = 30          # consecutive parts out of the accepted time range (older
+    #                                    than lag_window, or future_tolerance ahead), their stamps
+    #                                    not decreasing among themselves (a new timeline: a bag
+    #                                    replayed, a clock stepped) that mean "time jumped": reset
+    # asynchronous multirate fusion (issue #17): every part is an event at its own stamp
+    fusion_window: float = 0.01        # [s] of stamp time a part waits for the parts of the same
+    #                                    stamp from streams that usually share its stamps (the
+    #                                    simulated plant: all three) and have not moved past it; a
+    #                                    stream whose last part had a stamp of its own is not
+    #                                    waited for.  5 periods at 500 Hz: beyond it a part is
+    #                                    fused late (lag_window), so this bounds latency, not accuracy
+    lag_window: float = 0.05           # [s] a part older than the newest fused event but within
+    #                                    this of the newest stamp is fused in order by re-filtering
+    #                                    from the state saved before it (refiltered_parts); older:
+    #                                    late_parts.  0 = no re-filtering
+    max_history: int = 100             # fused events kept for re-filtering (bounds memory and the
+    #                                    CPU of one late part: <= this many events re-fused)
+    sensor_timeout: float = 0.05       # [s] a stream without a part for this long (stamp time of
+    #                                    the newest part) is silent: reported, not waited for
+    torque_timeout: float = 0.02       # [s] torques older than this are stale: the last one stays
+    #                                    held (zero-order hold) but Q takes torque_stale_sigma for it
+    torque_stale_sigma: float = 1.0    # [N m] std of the unknown torque change while torques are
+    #                                    stale (Table 3: 0.2-0.4 N m noise; the six-bar's semicircle
+    #                                    moves its torques by ~1 N m within 0.1 s)
+    future_tolerance: float = 10.0     # [s] a part stamped more than this after the newest
+    #                                    accepted stamp is rejected (future_parts), not obeyed (a
+    #                                    pause of every stream longer than this costs
+    #                                    time_jump_parts parts, then re-initialises)
     converged_window: int = 250        # accepted updates in the convergence NIS window
     converged_nis_factor: float = 2.0  # converged: window mean NIS < factor * dim(y)
     timing_window: int = 1000          # step times kept for the median/p99
@@ -158,6 +185,11 @@ class EstimatorConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "must be a finite number > 0")
+        for name in ("fusion_window", "lag_window", "sensor_timeout", "torque_timeout",
+                     "torque_stale_sigma", "future_tolerance"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                bad(name, "must be a finite number >= 0")
         if self.torque_input not in ("measured", "applied"):
             bad("torque_input", "must be 'measured' or 'applied'")
         for name in ("gate", "torque_filter_hz", "applied_torque_sigma_scale", "max_joint_rate",
@@ -166,7 +198,7 @@ class EstimatorConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, "must be a finite number >= 0 (0 = off)")
         for name, lo in (("n_substeps", 1), ("max_pending", 1), ("time_jump_parts", 1), ("max_rejections", 1),
-                         ("converged_window", 1), ("timing_window", 1)):
+                         ("converged_window", 1), ("timing_window", 1), ("max_history", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 bad(name, f"must be an integer >= {lo}")
@@ -218,8 +250,10 @@ COUNTERS: dict[str, str] = {
     "parts_accepted": "parts taken into a pending sample",
     "samples_complete": "samples whose three parts all arrived",
     "samples_estimated": "samples that produced an estimate (one output each)",
-    "incomplete_dropped": "samples dropped with a part missing (too old, buffer full, or overtaken)",
-    "late_parts": "parts not newer than the last filtered sample (skipped)",
+    "incomplete_dropped": "samples fused without a part that streams sharing their stamp usually "
+                          "carry (lost, damaged, or waited for longer than fusion_window): fused "
+                          "with the rows that arrived (the name is kept; before #17 they were dropped)",
+    "late_parts": "parts older than lag_window, or of a kind already fused at their stamp (skipped)",
     "duplicate_parts": "a second part of one kind for a pending stamp (skipped)",
     "nonfinite_parts": "parts holding NaN/Inf (skipped: the sample stays incomplete)",
     "bad_size_parts": "parts with the wrong number of values or unreadable values/stamp",
@@ -257,12 +291,29 @@ COUNTERS: dict[str, str] = {
     "rejected_stale": "late_parts + duplicate_parts",
     "incomplete_samples": "= incomplete_dropped",
 }
+# The counters of the asynchronous fusion (issue #17): in status(), /diagnostics and
+# `reestimate --json` like COUNTERS; not yet fields of EstimatorStatus (a message change, and
+# the sample bag re-made with it: the lead's), hence a table of their own.
+FUSION_COUNTERS: dict[str, str] = {
+    "events_fused": "events fused: groups of parts of one stamp (a full sample or any subset)",
+    "partial_updates": "measurement updates with a subset of the rows (one sensor's message)",
+    "torque_events": "torque parts fused alone (an input change at their own stamp, no update)",
+    "refiltered_parts": "late parts within lag_window fused in order by re-filtering",
+    "refiltered_events": "events re-fused for those re-filterings",
+    "future_parts": "parts stamped more than future_tolerance after the newest stamp (skipped)",
+    "pending_overflow": "waiting stamps released early because max_pending were waiting",
+    "stream_silences": "times a stream fell silent (no part for sensor_timeout)",
+    "torque_stale_predictions": "predictions on torques older than torque_timeout (torque_stale_sigma)",
+}
 _STREAM_COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
-                    "incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
+                    "incomplete_dropped", "events_fused", "partial_updates", "torque_events",
+                    "refiltered_parts", "refiltered_events", "future_parts", "pending_overflow",
+                    "stream_silences", "torque_stale_predictions", "late_parts", "duplicate_parts", "nonfinite_parts",
                     "bad_size_parts", "bad_name_parts", "bad_kind_parts", "undecodable_parts",
                     "rejected_implausible", "rejected_torque", "initializations", "stale_resets",
                     "divergences", "step_errors", "time_jump_resets", "rejection_resets",
                     "ahead_predictions", "ahead_undone")
+_MEMOS = ("_Aq", "_Dq", "_Aq_t", "_Dq_t")   # Observer's Jacobian memos (saved for re-filtering)
 _EKF_COUNTERS = ("n_update", "n_predict", "n_rejected_nan", "n_rejected_gated", "n_rejected_singular",
                  "n_out_of_order", "n_cov_repaired")
 # an initialisation from angles farther than this from q* [rad] is refused: the loop-closure
@@ -284,6 +335,13 @@ class EstimatorCore:
         self.expected = {"angles": list(o.y_names[:na]), "curvatures": list(o.curv_names),
                          "torques": list(o.torque_names)}
         self._dt_ns = int(round(cfg.sample_dt * 1e9))
+        ns = lambda v: int(round(v * 1e9))   # noqa: E731
+        self._window_ns, self._lag_ns = ns(cfg.fusion_window), ns(cfg.lag_window)
+        self._timeout_ns, self._torque_timeout_ns = ns(cfg.sensor_timeout), ns(cfg.torque_timeout)
+        self._future_ns, self._max_gap_ns = ns(cfg.future_tolerance), ns(cfg.max_gap)
+        st = np.diag(getattr(o, "Sigma_T", np.zeros((len(o.torque_names),) * 2)))
+        self._Sigma_T_stale = np.diag(np.maximum(st, cfg.torque_stale_sigma ** 2))
+        self._y = np.zeros(o.ny)
         # the known-good state every re-initialisation returns to (see _init_at); an injected
         # observer without snapshot/restore (a test double) is only reset()
         self._pristine = o.snapshot() if hasattr(o, "snapshot") else None
@@ -351,6 +409,17 @@ class EstimatorCore:
         self._rejected_streak = 0     # consecutive samples rejected by a gate
         self._since_init = 0          # samples filtered since the last initialisation
         self._q_ref = None            # angles, their variances: the last estimate's (plausibility)
+        self._last_meas = None        # stamp of the last measurement event fused
+        self._last_full = False       # the last event was a full sample (predict_ahead)
+        self._held_stamp = None       # stamp of the held torques
+        self._seen: dict[str, int] = {}    # newest stamp per kind
+        self._co: dict[str, bool] = {}     # per kind: its last part shared its stamp with another
+        self._newest = None           # newest accepted stamp (any kind)
+        self._resume = None           # first stamp after every stream was silent (or the first)
+        self._silent: set[str] = set()
+        self._hist: deque = deque()   # (stamp, parts, state before) of the fused events
+        self._hist_floor = -(1 << 62)  # no re-filtering at or before this stamp
+        self._jump_streak, self._jump_last = 0, 0
 
     def _ekf_now(self) -> dict:
         e = self.obs.ekf
@@ -387,50 +456,207 @@ class EstimatorCore:
         if not all(map(math.isfinite, vals.tolist())):
             c["nonfinite_parts"] += 1
             return []
-        if self._last_stamp is not None and stamp <= self._last_stamp:
-            c["late_parts"] += 1
-            self._late_streak += 1
-            if self._late_streak >= self.cfg.time_jump_parts:
-                self._time_jump()
-            return []
-        self._late_streak = 0
-        pending = self._pending
-        parts = pending.get(stamp)
-        if parts is None:
-            if pending:
-                self._expire(stamp)
-            parts = pending[stamp] = {}
-        elif kind in parts:
-            c["duplicate_parts"] += 1
-            return []
-        parts[kind] = vals
-        c["parts_accepted"] += 1
-        if len(parts) < 3:   # len(KINDS)
-            return []
-        # complete: older pending stamps can never be used any more
-        del pending[stamp]
-        if pending:
-            for s in [s for s in pending if s < stamp]:
-                del pending[s]
-                c["incomplete_dropped"] += 1
-        c["samples_complete"] += 1
-        out = self._filter(stamp, parts)
-        return [out] if out is not None else []
+        return self._accept(kind, stamp, vals)
 
     def reject(self, kind: str) -> None:
         """Count a part that could not even be decoded (e.g. corrupt bytes): ``undecodable_parts``."""
         self.counters["parts_received"] += 1
         self.counters["undecodable_parts"] += 1
 
-    def _expire(self, newest: int) -> None:
+    # ------------------------------------------------------------------ stream layer
+    def _accept(self, kind: str, stamp: int, vals: np.ndarray) -> list[dict]:
+        """Stamp sanity, then the part waits in its stamp's group (or is fused late)."""
         c = self.counters
-        horizon = newest - self.cfg.max_pending * self._dt_ns
-        for s in [s for s in self._pending if s < horizon]:
-            del self._pending[s]
-            c["incomplete_dropped"] += 1
-        while len(self._pending) >= self.cfg.max_pending:
-            del self._pending[min(self._pending)]
-            c["incomplete_dropped"] += 1
+        newest = self._newest
+        if newest is not None and stamp > newest + self._future_ns:
+            c["future_parts"] += 1
+            return self._bad_stamp(stamp)
+        last = self._last_stamp
+        if last is not None and stamp <= last:
+            if stamp < self._newest - self._lag_ns or not self._hist or stamp <= self._hist_floor:
+                c["late_parts"] += 1
+                return self._bad_stamp(stamp)
+            self._jump_streak = 0
+            return self._refilter(kind, stamp, vals)
+        self._jump_streak = 0
+        pending = self._pending
+        parts = pending.get(stamp)
+        if parts is None:
+            if len(pending) >= self.cfg.max_pending:    # release the oldest, bounded memory
+                c["pending_overflow"] += 1
+                out = self._release(force=min(pending))
+            else:
+                out = []
+            parts = pending[stamp] = {}
+        elif kind in parts:
+            c["duplicate_parts"] += 1
+            return []
+        else:
+            out = []
+        parts[kind] = vals
+        c["parts_accepted"] += 1
+        seen = self._seen
+        if kind not in seen or stamp > seen[kind]:
+            seen[kind] = stamp
+        if newest is None or stamp > newest:
+            self._newest = stamp
+            if newest is None or stamp - newest > self._timeout_ns:
+                self._resume = stamp          # after a silence of every stream: none is silent yet
+            self._check_silence()
+        return out + self._release()
+
+    def _bad_stamp(self, stamp: int) -> list[dict]:
+        """A part out of the accepted time range: ``time_jump_parts`` of them in a row whose
+        stamps do not decrease (a timeline of their own) mean time jumped: start again."""
+        if self._jump_streak and stamp >= self._jump_last:
+            self._jump_streak += 1
+        else:
+            self._jump_streak = 1
+        self._jump_last = stamp
+        if self._jump_streak >= self.cfg.time_jump_parts:
+            self._time_jump()
+        return []
+
+    def _waits_for(self, kind: str, stamp: int) -> bool:
+        """A group at ``stamp`` lacking ``kind`` still waits for it: that stream shares its
+        stamps with others (its last part was in a group with another kind), has not moved past
+        ``stamp`` and is not silent."""
+        seen = self._seen.get(kind)
+        if seen is not None and (seen > stamp or not self._co.get(kind, True)):
+            return False
+        return not self._is_silent(kind)
+
+    def _is_silent(self, kind: str) -> bool:
+        """No part of this kind for sensor_timeout of stamp time while others came (counted
+        from the last time every stream resumed after a common silence)."""
+        seen = self._seen.get(kind)
+        since = self._resume if seen is None else max(seen, self._resume)
+        return self._newest - since > self._timeout_ns
+
+    def _release(self, force: int | None = None) -> list[dict]:
+        """Fuse the waiting groups, oldest first, while the oldest can go: complete, or every
+        kind it lacks not waited for any more, or older than fusion_window (``force``: up to
+        that stamp regardless)."""
+        pending, out = self._pending, []
+        horizon = self._newest - self._window_ns
+        while pending:
+            stamp = min(pending) if len(pending) > 1 else next(iter(pending))
+            parts = pending[stamp]
+            if len(parts) < 3 and (force is None or stamp > force) and stamp >= horizon:
+                if any(self._waits_for(k, stamp) for k in KINDS if k not in parts):
+                    break
+            del pending[stamp]
+            o = self._fuse(stamp, parts)
+            if o is not None:
+                out.append(o)
+        return out
+
+    def flush(self) -> list[dict]:
+        """Fuse every waiting group now (the end of a bag, or a live caller whose streams went
+        quiet: nothing else would release the last parts)."""
+        if not self._pending:
+            return []
+        return self._release(force=max(self._pending))
+
+    def _fuse(self, stamp: int, parts: dict, history: bool = True) -> dict | None:
+        """One event: the group of parts of one stamp (saved for re-filtering first)."""
+        c = self.counters
+        c["events_fused"] += 1
+        if len(parts) == 3:
+            c["samples_complete"] += 1
+        else:
+            missing = [k for k in KINDS if k not in parts]
+            if any(self._co.get(k, False) for k in missing):
+                c["incomplete_dropped"] += 1
+        co = len(parts) > 1
+        for k in parts:
+            self._co[k] = co
+        if history and self._lag_ns > 0 and not self._need_init:
+            hist = self._hist
+            hist.append((stamp, parts, self._save()))
+            if len(hist) > self.cfg.max_history:
+                self._hist_floor = hist.popleft()[0]
+        out = self._filter(stamp, parts)
+        if self._need_init or (out is not None and out["initialized"]):
+            self._hist.clear()             # nothing before an initialisation can be re-filtered
+            self._hist_floor = stamp
+        return out
+
+    def _save(self) -> tuple:
+        """What fusing an event changes: the filter state (x, P, t, the torque low-pass, the
+        Jacobian memos) and this core's (held torques, their stamp, gates, last stamp)."""
+        o = self.obs
+        e = o.ekf
+        obs = (e._x.copy(), e._P.copy(), o.t, getattr(o, "_tau_f", None),
+               *(getattr(o, a, None) for a in _MEMOS)) if hasattr(e, "_x") else None
+        return (obs, self._held, self._held_stamp, self._q_ref, (self._last_stamp, self._last_meas),
+                self._rejected_streak, self._since_init, self._ahead)
+
+    def _load(self, snap: tuple) -> None:
+        obs, self._held, self._held_stamp, self._q_ref, self._last_stamp, \
+            self._rejected_streak, self._since_init, ahead = snap
+        self._last_stamp, self._last_meas = self._last_stamp
+        self._ahead = None
+        if obs is not None:
+            o = self.obs
+            o.ekf._x, o.ekf._P, o.t = obs[0].copy(), obs[1].copy(), obs[2]
+            if hasattr(o, "_tau_f"):
+                o._tau_f = obs[3]
+            for a, v in zip(_MEMOS, obs[4:], strict=True):
+                setattr(o, a, v)
+            if ahead is not None:     # saved after a prediction ahead: back to before it
+                self._restore(ahead[1])
+
+    def _refilter(self, kind: str, stamp: int, vals: np.ndarray) -> list[dict]:
+        """A late part within lag_window: back to the state saved before the first fused event
+        at or after its stamp, then every event from there again, this part in its place.
+        Returns the output of the newest event (the current estimate, now with the part)."""
+        c, hist = self.counters, self._hist
+        if hist[-1][0] < stamp:            # after the last event kept (a torque event since)
+            c["late_parts"] += 1
+            return []
+        i = next(j for j, h in enumerate(hist) if h[0] >= stamp)
+        if hist[i][0] == stamp:
+            if kind in hist[i][1]:
+                c["late_parts"] += 1        # that kind is fused at that stamp already
+                return []
+            groups = [(stamp, {**hist[i][1], kind: vals})] + [(h[0], h[1]) for h in list(hist)[i + 1:]]
+        else:
+            groups = [(stamp, {kind: vals})] + [(h[0], h[1]) for h in list(hist)[i:]]
+        c["parts_accepted"] += 1
+        c["refiltered_parts"] += 1
+        self._load(hist[i][2])
+        for _ in range(len(hist) - i):
+            hist.pop()
+        last = None
+        for st, parts in groups:
+            c["refiltered_events"] += 1
+            c["events_fused"] -= 1            # the same events again: counted once
+            if len(parts) == 3:
+                c["samples_complete"] -= 1
+            out = self._fuse(st, parts)
+            if out is not None:
+                last = out
+        if last is None:
+            return []
+        last["refiltered"] = True
+        return [last]
+
+    def _check_silence(self) -> None:
+        """Streams without a part for sensor_timeout (stamp time) are silent: counted once per
+        silence, listed in status()["silent_streams"]."""
+        now = self._silent
+        for k in KINDS:
+            silent = self._is_silent(k)
+            if silent and k not in now:
+                now.add(k)
+                self.counters["stream_silences"] += 1
+            elif not silent and k in now:
+                now.discard(k)
+
+    def _torques_stale(self) -> bool:
+        hs = self._held_stamp
+        return self._newest is not None and (hs is None or self._newest - hs > self._torque_timeout_ns)
 
     def _time_jump(self) -> None:
         self._reset_stream()
@@ -484,42 +710,90 @@ class EstimatorCore:
             return
         self._held = tau
 
+    def _take(self, parts, stamp: int) -> None:
+        """The torques of this event, if it has some, held from its stamp (zero-order hold)."""
+        tau = parts.get("torques")
+        if tau is not None:
+            held = self._held
+            self._take_torques(tau)
+            if self._held is not held or self._held_stamp is None:
+                self._held_stamp = stamp
+
+    def _predict_to(self, t: float, stamp: int) -> None:
+        """Time update to filter time t with the held torques; torques older than
+        torque_timeout (or none yet) are stale: still held, with torque_stale_sigma in Q."""
+        o = self.obs
+        held = self._held if self._held is not None else np.zeros(len(self.expected["torques"]))
+        hs = self._held_stamp
+        if (hs is not None and stamp - hs <= self._torque_timeout_ns) or not hasattr(o, "Sigma_T"):
+            o.time_update(t, held)
+            return
+        self.counters["torque_stale_predictions"] += 1
+        keep = o.Sigma_T
+        o.Sigma_T = self._Sigma_T_stale
+        try:
+            o.time_update(t, held)
+        finally:
+            o.Sigma_T = keep
+
     def _filter(self, stamp: int, parts) -> dict | None:
+        """Fuse one event (a group of parts of one stamp): a full sample as ``Observer.step``
+        (the simulated plant's three topics, as before #17), any other group as a time update
+        to its stamp and a correction with the rows it carries; torques alone are an input
+        change at their stamp (predict to it, then hold them)."""
         o, c = self.obs, self.counters
         t_start = time.perf_counter()
         res = {"accepted": False, "reason": "initialized", "nis": math.nan}
         initialized = False
         ahead_ms = 0.0
+        full = len(parts) == 3
+        has_ang = "angles" in parts
+        if "curvatures" not in parts and not has_ang:          # torques alone: an input change
+            c["torque_events"] += 1
+            if not self._need_init and self._last_stamp is not None and \
+                    stamp - self._last_meas <= self._max_gap_ns and stamp > self._last_stamp:
+                try:
+                    self._undo_ahead()
+                    self._predict_to((stamp - self._t0_ns) * 1e-9, stamp)
+                    self._last_stamp = stamp
+                except Exception as e:  # noqa: BLE001 - as a failed step below
+                    return self._failed(e, stamp, parts)
+            self._take(parts, stamp)
+            return None
         try:
             if self._need_init:
-                if not self._init_at(stamp, parts):
-                    self._take_torques(parts["torques"])
+                if not has_ang or not self._init_at(stamp, parts):
+                    self._take(parts, stamp)
                     return None
                 initialized = True
             else:
                 t = (stamp - self._t0_ns) * 1e-9
-                ahead, self._ahead = self._ahead, None
-                dt_s = (stamp - self._last_stamp) * 1e-9
-                gated = dt_s <= self.cfg.max_gap and not self._plausible(parts["angles"], dt_s)
-                if gated:                       # predict through it, no correction
+                dt_s = (stamp - self._last_meas) * 1e-9
+                stale = dt_s > self.cfg.max_gap
+                gated = not stale and has_ang and not self._plausible(parts["angles"], dt_s)
+                ahead = self._ahead
+                if stale:                        # every stream silent past max_gap
+                    self._undo_ahead()
+                    res = {"accepted": False, "reason": "stale", "nis": math.nan}
+                elif gated:                      # predict through it, no correction
                     c["rejected_implausible"] += 1
                     if ahead is None or ahead[0] != stamp:
-                        if ahead is not None:
-                            self._restore(ahead[1])
-                            c["ahead_undone"] += 1
-                        o.time_update(t, self._held)
+                        self._undo_ahead()
+                        self._predict_to(t, stamp)
                     else:
-                        ahead_ms = ahead[2]
+                        ahead_ms, self._ahead = ahead[2], None
                     res = {"accepted": False, "reason": "implausible", "nis": math.nan}
-                elif ahead is not None and ahead[0] == stamp:   # predicted already: correct only
-                    ahead_ms = ahead[2]
+                elif full and ahead is not None and ahead[0] == stamp:   # predicted already
+                    ahead_ms, self._ahead = ahead[2], None
                     r = o.update(np.concatenate((parts["angles"], parts["curvatures"])))
                     res = {"accepted": r.accepted, "reason": r.reason, "nis": r.nis}
-                else:
-                    if ahead is not None:                      # another stamp: undo, then step
-                        self._restore(ahead[1])
-                        c["ahead_undone"] += 1
+                elif full and self._held_stamp is not None \
+                        and stamp - self._held_stamp <= self._torque_timeout_ns:
+                    self._undo_ahead()
                     res = o.step(t, parts["angles"], parts["curvatures"], self._held)
+                else:                            # any subset of the rows (or a stale input)
+                    self._undo_ahead()
+                    res = self._partial(t, stamp, parts)
                 again = None                    # re-initialise at this sample, and why
                 if res["reason"] == "stale":
                     c["stale_resets"] += 1
@@ -533,28 +807,20 @@ class EstimatorCore:
                 else:
                     self._rejected_streak = 0
                 if again is not None:
-                    if not self._init_at(stamp, parts):
-                        self._take_torques(parts["torques"])
+                    if not has_ang or not self._init_at(stamp, parts):
+                        self._need_init = True
+                        self._take(parts, stamp)
                         return None
                     initialized = True
                     res = {"accepted": False, "reason": again, "nis": math.nan}
             est = o.estimate()
         except Exception as e:  # noqa: BLE001 - the live estimator must not die on one sample
-            if isinstance(e, FilterDivergedError):
-                c["divergences"] += 1
-                if self.cfg.reset_on_divergence:
-                    self._need_init = True
-            else:    # the state is unusable (e.g. no loop closure there): start again
-                c["step_errors"] += 1
-                self._need_init = True
-            self.last_error = f"{type(e).__name__}: {e}"
-            self._last_stamp = stamp
-            self._take_torques(parts["torques"])
-            return None
+            return self._failed(e, stamp, parts)
         correction_ms = 1e3 * (time.perf_counter() - t_start)
         step_ms = correction_ms + ahead_ms   # the whole predict + update of this sample
-        self._last_stamp = stamp
-        self._take_torques(parts["torques"])
+        self._last_stamp = self._last_meas = stamp
+        self._last_full = full
+        self._take(parts, stamp)
         self._since_init += 1
         P = est.get("P")
         ia = o.angle_idx
@@ -564,8 +830,14 @@ class EstimatorCore:
         accepted = bool(res["accepted"])
         if accepted:
             self._last_nis = nis
-            self._last_innovation = np.array(o.ekf.y, float)
-            self._nis_window_append(nis)
+            y = np.array(o.ekf.y, float)
+            if y.shape[0] != o.ny:        # a subset: the rows not measured are NaN
+                full_y = np.full(o.ny, math.nan)
+                full_y[res["rows"]] = y
+                y = full_y
+            self._last_innovation = y
+            # the window's mean is compared with ny: a subset's NIS scaled to ny rows
+            self._nis_window_append(nis if "rows" not in res else nis * o.ny / len(res["rows"]))
             self._nis_sum += nis
             self._nis_n += 1
             if self.converged:
@@ -575,6 +847,47 @@ class EstimatorCore:
                 "accepted": accepted, "reason": str(res["reason"]),
                 "nis": nis, "innovation": self._last_innovation.copy(), "step_ms": step_ms,
                 "correction_ms": correction_ms, "estimate": est}
+
+    def _partial(self, t: float, stamp: int, parts) -> dict:
+        """Time update to t, then the correction with the rows this event carries."""
+        o = self.obs
+        self._predict_to(t, stamp)
+        na = len(self.expected["angles"])
+        y = self._y
+        rows = []
+        if "angles" in parts:
+            y[:na] = parts["angles"]
+            rows += range(na)
+        if "curvatures" in parts:
+            y[na:] = parts["curvatures"]
+            rows += range(na, o.ny)
+        if len(rows) == o.ny:
+            r = o.update(y)
+            return {"accepted": r.accepted, "reason": r.reason, "nis": r.nis}
+        self.counters["partial_updates"] += 1
+        rows = np.array(rows, dtype=np.int64)
+        r = o.update(y, rows)
+        return {"accepted": r.accepted, "reason": r.reason, "nis": r.nis, "rows": rows}
+
+    def _undo_ahead(self) -> None:
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            self._restore(ahead[1])
+            self.counters["ahead_undone"] += 1
+
+    def _failed(self, e: Exception, stamp: int, parts) -> None:
+        c = self.counters
+        if isinstance(e, FilterDivergedError):
+            c["divergences"] += 1
+            if self.cfg.reset_on_divergence:
+                self._need_init = True
+        else:    # the state is unusable (e.g. no loop closure there): start again
+            c["step_errors"] += 1
+            self._need_init = True
+        self.last_error = f"{type(e).__name__}: {e}"
+        self._last_stamp = stamp
+        self._take(parts, stamp)
+        return None
 
     def warm_up(self) -> float:
         """For live callers, once before the first sample: run one reset + step + estimate on
@@ -606,7 +919,7 @@ class EstimatorCore:
         so its outputs agree to the solver tolerance (~1e-10), not bit-for-bit.  The core's
         tests check both against ``step``.  Returns True if a prediction was made."""
         o = self.obs
-        if (self._need_init or self._ahead is not None or self._last_stamp is None
+        if (self._need_init or self._ahead is not None or self._last_stamp is None or not self._last_full
                 or self._held is None or not hasattr(o, "time_update") or o.ekf.diverged):
             return False
         nxt = self._last_stamp + self._dt_ns
@@ -670,6 +983,10 @@ class EstimatorCore:
         c["incomplete_samples"] = c["incomplete_dropped"]
         return {k: c[k] for k in COUNTERS}
 
+    def fusion_counter_values(self) -> dict[str, int]:
+        """Every counter of :data:`FUSION_COUNTERS`, by name."""
+        return {k: self.counters[k] for k in FUSION_COUNTERS}
+
     def status_brief(self) -> dict:
         """The entries of :meth:`status` that an EstimatorStatus message carries (nis,
         nis_mean, every counter of :data:`COUNTERS`, diverged, filter_type): the same values,
@@ -692,6 +1009,9 @@ class EstimatorCore:
         return {
             **self.status_brief(),
             "pending": len(self._pending),
+            **self.fusion_counter_values(),
+            "silent_streams": sorted(self._silent),
+            "torques_stale": self._torques_stale(),
             "nis_window_mean": self._nis_win_sum / len(w) if w else math.nan,
             "converged": self.converged, "ever_converged": self.ever_converged,
             "initialized": not self._need_init,

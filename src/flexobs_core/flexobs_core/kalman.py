@@ -746,6 +746,7 @@ class ExtendedKalmanFilter:
         R: Any = None,
         *,
         residual: Callable[[np.ndarray, np.ndarray], Any] | None = None,
+        rows: np.ndarray | None = None,
     ) -> UpdateResult:
         """Measurement correction.
 
@@ -756,7 +757,9 @@ class ExtendedKalmanFilter:
         ``P <- (I - K D) P (I - K D)^T + K R K^T`` (symmetrised), which keeps
         ``P`` symmetric positive definite where ``P - K S K^T`` can lose it.
 
-        ``R`` overrides ``self.R`` for this call (validated).  Returns an
+        ``R`` overrides ``self.R`` for this call (validated).  ``rows`` (indices into the
+        measurement vector): a correction with only those rows of h, H_jac and R (a message
+        carrying a subset of the sensors); ``z`` then has ``len(rows)`` values.  Returns an
         :class:`UpdateResult`; a non-finite ``z`` or ``nis > gate_threshold``
         or a non-PD ``S`` skip the correction (``x`` and ``P`` untouched) and
         increment ``n_rejected_nan`` / ``n_rejected_gated`` /
@@ -764,8 +767,11 @@ class ExtendedKalmanFilter:
         """
         self._check_alive()
         nx, nz = self.dim_x, self.dim_z
-        z = _as_vector(z, nz, "z")
         R = self._R if R is None else _validate_cov(R, nz, "R", psd_ok=False)
+        if rows is not None:
+            rows = np.asarray(rows, dtype=int)
+            R = R[np.ix_(rows, rows)]
+        z = _as_vector(z, nz if rows is None else len(rows), "z")
         if not _finite(z):
             self.n_rejected_nan += 1
             return UpdateResult(False, REJECTED_NONFINITE)
@@ -774,6 +780,8 @@ class ExtendedKalmanFilter:
         if not _finite(hx):
             raise ValueError("h(x) returned non-finite values for a finite x")
         D = _as_matrix(H_jac(x), (nz, nx), "H_jac(x)")
+        if rows is not None:
+            hx, D = hx[rows], D[rows]
         if not _finite(D):
             raise ValueError("H_jac(x) returned non-finite values for a finite x")
         if residual is None:

@@ -157,6 +157,7 @@ class Observer:
             raise ValueError(f"jacobian_refresh must be >= 1, got {cfg.jacobian_refresh}")
         self.n_stale = 0
         self.n_out_of_order = 0
+        self._all_rows = np.arange(self.ny, dtype=np.int64)
         self._tip_idx = np.asarray(self.model.tip_p, int)
         if self._tip_idx.shape != (2,):
             raise ValueError(f"the model's tip must be 2 coordinates (x, y), got {self._tip_idx}")
@@ -295,6 +296,18 @@ class Observer:
         return D
 
     # ---------------------------------------------------------------- filter
+    def substeps(self, dt: float) -> tuple[int, float]:
+        """RK4 substeps (n, h) over an interval dt: the nominal h (``dt / n_substeps`` of the
+        configured period) when dt is a whole number of them (within 1e-6 of a step: the
+        stamps' nanosecond rounding), else n = ceil(dt / h) equal steps of dt / n <= h (an
+        event between two nominal stamps: asynchronous sensors)."""
+        x = dt / self.h
+        n = int(round(x))
+        if n >= 1 and abs(x - n) <= 1e-6:
+            return n, self.h
+        n = max(1, math.ceil(x))
+        return n, dt / n
+
     def predict(self, dt: float, tau) -> None:
         """Prediction over dt with the torques tau held (eqs. 11-12)."""
         if self.backend == "numba":
@@ -306,7 +319,7 @@ class Observer:
         A = self.jacobian(z, tau, A_lin, f0)
         nz, r = self.nz, self.r
         if self.predictor == "rk4":
-            n, h = int(round(dt / self.h)), self.h
+            n, h = self.substeps(dt)
             # frozen affine system z' = A_lin z + b as a linear one on [z; 1]
             Aa = np.zeros((nz + 1, nz + 1))
             Aa[:nz, :nz] = A_lin
@@ -349,11 +362,12 @@ class Observer:
         z_new, P_new = np.empty(nz), np.empty((nz, nz))
         Phi, Qd = np.empty((nz, nz)), np.empty((nz, nz))
         fc = self.cfg.torque_filter_hz
-        par = np.array([dt, self.h, self._torque_noise_scale(dt) if fc > 0 else 1.0])
+        n_sub, h = self.substeps(dt)
+        par = np.array([dt, h, self._torque_noise_scale(dt) if fc > 0 else 1.0])
         # a fresh writable copy: a read-only tau (a view of a message's bytes) would be another
         # numba specialisation, compiled on the first live sample (~70 ms) instead of at warm-up
         st = ok.predict(ekf._x, ekf._P, np.array(tau, dtype=float), par,
-                        int(round(dt / self.h)), refresh, Aq, self.Sigma_T, self._qm, *self._nb,
+                        n_sub, refresh, Aq, self.Sigma_T, self._qm, *self._nb,
                         z_new, P_new, Phi, Qd)
         if st != ok.OK and st != ok.NONFINITE:
             raise ReductionError(f"loop closure did not converge near q={ekf._x[:self.n_q]}")
@@ -362,32 +376,44 @@ class Observer:
         # the kernel checked finiteness (NONFINITE: let the EKF's own check raise)
         ekf.commit_prediction(z_new, P_new, Phi, checked=st == ok.OK)
 
-    def update(self, y) -> UpdateResult:
-        """Correction with the measurement y = [angles; curvatures] (eqs. 13-15)."""
+    def update(self, y, rows=None) -> UpdateResult:
+        """Correction with the measurement y = [angles; curvatures] (eqs. 13-15).
+
+        ``rows``: increasing indices into y of the entries a message carries (a sensor's own
+        message: angles only, curvatures only, any subset); y still has all ``ny`` entries,
+        the others are not read.  None = all rows (a full sample)."""
         ekf = self.ekf
-        if self.backend != "numba":
-            return ekf.update(y, self.g, self.g_jac)
         y = np.array(y, dtype=float)   # writable: one numba specialisation (see predict)
-        if y.shape != (self.ny,):
-            return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError
+        if rows is None:
+            rows = self._all_rows
+        else:
+            rows = np.asarray(rows, dtype=np.int64)
+        if self.backend != "numba" or y.shape != (self.ny,):
+            if rows is self._all_rows:
+                return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError
+            return ekf.update(y[rows], self.g, self.g_jac, rows=rows)
         if ekf.diverged:
             ekf._check_alive()
-        nz, ny = self.nz, self.ny
+        nz, m = self.nz, len(rows)
+        curv = m > 0 and rows[-1] >= len(self.angle_idx)
         dq_t = self._Dq_t
-        refresh = self._Dq is None or self._refresh_due("_Dq_t")
-        Dq = np.zeros((self._n_curv, self.n_q)) if refresh else self._Dq
+        refresh = curv and (self._Dq is None or self._refresh_due("_Dq_t"))
+        Dq = np.zeros((self._n_curv, self.n_q)) if refresh or self._Dq is None else self._Dq
         x_new, P_new = np.empty(nz), np.empty((nz, nz))
-        innov, S, K = np.empty(ny), np.empty((ny, ny)), np.empty((nz, ny))
-        cdiag, nis = np.empty(ny), np.empty(1)
+        innov, S, K = np.empty(m), np.empty((m, m)), np.empty((nz, m))
+        cdiag, nis = np.empty(m), np.empty(1)
         gate = np.inf if ekf.gate_threshold is None else float(ekf.gate_threshold)
-        st = ok.update(ekf._x, ekf._P, y, self.angle_idx, ekf._R, gate, refresh, Dq, *self._nb,
-                       x_new, P_new, innov, S, K, cdiag, nis)
+        st = ok.update(ekf._x, ekf._P, y, rows, self.angle_idx, ekf._R, gate, refresh, Dq,
+                       *self._nb, x_new, P_new, innov, S, K, cdiag, nis)
+        if not curv:   # Dq neither read nor refreshed
+            Dq = self._Dq
         if st == ok.OK:   # accepted, x_new and P_new finite (checked by the kernel)
             self._Dq = Dq
             return ekf.record_correction(innov, S, cdiag, nis[0], K, x_new, P_new, checked=True)
         if st == ok.BAD_Y:   # nothing computed: the refresh stays due
             self._Dq_t = dq_t
-            return ekf.update(y, self.g, self.g_jac)   # its rejection of a non-finite y
+            sub = None if rows is self._all_rows else rows   # its rejection of a non-finite y
+            return ekf.update(y if sub is None else y[sub], self.g, self.g_jac, rows=sub)
         if st == ok.SINGULAR:
             ekf.n_rejected_singular += 1
             return UpdateResult(False, REJECTED_SINGULAR)

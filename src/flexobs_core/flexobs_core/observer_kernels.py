@@ -253,22 +253,56 @@ def _curvature(q, r, nq, ns, st, ff, fo, fi, io, dims, CK, th, Zth):
 
 
 @njit
-def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, dims,
+def update(x, P, ymeas, rows, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, dims,
            x_new, P_new, innov, S, K, cdiag, nis):
-    """Correction of eqs. 13-15 into x_new, P_new (and innov, S, K, cdiag = diag(chol S),
-    nis[0]; Dq when ``refresh_d``).  Returns OK (accepted), GATED (nis > gate, K = 0),
-    SINGULAR (S not positive definite), BAD_Y (a non-finite measurement: nothing computed),
-    NONFINITE (the corrected x or P is not finite) or the loop-closure failure status."""
+    """Correction of eqs. 13-15 with the rows ``rows`` (increasing indices into y = [angles;
+    curvatures]; all of them for a full sample, a subset for one sensor's message: the
+    measurement model restricted to the rows the message carries) into x_new, P_new (and
+    innov, S, K, cdiag = diag(chol S), nis[0], all of len(rows); Dq when ``refresh_d``).
+    ``ymeas`` has all ny entries (only ``rows`` are read).  Without a curvature row the loop
+    closure is not evaluated (angles are states) and Dq is untouched.  Returns OK (accepted),
+    GATED (nis > gate, K = 0), SINGULAR (S not positive definite), BAD_Y (a non-finite
+    measurement: nothing computed), NONFINITE (the corrected x or P is not finite) or the
+    loop-closure failure status."""
     nz = x.shape[0]
     r = nz // 2
     nq, ns = dims[D_NQ], dims[D_NS]
     na = angle_idx.shape[0]
     ny = na + ns
-    for i in range(ny):
-        if not math.isfinite(ymeas[i]):
+    m = rows.shape[0]
+    for i in range(m):
+        if not math.isfinite(ymeas[rows[i]]):
             return BAD_Y
+    has_curv = m > 0 and rows[m - 1] >= na
     p = x[:r].copy()
     q = p[:nq].copy()
+    iy = np.zeros(ny)
+    D = np.zeros((ny, nz))
+    for i in range(na):
+        iy[i] = ymeas[i] - x[angle_idx[i]]
+        D[i, angle_idx[i]] = 1.0
+    if has_curv:
+        status = _update_curvature_rows(x, p, q, ymeas, na, refresh_d, Dq, st, ff, fo, fi, io,
+                                        dims, iy, D)
+        if status != OK:
+            return status
+    # the rows of this message (all of them: the same values, the same products)
+    Dm = np.empty((m, nz))
+    Rm = np.empty((m, m))
+    for i in range(m):
+        innov[i] = iy[rows[i]]
+        Dm[i, :] = D[rows[i], :]
+        for j in range(m):
+            Rm[i, j] = R[rows[i], rows[j]]
+    return _correct(x, P, Dm, Rm, gate, x_new, P_new, innov, S, K, cdiag, nis)
+
+
+@njit_in
+def _update_curvature_rows(x, p, q, ymeas, na, refresh_d, Dq, st, ff, fo, fi, io, dims, iy, D):
+    """The curvature rows of the innovation iy and of D (eq. 20), Dq when ``refresh_d``."""
+    nz = x.shape[0]
+    r = nz // 2
+    nq, ns = dims[D_NQ], dims[D_NS]
     L = dims[rk.D_L]
     CK = np.empty((ns, r))
     th = np.empty(L)
@@ -277,12 +311,8 @@ def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, d
     if status != OK:
         return status
     kap = np.dot(CK, p)
-    D = np.zeros((ny, nz))
-    for i in range(na):
-        innov[i] = ymeas[i] - x[angle_idx[i]]
-        D[i, angle_idx[i]] = 1.0
     for i in range(ns):
-        innov[na + i] = ymeas[na + i] - kap[i]
+        iy[na + i] = ymeas[na + i] - kap[i]
         for j in range(r):
             D[na + i, j] = CK[i, j]
     if refresh_d:
@@ -305,6 +335,14 @@ def update(x, P, ymeas, angle_idx, R, gate, refresh_d, Dq, st, ff, fo, fi, io, d
     for i in range(ns):
         for c in range(nq):
             D[na + i, c] = Dq[i, c]
+    return OK
+
+
+@njit_in
+def _correct(x, P, D, R, gate, x_new, P_new, innov, S, K, cdiag, nis):
+    """Eqs. 13-15 for the linearised rows D (m x nz), their noise R and innovation ``innov``."""
+    nz = x.shape[0]
+    ny = D.shape[0]
     PDt = np.dot(P, D.T)
     Sn = np.dot(D, PDt) + R
     S[:, :] = 0.5 * (Sn + Sn.T)

@@ -52,6 +52,19 @@ class StubObserver:
         self.ekf.n_update += 1
         return {"accepted": True, "reason": "accepted", "nis": self.nis}
 
+    def time_update(self, t, torques_held):
+        self.calls.append(("predict", t, tuple(torques_held)))
+        self.t = t
+        self.ekf.n_predict += 1
+
+    def update(self, y, rows=None):
+        rows = tuple(range(6)) if rows is None else tuple(int(r) for r in rows)
+        self.calls.append(("update", self.t, rows, tuple(float(y[r]) for r in rows)))
+        if 0 in rows:
+            self.q = np.array(y[:3], float)
+        self.ekf.n_update += 1
+        return SimpleNamespace(accepted=True, reason="accepted", nis=self.nis * len(rows) / 6)
+
     def estimate(self):
         return {"t": self.t, "q": self.q.copy(), "q_dot": np.zeros(3), "p": np.zeros(4)}
 
@@ -168,27 +181,31 @@ def test_duplicate_late_and_out_of_order_stamps():
     assert core.status()["late_parts"] == 6 and core.status()["samples_estimated"] == 3
 
 
-def test_incomplete_samples_dropped_and_counted():
+def test_incomplete_samples_fused_with_the_rows_they_have_and_counted():
+    """Since #17 a sample missing a part is not dropped: it is fused with what arrived (here
+    angles + curvatures, the torques of sample 0 still held), counted in incomplete_dropped."""
     core, obs = make(max_pending=4)
     feed(core, sample(0))
-    # sample 1 loses its torques, sample 2 complete: 1 is dropped when 2 is filtered
+    # sample 1 loses its torques: released when sample 2's torques show the stream moved on
     outs = feed(core, sample(1)[:2] + sample(2))
-    assert [o["stamp_ns"] for o in outs] == [T0 + 2 * DT]
+    assert [o["stamp_ns"] for o in outs] == [T0 + DT, T0 + 2 * DT]
     assert core.status()["incomplete_dropped"] == 1
-    # a gap of 2 periods in the filter time, torques of sample 0 held
-    assert obs.calls[-1][1] == pytest.approx(4e-3) and obs.calls[-1][4] == (0.0,) * 3
-    # only angles for many samples: the buffer stays bounded
+    pred = [c for c in obs.calls if c[0] == "predict"]
+    assert pred[0] == ("predict", pytest.approx(2e-3), (0.0,) * 3)      # torques of sample 0
+    # only angles for many samples: never waits longer than the silence of the others, bounded
     for k in range(3, 40):
         feed(core, sample(k)[:1])
     st = core.status()
-    assert st["pending"] <= 4 and st["incomplete_dropped"] == 1 + 37 - st["pending"]
-    assert len(feed(core, sample(40))) == 1 and core.status()["pending"] == 0
+    assert st["pending"] <= 4 and st["partial_updates"] >= 30
+    assert set(st["silent_streams"]) == {"curvatures", "torques"}
+    assert len(feed(core, sample(40))) >= 1 and core.status()["pending"] == 0
 
 
 def test_held_torque_is_previous_filtered_sample():
     core, obs = make()
     feed(core, sample(0) + sample(1)[:2] + sample(2))
     assert obs.calls[-1][4] == (0.0, 0.0, 0.0)  # sample 1's torques never arrived
+    assert obs.calls[-1][1] == pytest.approx(4e-3)
 
 
 def test_stale_gap_reinitialises():

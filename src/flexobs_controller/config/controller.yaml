@@ -109,6 +109,10 @@
     # the plant holds the last one; stale_timeout without a usable one stops the commands): the
     # loop cannot be compensated for more [s]; 0 = off [range 0 .. 60]
     max_estimate_age: 0.02
+    # compensate exactly this many samples of latency instead of the estimate's age on the clock
+    # (1 with the plant's pacing=lockstep, whose stamps are not wall-clock); 0 = from the clock
+    # [range 0 .. 1000]
+    fixed_latency_samples: 0
     # latency compensation never assumes more than this many samples [range 1 .. 1000]
     max_latency_samples: 10
     # the motion starts this long after the first estimate's stamp [s] [range 0 .. 3600]

@@ -3,7 +3,7 @@
 A thin ROS adapter of :class:`flexobs_core.control.TrackingController` (default target
 'planned': feedforward learned on the model, PD with gains from M_qq on the deviation of the
 estimate from the planned estimate, active damping of the first elastic mode, saturation;
-README "Controllers").
+docs/controllers.md).
 
   /flexobs/joint_states    sensor_msgs/JointState       (sub) estimated q (position) [rad],
                            q_dot (velocity) [rad/s], by joint name

@@ -1,7 +1,7 @@
 """Command-line tools of the ROS-free core: ``./flexobs modes|simulate|reduce|study|sensitivity|synth``.
 
 Each subcommand has ``--help``; those that report have ``--json`` (one JSON object on
-stdout, keys documented in the README).  Errors in the user's input (a bad mechanism file,
+stdout, keys documented in docs/cli.md).  Errors in the user's input (a bad mechanism file,
 a wrong number of values) print one line ``flexobs <sub>: error: ...`` and exit 2.
 """
 from __future__ import annotations

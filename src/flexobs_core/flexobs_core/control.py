@@ -9,7 +9,9 @@ latency between a sample and the command that answers it).
 - ``tau_ff``: the rigid computed torques of the semicircle (what the plant applies open loop);
   D: the latency (``ahead``), the law is evaluated for the sample its command will act on,
   the estimate extrapolated (at 1 m/s of tip speed an uncompensated 2 ms is 2 mm of lag).
-- Target (``target="nominal"``, :class:`NominalTarget`): under ``tau_ff`` the flexible
+- Target: the default is ``target="planned"`` (:class:`PlannedMotion`: ``tau_ff`` learned on
+  the model, PD on the deviation from the planned estimate; docs/controllers.md).  The
+  alternative ``target="nominal"`` (:class:`NominalTarget`): under ``tau_ff`` the flexible
   mechanism's joints lead the rigid reference by milliradians while the links bend, and the
   absolute tip stays close to the path; a PD on the rigid q_d(t) fights that and drags the tip
   by the elastic lag (1-2 mm at 1 s).  The target is the model's own noise-free response,

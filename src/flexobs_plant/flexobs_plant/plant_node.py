@@ -8,7 +8,7 @@ ahead, is published when its time comes, every topic of one sample with the same
 ``start + k / publish_rate`` (ROS system time at the start + simulation time).  The executor
 thread serves the command subscription.
 
-Topics (frames and QoS: README "ROS interface"):
+Topics (frames and QoS: docs/ros.md):
   /flexobs/joint_angles      sensor_msgs/JointState      measured angles (position) [rad]
   /flexobs/curvatures        flexobs_msgs/CurvatureArray measured curvatures [1/m]
   /flexobs/measured_torques  sensor_msgs/JointState      measured torques (effort) [N m]

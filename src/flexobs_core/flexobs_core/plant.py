@@ -123,6 +123,8 @@ class Plant:
             ref = ReferenceMotion(model)
         self.ref = ref      # None in external mode without a motion
         self.sample_dt, self.h, self.ratio = float(sample_dt), float(h), ratio
+        # the grid in integer nanoseconds (stops of ProfiledPlant are exact on it)
+        self.h_ns, self.sample_dt_ns = int(round(h * 1e9)), int(round(sample_dt * 1e9))
         self.input_mode, self.end_mode = input_mode, end_mode
         self.angle_sensors, self.curv_names = sensor_layout(mech)
         act = [a.name for a in mech.actuators]
@@ -188,17 +190,29 @@ class Plant:
 
     def measure(self) -> Sample:
         """Sensor readings and truth at the current time t."""
+        return self.measure_state(self.t, self.integ.x, self.integ.v, self._torque(self.t))
+
+    def measure_state(self, t: float, x: np.ndarray, v: np.ndarray, tau: np.ndarray,
+                      chains=None) -> Sample:
+        """Sensor readings and truth of the state (x, v) under the applied torque tau at time t.
+
+        ``chains``: None = every channel through the plant's one sensor chain (one draw, the
+        order torques, angles, curvatures: :meth:`measure`); else a mapping stream -> SensorChain
+        (``"torques"``, ``"joints"``, ``"curvatures"``) of the streams sampled now: only those
+        draw noise, the other readings are NaN (:class:`ProfiledPlant`)."""
         m = self.model
-        x, v = self.integ.x, self.integ.v
         q = x[: m.n_q]
         kappa = m.curvature_matrix(q) @ x[m.n_q:]
-        tau = self._torque(self.t)
-        truth = np.concatenate([tau, q[[i for _, i in self.angle_sensors]], kappa])
-        y = self.sensors.measure(truth)
+        ang = q[[i for _, i in self.angle_sensors]]
         na, nq = len(self.torque_names), len(self.angle_sensors)
+        if chains is None:
+            y = self.sensors.measure(np.concatenate([tau, ang, kappa]))
+            meas = y[na:na + nq], y[na + nq:], y[:na]
+        else:
+            meas = tuple(chains[s].measure(true) if s in chains else np.full(true.size, np.nan)
+                         for s, true in (("joints", ang), ("curvatures", kappa), ("torques", tau)))
         vel = np.array([v[m.n_q + i] if i >= 0 else 0.0 for i in m.tip_u])
-        return Sample(self.t, y[na:na + nq], y[na + nq:], y[:na], tau, x.copy(), v.copy(),
-                      m.tip_position(x), m.tip_elastic(x), vel, kappa)
+        return Sample(t, *meas, tau, x.copy(), v.copy(), m.tip_position(x), m.tip_elastic(x), vel, kappa)
 
     def measure_torques(self) -> np.ndarray:
         """Measured torques [N m] of the torque applied over [t, t + dt) (the command latched
@@ -213,27 +227,178 @@ class Plant:
         What a closed loop knows without a torque sensor (``torque_input="applied"``)."""
         return self._torque(self.t)
 
-    def advance(self) -> None:
+    def advance(self, stops_ns=()) -> list[tuple[np.ndarray, np.ndarray]]:
         """Integrate one sample period with the torque held (ZOH) from the current sample.
 
-        Never raises for a failing simulation: see the module docstring (``failure``)."""
+        ``stops_ns``: sorted instants inside the period, in integer nanoseconds after its start
+        (each in ``[0, sample_dt)``); returns the truth ``(x, v)`` at each (dense output of the
+        Newmark steps, :func:`hermite_state`; exact at the steps' own instants), for sensors that
+        sample off the integrator's grid (:class:`ProfiledPlant`).  Without stops the period is
+        one kernel call, as before; with stops the same steps, split at the stops' steps.
+
+        Never raises for a failing simulation: see the module docstring (``failure``); the
+        stops of a failed or held period read the held state."""
         wanted = self._input(self.t)
         self.saturated += np.abs(wanted) > self.torque_limits
+        states = None
         if self.failure is None:
-            self._integrate(np.clip(wanted, -self.torque_limits, self.torque_limits))
+            states = self._integrate(np.clip(wanted, -self.torque_limits, self.torque_limits), stops_ns)
+        if states is None:
+            states = [(self.integ.x.copy(), self.integ.v.copy()) for _ in stops_ns]
         self.k += 1
+        return states
 
-    def _integrate(self, tau: np.ndarray) -> None:
+    def _integrate(self, tau: np.ndarray, stops_ns=()) -> list | None:
         integ, kin, nq = self.integ, self.model.kin, self.model.n_q
         # the last good state, to hold on a failure: a cache hit after measure(); the closure's
         # warm start is shared with the integrator, which leaves it wherever it failed
         z = kin.state(integ.x[:nq]).z.copy()
         good = (integ.x.copy(), integ.v.copy(), integ.a.copy(), integ.t)
         try:
-            integ.advance(tau, self.ratio)  # = ratio step() calls, one kernel call
+            if len(stops_ns):
+                out = self._steps_with_stops(tau, stops_ns)
+            else:
+                integ.advance(tau, self.ratio)  # = ratio step() calls, one kernel call
+                out = []
             kin.state(integ.x[:nq])         # the new state must close too (measure() needs it)
+            return out
         except SIMULATION_ERRORS as e:
             t_fail = integ.t
             integ.x, integ.v, integ.a, integ.t = good
             kin.solve(good[0][:nq], z_guess=z)   # warm start back at the held state (from its solution)
             self.failure = SimulationFailure(t_fail, self.t, f"{type(e).__name__}: {e}")
+            return None
+
+    def _steps_with_stops(self, tau, stops_ns) -> list:
+        """The period's ``ratio`` steps, with the state read at every stop on the way: at a
+        step's instant the step's state, between two steps the cubic Hermite of them."""
+        integ, h_ns = self.integ, self.h_ns
+        done, prev, out = 0, None, []
+        for off in stops_ns:
+            off = int(off)
+            if not 0 <= off < self.sample_dt_ns:
+                raise ValueError(f"stop {off} ns outside the sample period [0, {self.sample_dt_ns}) ns")
+            g = -(-off // h_ns)            # the step at or after the stop
+            if g > done:
+                if g - done > 1:
+                    integ.advance(tau, g - done - 1)
+                prev = (integ.x, integ.v)     # fresh arrays after every step
+                integ.advance(tau, 1)
+                done = g
+            r = off - (g - 1) * h_ns
+            if r == h_ns or g == 0:        # on the grid: the step's own state
+                out.append((integ.x.copy(), integ.v.copy()))
+            else:
+                out.append(hermite_state(prev[0], prev[1], integ.x, integ.v, r / h_ns, self.h))
+        if done < self.ratio:
+            integ.advance(tau, self.ratio - done)
+        return out
+
+
+def hermite_state(x0, v0, x1, v1, s: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Dense output of one Newmark step [t0, t0 + h] at t0 + s h (0 < s < 1): positions by the
+    cubic Hermite of (x, v) at both ends, velocities its time derivative (so v = dx/dt holds
+    along the output).
+
+    With the trapezoidal rule (beta 1/4, gamma 1/2) x1 - x0 = h (v0 + v1) / 2, so the cubic
+    reduces to the step's own constant-average-acceleration parabola and its derivative is
+    linear in v.  (The Hermite of (v, a) for the velocities was 20x worse at an input period's
+    first step: a jumps with the held torque there, and a0 is the old torque's.)  Measured
+    against integrating the step to the instant (test_sensor_profile, docs/sensor_profiles.md):
+    angles <= 1.5e-12 rad, curvatures <= 1.2e-10 1/m, joint rates <= 6e-8 rad/s."""
+    s2, s3 = s * s, s * s * s
+    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, 3 * s2 - 2 * s3, s3 - s2
+    d00, d10, d01, d11 = 6 * (s2 - s), 3 * s2 - 4 * s + 1, 6 * (s - s2), 3 * s2 - 2 * s
+    x = h00 * x0 + (h10 * h) * v0 + h01 * x1 + (h11 * h) * v1
+    v = (d00 / h) * x0 + d10 * v0 + (d01 / h) * x1 + d11 * v1
+    return x, v
+
+
+@dataclass
+class ProfiledSample:
+    """The readings of one instant of a :class:`ProfiledPlant`: the streams sampled there, their
+    stamps (the instant + the stream's clock offset) and the sample (readings of the other
+    streams NaN; the truth at the instant)."""
+
+    t_ns: int                 # true instant [ns of run time]
+    streams: tuple            # streams sampled now, of flexobs_core.sensor_profile.STREAMS
+    stamps: dict              # stream -> stamp [ns of run time]
+    sample: Sample
+
+
+class ProfiledPlant:
+    """A :class:`Plant` whose sensors sample as a :class:`~flexobs_core.sensor_profile.SensorProfile`
+    says: each stream at its own instants (rate, offset, jitter, dropouts), stamped with the
+    instant + its clock offset; the truth at every instant of any stream.
+
+    The plant's ``sample_dt`` is the *input* period (the torque is held over it, as before:
+    the physics does not depend on the profile); :meth:`step` integrates one input period and
+    returns the samples of every instant in it, in time order.  Off the integrator's grid the
+    state comes from the dense output of the Newmark steps (:func:`hermite_state`).
+
+    Noise: an aligned profile whose rate is the input rate reads every channel through the
+    plant's one sensor chain exactly as :meth:`Plant.measure` (the plant before #17, same
+    numbers); any other profile gives every stream a chain of its own, seeded from
+    ``SeedSequence(seed).spawn(3)`` (joints, curvatures, torques), with the plant's sigma except
+    where the profile's ``sigma`` overrides it.  Torques are read at their instants: the torque
+    applied then (held over the input period) + noise."""
+
+    def __init__(self, plant: Plant, profile, seed: int | None = 0):
+        from .sensor_profile import STREAMS, StreamClock, check_channels, load_sensor_profile
+        from .sensors import SensorChain
+        self.plant = plant
+        self.profile = profile = load_sensor_profile(profile)
+        channels = {"joints": [n for n, _ in plant.angle_sensors], "curvatures": list(plant.curv_names),
+                    "torques": list(plant.torque_names)}
+        check_channels(profile, channels)
+        self.channels = channels
+        self.clocks = {s: StreamClock(profile.stream(s), i, profile.seed) for i, s in enumerate(STREAMS)}
+        self.clock_offset_ns = {s: int(round(profile.stream(s).clock_offset_s * 1e9)) for s in STREAMS}
+        rate = profile.joints.rate_hz
+        self.legacy = profile.aligned and abs(rate * plant.sample_dt - 1.0) < 1e-12
+        self.chains = None
+        if not self.legacy:
+            sc = plant.sensors
+            idx = {n: i for i, n in enumerate(sc.names)}
+            seeds = np.random.SeedSequence(seed).spawn(3) if seed is not None else [None] * 3
+            self.chains = {}
+            for s, ss in zip(STREAMS, seeds, strict=True):
+                names = channels[s]
+                sig = {n: profile.stream(s).sigma.get(n, float(sc.sigma[idx[n]])) for n in names}
+                gain = {n: float(sc.gain[idx[n]]) for n in names}
+                self.chains[s] = SensorChain(names, sig, gain, bits=sc.bits, v_range=sc.v_range,
+                                             seed=ss, noise=sc.noise)
+        self.order = STREAMS
+
+    @property
+    def t_ns(self) -> int:
+        """Start of the next input period [ns]."""
+        return self.plant.k * self.plant.sample_dt_ns
+
+    def step(self) -> list[ProfiledSample]:
+        """The samples of every instant in the input period [t, t + sample_dt), then advance."""
+        p = self.plant
+        t0 = self.t_ns
+        end = t0 + p.sample_dt_ns
+        by_t: dict[int, list[str]] = {}
+        for s in self.order:
+            for t in self.clocks[s].take_before(end):
+                by_t.setdefault(t, []).append(s)
+        if self.legacy:                      # aligned at the input rate: Plant.measure, as before
+            out = []
+            if by_t:
+                out.append(self._wrap(t0, by_t[t0], p.measure()))
+            p.advance()
+            return out
+        instants = sorted(by_t)
+        tau = p._torque(p.t)
+        states = p.advance([t - t0 for t in instants])
+        out = []
+        for t, (x, v) in zip(instants, states, strict=True):
+            chains = {s: self.chains[s] for s in by_t[t]}
+            out.append(self._wrap(t, by_t[t], p.measure_state(t * 1e-9, x, v, tau, chains)))
+        return out
+
+    def _wrap(self, t_ns: int, streams, sample: Sample) -> ProfiledSample:
+        streams = tuple(streams)
+        return ProfiledSample(t_ns, streams, {s: t_ns + self.clock_offset_ns[s] for s in streams}, sample)

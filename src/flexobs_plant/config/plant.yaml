@@ -62,6 +62,6 @@
     # per actuator first (SCHEMA.md), so only a mechanism driven out of its model fails.
     on_failure: "hold"
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): samples leave on
-    # time on a busy machine; its simulation worker runs at this - 1 with input_mode external (on
-    # the loop's critical path), normally in reference mode [range 0 .. 98]
+    # time on a busy machine; its simulation worker runs one above (SCHED_FIFO) with input_mode
+    # external (on the loop's critical path), normally in reference mode [range 0 .. 98]
     realtime_priority: 0

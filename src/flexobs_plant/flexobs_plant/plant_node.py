@@ -117,8 +117,8 @@ PARAMS = (
          "closure, divergence): 'hold' = log it, /diagnostics ERROR, keep publishing the last good "
          "state; 'exit' = log it and exit with code 2", choices=("hold", "exit")),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
-         "scheduler): samples leave on time on a busy machine; its simulation worker runs at this "
-         "- 1 with input_mode external (on the loop's critical path), normally in reference mode", 0, 98),
+         "scheduler): samples leave on time on a busy machine; its simulation worker runs one above "
+         "(SCHED_FIFO) with input_mode external (on the loop's critical path), normally in reference mode", 0, 98),
 )
 
 

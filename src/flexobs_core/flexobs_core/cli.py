@@ -1,4 +1,4 @@
-"""Command-line tools of the ROS-free core: ``./flexobs modes|simulate|reduce|study|sensitivity|synth``.
+"""Command-line tools of the ROS-free core: ``./flexobs modes|simulate|reduce|study|sensitivity|campaign|synth``.
 
 Each subcommand has ``--help``; those that report have ``--json`` (one JSON object on
 stdout, keys documented in docs/cli.md).  Errors in the user's input (a bad mechanism file,
@@ -150,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     for name, mod in (("reduce", "reduction"), ("study", "study"), ("sensitivity", "sensitivity"),
-                      ("synth", "synth")):
+                      ("campaign", "campaigns.run"), ("synth", "synth")):
         try:
             m = __import__(f"flexobs_core.{mod}", fromlist=["x"])
             getattr(m, f"add_{name}_parser")(sub, common)

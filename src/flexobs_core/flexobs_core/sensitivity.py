@@ -6,16 +6,15 @@ sigma_j = sample std of |error| (eq. 21); the case reports mu = mean_j mu_j and
 sigma = mean_j sigma_j.  Run (factor, j) uses noise seed ``seed0 + j`` for every factor
 (common random numbers: the factors differ only by the mismatch), so results do not depend
 on the number of workers.  Each finished run is saved as one JSON file, so ``--resume``
-continues an interrupted study.
+continues an interrupted study.  The runs execute on an engine (``campaigns.engines``): local
+processes (``--engine local``) or a Dask cluster (``--engine dask``, a LocalCluster or the one
+at ``--scheduler``), with the same numbers run by run.
 """
 from __future__ import annotations
 
 import copy
 import json
-import os
-import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -47,9 +46,13 @@ def eq21_run(errors: dict) -> dict:
 
 def run_one(factor: float, run: int, seed0: int = 0, mechanism=None, duration: float = 3.0,
             settle: float = 0.5, filter_kind: str = "reduced") -> dict:
-    """One seeded run of the study at one payload factor (worker function)."""
+    """One seeded run of the study at one payload factor (worker function).  ``mechanism``:
+    None (the six-bar), a file path, or a ``campaigns.mechanism_ref`` (the file as data, for
+    workers on other machines)."""
+    from .campaigns import resolve_mechanism
     from .study import make_observer, run_study
-    key = (mechanism, filter_kind)
+    mkey, mechanism = resolve_mechanism(mechanism)
+    key = (mkey, filter_kind)
     if key not in _OBS:
         _OBS[key] = make_observer(filter_kind, mechanism)
     # a pristine copy per run: no warm-start or cache state carries over from earlier runs,
@@ -70,11 +73,6 @@ def run_one(factor: float, run: int, seed0: int = 0, mechanism=None, duration: f
             "wall_s": time.perf_counter() - t0}
 
 
-def _worker_init():
-    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ[v] = "1"
-
-
 def summarise(records: list[dict], factors, runs: int) -> dict:
     records = sorted(records, key=lambda r: (r["payload_factor"], r["run"]))  # order-independent sums
     cases = []
@@ -93,7 +91,13 @@ def summarise(records: list[dict], factors, runs: int) -> dict:
 
 def run_campaign(factors, runs: int, out: Path, workers: int | None = None, resume: bool = False,
                  seed0: int = 0, mechanism=None, duration: float = 3.0, settle: float = 0.5,
-                 progress=True) -> dict:
+                 progress=True, engine=None, on_outcome=None) -> dict:
+    """The campaign: ``runs`` seeded runs per payload factor on ``engine`` (default: local
+    processes, ``workers`` of them); one JSON file per finished run in OUT/runs (``resume``:
+    those found are not run again).  ``on_outcome(outcome, engine)``: called after each run.
+    A run that failed (its worker function raised, or its worker was lost more often than
+    the engine retries) is counted in ``failed`` and has no file: a resume runs it again."""
+    from .campaigns.engines import LocalEngine, Progress
     out = Path(out)
     rundir = out / "runs"
     rundir.mkdir(parents=True, exist_ok=True)
@@ -108,37 +112,36 @@ def run_campaign(factors, runs: int, out: Path, workers: int | None = None, resu
                 except json.JSONDecodeError:
                     pass  # a half-written file: redo that run
             todo.append((f, j, p))
-    workers = workers or os.cpu_count() or 1
+    engine = engine or LocalEngine(workers)
+    paths = {p.stem: p for _, _, p in todo}
+    tasks = [(p.stem, (f, j, seed0, mechanism, duration, settle)) for f, j, p in todo]
+    prog = Progress(len(todo), enabled=bool(progress))
+    failed = []
     t0 = time.perf_counter()
-    done = 0
-
-    def report():
-        if progress:
-            el = time.perf_counter() - t0
-            eta = el / done * (len(todo) - done) if done else float("nan")
-            sys.stderr.write(f"\r  {done}/{len(todo)} runs  elapsed {el:6.0f} s  ETA {eta:6.0f} s ")
-            sys.stderr.flush()
-
-    report()
-    with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as ex:
-        futs = {ex.submit(run_one, f, j, seed0, mechanism, duration, settle): p for f, j, p in todo}
-        for fut in as_completed(futs):
-            rec = fut.result()
-            p = futs[fut]
-            tmp = p.with_suffix(".tmp")
-            tmp.write_text(json.dumps(rec))
-            tmp.replace(p)  # atomic: a run file is complete or absent
-            records.append(rec)
-            done += 1
-            report()
-    if progress:
-        sys.stderr.write("\n")
+    with engine:
+        info = engine.describe()
+        prog.update()
+        for oc in engine.run(run_one, tasks):
+            if oc.result is None:
+                failed.append({"run": oc.key, "error": oc.error, "attempts": oc.attempts})
+            else:
+                p = paths[oc.key]
+                tmp = p.with_suffix(".tmp")
+                tmp.write_text(json.dumps(oc.result))
+                tmp.replace(p)  # atomic: a run file is complete or absent
+                records.append(oc.result)
+            prog.update(oc)
+            if on_outcome is not None:
+                on_outcome(oc, engine)
+    prog.close()
     wall = time.perf_counter() - t0
     summary = summarise(records, factors, runs)
     summary["wall_s"] = wall
-    summary["runs_computed"] = len(todo)
-    summary["runs_per_s"] = len(todo) / wall if todo and wall > 0 else None
-    summary["workers"] = workers
+    summary["runs_computed"] = len(todo) - len(failed)
+    summary["runs_per_s"] = summary["runs_computed"] / wall if todo and wall > 0 else None
+    summary["failed"] = failed
+    summary["retried"] = prog.retried
+    summary.update(info)
     return summary
 
 
@@ -178,32 +181,60 @@ def cmd_sensitivity(args) -> int:
         raise UserError("--payload-factors must be finite and >= 0")
     if args.runs < 2:
         raise UserError("--runs must be >= 2 (eq. 21 needs a standard deviation)")
-    if args.workers is not None and args.workers < 1:
-        raise UserError("--workers must be >= 1")
+    from .campaigns import mechanism_ref
+    from .campaigns.engines import EngineError, make_engine
+    from .mechanism import MechanismError
+    try:
+        mech = mechanism_ref(args.mechanism)
+    except MechanismError as exc:
+        raise UserError(str(exc)) from None
     out = Path(args.out)
-    summary = run_campaign(factors, args.runs, out, args.workers, args.resume, args.seed, args.mechanism,
-                           args.duration, args.settle, progress=not args.json)
+    try:
+        engine = make_engine(args.engine, args.workers, args.scheduler, connect_timeout=args.connect_timeout)
+        summary = run_campaign(factors, args.runs, out, args.workers, args.resume, args.seed, mech,
+                               args.duration, args.settle, progress=not args.json, engine=engine)
+    except EngineError as exc:
+        raise UserError(str(exc)) from None
     summary["figure"] = str(plot_fig11(summary, out / "fig11_sensitivity.png"))
     (out / "sensitivity.json").write_text(_dump(summary))
     if args.json:
         print(_dump(summary))
     else:
         print(f"{len(factors)} payload factors x {args.runs} runs, {summary['wall_s']:.0f} s "
-              f"({summary['runs_computed']} computed, {summary['workers']} workers)")
+              f"({summary['runs_computed']} computed, {len(summary['failed'])} failed, "
+              f"{summary['retried']} retried; engine {summary['engine']}, {summary['workers']} workers)")
+        for f in summary["failed"][:5]:
+            print(f"  failed {f['run']}: {f['error']}")
         print("  factor  diverged   mu tip_x    mu tip_y   mu tip_x_dot  mu q1")
         for c in summary["cases"]:
             m = c["mu"]
+            if not m:
+                print(f"  {c['payload_factor']:6.2f}  {c['diverged']:8d}  (no finished run)")
+                continue
             print(f"  {c['payload_factor']:6.2f}  {c['diverged']:8d}  {m['tip_x']:.3e}  {m['tip_y']:.3e}  "
                   f"{m['tip_x_dot']:.3e}  {m['q1']:.3e}")
         print(f"  figure: {summary['figure']}")
     return 0
 
 
+def add_engine_arguments(p) -> None:
+    """--engine, --scheduler, --workers, --connect-timeout (sensitivity and campaign)."""
+    p.add_argument("--engine", choices=("local", "dask"), default="local",
+                   help="where the runs execute: local processes, or a Dask cluster (default local)")
+    p.add_argument("--scheduler", metavar="ADDR", default=None,
+                   help="--engine dask: address of a running scheduler (tcp://host:8786); "
+                        "default: a LocalCluster on this machine")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (local engine, or the LocalCluster's; default: all cores)")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="--scheduler: seconds to wait for the connection (default 10)")
+
+
 def add_sensitivity_parser(sub, common) -> None:
     p = common(sub.add_parser("sensitivity", help="payload-mismatch sensitivity (eq. 21, Fig. 11)"))
     p.add_argument("--runs", type=int, default=100, help="noise realisations per payload factor (default 100)")
     p.add_argument("--payload-factors", default="1,1.25,1.5,1.75,2", help="comma-separated plant payload factors")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    add_engine_arguments(p)
     p.add_argument("--seed", type=int, default=0, help="seed of run 0 (run j uses seed + j)")
     p.add_argument("--duration", type=float, default=3.0)
     p.add_argument("--settle", type=float, default=0.5)

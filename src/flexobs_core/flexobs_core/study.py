@@ -46,12 +46,17 @@ def make_observer(kind: str = "reduced", mechanism=None, config: ObserverConfig 
 
 def run_study(observer: Observer, payload_factor: float = 1.0, seed: int = 0, duration: float | None = None,
               settle: float = 0.5, mechanism=None, ref: ReferenceMotion | None = None,
-              noise: bool = True) -> StudyResult:
+              noise: bool = True, sigma: dict | None = None, torque_input: str = "measured") -> StudyResult:
     """Simulate truth + sensors and run the observer over the motion (+ settle time).
-    ``duration``: the motion's (default: its own, the six-bar's 3 s); ignored with ``ref``."""
+    ``duration``: the motion's (default: its own, the six-bar's 3 s); ignored with ``ref``.
+    ``sigma``: the plant's sensor noise std per channel (default: the nominal mechanism's, as
+    the observer's R); ``torque_input``: the observer's input, ``"measured"`` (the torque
+    sensors, the paper) or ``"applied"`` (the torques the plant applied, exact)."""
+    if torque_input not in ("measured", "applied"):
+        raise ValueError(f"torque_input must be 'measured' or 'applied', got {torque_input!r}")
     truth_model = FullModel(mechanism, payload_factor=payload_factor)
     ref = ref or ReferenceMotion(FullModel(mechanism), duration=duration)
-    plant = Plant(truth_model, ref, sample_dt=observer.cfg.dt, seed=seed, noise=noise)
+    plant = Plant(truth_model, ref, sample_dt=observer.cfg.dt, seed=seed, noise=noise, sigma=sigma)
     n = int(round((ref.duration + settle) / plant.sample_dt)) + 1
     s0 = plant.measure()
     observer.reset(s0.t, s0.angles)  # start from the measured angles, at rest
@@ -60,7 +65,8 @@ def run_study(observer: Observer, payload_factor: float = 1.0, seed: int = 0, du
                                                                            "torques": []}
     nis, step_ms = [], []
     nq = truth_model.n_q
-    held = s0.torques
+    applied = torque_input == "applied"
+    held = s0.true_torques if applied else s0.torques
     s = s0
     for k in range(n):
         if k > 0:
@@ -70,7 +76,7 @@ def run_study(observer: Observer, payload_factor: float = 1.0, seed: int = 0, du
             res = observer.step(s.t, s.angles, s.curvatures, held)
             step_ms.append(1e3 * (time.perf_counter() - t0))
             nis.append(res["nis"])
-            held = s.torques
+            held = s.true_torques if applied else s.torques
         e = observer.estimate()
         T.append(s.t)
         for dct, vals in ((TR, (s.x[:nq], s.v[:nq], s.tip_elastic, s.tip_elastic_velocity, s.tip,

@@ -130,8 +130,12 @@ class DaskEngine:
         self.worker_timeout = worker_timeout
         self.cluster = None
         self.client = None
+        self._depth = 0     # nested ``with``: only the outermost one starts and closes
 
     def __enter__(self):
+        if self._depth:
+            self._depth += 1
+            return self
         try:
             import logging
 
@@ -163,6 +167,7 @@ class DaskEngine:
                 raise EngineError(f"{where} has no workers after {self.worker_timeout:.0f} s "
                                   f"(start some: dask worker {self.scheduler})") from None
             raise EngineError(f"cannot use {where}: {_one_line(exc)}") from None
+        self._depth = 1
         return self
 
     def _check_workers(self):
@@ -178,6 +183,9 @@ class DaskEngine:
                               f"environment (./flexobs exec dask worker ...)")
 
     def __exit__(self, *exc):
+        self._depth = max(self._depth - 1, 0)
+        if self._depth:
+            return False
         for obj in (self.client, self.cluster):
             if obj is not None:
                 try:
@@ -233,15 +241,19 @@ class DaskEngine:
                 yield Outcome(k, None, _one_line(err), attempts[k])
 
 
-def make_engine(engine: str = "local", workers: int | None = None, scheduler: str | None = None, **kw):
-    """The engine of the CLI options ``--engine``, ``--workers``, ``--scheduler``."""
+def make_engine(engine: str = "local", workers: int | None = None, scheduler: str | None = None,
+                connect_timeout: float = 10.0):
+    """The engine of the CLI options ``--engine``, ``--workers``, ``--scheduler``,
+    ``--connect-timeout``."""
     if engine not in ENGINES:
         raise EngineError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if not (connect_timeout > 0):
+        raise EngineError(f"--connect-timeout must be > 0, got {connect_timeout}")
     if engine == "local":
         if scheduler is not None:
             raise EngineError("--scheduler needs --engine dask")
-        return LocalEngine(workers, **kw)
-    return DaskEngine(scheduler, workers, **kw)
+        return LocalEngine(workers)
+    return DaskEngine(scheduler, workers, connect_timeout=connect_timeout)
 
 
 class Progress:

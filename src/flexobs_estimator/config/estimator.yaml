@@ -51,7 +51,9 @@
     max_pending: 250
     # re-initialise after a divergence
     reset_on_divergence: true
-    # consecutive late parts taken as time going back (reset) [range 1 .. 100000]
+    # consecutive parts out of the accepted time range (older than the re-filtering window or too
+    # far ahead), stamps not decreasing among themselves, taken as time having jumped (a bag
+    # replayed, a clock stepped): reset [range 1 .. 100000]
     time_jump_parts: 30
     # accepted updates in the convergence NIS window [range 1 .. 100000]
     converged_window: 250

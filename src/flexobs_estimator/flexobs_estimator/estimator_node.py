@@ -86,8 +86,9 @@ CORE_PARAMS = (
          "Q uses this x Table-3 sigma_T as the input's noise (the drive's error on the command)", 0.0, 10.0),
     Spec("max_pending", int(_D.max_pending), "incomplete samples kept waiting for their parts", 1, 1000),
     Spec("reset_on_divergence", bool(_D.reset_on_divergence), "re-initialise after a divergence"),
-    Spec("time_jump_parts", int(_D.time_jump_parts), "consecutive late parts taken as time going "
-         "back (reset)", 1, 100000),
+    Spec("time_jump_parts", int(_D.time_jump_parts), "consecutive parts out of the accepted time "
+         "range (older than the re-filtering window or too far ahead), stamps not decreasing among "
+         "themselves, taken as time having jumped (a bag replayed, a clock stepped): reset", 1, 100000),
     Spec("converged_window", int(_D.converged_window), "accepted updates in the convergence NIS "
          "window", 1, 100000),
     Spec("converged_nis_factor", float(_D.converged_nis_factor), "converged: window mean NIS < "

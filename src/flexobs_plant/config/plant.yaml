@@ -20,8 +20,8 @@
     publish_rate: 500.0
     # internal step of the truth integrator [s] [range 1e-06 .. 0.01]
     integration_step: 0.0001
-    # 'reference': computed torques of the semicircle; 'external': torques from
-    # /flexobs/torque_commands [reference | external]
+    # 'reference': rigid computed torques of the mechanism file's reference motion (six-bar: the
+    # semicircle); 'external': torques from /flexobs/torque_commands [reference | external]
     input_mode: "reference"
     # duration of a semicircle motion [s]; 0 = the mechanism file's (six-bar: 3 s) [range 0 ..
     # 3600]

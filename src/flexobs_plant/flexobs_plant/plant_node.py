@@ -89,8 +89,9 @@ PARAMS = (
     Spec("publish_rate", 500.0, "sample (publication) rate [Hz]; 1/rate must be a multiple of "
          "integration_step", 1.0, 2000.0),
     Spec("integration_step", 1e-4, "internal step of the truth integrator [s]", 1e-6, 1e-2),
-    Spec("input_mode", "reference", "'reference': computed torques of the semicircle; 'external': "
-         "torques from /flexobs/torque_commands", choices=("reference", "external")),
+    Spec("input_mode", "reference", "'reference': rigid computed torques of the mechanism file's "
+         "reference motion (six-bar: the semicircle); 'external': torques from "
+         "/flexobs/torque_commands", choices=("reference", "external")),
     Spec("motion_duration", 0.0, "duration of a semicircle motion [s]; 0 = the mechanism file's "
          "(six-bar: 3 s)", 0.0, 3600.0),
     Spec("motion_radius", 0.0, "radius of a semicircle motion of the tip [m]; 0 = the mechanism "

@@ -84,7 +84,8 @@
     estimator_params_file: ""
     # saturation per actuator [N m]
     tau_max: [5.0, 5.0, 0.5]
-    # add the rigid computed torques of the semicircle
+    # add the feedforward torques: target 'planned' the learned ones of the plan, else the rigid
+    # computed torques of the semicircle
     feedforward: true
     # 'planned' (learned feedforward on the model + PD on the deviation from the planned
     # estimate), 'rigid' (inverse kinematics of the path) or 'nominal' (the model's flexible

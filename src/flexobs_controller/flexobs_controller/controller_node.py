@@ -129,7 +129,8 @@ def _specs():
         Spec("estimator_params_file", "", "the estimator's parameter file: the controller builds the "
              "same observer (nominal estimate, modal damping); empty = the estimator's defaults"),
         Spec("tau_max", [float(v) for v in g.tau_max], "saturation per actuator [N m]"),
-        Spec("feedforward", bool(g.feedforward), "add the rigid computed torques of the semicircle"),
+        Spec("feedforward", bool(g.feedforward), "add the feedforward torques: target 'planned' the "
+             "learned ones of the plan, else the rigid computed torques of the semicircle"),
         Spec("target", g.target, "'planned' (learned feedforward on the model + PD on the deviation "
              "from the planned estimate, flexobs_core.control.PlannedMotion), 'rigid' (inverse kinematics "
              "of the path) or 'nominal' (the model's flexible response to the rigid feedforward)",

@@ -194,8 +194,18 @@ def cmd_study(args) -> int:
         obs = make_observer(args.filter, mech)
     except (ReductionError, PartitionError) as exc:
         raise UserError(f"{mech.source}: {exc}") from None
-    res = run_study(obs, payload_factor=args.payload_factor, seed=args.seed, settle=args.settle,
-                    mechanism=mech, ref=ref)
+    if args.sensor_profile:
+        from .profile_study import run_profile_study
+        from .sensor_profile import SensorProfileError, load_sensor_profile
+        try:
+            profile = load_sensor_profile(args.sensor_profile)
+            res = run_profile_study(obs, profile, payload_factor=args.payload_factor, seed=args.seed,
+                                    settle=args.settle, mechanism=mech, ref=ref)
+        except SensorProfileError as exc:
+            raise UserError(str(exc)) from None
+    else:
+        res = run_study(obs, payload_factor=args.payload_factor, seed=args.seed, settle=args.settle,
+                        mechanism=mech, ref=ref)
     ranks = observability_rank(obs, workspace_configurations(ref))
     m = res.metrics
     m["observability_rank_min"] = int(min(ranks))
@@ -219,6 +229,10 @@ def cmd_study(args) -> int:
         print(f"  NIS mean {m['nis_mean']:.2f} (dim {m['measurement_dim']}), observability rank min "
               f"{m['observability_rank_min']}/{obs.nz}, step {m['ekf_step_ms']['median']:.3f} ms median, "
               f"{m['ekf_step_ms']['p99']:.3f} ms p99")
+        if args.sensor_profile:
+            rates = ", ".join(f"{k} {v:g} Hz" for k, v in m["rates_hz"].items())
+            print(f"  sensor profile {m['sensor_profile']} ({rates}): {m['estimates']} estimates "
+                  f"({m['estimate_rate_hz']:.0f} /s), {m['core'].get('partial_updates', 0)} partial updates")
         print(f"  figures and study.json in {out}")
     return 0
 
@@ -230,6 +244,10 @@ def add_study_parser(sub, common) -> None:
     p.add_argument("--filter", choices=("reduced", "full"), default="reduced", help="observer model")
     p.add_argument("--duration", type=float, default=None, help="motion time [s] (default: the motion's)")
     p.add_argument("--settle", type=float, default=0.5, help="time after the motion [s]")
+    p.add_argument("--sensor-profile", default=None, metavar="NAME|FILE",
+                   help="sample each stream as this sensor profile says (aligned, drivers, jitter, dropouts, "
+                        "slow_strain, or a YAML file: docs/sensor_profiles.md) and fuse the event stream "
+                        "through the estimator core (default: the paper's aligned 500 Hz loop)")
     p.add_argument("--out", default="out/study", help="output directory (PNG + study.json)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_study)

@@ -11,10 +11,11 @@
     mechanism: ""
     # nominal measurement period [s] [range 0.0001 .. 1]
     sample_dt: 0.002
-    # RK4 substeps per measurement period [range 1 .. 1000]
+    # RK4 substeps per measurement period (predictor 'auto': at least this many, more when the
+    # reduced model's highest mode needs them) [range 1 .. 1000]
     n_substeps: 20
-    # prediction: 'rk4' (paper), 'll' (local linearisation), 'auto' (rk4 if stable) [rk4 | ll |
-    # auto]
+    # prediction: 'rk4' (paper), 'll' (local linearisation), 'auto' (reduced filter: rk4 with
+    # enough substeps, reduction.rk4_plan; full filter: rk4 if stable, else ll) [rk4 | ll | auto]
     predictor: "auto"
     # EKF interval: 'numba' (compiled kernels), 'python' (numpy reference), 'auto' (numba when
     # the model allows) [numba | python | auto]

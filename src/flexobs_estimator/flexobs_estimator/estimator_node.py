@@ -61,9 +61,11 @@ CORE_PARAMS = (
          "(full-order baseline, slow)", choices=("reduced", "full")),
     Spec("mechanism", _D.mechanism, "mechanism YAML of the nominal model; empty = packaged six-bar"),
     Spec("sample_dt", float(_D.sample_dt), "nominal measurement period [s]", 1e-4, 1.0),
-    Spec("n_substeps", int(_D.n_substeps), "RK4 substeps per measurement period", 1, 1000),
+    Spec("n_substeps", int(_D.n_substeps), "RK4 substeps per measurement period (predictor 'auto': "
+         "at least this many, more when the reduced model's highest mode needs them)", 1, 1000),
     Spec("predictor", _D.predictor, "prediction: 'rk4' (paper), 'll' (local linearisation), "
-         "'auto' (rk4 if stable)", choices=("rk4", "ll", "auto")),
+         "'auto' (reduced filter: rk4 with enough substeps, reduction.rk4_plan; full filter: rk4 "
+         "if stable, else ll)", choices=("rk4", "ll", "auto")),
     Spec("backend", _D.backend, "EKF interval: 'numba' (compiled kernels), 'python' (numpy "
          "reference), 'auto' (numba when the model allows)", choices=("numba", "python", "auto")),
     Spec("q_model", float(_D.q_model), "Q: model-error spectral density on the elastic "

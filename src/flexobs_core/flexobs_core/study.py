@@ -211,6 +211,8 @@ def cmd_study(args) -> int:
     m["observability_rank_min"] = int(min(ranks))
     m["observability_configurations"] = len(ranks)
     m["state_dim"] = obs.nz
+    from .synth import format_rate_check, rate_check  # issue #21: link rate vs first clamped mode
+    m["rate_check"] = rate_check(FullModel(mech), ref)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     m["files"] = [str(p) for p in plot_study(res, out, obs.full.mech.q_names)]
@@ -233,6 +235,7 @@ def cmd_study(args) -> int:
             rates = ", ".join(f"{k} {v:g} Hz" for k, v in m["rates_hz"].items())
             print(f"  sensor profile {m['sensor_profile']} ({rates}): {m['estimates']} estimates "
                   f"({m['estimate_rate_hz']:.0f} /s), {m['core'].get('partial_updates', 0)} partial updates")
+        print("  " + format_rate_check(m["rate_check"]))
         print(f"  figures and study.json in {out}")
     return 0
 

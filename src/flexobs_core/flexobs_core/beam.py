@@ -12,6 +12,9 @@ Functions
 - ``stiffness_matrix(EA, EI, L)``.
 - ``gyro_matrix(rhoA, L)``: W = int rhoA N^T (J N - N J_hat) dx, the element term
   of M_G (the matrix multiplying 2 u_dot in eq. 2): M_G = theta_dot T^T W T.
+- ``geometric_matrix(L)``: G = int N_v'^T N_v' dx, the unit geometric (stress) stiffness
+  of the bending dofs: K_G = N G for an element carrying the axial force N
+  (docs/geometric_stiffness.md, eq. G2).
 """
 from __future__ import annotations
 
@@ -85,6 +88,27 @@ def gyro_matrix(rhoA: float, L: float) -> np.ndarray:
     def f(xi):
         N, _ = shape_functions(xi, L)
         return rhoA * N.T @ (J2 @ N - N @ J_HAT)
+    return _integrate(f, L)
+
+
+def geometric_matrix(L: float) -> np.ndarray:
+    """Unit geometric stiffness G = int_0^L N_v'(x)^T N_v'(x) dx (6x6, bending dofs only).
+
+    The element with axial force N (tension > 0) stores the second-order strain energy
+    U_G = 1/2 int N v'^2 dx = 1/2 N d^T G d (the von Karman strain u' + v'^2/2 at constant
+    N, docs/geometric_stiffness.md eq. G1-G2), so its geometric stiffness is K_G = N G; in
+    closed form the textbook (e.g. Cook et al., Concepts and Applications of FE Analysis,
+    eq. 18.2-5; Przemieniecki eq. 15.7) N/(30 L) [36 3L -36 3L; 3L 4L^2 -3L -L^2;
+    -36 -3L 36 -3L; 3L -L^2 -3L 4L^2] on (v1, th1, v2, th2).  Computed here by exact Gauss
+    quadrature of the Hermite slopes (degree 4 integrand).
+    """
+    def f(xi):
+        h1 = (-6 * xi + 6 * xi**2) / L
+        h2 = 1 - 4 * xi + 3 * xi**2
+        h3 = (6 * xi - 6 * xi**2) / L
+        h4 = -2 * xi + 3 * xi**2
+        dv = np.array([0.0, h1, h2, 0.0, h3, h4])
+        return np.outer(dv, dv)
     return _integrate(f, L)
 
 

@@ -161,8 +161,8 @@ def lu_solve_mat(LU, piv, B):
 KIN_INTS = ("t_pair", "t_link", "drv_link", "drv_ref", "node_link")
 KIN_FLOATS = ("t_s", "t_sign", "const", "node_s")
 MODEL_INTS = ("indptr", "indices", "pl_ptr", "pl_row", "tri_o", "tri_e", "tri_f", "tri_k",
-              "n_act")
-MODEL_FLOATS = ("mdat", "kdat", "wdat", "ddat", "pl_a", "pl_b", "pl_d", "A_act")
+              "n_act", "ge_nodes", "ge_k")
+MODEL_FLOATS = ("mdat", "kdat", "wdat", "ddat", "pl_a", "pl_b", "pl_d", "A_act", "ge_eal", "ge_g")
 
 
 def pack(ints: list, floats: list) -> tuple:
@@ -200,6 +200,72 @@ def _mod(pi, pf, oi, of):
             (pi[oi[k + 4]:oi[k + 5]], pi[oi[k + 5]:oi[k + 6]], pi[oi[k + 6]:oi[k + 7]],
              pi[oi[k + 7]:oi[k + 8]]),
             pf[of[m + 7]:of[m + 8]].reshape((R, na)))
+
+
+@njit_internal
+def _geo(pi, pf, oi, of):
+    """Geometric stiffening data (full_model, eq. G3-G5): (ge_nodes (ne x 2), ge_k (ne x 16)
+    CSR positions of each element's bending block, ge_eal (ne) EA/L, ge_g (ne x 16) G)."""
+    ne = (oi[15] - oi[14]) // 2
+    return (pi[oi[14]:oi[15]].reshape((ne, 2)), pi[oi[15]:oi[16]].reshape((ne, 16)),
+            pf[of[12]:of[13]], pf[of[13]:of[14]].reshape((ne, 16)))
+
+
+@njit_internal
+def _geo_force(geo, N, ud, out, scale_k, kd):
+    """out += K_G(N) ud = sum_e N_e G_e d_e (link axes, eq. G4), d_e the bending dofs of
+    ``ud``; with scale_k != 0 also kd[ge_k] += scale_k N_e G_e (K_G on the CSR pattern)."""
+    ge_nodes, ge_k, ge_eal, ge_g = geo
+    d = np.empty(4)
+    for e in range(ge_nodes.shape[0]):
+        a = ge_nodes[e, 0]
+        b = ge_nodes[e, 1]
+        d[0] = ud[3 * a + 1]
+        d[1] = ud[3 * a + 2]
+        d[2] = ud[3 * b + 1]
+        d[3] = ud[3 * b + 2]
+        for i in range(4):
+            r = 3 * a + 1 + i if i < 2 else 3 * b - 1 + i
+            s = 0.0
+            for j in range(4):
+                s += ge_g[e, 4 * i + j] * d[j]
+            out[r] += N[e] * s
+        if scale_k != 0.0:
+            for t in range(16):
+                kd[ge_k[e, t]] += scale_k * N[e] * ge_g[e, t]
+
+
+@njit_internal
+def _axial_forces(geo, sdq, plv, pl_ptr, pl_row, tri, indptr, indices, mdat, kdat, nq, n):
+    """N_e of eq. G3: the elements' axial forces in the quasi-static response of the clamped
+    ERLS structure to the rigid motion's velocity loading, P_l^T K P_l u_s = -P_l^T M (S_dot
+    q_dot)_l, N_e = EA/L (u_b - u_a) of P_l u_s (``sdq``: S_dot q_dot in link axes)."""
+    ge_nodes, ge_k, ge_eal, ge_g = geo
+    ne = ge_nodes.shape[0]
+    N = np.zeros(ne)
+    if ne == 0:
+        return N
+    R = sdq.shape[0]
+    f = np.zeros(R)
+    _csr_vec(indptr, indices, mdat, sdq, f)
+    nu = n - nq
+    rhs = np.empty(nu)
+    for j in range(nu):
+        s = 0.0
+        for e in range(pl_ptr[j], pl_ptr[j + 1]):
+            s += plv[e] * f[pl_row[e]]
+        rhs[j] = -s
+    Kf = np.zeros((n, n))
+    _triplets(tri, plv, kdat, Kf)
+    Kuu = Kf[nq:, nq:].copy()
+    piv = np.empty(nu, np.int64)
+    if lu_factor(Kuu, piv) != 0:
+        return N
+    lu_solve_vec(Kuu, piv, rhs)
+    ub = _pl_vec(pl_ptr, pl_row, plv, rhs, R)
+    for e in range(ne):
+        N[e] = ge_eal[e] * (ub[3 * ge_nodes[e, 1]] - ub[3 * ge_nodes[e, 0]])
+    return N
 
 
 # ---------------------------------------------------------------------- closure
@@ -692,9 +758,9 @@ def _gdat(zd, node_link, indptr, wdat, ddat):
 
 
 @njit_internal
-def _matrices(z, Z, LU, piv, qd, kin, mod):
+def _matrices(z, Z, LU, piv, qd, kin, mod, geo):
     """(M_bar, C_bar, K_bar, F_bar) of eq. 2:
-        M_bar = X_l^T M X_l,  C_bar = X_l^T [M Sd_l, G P_l],  K_bar = diag(0, P_l^T K P_l),
+        M_bar = X_l^T M X_l,  C_bar = X_l^T [M Sd_l, G P_l],  K_bar = diag(0, P_l^T (K + K_G) P_l),
         F_bar = X_l^T A   with X_l = [S_l, P_l]."""
     tp, tl, ts, tg, const, dl, dr, node_link, node_s = kin
     (indptr, indices, mdat, kdat, wdat, ddat, pl_ptr, pl_row, pl_a, pl_b, pl_d, tri,
@@ -724,6 +790,17 @@ def _matrices(z, Z, LU, piv, qd, kin, mod):
     _pl_cols(pl_ptr, pl_row, plv, SG, C, 0, nq)
     # the P_l^T (.) P_l blocks of M, K, C in one pass
     _triplets3(tri, plv, mdat, kdat, gdat, M, K, C)
+    if geo[0].shape[0]:
+        # + P_l^T K_G(N(q, q_dot)) P_l (eq. G5)
+        R = Sd.shape[0]
+        sdq = np.zeros(R)
+        for r in range(R):
+            for i in range(nq):
+                sdq[r] += Sd[r, i] * qd[i]
+        N = _axial_forces(geo, sdq, plv, pl_ptr, pl_row, tri, indptr, indices, mdat, kdat, nq, n)
+        kg = np.zeros(kdat.shape[0])
+        _geo_force(geo, N, sdq, np.zeros(R), 1.0, kg)
+        _triplets(tri, plv, kg, K)
     F = np.empty((n, A_act.shape[1]))
     _dense_tn(Sl, A_act, F, 0, 0)
     _pl_t_rows(pl_ptr, pl_row, plv, A_act, F, nq, 0)
@@ -731,9 +808,10 @@ def _matrices(z, Z, LU, piv, qd, kin, mod):
 
 
 @njit_internal
-def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b):
+def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b, geo):
     """A = M_bar + cg C_bar + cb K_bar and b = F_bar tau - C_bar v~ - K_bar x~ at (z, qd),
-    assembled directly from the nodal matrices (never forming M_bar, C_bar, K_bar):
+    assembled directly from the nodal matrices (never forming M_bar, C_bar, K_bar); K holds
+    the geometric stiffness K_G(N(q, q_dot)) (eq. G5):
 
         A_qq = S_l^T M (S_l + cg Sd_l)     A_qu = S_l^T (M + cg G) P_l
         A_uq = P_l^T M (S_l + cg Sd_l)     A_uu = P_l^T (M + cg G + cb K) P_l
@@ -790,6 +868,15 @@ def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b):
             s2 += kdat[k] * px[c]
         y[r] = s1
         yk[r] = s2
+    if geo[0].shape[0]:
+        # geometric stiffness K_G(N(q, q_dot)) (eq. G5) into A (cb K_G) and K x~
+        sdq = np.zeros(R)
+        for r in range(R):
+            for i in range(nq):
+                sdq[r] += Sd[r, i] * qd[i]
+        N = _axial_forces(geo, sdq, plv, pl_ptr, pl_row, tri, indptr, indices, mdat, kdat, nq,
+                          A.shape[0])
+        _geo_force(geo, N, px, yk, cb, auu)
     _triplets(tri, plv, auu, A)
     _dense_tn(Sl, Y1, A, 0, 0)
     _pl_t_rows(pl_ptr, pl_row, plv, Y1, A, nq, 0)
@@ -818,8 +905,9 @@ def _csr_vec(indptr, indices, data, x, y):
 
 
 @njit_internal
-def _accel(z, Z, LU, piv, x, xd, tau, kin, mod):
-    """x_ddot = M_bar^{-1} (F_bar tau - C_bar x_dot - K_bar x), without forming C_bar, K_bar."""
+def _accel(z, Z, LU, piv, x, xd, tau, kin, mod, geo):
+    """x_ddot = M_bar^{-1} (F_bar tau - C_bar x_dot - K_bar x), without forming C_bar, K_bar;
+    K_bar x includes the geometric stiffness K_G(N(q, q_dot)) u (eq. G5)."""
     tp, tl, ts, tg, const, dl, dr, node_link, node_s = kin
     (indptr, indices, mdat, kdat, wdat, ddat, pl_ptr, pl_row, pl_a, pl_b, pl_d, tri,
      A_act) = mod
@@ -859,6 +947,9 @@ def _accel(z, Z, LU, piv, x, xd, tau, kin, mod):
         rhs[i] = -s
     ku = np.zeros(R)
     _csr_vec(indptr, indices, kdat, ub, ku)
+    if geo[0].shape[0]:
+        N = _axial_forces(geo, sdq, plv, pl_ptr, pl_row, tri, indptr, indices, mdat, kdat, nq, n)
+        _geo_force(geo, N, ub, ku, 0.0, kdat)
     for jj in range(nu):
         s = 0.0
         for e in range(pl_ptr[jj], pl_ptr[jj + 1]):
@@ -885,7 +976,8 @@ def model_matrices(z, Z, Phi, qd, pi, pf, oi, of):
     LU = Phi.copy()
     piv = np.empty(z.shape[0], np.int64)
     lu_factor(LU, piv)
-    return _matrices(z, Z, LU, piv, qd, _kin(pi, pf, oi, of), _mod(pi, pf, oi, of))
+    return _matrices(z, Z, LU, piv, qd, _kin(pi, pf, oi, of), _mod(pi, pf, oi, of),
+                     _geo(pi, pf, oi, of))
 
 
 @njit
@@ -894,13 +986,14 @@ def model_accel(z, Z, Phi, x, xd, tau, pi, pf, oi, of):
     LU = Phi.copy()
     piv = np.empty(z.shape[0], np.int64)
     lu_factor(LU, piv)
-    return _accel(z, Z, LU, piv, x, xd, tau, _kin(pi, pf, oi, of), _mod(pi, pf, oi, of))
+    return _accel(z, Z, LU, piv, x, xd, tau, _kin(pi, pf, oi, of), _mod(pi, pf, oi, of),
+                  _geo(pi, pf, oi, of))
 
 
 # ---------------------------------------------------------------------- Newmark
 @njit_internal
 def _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, kin, mod, A, pivn,
-                 nq):
+                 nq, geo):
     n = x.shape[0]
     c1 = (0.5 - beta) * h * h
     c2 = (1 - gamma) * h
@@ -924,7 +1017,7 @@ def _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, kin,
                                                     kin)
         if st != OK:
             return x_p, v_p, a_new, st, res, qf, 0
-        _newmark_system(z, Z, LU, piv, v_p[:nq], tau, x_t, v_t, cg, cb, kin, mod, A, a_new)
+        _newmark_system(z, Z, LU, piv, v_p[:nq], tau, x_t, v_t, cg, cb, kin, mod, A, a_new, geo)
         if lu_factor(A, pivn) != 0:
             return x_p, v_p, a_new, OK, res, qf, 1
         lu_solve_vec(A, pivn, a_new)
@@ -953,6 +1046,7 @@ def newmark_steps(x, v, a, tau, h, beta, gamma, iters, n_steps, W, WP, tol, max_
     Updates the closure warm start W, WP."""
     kin = _kin(pi, pf, oi, of)
     mod = _mod(pi, pf, oi, of)
+    geo = _geo(pi, pf, oi, of)
     n = x.shape[0]
     nq = oi[3] - oi[2]
     A = np.empty((n, n))
@@ -961,7 +1055,7 @@ def newmark_steps(x, v, a, tau, h, beta, gamma, iters, n_steps, W, WP, tol, max_
     qf = x[:nq].copy()
     for k in range(n_steps):
         x1, v1, a1, st, res, qf, info = _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP,
-                                                     tol, max_iter, kin, mod, A, pivn, nq)
+                                                     tol, max_iter, kin, mod, A, pivn, nq, geo)
         if st != OK or info != 0:
             return x, v, a, k, st, res, qf, info
         x, v, a = x1, v1, a1

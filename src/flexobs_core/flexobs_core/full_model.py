@@ -7,11 +7,31 @@ matrix X = [S(q), P] (so that b_dot = X x_dot), eq. 2 reads
     C_bar = X^T [ M S_dot,  (2 M_G + C) P ],     F_bar tau = X^T A tau,
 
 where M, K are the assembled consistent element matrices plus lumped masses (global
-axes), M_G = sum_l theta_dot_l T_l^T W_l T_l (beam.gyro_matrix), C = alpha M + beta K
+axes), K carrying the geometric stiffness of the rigid motion's axial forces when the
+mechanism's ``geometric_stiffness`` is on (below), M_G = sum_l theta_dot_l T_l^T W_l T_l (beam.gyro_matrix), C = alpha M + beta K
 (Rayleigh) and A maps actuator torques to nodal moments (+T on the driven link's node,
 -T on the reaction link's node).  Because every node of a link rotates with the link
 angle, M = T^T M_loc T with a *constant* block-diagonal M_loc; we rotate X instead
 (X_loc = T X), so no element matrix is rotated at run time.
+
+Geometric (centrifugal) stiffening (docs/geometric_stiffness.md; issue #21).  Element e of
+a link carries the axial force N_e(q, q_dot) of the rigid motion's velocity loading: the
+quasi-static response of the clamped ERLS structure (q held) to the nodal inertia forces of
+the rigid motion's centripetal/convective acceleration S_dot q_dot (eq. G3),
+
+    P_l^T K P_l u_s = -P_l^T M (T S_dot q_dot),    N_e = EA_e (u_s,b - u_s,a) / L_e,
+
+(link axes; joint reactions of closed chains, lumped masses and the payload included), and
+its bending dofs the geometric stiffness N_e G_e (beam.geometric_matrix, eqs. G1-G2):
+
+    K_bar(q, q_dot) = diag(0, P_l^T (K + K_G(N(q, q_dot))) P_l)      (eq. G5).
+
+This is the consistent first-order (in u) theory of Kane, Ryan & Banerjee (1987): N is
+zeroth order in u, so the model stays linear in u.  Left out: the axial forces of the rigid
+*acceleration* q_ddot and of the torques (a pinned link's tangential acceleration loads it
+transversally, not axially; a coupler's base acceleration does load it: omitted, documented).
+``geometric_stiffness: false`` in the file (or the argument) switches it off; at rest (q_dot
+= 0, e.g. ``modes``) K_G = 0 exactly.  Both backends.
 
 Backends (``FullModel(..., backend=...)``): ``"numpy"`` is the reference implementation
 below; ``"numba"`` evaluates ``matrices``/``accel`` (and the kinematics) with the kernels of
@@ -41,7 +61,8 @@ class FullModel:
     """Eq. 2 of the paper for a Mechanism: matrices, accelerations, energy, modes, outputs."""
 
     def __init__(self, mech: Mechanism | str | None = None, payload_factor: float = 1.0,
-                 E_scale: float = 1.0, damping: bool = True, backend: str | None = None):
+                 E_scale: float = 1.0, damping: bool = True, backend: str | None = None,
+                 geometric_stiffness: bool | None = None):
         if mech is None or isinstance(mech, str):
             mech = load_mechanism(mech)
         if not np.isfinite(payload_factor) or payload_factor < 0:
@@ -60,8 +81,12 @@ class FullModel:
         Kloc = np.zeros((3 * N, 3 * N))
         Wloc = np.zeros((3 * N, 3 * N))
         self.elements = []  # (link index, node a, node b, L)
+        #: geometric stiffening on (the file's ``geometric_stiffness``, else the argument)
+        self.geometric_stiffness = bool(mech.geometric_stiffness if geometric_stiffness is None
+                                        else geometric_stiffness)
+        ge_nodes, ge_eal, ge_g = [], [], []
         for li, lk in enumerate(mech.links):
-            A, I = beam.circular_section(lk.diameter)
+            A, I = lk.section()
             for k in range(len(lk.nodes) - 1):
                 a, b = int(lk.nodes[k]), int(lk.nodes[k + 1])
                 Le = float(lk.node_s[k + 1] - lk.node_s[k])
@@ -70,6 +95,15 @@ class FullModel:
                 Kloc[np.ix_(idx, idx)] += beam.stiffness_matrix(E_scale * lk.E * A, E_scale * lk.E * I, Le)
                 Wloc[np.ix_(idx, idx)] += beam.gyro_matrix(lk.rho * A, Le)
                 self.elements.append((li, a, b, Le))
+                ge_nodes.append((a, b))
+                ge_eal.append(E_scale * lk.E * A / Le)
+                ge_g.append(beam.geometric_matrix(Le)[np.ix_([1, 2, 4, 5], [1, 2, 4, 5])])
+        ne = len(ge_nodes) if self.geometric_stiffness else 0
+        #: per element (geometric stiffening): nodes (a, b), EA/L [N/m], G on (v_a, th_a, v_b,
+        #: th_b) (4x4); empty when geometric_stiffness is off
+        self.ge_nodes = np.array(ge_nodes[:ne], np.int64).reshape(ne, 2)
+        self.ge_eal = np.array(ge_eal[:ne], float)
+        self.ge_g = np.array(ge_g[:ne], float).reshape(ne, 4, 4)
         for m in mech.masses:
             nd = mech.node_at(m["link"], m["point"])
             Mloc[3 * nd, 3 * nd] += m["mass"]
@@ -162,11 +196,24 @@ class FullModel:
                         tri.append(((nq + ecol[e]) * n + nq + ecol[f], e, f, k))
         tri = np.array(sorted(tri), np.int64).reshape(-1, 4)
         kin = self.kin
+        # geometric stiffening: CSR positions of each element's 4x4 bending block (inside the
+        # pattern: K_loc's bending blocks are nonzero there)
+        ne = self.ge_nodes.shape[0]
+        ge_k = np.zeros((ne, 16), np.int64)
+        for e, (a, b) in enumerate(self.ge_nodes):
+            dofs = [3 * a + 1, 3 * a + 2, 3 * b + 1, 3 * b + 2]
+            for i, r in enumerate(dofs):
+                row = indices[indptr[r]:indptr[r + 1]]
+                for j, c in enumerate(dofs):
+                    pos = np.nonzero(row == c)[0]
+                    if pos.size != 1:
+                        raise RuntimeError("internal: geometric stiffness entry outside the pattern")
+                    ge_k[e, 4 * i + j] = indptr[r] + pos[0]
         self._pack = fk.pack(
             [kin._t_pair, kin._t_link, kin._drv_link, kin._drv_ref, kin.node_link,
-             indptr, indices, ptr, prow, *tri.T, [self.A_act.shape[1]]],
+             indptr, indices, ptr, prow, *tri.T, [self.A_act.shape[1]], self.ge_nodes, ge_k],
             [kin._t_s, kin._t_sign, kin._const, kin.node_s,
-             mdat, kdat, wdat, ddat, pa, pb, pd, self.A_act])
+             mdat, kdat, wdat, ddat, pa, pb, pd, self.A_act, self.ge_eal, self.ge_g])
         self.fast_newmark_step = self._newmark_step_numba
 
     # ------------------------------------------------------------ helpers
@@ -183,6 +230,42 @@ class FullModel:
             Y[1::3] = -s[:, None] * X[0::3] + c[:, None] * X[1::3]
         return Y
 
+    # ------------------------------------------------------------ geometric stiffness
+    def _axial_from(self, Pl: np.ndarray, sdq: np.ndarray) -> np.ndarray:
+        """N_e (eq. G3) from P_l (= T P) and S_dot q_dot in link axes."""
+        if not self.ge_nodes.shape[0]:
+            return np.zeros(0)
+        us = np.linalg.solve(Pl.T @ (self.Kloc @ Pl), -(Pl.T @ (self.Mloc @ sdq)))
+        ub = Pl @ us
+        a, b = self.ge_nodes.T
+        return self.ge_eal * (ub[3 * b] - ub[3 * a])
+
+    def axial_forces(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """N_e [N] (tension > 0) of every element, eq. G3: the axial forces of the quasi-static
+        response of the clamped ERLS structure to the rigid motion's velocity loading
+        -M S_dot q_dot (a link pinned at a fixed hub spinning at w: rho A w^2 (L^2 - s^2) / 2
+        + m_tip w^2 L at the element's mid-span, to the mesh's accuracy).  Empty when
+        geometric stiffening is off."""
+        st = self.kin.state(np.asarray(q, float))
+        Pl = self.rotate_rows(st.z, self.P)
+        sdq = self.rotate_rows(st.z, self.kin.Sdot_qdot(st, np.asarray(qd, float)))
+        return self._axial_from(Pl, sdq)
+
+    def _kg_local(self, N: np.ndarray) -> np.ndarray:
+        """K_G = sum_e N_e G_e in link axes (3N x 3N, eq. G4)."""
+        KG = np.zeros_like(self.Kloc)
+        for (a, b), Ne, G in zip(self.ge_nodes, N, self.ge_g, strict=True):
+            idx = [3 * a + 1, 3 * a + 2, 3 * b + 1, 3 * b + 2]
+            KG[np.ix_(idx, idx)] += Ne * G
+        return KG
+
+    def geometric_stiffness_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """P_l^T K_G(N(q, q_dot)) P_l (n_u x n_u), the geometric part of eq. G5's K_bar."""
+        st = self.kin.state(np.asarray(q, float))
+        Pl = self.rotate_rows(st.z, self.P)
+        sdq = self.rotate_rows(st.z, self.kin.Sdot_qdot(st, np.asarray(qd, float)))
+        return Pl.T @ self._kg_local(self._axial_from(Pl, sdq)) @ Pl
+
     def kin_state(self, q: np.ndarray) -> KinState:
         return self.kin.state(q)
 
@@ -192,7 +275,8 @@ class FullModel:
 
     # ------------------------------------------------------------ eq. 2
     def matrices(self, q: np.ndarray, qd: np.ndarray):
-        """M_bar(q), C_bar(q, q_dot), K_bar(q), F_bar(q) (n x n_act) of eq. 2."""
+        """M_bar(q), C_bar(q, q_dot), K_bar(q, q_dot), F_bar(q) (n x n_act) of eq. 2; K_bar
+        with the geometric stiffness of eq. G5 when it is on (it depends on q_dot then)."""
         if self._pack is not None:
             return self._matrices_numba(q, qd)
         st = self.kin.state(q)
@@ -202,8 +286,11 @@ class FullModel:
         Pl = Xl[:, self.n_q:]
         M_bar = Xl.T @ (self.Mloc @ Xl)
         K_bar = np.zeros((self.n, self.n))
-        K_bar[self.n_q:, self.n_q:] = Pl.T @ (self.Kloc @ Pl)
         Sd = self.rotate_rows(z, self.kin.Sdot(st, qd))
+        Kl = self.Kloc
+        if self.ge_nodes.shape[0]:
+            Kl = Kl + self._kg_local(self._axial_from(Pl, Sd @ np.asarray(qd, float)))
+        K_bar[self.n_q:, self.n_q:] = Pl.T @ (Kl @ Pl)
         G = 2.0 * self.theta_dot_rows(st, qd)[:, None] * self.Wloc + self.Dloc
         C_bar = Xl.T @ np.hstack([self.Mloc @ Sd, G @ Pl])
         F_bar = Xl.T @ self.A_act
@@ -226,7 +313,10 @@ class FullModel:
         nodal = (self.Mloc @ sdq + 2.0 * thr * (self.Wloc @ udb) + self.Dloc @ udb
                  - self.A_act @ tau)
         rhs = -(Xl.T @ nodal)
-        rhs[self.n_q:] -= Pl.T @ (self.Kloc @ ub)
+        ku = self.Kloc @ ub
+        if self.ge_nodes.shape[0]:
+            ku += self._kg_local(self._axial_from(Pl, sdq)) @ ub
+        rhs[self.n_q:] -= Pl.T @ ku
         M_bar = Xl.T @ (self.Mloc @ Xl)
         return np.linalg.solve(M_bar, rhs)
 

@@ -32,8 +32,8 @@ class MechanismError(ValueError):
 
 _TOP_KEYS = {"name", "description", "material", "points", "links", "joints", "coordinates",
              "actuators", "masses", "payload", "tip", "sensors", "damping", "q_star", "masters",
-             "adc", "motion", "reduction"}
-_LINK_KEYS = {"name", "points", "elements", "diameter", "E", "rho"}
+             "adc", "motion", "reduction", "geometric_stiffness"}
+_LINK_KEYS = {"name", "points", "elements", "diameter", "E", "rho", "area", "second_moment"}
 _JOINT_KEYS = {"name", "point", "links", "ground"}
 _COORD_KEYS = {"name", "type", "link", "point", "relative_to"}
 _ACT_KEYS = {"name", "link", "point", "reaction_link", "torque_limit", "sigma", "gain"}
@@ -67,6 +67,19 @@ class Link:
     node_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # global node ids
     angle0: float = 0.0  # angle in the reference assembly
+    #: cross-section area [m^2] and second moment of area [m^4] of in-plane bending; None: the
+    #: solid circular section of ``diameter`` (which stays the section depth the strain gauges
+    #: read: surface strain = kappa diameter / 2)
+    area: float | None = None
+    second_moment: float | None = None
+
+    def section(self) -> tuple[float, float]:
+        """(A, I) of the link's section: ``area``/``second_moment`` where given, else the solid
+        circle of ``diameter``."""
+        A = np.pi * self.diameter**2 / 4
+        I = np.pi * self.diameter**4 / 64
+        return (A if self.area is None else self.area,
+                I if self.second_moment is None else self.second_moment)
 
 
 @dataclass
@@ -137,6 +150,9 @@ class Mechanism:
     #: reduction settings given in the file (band_hz, nco_min, eps_max, n_interior); missing
     #: ones follow reduction.reduction_settings' rules
     reduction: dict = field(default_factory=dict)
+    #: geometric (centrifugal) stiffening of the full model (docs/geometric_stiffness.md);
+    #: the file's ``geometric_stiffness:``, default True
+    geometric_stiffness: bool = True
     # derived
     n_nodes: int = 0
     node_link: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
@@ -271,6 +287,8 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
         E = _positive(ld.get("E", mat.get("E")), f"{where}: E (or material.E)")
         rho = _positive(ld.get("rho", mat.get("rho")), f"{where}: rho (or material.rho)")
         diam = _positive(_req(ld, "diameter", where), f"{where}: diameter")
+        sec = {k: (None if ld.get(k) is None else _positive(ld[k], f"{where}: {k}"))
+               for k in ("area", "second_moment")}
         p0, p1 = points[lp[0]], points[lp[-1]]
         length = float(np.linalg.norm(p1 - p0))
         if length <= 0:
@@ -293,7 +311,7 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
             sa, sb = point_s[a], point_s[b]
             node_s += list(sa + (sb - sa) * np.arange(1, n + 1) / n)
         links.append(Link(name, lp, el, diam, E, rho, length, point_s, np.array(node_s),
-                          angle0=float(np.arctan2(e[1], e[0]))))
+                          angle0=float(np.arctan2(e[1], e[0])), **sec))
 
     link_names = {lk.name for lk in links}
 
@@ -415,12 +433,15 @@ def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> 
                              "measured channel)")
     adc = _parse_adc(data.get("adc", {}), f"{source}: adc")
     reduction = _parse_reduction(data.get("reduction", {}), f"{source}: reduction")
+    gs = data.get("geometric_stiffness", True)
+    if not isinstance(gs, bool):
+        raise MechanismError(f"{source}: geometric_stiffness must be true or false, got {gs!r}")
     motion = None
     if data.get("motion") is not None:
         motion = parse_motion(data["motion"], [c.name for c in coords], f"{source}: motion")
     mech = Mechanism(str(data.get("name", "mechanism")), points, links, joints, coords, acts, masses,
                      payload, tip, sensors, damping, q_star, masters, source=source, adc=adc,
-                     motion=motion, reduction=reduction)
+                     motion=motion, reduction=reduction, geometric_stiffness=gs)
     _number(mech)
     for j in mech.joints:  # validate point lookups early
         for ln in j.links:

@@ -43,8 +43,9 @@ def spec_modules(root: Path = ROOT) -> list[tuple[str, Path]]:
         pkg_root = rel.parts[0]
         if "test" in rel.parts or f.name == "params.py" or rel.parts[1] != pkg_root:
             continue
-        if not re.search(r"\bSpec\(", f.read_text()):
-            continue
+        text = f.read_text()
+        if not (re.search(r"\bSpec\(", text) and "flexobs_ros.params" in text):
+            continue                                    # Spec of flexobs_ros.params only
         found.append((".".join(rel.parts[1:-1] + (f.stem,)), f))
     return found
 

@@ -1,0 +1,169 @@
+"""Benchmark and acceptance figures of `flexobs tune` (issue #20): noise tuning without truth.
+
+Per case (plant recording of the six-bar's semicircle, 3 s + 0.5 s settle at 500 Hz, noise
+seed 1; the estimator's shipped parameters as the start):
+
+* nominal      the plant's sensor noise as the mechanism file's (Table 3), payload x1
+* noise_x0.5   every channel's sigma x 0.5 (torques included)
+* noise_x2     every channel's sigma x 2
+* payload_1.1  nominal noise, the truth's payload x 1.1 (the observer keeps x1)
+
+1. ``tuning.tune`` (maximum likelihood of the innovations, Nelder-Mead in log space, budget
+   --budget) from the measurements alone;
+2. a truth-based sweep of the same five parameters: coordinate descent on a log grid around the
+   current best (q_model*: +-2 decades in 0.5 steps; scales: +-0.6 decade in 0.15 steps), --passes
+   passes, minimising tip/tip_start + joint/joint_start; the best tip elastic RMS and the best
+   joint RMS over every point it evaluated are the references;
+3. acceptance: tuned tip and joint RMS <= 1.1 x those references, mean NIS in [0.8, 1.25] x m,
+   and on the nominal recording every tuned value within a factor 3 of the shipped one.
+
+Usage: python bench/bench_tune.py [--cases a,b] [--budget N] [--passes P] [--jobs J]
+Writes bench/results/tune.json (the figures quoted in docs/tuning.md).
+"""
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from flexobs_core import tuning as T  # noqa: E402
+
+CASES = {"nominal": (1.0, 1.0), "noise_x0.5": (0.5, 1.0), "noise_x2": (2.0, 1.0),
+         "payload_1.1": (1.0, 1.1)}
+SHIPPED = {"q_model": 1e-6, "q_model_rigid": 1e-6, "sigma_scale_angles": 1.0,
+           "sigma_scale_curvatures": 1.0, "torque_sigma_scale": 1.0}
+GRID = {"q_model": np.arange(-2.0, 2.01, 0.5), "q_model_rigid": np.arange(-2.0, 2.01, 0.5),
+        "sigma_scale_angles": np.arange(-0.6, 0.61, 0.15),
+        "sigma_scale_curvatures": np.arange(-0.6, 0.61, 0.15),
+        "torque_sigma_scale": np.arange(-0.6, 0.61, 0.15)}
+BURN_IN = 0.1
+
+
+def truth_sweep(tuner, rec, start, passes):
+    """Coordinate descent on the truth errors (see the module docstring)."""
+    evals = []
+    cache = {}
+
+    def err(values):
+        key = tuple(round(math.log10(values[p]), 6) for p in T.PARAMS)
+        if key not in cache:
+            ev = tuner.evaluate(values, keep=True)
+            e = T.truth_errors(ev, rec, skip=BURN_IN) if ev.stamps.size else None
+            ok = e is not None and math.isfinite(ev.criterion)
+            cache[key] = (e, ev)
+            evals.append({"values": dict(values), "errors": e, "nis_mean": ev.nis_mean,
+                          "feasible": ok})
+        return cache[key]
+
+    e0, _ = err(start)
+    norm = (e0["tip_elastic_rms"], e0["joint_rms"])
+
+    def score(e):
+        return math.inf if e is None else e["tip_elastic_rms"] / norm[0] + e["joint_rms"] / norm[1]
+
+    best = dict(start)
+    best_s = score(e0)
+    for _ in range(passes):
+        for p in T.PARAMS:
+            centre = math.log10(best[p])
+            for off in GRID[p]:
+                v = dict(best)
+                lo, hi = T.BOUNDS[p]
+                v[p] = float(min(max(10 ** (centre + off), lo), hi))
+                e, ev = err(v)
+                if math.isfinite(ev.criterion) and score(e) < best_s:
+                    best_s, best_p = score(e), v
+                    best = best_p
+    feas = [x for x in evals if x["feasible"]]
+    tip = min(feas, key=lambda x: x["errors"]["tip_elastic_rms"])
+    joint = min(feas, key=lambda x: x["errors"]["joint_rms"])
+    return {"evaluations": len(evals), "best_combined": {"values": best, "errors": err(best)[0]},
+            "best_tip": {"values": tip["values"], "errors": tip["errors"]},
+            "best_joint": {"values": joint["values"], "errors": joint["errors"]}}
+
+
+def run_case(name, budget, passes, seed):
+    noise, payload = CASES[name]
+    t0 = time.perf_counter()
+    rec = T.simulate_recording(noise_scale=noise, payload_factor=payload, seed=seed)
+    t_rec = time.perf_counter() - t0
+    tuner = T.Tuner(rec.parts, {}, burn_in=BURN_IN)
+    search = T.tune(tuner, budget=budget)
+    tuned_err = T.truth_errors(search.best, rec, skip=BURN_IN)
+    start_err = T.truth_errors(search.start, rec, skip=BURN_IN)
+    t1 = time.perf_counter()
+    sweep = truth_sweep(tuner, rec, SHIPPED, passes)
+    t_sweep = time.perf_counter() - t1
+    m = search.best.meas_dim
+    ratio_tip = tuned_err["tip_elastic_rms"] / sweep["best_tip"]["errors"]["tip_elastic_rms"]
+    ratio_joint = tuned_err["joint_rms"] / sweep["best_joint"]["errors"]["joint_rms"]
+    nis_ratio = search.best.nis_mean / m
+    acc = {"tip_within_10pct": bool(ratio_tip <= 1.10), "joint_within_10pct": bool(ratio_joint <= 1.10),
+           "nis_in_band": bool(0.8 <= nis_ratio <= 1.25), "tip_ratio_to_sweep_best": ratio_tip,
+           "joint_ratio_to_sweep_best": ratio_joint, "nis_over_m": nis_ratio}
+    expect = dict(SHIPPED)
+    if noise != 1.0:
+        for k in ("sigma_scale_angles", "sigma_scale_curvatures", "torque_sigma_scale"):
+            expect[k] = noise
+    acc["value_ratio_to_expected"] = {k: search.best.values[k] / expect[k] for k in T.PARAMS}
+    if name == "nominal":
+        acc["shipped_within_factor_3"] = {k: bool(1 / 3 <= r <= 3)
+                                          for k, r in acc["value_ratio_to_expected"].items()}
+    rep = T.report(search, BURN_IN)
+    for k in ("history",):
+        rep.pop(k)
+    for k in ("start", "best"):
+        rep[k].pop("autocorrelation")
+    return name, {"noise_scale": noise, "payload_factor": payload, "seed": seed,
+                  "recording_s": float((rec.stamps[-1] - rec.stamps[0]) * 1e-9),
+                  "tuned": search.best.values, "tuned_errors": tuned_err, "start_errors": start_err,
+                  "search": rep, "sweep": sweep, "acceptance": acc,
+                  "seconds": {"recording": t_rec, "setup": search.setup_seconds,
+                              "search": search.seconds, "sweep": t_sweep}}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
+    ap.add_argument("--budget", type=int, default=150)
+    ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "tune.json")
+    a = ap.parse_args()
+    names = [c for c in a.cases.split(",") if c]
+    bad = [c for c in names if c not in CASES]
+    if bad:
+        sys.exit(f"bench_tune: unknown case(s) {bad}")
+    t0 = time.perf_counter()
+    out = {}
+    with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+        for name, res in pool.map(run_case, names, [a.budget] * len(names), [a.passes] * len(names),
+                                  [a.seed] * len(names)):
+            out[name] = res
+            acc = res["acceptance"]
+            print(f"{name}: tuned " + " ".join(f"{k}={v:.3g}" for k, v in res["tuned"].items()), flush=True)
+            print(f"  tip RMS {res['tuned_errors']['tip_elastic_rms']:.3e} m (sweep best "
+                  f"{res['sweep']['best_tip']['errors']['tip_elastic_rms']:.3e}, x{acc['tip_ratio_to_sweep_best']:.3f}), "
+                  f"joint RMS {res['tuned_errors']['joint_rms']:.3e} rad (sweep best "
+                  f"{res['sweep']['best_joint']['errors']['joint_rms']:.3e}, x{acc['joint_ratio_to_sweep_best']:.3f}), "
+                  f"NIS/m {acc['nis_over_m']:.3f}; search {res['search']['evaluations']} evals "
+                  f"{res['seconds']['search']:.0f} s, sweep {res['sweep']['evaluations']} evals", flush=True)
+    doc = {"what": __doc__.split("\n\n")[0], "budget": a.budget, "passes": a.passes,
+           "wall_s": time.perf_counter() - t0, "cases": out}
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(doc, indent=2, default=float))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

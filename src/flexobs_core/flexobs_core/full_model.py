@@ -31,7 +31,9 @@ zeroth order in u, so the model stays linear in u.  Left out: the axial forces o
 *acceleration* q_ddot and of the torques (a pinned link's tangential acceleration loads it
 transversally, not axially; a coupler's base acceleration does load it: omitted, documented).
 ``geometric_stiffness: false`` in the file (or the argument) switches it off; at rest (q_dot
-= 0, e.g. ``modes``) K_G = 0 exactly.  Both backends.
+= 0, e.g. ``modes``) K_G = 0 exactly.  Both backends.  The reduced model (``reduction``, the
+EKF's) projects the linear model without it (``matrices(..., geometric=False)``): the plant
+has it, the observer not (for the six-bar a relative change of 1e-6, docs/geometric_stiffness.md).
 
 Backends (``FullModel(..., backend=...)``): ``"numpy"`` is the reference implementation
 below; ``"numba"`` evaluates ``matrices``/``accel`` (and the kinematics) with the kernels of
@@ -274,11 +276,15 @@ class FullModel:
         return np.repeat(thd[self.node_link], 3)
 
     # ------------------------------------------------------------ eq. 2
-    def matrices(self, q: np.ndarray, qd: np.ndarray):
+    def matrices(self, q: np.ndarray, qd: np.ndarray, geometric: bool = True):
         """M_bar(q), C_bar(q, q_dot), K_bar(q, q_dot), F_bar(q) (n x n_act) of eq. 2; K_bar
-        with the geometric stiffness of eq. G5 when it is on (it depends on q_dot then)."""
+        with the geometric stiffness of eq. G5 when it is on (it depends on q_dot then).
+        ``geometric=False``: without it (the linear ERLS model the reduction projects)."""
         if self._pack is not None:
-            return self._matrices_numba(q, qd)
+            out = self._matrices_numba(q, qd)
+            if not geometric and self.ge_nodes.shape[0]:
+                out[2][self.n_q:, self.n_q:] -= self.geometric_stiffness_matrix(q, qd)
+            return out
         st = self.kin.state(q)
         z = st.z
         X = np.hstack([st.S, self.P])
@@ -288,7 +294,7 @@ class FullModel:
         K_bar = np.zeros((self.n, self.n))
         Sd = self.rotate_rows(z, self.kin.Sdot(st, qd))
         Kl = self.Kloc
-        if self.ge_nodes.shape[0]:
+        if geometric and self.ge_nodes.shape[0]:
             Kl = Kl + self._kg_local(self._axial_from(Pl, Sd @ np.asarray(qd, float)))
         K_bar[self.n_q:, self.n_q:] = Pl.T @ (Kl @ Pl)
         G = 2.0 * self.theta_dot_rows(st, qd)[:, None] * self.Wloc + self.Dloc

@@ -806,7 +806,8 @@ class ReducedModel:
     def matrices_reference(self, q: np.ndarray, qd: np.ndarray):
         """H^T (M_bar, C_bar, K_bar) H, H^T F_bar from the full matrices (slow; for checks)."""
         H = self.H(q)
-        M, C, K, F = self.full.matrices(np.asarray(q, float), np.asarray(qd, float))
+        # the linear ERLS model: the reduction has no geometric stiffening (issue #21)
+        M, C, K, F = self.full.matrices(np.asarray(q, float), np.asarray(qd, float), geometric=False)
         return H.T @ M @ H, H.T @ C @ H, H.T @ K @ H, H.T @ F
 
     def matrices(self, q: np.ndarray, qd: np.ndarray):

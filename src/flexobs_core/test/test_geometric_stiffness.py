@@ -276,8 +276,9 @@ def test_spin_up_against_geometrically_exact():
 @pytest.mark.parametrize("omega_s", [0.25, 0.5, 0.75, 1.0, 2.0, 4.0, 6.0, 10.0])
 def test_spin_up_benchmark(omega_s):
     """The issue's acceptance at every omega_s: bounded, peak within 2 % of the geometrically
-    exact reference.  Measured (docs/geometric_stiffness.md): +0.0 ... +1.5 %; the 20-element
-    co-rotational reference is converged to < 0.1 % (40 elements, h / 2)."""
+    exact reference.  Measured (docs/geometric_stiffness.md): -0.1 ... +1.5 %; the 20-element
+    co-rotational reference is converged to ~0.2 % (omega_s = 10: 40 elements -0.13 %, h / 2
+    -0.01 %).  History bound 3 %: the peak's 2 % plus the phase drift of a 10-element model."""
     peak, hist = _peak_error(omega_s)
     assert abs(peak) < 0.02, (omega_s, peak, hist)
     assert hist < 0.03, (omega_s, peak, hist)

@@ -93,13 +93,13 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
 
     t_wall = time.perf_counter()
-    parts, counts = bag_parts(bag, params)
     core_params, node_params = split_params(params)
     try:
         cfg = EstimatorConfig.from_dict(core_params)
         cfg.validate()
     except (ConfigError, TypeError, ValueError) as exc:
         raise TuneError(f"estimator parameters: {exc}") from None
+    parts, counts = bag_parts(bag, params)
     try:
         tuner = tuning.Tuner(parts, cfg, burn_in=burn_in)
         search = tuning.tune(tuner, tune_params or tuning.PARAMS, budget=budget, progress=progress)

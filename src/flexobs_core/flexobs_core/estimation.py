@@ -11,28 +11,43 @@ stamped with integer nanoseconds::
     core.status()                                          # counters, NIS, timing
     core.reset()                                           # re-initialise on the next sample
 
-Grouping.  Parts are grouped by stamp into one sample; a sample goes to the filter as soon as
-its three parts are there.  Up to ``max_pending`` incomplete stamps wait; an incomplete stamp
-is dropped (``incomplete_dropped``) when it falls more than ``max_pending`` sample periods
-behind the newest part, when the buffer overflows, or when a newer sample is filtered (it
-could then never be used: the filter only moves forward).  A part whose stamp is not newer
-than the last filtered sample is ``late_parts``; a second part of one kind for a pending stamp
-is ``duplicate_parts``; a part with NaN/Inf is ``nonfinite_parts``, one with the wrong number of
-values ``bad_size_parts``, one whose names do not match the mechanism's ``bad_name_parts``
-(names are matched and reordered; empty names = the expected order).  Skipped parts never
-reach the filter and never raise.
+Fusion (issue #17).  Every part is an event at its own stamp: a real robot's encoder, strain
+DAQ and motor-current drivers have their own rates and clocks, and their stamps never coincide.
+Parts of one stamp form one group; a group waits (at most ``fusion_window`` of stamp time) only
+for the streams that usually share its stamps (the simulated plant's three topics) and have not
+moved past it nor fallen silent; then it is fused: a time update (RK4 substeps of the reduced
+model over any interval) to its stamp, and a correction with the rows it carries (angles,
+curvatures, or both: ``Observer.update(y, rows)``).  Torques are inputs: zero-order held from
+their own stamp (a torque part alone is an input change at its stamp, ``torque_events``); their
+noise enters Q as one held sample over a whole hold, or as white noise of the same strength over
+a part of a hold (``Observer.torque_noise``).  Equal stamps on all three streams (the simulated
+plant, a bag of it) give exactly the synchronous filter of the paper (``Observer.step``).
+A part older than the last fused event but within ``lag_window`` of the newest stamp is fused in
+order: back to the state saved before the first event at or after its stamp, then every event
+from there again (``refiltered_parts``; at most ``max_history`` events kept).  Older parts, and a
+second part of a kind already fused at a stamp, are ``late_parts`` / ``duplicate_parts``; a part
+stamped more than ``future_tolerance`` after the newest is ``future_parts``.  A stream without a
+part for ``sensor_timeout`` is silent (``stream_silences``, ``status()["silent_streams"]``): the
+others go on (the covariance grows where it informed the state); torques older than
+``torque_timeout`` are stale: the last stays held (``torque_stale_predictions``, Q per
+``torque_stale_sigma``).  A part with NaN/Inf is ``nonfinite_parts``, one with the wrong number
+of values ``bad_size_parts``, one whose names do not match the mechanism's ``bad_name_parts``
+(names are matched and reordered; empty names = the expected order).  Skipped parts never reach
+the filter and never raise.  Memory is bounded whatever arrives (``max_pending`` waiting
+stamps, ``max_history`` saved events).
 
-Filtering.  The first complete sample (after construction or :meth:`reset`) initialises the
-observer at rest at the measured angles, as the offline study does; every later one is an
-``Observer.step`` with the measured torques of the *previous* filtered sample held over the
-interval.  The "torques" part is whatever torque stream the caller feeds: the measured torques
-(``torque_input="measured"``, the paper) or, in a closed loop, the torques the plant *applied*
-(``"applied"``: the commands, known exactly; Q then uses ``applied_torque_sigma_scale`` x
-Table 3's sigma_T instead of sigma_T, see ``Observer``).  Filter time is ``(stamp_ns - stamp of the initialising sample) * 1e-9`` seconds, so
-float precision does not depend on the epoch.  A gap longer than ``max_gap`` re-initialises at
-the new sample (``stale_resets``); a diverged filter (non-finite state) is re-initialised on the
-next sample when ``reset_on_divergence`` (``divergences``); a run of late parts longer than
-``time_jump_parts`` (time went backwards, e.g. a bag played again) resets (``time_jump_resets``).
+Filtering.  The first event with angles (after construction or :meth:`reset`) initialises the
+observer at rest at the measured angles, as the offline study does.  The "torques" part is
+whatever torque stream the caller feeds: the measured torques (``torque_input="measured"``, the
+paper) or, in a closed loop, the torques the plant *applied* (``"applied"``: the commands, known
+exactly; Q then uses ``applied_torque_sigma_scale`` x Table 3's sigma_T instead of sigma_T, see
+``Observer``).  Filter time is ``(stamp_ns - stamp of the initialising event) * 1e-9`` seconds,
+so float precision does not depend on the epoch.  Every stream silent for longer than
+``max_gap`` re-initialises at the next event (``stale_resets``: never at rest in the middle of a
+motion while measurements keep coming); a diverged filter (non-finite state) is re-initialised on
+the next event when ``reset_on_divergence`` (``divergences``); ``time_jump_parts`` consecutive
+parts out of the accepted time range, stamps not decreasing among themselves (a bag played
+again, a stepped clock: a *sustained* jump, not one message), reset (``time_jump_resets``).
 
 Robustness (issue #14).  A sample passes three gates before it touches the filter: its
 angles within ``max_joint_rate`` x dt + ``angle_gate_sigma`` x sqrt(P_qq + R_qq) of the last
@@ -150,9 +165,13 @@ class EstimatorConfig:
     #                                    the newest part) is silent: reported, not waited for
     torque_timeout: float = 0.02       # [s] torques older than this are stale: the last one stays
     #                                    held (zero-order hold) but Q takes torque_stale_sigma for it
-    torque_stale_sigma: float = 1.0    # [N m] std of the unknown torque change while torques are
-    #                                    stale (Table 3: 0.2-0.4 N m noise; the six-bar's semicircle
-    #                                    moves its torques by ~1 N m within 0.1 s)
+    torque_stale_sigma: float = 0.0    # [N m] std of the unknown torque change while torques are
+    #                                    stale, if above the channel's own sigma_T; 0 = the last
+    #                                    torque held with its own sigma_T.  Measured (six-bar,
+    #                                    torques lost 0.4 s mid-motion, 4 noise draws): 0 gives
+    #                                    2.3 mrad / 0.43 mm in the gap and 2.0 mrad 0.1-0.3 s after;
+    #                                    1 N m gave 3.6 mrad in the gap and 15 mrad after: a large
+    #                                    Q through M~^-1 F~ drives the elastic estimate off
     future_tolerance: float = 10.0     # [s] a part stamped more than this after the newest
     #                                    accepted stamp is rejected (future_parts), not obeyed (a
     #                                    pause of every stream longer than this costs
@@ -291,9 +310,8 @@ COUNTERS: dict[str, str] = {
     "rejected_stale": "late_parts + duplicate_parts",
     "incomplete_samples": "= incomplete_dropped",
 }
-# The counters of the asynchronous fusion (issue #17): in status(), /diagnostics and
-# `reestimate --json` like COUNTERS; not yet fields of EstimatorStatus (a message change, and
-# the sample bag re-made with it: the lead's), hence a table of their own.
+# The counters of the asynchronous fusion (issue #17), part of COUNTERS (below): EstimatorStatus
+# fields, /diagnostics, `reestimate --json`
 FUSION_COUNTERS: dict[str, str] = {
     "events_fused": "events fused: groups of parts of one stamp (a full sample or any subset)",
     "partial_updates": "measurement updates with a subset of the rows (one sensor's message)",
@@ -305,6 +323,7 @@ FUSION_COUNTERS: dict[str, str] = {
     "stream_silences": "times a stream fell silent (no part for sensor_timeout)",
     "torque_stale_predictions": "predictions on torques older than torque_timeout (torque_stale_sigma)",
 }
+COUNTERS.update(FUSION_COUNTERS)
 _STREAM_COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
                     "incomplete_dropped", "events_fused", "partial_updates", "torque_events",
                     "refiltered_parts", "refiltered_events", "future_parts", "pending_overflow",
@@ -412,6 +431,7 @@ class EstimatorCore:
         self._last_meas = None        # stamp of the last measurement event fused
         self._last_full = False       # the last event was a full sample (predict_ahead)
         self._held_stamp = None       # stamp of the held torques
+        self._tau_period = None       # ns between the last two torque samples (their hold)
         self._seen: dict[str, int] = {}    # newest stamp per kind
         self._co: dict[str, bool] = {}     # per kind: its last part shared its stamp with another
         self._newest = None           # newest accepted stamp (any kind)
@@ -589,13 +609,13 @@ class EstimatorCore:
         e = o.ekf
         obs = (e._x.copy(), e._P.copy(), o.t, getattr(o, "_tau_f", None),
                *(getattr(o, a, None) for a in _MEMOS)) if hasattr(e, "_x") else None
-        return (obs, self._held, self._held_stamp, self._q_ref, (self._last_stamp, self._last_meas),
-                self._rejected_streak, self._since_init, self._ahead)
+        return (obs, self._held, (self._held_stamp, self._tau_period), self._q_ref,
+                (self._last_stamp, self._last_meas), self._rejected_streak, self._since_init, self._ahead)
 
     def _load(self, snap: tuple) -> None:
-        obs, self._held, self._held_stamp, self._q_ref, self._last_stamp, \
-            self._rejected_streak, self._since_init, ahead = snap
-        self._last_stamp, self._last_meas = self._last_stamp
+        obs, self._held, held_at, self._q_ref, last, self._rejected_streak, self._since_init, ahead = snap
+        self._held_stamp, self._tau_period = held_at
+        self._last_stamp, self._last_meas = last
         self._ahead = None
         if obs is not None:
             o = self.obs
@@ -625,6 +645,10 @@ class EstimatorCore:
             groups = [(stamp, {kind: vals})] + [(h[0], h[1]) for h in list(hist)[i:]]
         c["parts_accepted"] += 1
         c["refiltered_parts"] += 1
+        seen = self._seen
+        if kind not in seen or stamp > seen[kind]:   # the stream is alive (not silent) again
+            seen[kind] = stamp
+            self._check_silence()
         self._load(hist[i][2])
         for _ in range(len(hist) - i):
             hist.pop()
@@ -717,6 +741,9 @@ class EstimatorCore:
             held = self._held
             self._take_torques(tau)
             if self._held is not held or self._held_stamp is None:
+                hs = self._held_stamp
+                if hs is not None and 0 < stamp - hs <= self._max_gap_ns:
+                    self._tau_period = stamp - hs
                 self._held_stamp = stamp
 
     def _predict_to(self, t: float, stamp: int) -> None:
@@ -725,14 +752,20 @@ class EstimatorCore:
         o = self.obs
         held = self._held if self._held is not None else np.zeros(len(self.expected["torques"]))
         hs = self._held_stamp
+        # the torque noise of this interval (Observer.torque_noise): one whole hold (from the
+        # held sample's stamp to the next torque stamp) as the synchronous filter has it, else
+        # a part of a hold: white noise over the torque period
+        period = self._tau_period if self._tau_period is not None else self._dt_ns
+        whole = hs is not None and hs == self._last_stamp and stamp - hs == period
+        hold = 0.0 if whole else period * 1e-9
         if (hs is not None and stamp - hs <= self._torque_timeout_ns) or not hasattr(o, "Sigma_T"):
-            o.time_update(t, held)
+            o.time_update(t, held, hold)
             return
         self.counters["torque_stale_predictions"] += 1
         keep = o.Sigma_T
         o.Sigma_T = self._Sigma_T_stale
         try:
-            o.time_update(t, held)
+            o.time_update(t, held, hold)
         finally:
             o.Sigma_T = keep
 
@@ -983,10 +1016,6 @@ class EstimatorCore:
         c["incomplete_samples"] = c["incomplete_dropped"]
         return {k: c[k] for k in COUNTERS}
 
-    def fusion_counter_values(self) -> dict[str, int]:
-        """Every counter of :data:`FUSION_COUNTERS`, by name."""
-        return {k: self.counters[k] for k in FUSION_COUNTERS}
-
     def status_brief(self) -> dict:
         """The entries of :meth:`status` that an EstimatorStatus message carries (nis,
         nis_mean, every counter of :data:`COUNTERS`, diverged, filter_type): the same values,
@@ -1009,7 +1038,6 @@ class EstimatorCore:
         return {
             **self.status_brief(),
             "pending": len(self._pending),
-            **self.fusion_counter_values(),
             "silent_streams": sorted(self._silent),
             "torques_stale": self._torques_stale(),
             "nis_window_mean": self._nis_win_sum / len(w) if w else math.nan,

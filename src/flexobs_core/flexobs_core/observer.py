@@ -308,10 +308,11 @@ class Observer:
         n = max(1, math.ceil(x))
         return n, dt / n
 
-    def predict(self, dt: float, tau) -> None:
-        """Prediction over dt with the torques tau held (eqs. 11-12)."""
+    def predict(self, dt: float, tau, hold: float = 0.0) -> None:
+        """Prediction over dt with the torques tau held (eqs. 11-12); ``hold``: see
+        :meth:`torque_noise`."""
         if self.backend == "numba":
-            return self._predict_numba(dt, tau)
+            return self._predict_numba(dt, tau, hold)
         z = self.ekf.x
         A_lin, MF = self._linear(z, tau)
         f0 = A_lin @ z
@@ -333,16 +334,36 @@ class Observer:
             E = expm(Aa * dt)
             Phi = E[:nz, :nz]
             z_new = z + E[:nz, nz]
-        G = np.zeros((nz, MF.shape[1]))
-        G[:r] = 0.5 * dt * dt * MF
-        G[r:] = dt * MF
-        Qd = self._torque_noise_scale(dt) * (G @ self.Sigma_T @ G.T)
+        Qd = self._torque_noise_scale(dt) * self.torque_noise(dt, MF, hold)
         qm = np.r_[np.full(self.n_q, self.cfg.q_model_rigid), np.full(r - self.n_q, self.cfg.q_model)]
         Qd[r:, r:] += np.diag(qm * dt)
         Qd[:r, :r] += np.diag(qm * dt**3 / 3)
         Qd = 0.5 * (Qd + Qd.T)
         self.ekf.Q = Qd
         self.ekf.predict_linear(Phi, np.eye(nz), z_new - Phi @ z)
+
+    def torque_noise(self, dt: float, MF, hold: float = 0.0) -> np.ndarray:
+        """The measured torques' share of Q_d over an interval dt (eq. 12's input noise).
+
+        ``hold = 0``: the interval is the hold of one torque sample, whose error e ~ N(0,
+        Sigma_T) is constant over it: Q = G Sigma_T G^T, G = [dt^2/2; dt] M~^-1 F~ (the paper's
+        synchronous case: one sample, one interval).  ``hold > 0``: the interval is a *part* of
+        a hold (the sensors' messages split it, issue #17): the errors of consecutive parts are
+        then one error, and G Sigma_T G^T per part would count it as independent draws whose
+        variances add up to less than the whole hold's (0.2^2 + 0.2^2 + 1.6^2 < 2^2).  Instead
+        the error is taken as white noise of spectral density Sigma_T x hold (the torque
+        period), integrated over dt: [[dt^3/3, dt^2/2], [dt^2/2, dt]] x hold x S, S = M~^-1 F~
+        Sigma_T (M~^-1 F~)^T: additive over any split of the interval, the velocity block over
+        one whole hold equal to the synchronous case's."""
+        r = self.r
+        if hold <= 0.0:
+            G = np.zeros((self.nz, MF.shape[1]))
+            G[:r] = 0.5 * dt * dt * MF
+            G[r:] = dt * MF
+            return G @ self.Sigma_T @ G.T
+        S = MF @ self.Sigma_T @ MF.T
+        return np.block([[(hold * dt ** 3 / 3.0) * S, (hold * dt * dt / 2.0) * S],
+                         [(hold * dt * dt / 2.0) * S, (hold * dt) * S]])
 
     def _torque_noise_scale(self, dt: float) -> float:
         fc = self.cfg.torque_filter_hz
@@ -351,7 +372,7 @@ class Observer:
             return float(a / (2 - a))
         return 1.0
 
-    def _predict_numba(self, dt: float, tau) -> None:
+    def _predict_numba(self, dt: float, tau, hold: float = 0.0) -> None:
         """predict() as observer_kernels.predict (same equations and refresh schedule)."""
         ekf = self.ekf
         if ekf.diverged:
@@ -363,7 +384,7 @@ class Observer:
         Phi, Qd = np.empty((nz, nz)), np.empty((nz, nz))
         fc = self.cfg.torque_filter_hz
         n_sub, h = self.substeps(dt)
-        par = np.array([dt, h, self._torque_noise_scale(dt) if fc > 0 else 1.0])
+        par = np.array([dt, h, self._torque_noise_scale(dt) if fc > 0 else 1.0, hold])
         # a fresh writable copy: a read-only tau (a view of a message's bytes) would be another
         # numba specialisation, compiled on the first live sample (~70 ms) instead of at warm-up
         st = ok.predict(ekf._x, ekf._P, np.array(tau, dtype=float), par,
@@ -450,10 +471,11 @@ class Observer:
         res = self.update(y)
         return {"accepted": bool(res), "reason": res.reason, "nis": float(res.nis)}
 
-    def time_update(self, t: float, torques_held) -> None:
+    def time_update(self, t: float, torques_held, hold: float = 0.0) -> None:
         """The prediction half of :meth:`step`: from the last time to t with the torques
         held (non-finite entries as 0), through the optional torque low-pass; sets ``t``.
-        Also what a caller runs alone to predict through a sample it rejected."""
+        Also what a caller runs alone to predict through a sample it rejected.  ``hold``:
+        see :meth:`torque_noise`."""
         tau = np.asarray(torques_held, float)
         dt = t - self.t
         if not np.all(np.isfinite(tau)):
@@ -462,7 +484,7 @@ class Observer:
             a = 1.0 - np.exp(-2 * np.pi * self.cfg.torque_filter_hz * dt)
             self._tau_f = tau if self._tau_f is None else self._tau_f + a * (tau - self._tau_f)
             tau = self._tau_f
-        self.predict(dt, tau)
+        self.predict(dt, tau, hold)
         self.t = float(t)
 
     # ---------------------------------------------------------------- snapshots

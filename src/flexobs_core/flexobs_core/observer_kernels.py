@@ -147,8 +147,9 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
             z_new, P_new, Phi, Qd):
     """One interval of eqs. 11-12 into z_new, P_new, Phi, Qd (and Aq when ``refresh_q``).
 
-    par = [dt, h, torque_noise_scale]; qm: model-error spectral densities (r) on the
-    accelerations.  Returns OK or the loop-closure failure status."""
+    par = [dt, h, torque_noise_scale, hold]; qm: model-error spectral densities (r) on the
+    accelerations; ``hold`` as ``Observer.torque_noise`` (0: the interval is one torque
+    sample's hold).  Returns OK or the loop-closure failure status."""
     nz = z.shape[0]
     r = nz // 2
     nq, nact = dims[D_NQ], dims[D_NACT]
@@ -203,11 +204,21 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
                 Aq[r + i, c] = (a1[i] - a0[i]) / hc
     A[:, :nq] = Aq
     Phi[:, :] = _mpow(_rk4_poly(A, h), n_sub)
-    # Q_d = s G Sigma_T G^T + model-error terms, G = [dt^2/2; dt] M~^-1 F~
-    G = np.empty((nz, nact))
-    G[:r] = 0.5 * dt * dt * MF
-    G[r:] = dt * MF
-    Q = scale * np.dot(np.dot(G, Sigma_T), G.T)
+    # Q_d = s G Sigma_T G^T + model-error terms, G = [dt^2/2; dt] M~^-1 F~ (one held torque
+    # sample over the interval); hold > 0: its white-noise equivalent (Observer.torque_noise)
+    hold = par[3]
+    if hold > 0.0:
+        S = np.dot(np.dot(MF, Sigma_T), MF.T)
+        Q = np.empty((nz, nz))
+        Q[:r, :r] = (scale * hold * dt ** 3 / 3.0) * S
+        Q[:r, r:] = (scale * hold * dt * dt / 2.0) * S
+        Q[r:, :r] = (scale * hold * dt * dt / 2.0) * S
+        Q[r:, r:] = (scale * hold * dt) * S
+    else:
+        G = np.empty((nz, nact))
+        G[:r] = 0.5 * dt * dt * MF
+        G[r:] = dt * MF
+        Q = scale * np.dot(np.dot(G, Sigma_T), G.T)
     for i in range(r):
         Q[r + i, r + i] += qm[i] * dt
         Q[i, i] += qm[i] * dt ** 3 / 3.0

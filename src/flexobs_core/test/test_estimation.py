@@ -34,6 +34,7 @@ class StubObserver:
                                    n_rejected_singular=0, y=np.zeros(6), diverged=False)
         self.calls, self.t, self.q = [], None, np.zeros(3)
         self.nis, self.fail_next = 6.0, None
+        self.holds = []     # the torque-noise hold of every time_update (Observer.torque_noise)
 
     def reset(self, t, q0):
         self.calls.append(("reset", t, tuple(q0)))
@@ -52,8 +53,9 @@ class StubObserver:
         self.ekf.n_update += 1
         return {"accepted": True, "reason": "accepted", "nis": self.nis}
 
-    def time_update(self, t, torques_held):
+    def time_update(self, t, torques_held, hold=0.0):
         self.calls.append(("predict", t, tuple(torques_held)))
+        self.holds.append(hold)
         self.t = t
         self.ekf.n_predict += 1
 

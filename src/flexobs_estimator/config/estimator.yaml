@@ -73,6 +73,27 @@
     # consecutive rejected samples (either gate) after which the filter re-initialises from the
     # measurement (rejection_resets): the mechanism really is elsewhere [range 1 .. 100000]
     max_rejections: 10
+    # [s] of stamp time a part waits for the parts of the same stamp from streams that usually
+    # share its stamps; beyond it a part is fused late (lag_window) [range 0 .. 10]
+    fusion_window: 0.01
+    # [s] a part older than the last fused event but within this of the newest stamp is fused in
+    # order by re-filtering; older ones are late_parts; 0 = no re-filtering [range 0 .. 10]
+    lag_window: 0.05
+    # fused events kept for re-filtering (bounds memory and the CPU one late part can cost)
+    # [range 1 .. 100000]
+    max_history: 100
+    # [s] a stream without a part for this long (stamp time) is silent: reported (diagnostics
+    # WARN), not waited for [range 0.0001 .. 3600]
+    sensor_timeout: 0.05
+    # [s] torques older than this are stale: the last stays held, Q per torque_stale_sigma
+    # [range 0.0001 .. 3600]
+    torque_timeout: 0.02
+    # [N m] std of the unknown torque change while torques are stale, if above the channel's
+    # sigma_T; 0 = its own sigma_T [range 0 .. 1e+06]
+    torque_stale_sigma: 0.0
+    # [s] a part stamped more than this after the newest accepted stamp is rejected
+    # (future_parts), not obeyed [range 0.001 .. 1e+09]
+    future_tolerance: 10.0
     # fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose
     frame_id: "world"
     # keep-last depth of the best-effort measurement subscriptions (absorbs bursts of a late
@@ -130,3 +151,12 @@
 #   resets               ~/reset calls since start (not zeroed by a reset)
 #   rejected_stale       late_parts + duplicate_parts
 #   incomplete_samples   = incomplete_dropped
+#   events_fused         events fused: groups of parts of one stamp (a full sample or any subset)
+#   partial_updates      measurement updates with a subset of the rows (one sensor's message)
+#   torque_events        torque parts fused alone (an input change at their own stamp)
+#   refiltered_parts     late parts within lag_window fused in order by re-filtering
+#   refiltered_events    events re-fused for those re-filterings
+#   future_parts         parts stamped more than future_tolerance ahead (skipped)
+#   pending_overflow     waiting stamps released early because max_pending were waiting
+#   stream_silences      times a stream fell silent (no part for sensor_timeout)
+#   torque_stale_predictions  predictions on torques older than torque_timeout

@@ -105,6 +105,24 @@ CORE_PARAMS = (
          "held; 0 = no bound", 0.0, 1e9),
     Spec("max_rejections", int(_D.max_rejections), "consecutive rejected samples (gates) after "
          "which the filter re-initialises from the measurement", 1, 100000),
+    # asynchronous multirate fusion (issue #17; flexobs_core.estimation, module docstring)
+    Spec("fusion_window", float(_D.fusion_window), "[s] of stamp time a part waits for the parts "
+         "of the same stamp from streams that usually share its stamps; beyond it a part is fused "
+         "late (lag_window)", 0.0, 10.0),
+    Spec("lag_window", float(_D.lag_window), "[s] a part older than the last fused event but "
+         "within this of the newest stamp is fused in order by re-filtering; older ones are "
+         "late_parts; 0 = no re-filtering", 0.0, 10.0),
+    Spec("max_history", int(_D.max_history), "fused events kept for re-filtering (bounds memory "
+         "and the CPU one late part can cost)", 1, 100000),
+    Spec("sensor_timeout", float(_D.sensor_timeout), "[s] a stream without a part for this long "
+         "(stamp time) is silent: reported (diagnostics WARN), not waited for", 1e-4, 3600.0),
+    Spec("torque_timeout", float(_D.torque_timeout), "[s] torques older than this are stale: the "
+         "last stays held, Q per torque_stale_sigma", 1e-4, 3600.0),
+    Spec("torque_stale_sigma", float(_D.torque_stale_sigma), "[N m] std of the unknown torque "
+         "change while torques are stale, if above the channel's sigma_T; 0 = its own sigma_T",
+         0.0, 1e6),
+    Spec("future_tolerance", float(_D.future_tolerance), "[s] a part stamped more than this after "
+         "the newest accepted stamp is rejected (future_parts), not obeyed", 1e-3, 1e9),
 )
 NODE_PARAMS = (
     Spec("frame_id", "world", "fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose"),
@@ -265,7 +283,8 @@ class EstimatorNode(Node):
         watch = ("incomplete_dropped", "late_parts", "duplicate_parts", "nonfinite_parts",
                  "bad_size_parts", "bad_name_parts", "undecodable_parts", "divergences", "step_errors",
                  "stale_resets", "rejected_implausible", "rejected_torque", "rejected_gated",
-                 "rejection_resets")
+                 "rejection_resets", "future_parts", "pending_overflow", "stream_silences",
+                 "time_jump_resets")
         new = {k: s[k] - self._last_counts.get(k, 0) for k in watch}
         self._last_counts = {k: s[k] for k in watch}
         d = DiagnosticStatus(name=f"{self.get_name()}: filter", hardware_id=self.info["filter_type"])
@@ -274,8 +293,11 @@ class EstimatorNode(Node):
                 else f"filter step errors: {s['last_error']}"
         elif rate == 0:
             d.level, d.message = DiagnosticStatus.STALE, "no complete samples"
-        elif any(new.values()) or not s["converged"]:
+        elif any(new.values()) or not s["converged"] or s["silent_streams"] or s["torques_stale"]:
             bad = [f"{k} +{v}" for k, v in new.items() if v]
+            bad += [f"{k} silent" for k in s["silent_streams"]]
+            if s["torques_stale"] and "torques" not in s["silent_streams"]:
+                bad.append("torques stale")
             d.level = DiagnosticStatus.WARN
             d.message = ", ".join(bad + ([] if s["converged"] else ["not converged"]))
         else:
@@ -292,7 +314,9 @@ class EstimatorNode(Node):
                   "converged": str(s["converged"]).lower(),
                   "ever_converged": str(s["ever_converged"]).lower(),
                   "diverged": str(s["diverged"]).lower(),
-                  "filter_type": s["filter_type"]}
+                  "filter_type": s["filter_type"],
+                  "silent_streams": ",".join(s["silent_streams"]),
+                  "torques_stale": str(s["torques_stale"]).lower()}
         for k in (*COUNTERS, "pending"):   # every counter, the names of EstimatorStatus
             values[k] = str(s[k])
         d.values = [KeyValue(key=k, value=v) for k, v in values.items()]

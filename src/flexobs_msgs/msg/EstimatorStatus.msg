@@ -46,6 +46,16 @@ uint64 out_of_order
 uint64 ahead_predictions
 uint64 ahead_undone
 uint64 resets
+# asynchronous multirate fusion (issue #17; flexobs_core.estimation.FUSION_COUNTERS)
+uint64 events_fused              # events fused: groups of parts of one stamp (a full sample or any subset)
+uint64 partial_updates           # measurement updates with a subset of the rows (one sensor's message)
+uint64 torque_events             # torque parts fused alone (an input change at their own stamp)
+uint64 refiltered_parts          # late parts within lag_window fused in order by re-filtering
+uint64 refiltered_events         # events re-fused for those re-filterings
+uint64 future_parts              # parts stamped more than future_tolerance ahead (skipped)
+uint64 pending_overflow          # waiting stamps released early (max_pending were waiting)
+uint64 stream_silences           # times a stream fell silent (no part for sensor_timeout)
+uint64 torque_stale_predictions  # predictions on torques older than torque_timeout
 
 float64 step_time_ms   # [ms] wall-clock time of the last predict+update step
 float64 latency_ms     # [ms] filter output time minus measurement stamp (wall clock)

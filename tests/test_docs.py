@@ -7,6 +7,8 @@
   key is a Spec parameter.
 - every relative link and image in README.md and docs/*.md points at an existing file.
 - README.md stays a front page: <= 12 KB, the two commands, a link to every docs/ page.
+- the headline benchmark figures of README.md and docs/performance.md are those of
+  bench/results/*.json (a re-run benchmark must be re-quoted).
 """
 from __future__ import annotations
 
@@ -104,3 +106,34 @@ def test_readme_is_a_front_page():
     linked = {Path(t).name for t in _links(README) if t.startswith("docs/")}
     pages = {p.name for p in DOCS.glob("*.md")} | PAGES_IN_PROGRESS
     assert pages <= linked, f"README.md does not link {sorted(pages - linked)}"
+
+
+def _thousands(v) -> str:
+    return f"{int(v):,}".replace(",", " ")
+
+
+# Headline figures: (results file, key path, {page: format}); a benchmark re-run that changes a
+# figure fails here until the pages quote the new number (with the load it ran at).
+FIGURES = [
+    ("ekf.json", "reduced.step_ms.median", {"README.md": "{:.2f} ms", "docs/performance.md": "{:.3f} ms"}),
+    ("ekf.json", "reduced_python.step_ms.median", {"README.md": "{:.2f} ms", "docs/performance.md": "{:.3f} ms"}),
+    ("ekf.json", "full.step_ms.median", {"README.md": "{:.2f} ms", "docs/performance.md": "{:.3f} ms"}),
+    ("ros.json", "samples_published", {"README.md": _thousands, "docs/performance.md": _thousands}),
+    ("ros.json", "latency_ms.median", {"README.md": "{:.2f} ms", "docs/performance.md": "{:.2f} ms"}),
+    ("ros.json", "latency_ms.p99", {"README.md": "{:.1f} ms", "docs/performance.md": "{:.2f} ms"}),
+    ("soak.json", "samples_estimated", {"README.md": _thousands, "docs/performance.md": _thousands}),
+    ("bags.json", "reestimate.speed_x_realtime", {"README.md": "{:.1f}×", "docs/performance.md": "{:.1f}×"}),
+]
+
+
+@pytest.mark.parametrize("results, key, pages", FIGURES, ids=[f"{r}:{k}" for r, k, _ in FIGURES])
+def test_headline_figures_are_the_benchmarks_results(results, key, pages):
+    import json
+    value = json.loads((ROOT / "bench" / "results" / results).read_text())
+    for part in key.split("."):
+        value = value[part]
+    for page, fmt in pages.items():
+        want = fmt(value) if callable(fmt) else fmt.format(value)
+        assert want in (ROOT / page).read_text(), (
+            f"{page} does not quote bench/results/{results} {key} = {value!r} as '{want}': the "
+            f"benchmark was re-run; update the figure (and the load it ran at) in {page}")

@@ -282,3 +282,24 @@ def test_spin_up_benchmark(omega_s):
     peak, hist = _peak_error(omega_s)
     assert abs(peak) < 0.02, (omega_s, peak, hist)
     assert hist < 0.03, (omega_s, peak, hist)
+
+
+def test_rate_check():
+    """synth/study's rate_check: the largest link rate along the motion over the first clamped
+    frequency.  The spin-up file's joint motion (0 -> 2 rad -> 0 in 20 s, quintic: peak rate
+    1.875 x 2 rad / 10 s = 0.375 rad/s) over w1 = 1.862 rad/s = 0.20: warned with geometric
+    stiffness off (> 0.1), not with it on; the six-bar (w/w1 ~ 0.01) never."""
+    from flexobs_core.synth import RATE_WARN_NO_GS, format_rate_check, rate_check
+    from flexobs_core.trajectory import ReferenceMotion
+    on = FullModel(SPIN)
+    ref = ReferenceMotion(on)
+    rc = rate_check(on, ref)
+    assert abs(rc["max_link_rate_rad_s"] - 0.375) < 0.375 * 0.01      # 121-point grid: 1 %
+    assert abs(rc["first_clamped_rad_s"] - 1.8623) < 1e-3
+    assert rc["warning"] is None and rc["geometric_stiffness"] is True
+    rc_off = rate_check(FullModel(SPIN, geometric_stiffness=False), ref)
+    assert rc_off["rate_ratio"] > RATE_WARN_NO_GS and "geometric_stiffness" in rc_off["warning"]
+    assert "WARNING" in format_rate_check(rc_off)
+    six = FullModel()
+    rc6 = rate_check(six, ReferenceMotion(six))
+    assert rc6["rate_ratio"] < 0.05 and rc6["warning"] is None

@@ -231,7 +231,7 @@ def add_engine_arguments(p) -> None:
 
 
 def add_sensitivity_parser(sub, common) -> None:
-    p = common(sub.add_parser("sensitivity", help="payload-mismatch sensitivity (eq. 21, Fig. 11)"))
+    p = common(sub.add_parser("sensitivity", help="payload-mismatch sensitivity (eq. 21, Fig. 11)"), motion=False)
     p.add_argument("--runs", type=int, default=100, help="noise realisations per payload factor (default 100)")
     p.add_argument("--payload-factors", default="1,1.25,1.5,1.75,2", help="comma-separated plant payload factors")
     add_engine_arguments(p)

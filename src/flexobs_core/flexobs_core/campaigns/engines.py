@@ -61,7 +61,7 @@ class LocalEngine:
 
     name = "local"
 
-    def __init__(self, workers: int | None = None, retries: int = 2):
+    def __init__(self, workers: int | None = None, retries: int = 3):
         if workers is not None and workers < 1:
             raise EngineError("--workers must be >= 1")
         self.workers = workers or os.cpu_count() or 1
@@ -81,7 +81,8 @@ class LocalEngine:
         attempts = dict.fromkeys(pending, 0)
         while pending:
             broken = False
-            with ProcessPoolExecutor(max_workers=self.workers, initializer=_worker_init) as ex:
+            ex = ProcessPoolExecutor(max_workers=self.workers, initializer=_worker_init)
+            try:
                 futs = {}
                 for k, a in pending.items():
                     attempts[k] += 1
@@ -105,6 +106,11 @@ class LocalEngine:
                         continue
                     del pending[k]
                     yield Outcome(k, res, None, attempts[k])
+            except BaseException:
+                # interrupted (Ctrl-C, the caller stopped iterating): do not run the rest
+                ex.shutdown(wait=False, cancel_futures=True)
+                raise
+            ex.shutdown(wait=True)
             if not broken:
                 break
 
@@ -229,7 +235,10 @@ class DaskEngine:
                 else:
                     err = None
             else:
-                res, err = None, fut.exception()
+                try:
+                    res, err = None, fut.exception()
+                except Exception as exc:  # noqa: BLE001 - cancelled (its worker or the scheduler went away)
+                    res, err = None, exc
             fut.release()
             if err is None:
                 yield Outcome(k, res, None, attempts[k])

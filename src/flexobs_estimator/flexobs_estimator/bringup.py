@@ -280,6 +280,9 @@ def main(argv=None) -> int:
     ap.add_argument("--mechanism", type=Path, metavar="FILE",
                     help="mechanism YAML for the plant and the estimator (default: each parameter "
                     "file's, the six-bar); its motion drives the plant")
+    ap.add_argument("--sensor-profile", metavar="NAME|FILE", default=None,
+                    help="the plant's sensor profile (aligned, drivers, jitter, dropouts, slow_strain, or a "
+                    "YAML file: docs/sensor_profiles.md); default: the plant parameter file's, aligned")
     ap.add_argument("--record", metavar="DIR", help="also record the topics to a bag in DIR")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     ap.add_argument("--filter", choices=("reduced", "full"), help="override the estimator's filter")
@@ -329,6 +332,13 @@ def main(argv=None) -> int:
             load_mechanism(a.mechanism)
         except (OSError, ValueError) as e:
             ap.error(f"--mechanism {a.mechanism}: {e}")
+    if a.sensor_profile:
+        try:   # a bad profile is one line here, not a node's error
+            from flexobs_core.sensor_profile import load_sensor_profile
+            prof = load_sensor_profile(a.sensor_profile)
+        except (OSError, ValueError) as e:
+            ap.error(f"--sensor-profile: {e}")
+        a.sensor_profile = str(Path(prof.source).resolve())   # a path, whatever the plant's cwd
     if a.log_dir is None:
         base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
         a.log_dir = base / "demo" / time.strftime("%Y%m%d-%H%M%S")
@@ -373,7 +383,8 @@ def main(argv=None) -> int:
     est_cmd += rt
     plant_cmd = [py, "-m", "flexobs_plant.plant_node", "--ros-args", "--params-file", str(plant_yaml),
                  *(["-p", f"payload_factor:={float(a.payload_factor)}"] if a.payload_factor is not None else []),
-                 *mech, "-p", f"wait_for_subscribers:={n_subs}",
+                 *mech, *(["-p", f"sensor_profile:={a.sensor_profile}"] if a.sensor_profile else []),
+                 "-p", f"wait_for_subscribers:={n_subs}",
                  "-p", f"wait_timeout:={float(a.startup_timeout)}", *rt]
     procs: dict[str, Proc] = {}
     errors: list[str] = []

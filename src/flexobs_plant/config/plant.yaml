@@ -61,6 +61,11 @@
     # and exit with code 2 [hold | exit]. Torques are clipped to the mechanism's torque_limit
     # per actuator first (SCHEMA.md), so only a mechanism driven out of its model fails.
     on_failure: "hold"
+    # sensor profile: a shipped name (aligned, drivers, jitter, dropouts, slow_strain) or a YAML
+    # file (docs/sensor_profiles.md): each stream at its own rate, offset, jitter, dropouts and
+    # stamps, the truth at every instant of any stream. 'aligned' at publish_rate = one stamp per
+    # sample for every topic (as before #17); any other needs input_mode 'reference'
+    sensor_profile: "aligned"
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): samples leave on
     # time on a busy machine; its simulation worker runs one above (SCHED_FIFO) with input_mode
     # external (on the loop's critical path), normally in reference mode [range 0 .. 98]

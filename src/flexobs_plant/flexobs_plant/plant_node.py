@@ -34,6 +34,16 @@ its last good state and the node logs the time and cause once and reports ERROR 
 rate and stamps (subscribers keep a consistent time axis; the state no longer moves, the
 sensors keep their noise); ``on_failure: exit`` stops instead: exit code 2, the same message.
 
+Sensor profiles (``sensor_profile``, issue #17; :mod:`flexobs_core.sensor_profile`): the
+default ``aligned`` at ``publish_rate`` is the plant above (every topic of a sample one stamp).
+Any other profile (e.g. ``drivers``: joints 1 kHz, strain 500 Hz +0.3 ms, torques 1 kHz) has
+each stream published at its own instants with its own stamps (start + the instant + the
+stream's clock offset; measured and applied torques together), the truth (/flexobs/truth,
+/flexobs/truth/tip_pose) at every instant of any stream, each message sent when its instant's
+wall time comes; the torque input is still held over 1 / publish_rate.  Reference input only
+(the external-command and lock-step loops answer one sample of every stream per period: they
+refuse another profile at start, naming ``sensor_profile``).
+
 Pacing (``pacing``): ``wallclock`` publishes sample k at start + k / rate on the monotonic clock
 (external input: the newest command is latched at each sample, zero-order hold).  ``lockstep``
 (external input only) is not wall-clock paced: sample k is published with the command that
@@ -117,6 +127,11 @@ PARAMS = (
     Spec("on_failure", "hold", "when the simulation fails (the mechanism leaves its model: loop "
          "closure, divergence): 'hold' = log it, /diagnostics ERROR, keep publishing the last good "
          "state; 'exit' = log it and exit with code 2", choices=("hold", "exit")),
+    Spec("sensor_profile", "aligned", "sensor profile: a shipped name (aligned, drivers, jitter, "
+         "dropouts, slow_strain) or a YAML file (docs/sensor_profiles.md): each stream at its own "
+         "rate, offset, jitter, dropouts and stamps, the truth at every instant of any stream. "
+         "'aligned' at publish_rate = one stamp per sample for every topic (as before #17); any "
+         "other needs input_mode 'reference'"),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
          "scheduler): samples leave on time on a busy machine; its simulation worker runs one above "
          "(SCHED_FIFO) with input_mode external (on the loop's critical path), normally in reference mode", 0, 98),
@@ -165,6 +180,23 @@ class PlantNode(Node):
                                  f"an integer multiple of integration_step ({p['integration_step']:g} s)")
         if p["pacing"] == "lockstep" and p["input_mode"] != "external":
             raise ParameterError("pacing", "'lockstep' needs input_mode 'external'")
+        from flexobs_core.sensor_profile import (
+            SensorProfileError,
+            check_channels,
+            load_sensor_profile,
+        )
+        try:
+            self.profile = load_sensor_profile(p["sensor_profile"] or "aligned")
+        except SensorProfileError as e:
+            raise ParameterError("sensor_profile", str(e)) from e
+        # an aligned profile at the sample rate is the plant as before #17 (same frames, bytes);
+        # any other: one frame per instant of any stream (sim_worker), reference input only
+        self.profiled = not (self.profile.aligned and
+                             abs(self.profile.joints.rate_hz - p["publish_rate"]) < 1e-9 * p["publish_rate"])
+        if self.profiled and p["input_mode"] != "reference":
+            raise ParameterError("sensor_profile", f"{p['sensor_profile']!r} needs input_mode 'reference': "
+                                 "the external-command and lock-step loops answer one sample of every "
+                                 "stream per period, so they run the 'aligned' profile at publish_rate only")
         # the worker builds the plant (seconds: imports, model, reference motion) while this
         # node loads the mechanism and sets itself up; its header is awaited at the end
         self._spawn_worker()
@@ -178,6 +210,13 @@ class PlantNode(Node):
         angles, self.curv_names = sensor_layout(mech)
         self.angle_names = [n for n, _ in angles]
         self.torque_names = [a.name for a in mech.actuators]
+        try:
+            check_channels(self.profile, {"joints": self.angle_names, "curvatures": self.curv_names,
+                                          "torques": self.torque_names})
+        except SensorProfileError as e:
+            self._kill_worker()
+            raise ParameterError("sensor_profile", str(e)) from e
+        self.stream_published = {"joints": 0, "curvatures": 0, "torques": 0}   # messages per stream
         self.mech_name = getattr(mech, "name", "") or "mechanism"
         self.q_names = list(mech.q_names)
         self.p_names = self.q_names + list(mech.u_labels)
@@ -259,7 +298,9 @@ class PlantNode(Node):
 
     # ------------------------------------------------------------------ worker + loop
     def _spawn_worker(self) -> None:
-        cfg = json.dumps({s.name: self.p[s.name] for s in PARAMS})
+        cfg = {s.name: self.p[s.name] for s in PARAMS}
+        cfg["sensor_profile"] = self.profile.source if self.profiled else ""
+        cfg = json.dumps(cfg)
         self._proc = subprocess.Popen([sys.executable, "-m", "flexobs_plant.sim_worker", cfg],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
 
@@ -402,6 +443,8 @@ class PlantNode(Node):
         k = 0
         if self.lockstep:
             return self._lockstep_loop(start_ros, n_stop)
+        if self.profiled:
+            return self._profiled_loop(buf, start_ros, start_mono)
         while not self._stop.is_set():
             s = buf.popleft() if buf else self._read_sample()
             due = start_mono + k * period
@@ -432,6 +475,49 @@ class PlantNode(Node):
                 self.get_logger().info(f"duration {self.p['duration']:g} s reached")
                 break
             k += 1
+
+    def _profiled_loop(self, buf, start_ros: int, start_mono: int) -> None:
+        """sensor_profile (not aligned): one frame per instant of any stream, published when its
+        instant comes (monotonic clock), each stream's message stamped start + its stamp (the
+        instant + the stream's clock offset), the truth start + the instant."""
+        stdin, period = self._proc.stdin, self.period_ns
+        t_stop = int(round(self.p["duration"] * 1e9)) if self.p["duration"] > 0 else None
+        while not self._stop.is_set():
+            s = buf.popleft() if buf else self._read_sample()
+            t_ns = int(s["t_ns"])
+            if t_stop is not None and t_ns > t_stop:
+                self.get_logger().info(f"duration {self.p['duration']:g} s reached")
+                break
+            due = start_mono + t_ns
+            wait = due - time.monotonic_ns()
+            if wait > 0:
+                time.sleep(wait * 1e-9)
+            late_ns = time.monotonic_ns() - due
+            self._account(s)
+            self._publish_profiled(s, start_ros)
+            stdin.write(self._credit)
+            self.n_published += 1
+            if late_ns > period:
+                self.n_late += 1
+            self.max_lateness_ms = max(self.max_lateness_ms, late_ns * 1e-6)
+
+    def _publish_profiled(self, s, start_ros: int) -> None:
+        enc, mask, stamps = self.encoder, s["streams"], s["stamps"]
+        if mask[0]:
+            self.pub_angles.publish(enc.joint_angles(s, start_ros + int(stamps[0])))
+            self.stream_published["joints"] += 1
+        if mask[1]:
+            self.pub_curv.publish(enc.curvatures(s, start_ros + int(stamps[1])))
+            self.stream_published["curvatures"] += 1
+        if mask[2]:
+            stamp = start_ros + int(stamps[2])
+            self.pub_torque.publish(enc.measured_torques(s, stamp))
+            self.pub_applied.publish(enc.applied_torques(s, stamp))
+            self.stream_published["torques"] += 1
+        if self.p["publish_truth"]:
+            stamp = start_ros + int(s["t_ns"])
+            self.pub_truth.publish(enc.truth(s, stamp))
+            self.pub_tip.publish(enc.truth_tip_pose(s, stamp))
 
     def _lockstep_loop(self, start_ros: int, n_stop: int) -> None:
         """pacing=lockstep: sample k carries the command answering sample k-1 (NaN = zero before
@@ -469,13 +555,16 @@ class PlantNode(Node):
         self.pub_curv.publish(enc.curvatures(s, stamp_ns))
         self.pub_torque.publish(enc.measured_torques(s, stamp_ns))
         self.pub_applied.publish(enc.applied_torques(s, stamp_ns))
+        for k in self.stream_published:
+            self.stream_published[k] += 1
         if not self.p["publish_truth"]:
             return
         self.pub_truth.publish(enc.truth(s, stamp_ns))
         self.pub_tip.publish(enc.truth_tip_pose(s, stamp_ns))
 
     def summary(self) -> str:
-        out = (f"published {self.n_published} samples; {self.n_late} later than one period "
+        out = (f"published {self.n_published} samples (sensor profile {self.profile.name}: " + ", ".join(
+            f"{k} {v}" for k, v in self.stream_published.items()) + f"); {self.n_late} later than one period "
                f"(max lateness {self.max_lateness_ms:.2f} ms); commands accepted "
                f"{self.commands_accepted}, rejected {self.commands_rejected}")
         if self.external:
@@ -516,6 +605,8 @@ class PlantNode(Node):
                   "commands_accepted": str(self.commands_accepted),
                   "commands_missed": str(self.commands_missed), "commands_nan": str(self.commands_nan),
                   "commands_unmatched": str(self.commands_unmatched),
+                  "sensor_profile": self.profile.name,
+                  **{f"published_{k}": str(v) for k, v in self.stream_published.items()},
                   **{k: str(v) for k, v in counts.items()},
                   **{f"torque_limit_{n}_nm": f"{v:g}" for n, v in zip(names, self.torque_limits, strict=True)},
                   "simulation_failed": str(bool(self.sim_failure)).lower(),

@@ -25,6 +25,14 @@ Protocol over the child's stdin/stdout (binary, native float64):
   k's noise draw, then ``Plant.applied_torques``, exact), which the node publishes with sample k, then integrates [t_k, t_k+1) under that command and
   writes sample k+1's frame (ready before t_k+1 if the integration takes less than a period).
 The child exits when its stdin closes (the node went away).
+
+Sensor profiles (issue #17, ``sensor_profile`` in the config: a name or file, empty = none): the
+plant is a :class:`flexobs_core.plant.ProfiledPlant` and one frame is one *instant* of any
+stream (reference input only), its header lists two more fields: ``streams`` (3 values: 1 if
+joints / curvatures / torques sample at this instant, else 0) and ``stamps`` (3 values: each
+stream's stamp in ns of run time, the instant + its clock offset; NaN readings for the streams
+not sampled); ``t`` is the instant [s] and ``t_ns`` the instant in ns (exact in float64 up to
+104 days).  One credit = one frame (the worker integrates input periods as the frames need).
 """
 from __future__ import annotations
 
@@ -36,7 +44,7 @@ if __name__ == "__main__":   # the node handles Ctrl-C and stops us: ignore it f
 import numpy as np  # noqa: E402
 
 FIELDS = ("t", "angles", "curvatures", "torques", "applied_torques", "x", "v", "tip", "tip_elastic",
-          "tip_elastic_velocity", "sim_status", "saturated", "rejected")
+          "tip_elastic_velocity", "sim_status", "saturated", "rejected", "t_ns", "streams", "stamps")
 
 
 def build_plant(cfg: dict):
@@ -71,6 +79,20 @@ def pack(s, plant) -> bytes:
                            plant.rejected_commands]).astype(float).tobytes()
 
 
+def pack_profiled(ps, plant) -> bytes:
+    """A ProfiledSample's frame: ``pack`` + t_ns, streams mask, stamps (see the module docstring)."""
+    from flexobs_core.sensor_profile import STREAMS
+    mask = [1.0 if st in ps.streams else 0.0 for st in STREAMS]
+    stamps = [float(ps.stamps.get(st, np.nan)) for st in STREAMS]
+    return pack(ps.sample, plant) + np.array([ps.t_ns, *mask, *stamps], float).tobytes()
+
+
+def profiled_frames(pp):
+    """Endless frames (ProfiledSample) of a ProfiledPlant, integrating as they are taken."""
+    while True:
+        yield from pp.step()
+
+
 def unpacker(sizes: dict):
     """A function bytes -> dict of the FIELDS that ``sizes`` lists (views into one array)."""
     bounds, i = [], 0
@@ -80,7 +102,7 @@ def unpacker(sizes: dict):
 
     def unpack(b: bytes) -> dict:
         a = np.frombuffer(b, dtype=float)
-        return {f: (a[lo] if f == "t" else a[lo:hi]) for f, lo, hi in bounds}
+        return {f: (a[lo] if f in ("t", "t_ns") else a[lo:hi]) for f, lo, hi in bounds}
     return unpack
 
 
@@ -133,16 +155,24 @@ def main(argv=None) -> int:
     if why:
         print(f"flexobs_plant.sim_worker: realtime priority: {why}; normal scheduler", file=sys.stderr,
               flush=True)
-    s = plant.measure()
+    profiled = None
+    if cfg.get("sensor_profile"):
+        from flexobs_core.plant import ProfiledPlant
+        profiled = profiled_frames(ProfiledPlant(plant, cfg["sensor_profile"], seed=cfg["seed"]))
+    s = plant.measure() if profiled is None else None
+    ps = next(profiled) if profiled is not None else None
+    s = s if ps is None else ps.sample
     sizes = {"t": 1, "angles": s.angles.size, "curvatures": s.curvatures.size,
              "torques": s.torques.size, "applied_torques": s.true_torques.size, "x": s.x.size, "v": s.v.size, "tip": 2, "tip_elastic": 2,
              "tip_elastic_velocity": 2, "sim_status": 3, "saturated": len(plant.torque_names),
              "rejected": len(plant.torque_names)}
+    if profiled is not None:
+        sizes.update(t_ns=1, streams=3, stamps=3)
     n_act = len(plant.torque_names)
     external = cfg["input_mode"] == "external"
     try:
         out.write((json.dumps({"ready": sizes, "torque_limits": plant.torque_limits.tolist()}) + "\n").encode())
-        out.write(pack(s, plant))
+        out.write(pack(s, plant) if ps is None else pack_profiled(ps, plant))
         out.flush()
         reported = False
         while True:
@@ -153,8 +183,11 @@ def main(argv=None) -> int:
                 plant.command(np.frombuffer(credit, dtype=float))
                 out.write(np.concatenate([plant.measure_torques(), plant.applied_torques()]).astype(float).tobytes())
                 out.flush()
-            plant.advance()   # a failing simulation does not raise: the plant holds (Plant.failure)
-            out.write(pack(plant.measure(), plant))
+            if profiled is not None:   # one frame per credit, integrating as needed
+                out.write(pack_profiled(next(profiled), plant))
+            else:
+                plant.advance()   # a failing simulation does not raise: the plant holds (Plant.failure)
+                out.write(pack(plant.measure(), plant))
             if plant.failure is not None and not reported:
                 out.write((json.dumps({"failure": plant.failure.message}) + "\n").encode())
                 reported = True

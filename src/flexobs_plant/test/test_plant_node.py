@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import rclpy
 from geometry_msgs.msg import PoseStamped
@@ -273,3 +274,89 @@ def test_on_failure_exit_stops_with_code_2_and_the_message():
         rclpy.try_shutdown(context=c)
     assert proc.returncode == 2, err[-2000:]
     assert "simulation failed at t=" in err and "on_failure 'exit'" in err and "Traceback" not in err, err[-2000:]
+
+
+# ---------------------------------------------------------------------- sensor profiles (#17)
+PROFILE_DOMAIN = 70 + os.getpid() % 10   # the range given to the sensor-profile work: 70..79
+
+
+@pytest.fixture
+def pctx():
+    c = rclpy.Context()
+    rclpy.init(context=c, domain_id=PROFILE_DOMAIN)
+    yield c
+    rclpy.try_shutdown(context=c)
+
+
+def _run_collect(ctx, node, seconds_after=1.0):
+    sub = rclpy.create_node("plant_profile_sub", context=ctx)
+    got = {t: [] for t in ("angles", "curv", "torque", "applied", "truth", "tip")}
+    sub.create_subscription(JointState, "/flexobs/joint_angles", got["angles"].append, BE)
+    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", got["curv"].append, BE)
+    sub.create_subscription(JointState, "/flexobs/measured_torques", got["torque"].append, BE)
+    sub.create_subscription(JointState, "/flexobs/applied_torques", got["applied"].append, BE)
+    sub.create_subscription(FlexState, "/flexobs/truth", got["truth"].append, REL)
+    sub.create_subscription(PoseStamped, "/flexobs/truth/tip_pose", got["tip"].append, REL)
+    ex = executor(ctx, node, sub)
+    node.start()
+    t0 = time.monotonic()
+    try:
+        while not node.finished.is_set() and time.monotonic() - t0 < WAIT_S:
+            ex.spin_once(timeout_sec=0.02)
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < seconds_after:
+            ex.spin_once(timeout_sec=0.02)
+    finally:
+        node.stop()
+        ex.shutdown()
+        sub.destroy_node()
+        node.destroy_node()
+    assert node.finished.is_set() and node.failed is None
+    stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
+    return {k: np.array(sorted(stamp(m) for m in v), dtype=np.int64) for k, v in got.items()}, got
+
+
+def test_drivers_profile_stamps_follow_the_profile(pctx):
+    """joints 1 kHz, strain 500 Hz +0.3 ms, torques 1 kHz: measured from the stamps (relative to
+    the first truth stamp = run time 0), not the wall clock; the truth at every instant."""
+    node = make(pctx, duration=0.2, sensor_profile="drivers", wait_for_subscribers=1, wait_timeout=WAIT_S)
+    st, got = _run_collect(pctx, node)
+    t0 = st["truth"][0]
+    # best-effort sensor topics on a loaded machine may lose a message: every stamp must be on
+    # the profile's grid, unique, and >= 90 % of them present
+    for k, period, offset, n in (("angles", 1_000_000, 0, 201), ("curv", 2_000_000, 300_000, 100),
+                                 ("torque", 1_000_000, 0, 201), ("applied", 1_000_000, 0, 201)):
+        rel = st[k] - t0
+        assert np.all((rel - offset) % period == 0), k
+        assert rel.min() >= offset and rel.max() <= 200_000_000 and len(rel) >= 0.9 * n, (k, len(rel))
+        assert len(set(rel.tolist())) == len(rel), k
+    # truth (reliable) at the union: 201 joint/torque instants + 100 strain instants
+    assert len(st["truth"]) == 301 and set(st["angles"].tolist()) | set(st["curv"].tolist()) <= set(
+        st["truth"].tolist())
+    assert node.stream_published == {"joints": 201, "curvatures": 100, "torques": 201}
+    assert np.all(np.isfinite(got["curv"][0].curvature)) and len(got["angles"][0].position) == 3
+
+
+def test_profile_file_dropout_and_offsets_from_the_stamps(pctx, tmp_path):
+    """A profile file: curvatures at 250 Hz +0.2 ms silent 0.1-0.2 s, torques +0.5 ms."""
+    f = tmp_path / "mine.yaml"
+    f.write_text("joints: {rate_hz: 500}\ncurvatures: {rate_hz: 250, offset_s: 0.0002, dropouts: [[0.1, 0.2]]}\n"
+                 "torques: {rate_hz: 500, offset_s: 0.0005}\n")
+    node = make(pctx, duration=0.3, sensor_profile=str(f), wait_for_subscribers=1, wait_timeout=WAIT_S)
+    st, _ = _run_collect(pctx, node)
+    t0 = st["truth"][0]
+    curv = (st["curv"] - t0) * 1e-9
+    assert not np.any((curv >= 0.1) & (curv < 0.2)) and np.any(curv < 0.1) and np.any(curv >= 0.2)
+    assert np.all((st["curv"] - t0 - 200_000) % 4_000_000 == 0)
+    assert np.all((st["torque"] - t0 - 500_000) % 2_000_000 == 0)
+    assert node.stream_published == {"joints": 151, "curvatures": 50, "torques": 150}
+
+
+@pytest.mark.parametrize("params, match", [
+    ({"sensor_profile": "no_such"}, "neither a shipped profile"),
+    ({"sensor_profile": "drivers", "input_mode": "external"}, "needs input_mode 'reference'"),
+])
+def test_bad_sensor_profile_rejected_naming_it(pctx, params, match):
+    with pytest.raises(ParameterError, match=match) as e:
+        make(pctx, **params)
+    assert e.value.name == "sensor_profile"

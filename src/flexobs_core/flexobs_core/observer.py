@@ -353,8 +353,9 @@ class Observer:
         variances add up to less than the whole hold's (0.2^2 + 0.2^2 + 1.6^2 < 2^2).  Instead
         the error is taken as white noise of spectral density Sigma_T x hold (the torque
         period), integrated over dt: [[dt^3/3, dt^2/2], [dt^2/2, dt]] x hold x S, S = M~^-1 F~
-        Sigma_T (M~^-1 F~)^T: additive over any split of the interval, the velocity block over
-        one whole hold equal to the synchronous case's."""
+        Sigma_T (M~^-1 F~)^T: propagated through the intervals (the EKF does), any split of an
+        interval gives the whole interval's value, and the velocity block over one whole hold
+        equals the synchronous case's."""
         r = self.r
         if hold <= 0.0:
             G = np.zeros((self.nz, MF.shape[1]))

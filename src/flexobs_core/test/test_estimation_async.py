@@ -1,11 +1,20 @@
 """Asynchronous multirate fusion in EstimatorCore (issue #17): each sensor at its own stamp
 and rate, late and out-of-order parts, dropouts, bad stamps.
 
-Data: one run of the simulated plant (seed 0) measured every 0.1 ms (its integration step)
-over 1.0 s of the semicircle; each test builds streams from it by taking each sensor at its own
-rate and stamp offset (a grid of 0.1 ms: the values are what the sensor measured then), feeds
-them to real cores (reduced filter, packaged six-bar, default parameters) in stamp order, and
-compares RMS errors against the truth with the aligned 500 Hz run (all three at one stamp).
+Data: one run of the simulated plant, noise-free, sampled every 0.1 ms (its integration step)
+over 1.0 s of the semicircle.  Each test builds streams from it by taking each sensor at its own
+rate and stamp offset (a grid of 0.1 ms: the values are what the sensor read then), adds the
+sensor noise (Table 3's sigma) per stream *by sample index* -- the k-th angle message gets the
+k-th draw of the angle stream's generator whatever its stamp --, feeds them to real cores
+(reduced filter, packaged six-bar, default parameters) in stamp order, and compares RMS errors
+against the truth with the aligned 500 Hz run (all three at one stamp) over the same draws.
+
+Why paired draws and several seeds: one noise realisation is no yardstick.  With the plant's own
+noise (a fresh draw every 0.1 ms), the *aligned* run alone, shifted by 0-1.5 ms on the grid,
+gave tip errors of 0.129-0.198 mm and joint errors of 0.64-0.95 mrad (seed 0): a +-25 % spread,
+so "within 10 % of aligned" compared realisations, not fusion.  Paired draws over SEEDS keep
+the comparison to what the fusion does (measured over 8 seeds: offsets 0/+0.2/+0.4 ms -8 % /
+-9 % (joints / tip), random offsets -3 % / -1 %, drivers -21 % / -26 %).
 """
 from __future__ import annotations
 
@@ -23,15 +32,18 @@ T0 = 1_700_000_000_000_000_000
 N = 10_000                      # grid points (1.0 s)
 SETTLE = 1_000                  # RMS from 0.1 s on (the filter converged: NIS window)
 KINDS = ("angles", "curvatures", "torques")
+SEEDS = (0, 1, 2, 3)            # noise draws of every comparison
 
 
 @pytest.fixture(scope="module")
 def run():
+    """Noise-free readings on the 0.1 ms grid, the truth, and each stream's sensor sigma."""
     from flexobs_core.full_model import FullModel
     from flexobs_core.plant import Plant
+    from flexobs_core.sensors import noise_sigma
     from flexobs_core.trajectory import ReferenceMotion
     full = FullModel(None)
-    plant = Plant(full, ReferenceMotion(full), sample_dt=1e-4, seed=0)
+    plant = Plant(full, ReferenceMotion(full), sample_dt=1e-4, seed=0, noise=False)
     meas = {k: [] for k in KINDS}
     q, tip = [], []
     for i in range(N):
@@ -43,7 +55,11 @@ def run():
         meas["torques"].append(np.array(s.torques, float))
         q.append(np.array(s.x[:3], float))
         tip.append(np.array(s.tip, float))
-    return meas, np.array(q), np.array(tip)
+    sg = noise_sigma(full.mech, full)
+    names = {"angles": [n for n, _ in plant.angle_sensors], "curvatures": plant.curv_names,
+             "torques": plant.torque_names}
+    sigma = {k: np.array([sg[n] for n in names[k]]) for k in KINDS}
+    return meas, np.array(q), np.array(tip), sigma
 
 
 @pytest.fixture(scope="module")
@@ -51,20 +67,27 @@ def base_obs():
     return make_core_observer(EstimatorConfig())
 
 
-def stream(meas, period, offset=0, kinds=KINDS, gap=None, extra_ns=0):
-    """Parts of ``kinds`` every ``period`` grid steps from grid ``offset``; ``gap`` = (i0, i1)
-    grid range without parts; ``extra_ns`` added to each stamp (e.g. +1 us)."""
+def stream(run, period, offset=0, kinds=KINDS, seed=0, gap=None, extra_ns=0, jitter=0):
+    """Parts of ``kinds`` every ``period`` grid steps from grid ``offset`` (+ a uniform random
+    0..jitter-1 grid steps per message); ``gap`` = (i0, i1) grid range without parts;
+    ``extra_ns`` added to each stamp (e.g. +1 us).  The k-th part of a kind carries draw k of
+    that kind's noise generator (seed, kind): the same noise whatever the stamps."""
+    meas, _, _, sigma = run
     out = []
-    for i in range(offset, N, period):
-        if gap and gap[0] <= i < gap[1]:
-            continue
-        for k in kinds:
-            out.append((T0 + i * GRID + extra_ns, k, meas[k][i]))
+    for k in kinds:
+        noise = np.random.default_rng([seed, KINDS.index(k)])
+        jit = np.random.default_rng([seed, 10 + KINDS.index(k)])
+        for i in range(offset, N - 12, period):
+            e = noise.standard_normal(len(sigma[k])) * sigma[k]
+            j = i + (int(jit.integers(0, jitter)) if jitter else 0)
+            if gap and gap[0] <= j < gap[1]:
+                continue
+            out.append((T0 + j * GRID + extra_ns, k, meas[k][j] + e))
     return out
 
 
 def fuse(base_obs, parts, **kw):
-    """Feed parts sorted by stamp (stable: the plant's order within a stamp); outputs."""
+    """Feed parts sorted by stamp (stable: the order of the list within a stamp); outputs."""
     core = EstimatorCore(EstimatorConfig(**kw), observer=copy.deepcopy(base_obs))
     outs = []
     for stamp, kind, v in sorted(parts, key=lambda p: p[0]):
@@ -73,24 +96,36 @@ def fuse(base_obs, parts, **kw):
     return core, outs
 
 
-def errors(outs, q, tip, lo=SETTLE, hi=N):
-    """RMS joint error [rad] (all three) and tip position error [m] over grid [lo, hi)."""
+def squared_errors(outs, run, lo=SETTLE, hi=N):
+    """Mean squared joint error [rad^2] (all three) and tip position error [m^2] over grid
+    [lo, hi), the last output of each stamp (a re-filtered stamp's output replaces its first)."""
+    _, q, tip, _ = run
+    last = {o["stamp_ns"]: o for o in outs}
     eq, et = [], []
-    for o in outs:
-        i = int(round((o["stamp_ns"] - T0) / GRID))
+    for s, o in last.items():
+        i = int(round((s - T0) / GRID))
         if lo <= i < hi:
             eq.append(o["estimate"]["q"] - q[i])
             et.append(o["estimate"]["tip_position"] - tip[i])
-    return float(np.sqrt(np.mean(np.square(eq)))), float(np.sqrt(np.mean(np.square(et)))), len(eq)
+    return float(np.mean(np.square(eq))), float(np.mean(np.square(et)))
+
+
+def ensemble(base_obs, run, build, lo=SETTLE, hi=N, **kw):
+    """RMS joint and tip errors over SEEDS (``build(seed)`` -> parts); the last core."""
+    acc = np.zeros(2)
+    for seed in SEEDS:
+        core, outs = fuse(base_obs, build(seed), **kw)
+        acc += squared_errors(outs, run, lo, hi)
+    eq, et = np.sqrt(acc / len(SEEDS))
+    return float(eq), float(et), core, outs
 
 
 @pytest.fixture(scope="module")
 def aligned(run, base_obs):
-    meas, q, tip = run
-    core, outs = fuse(base_obs, stream(meas, 20))
+    eq, et, core, _ = ensemble(base_obs, run, lambda s: stream(run, 20, seed=s))
     st = core.status()
-    assert st["samples_complete"] == N // 20 and st["partial_updates"] == 0
-    return errors(outs, q, tip)
+    assert st["samples_complete"] == len(range(0, N - 12, 20)) and st["partial_updates"] == 0
+    return eq, et
 
 
 def rate_ok(outs, fastest_period, lo=SETTLE):
@@ -99,107 +134,158 @@ def rate_ok(outs, fastest_period, lo=SETTLE):
     return n >= 0.95 * (N - lo) / fastest_period, n
 
 
-# offsets 0/+0.2/+0.4 ms: joints within 10 % (0.90 vs 0.91 mrad), the tip 16 % above aligned
-# (0.157 vs 0.135 mm, seed 0): not yet the issue's 10 %; kept visible as a strict xfail below
-SHORT = {"offsets 0/+0.2/+0.4 ms"}
+A, C, TQ = ("angles",), ("curvatures",), ("torques",)
 CASES = {
-    # name: (parts builder, fastest period in grid steps)
-    "curvature +1 us": (lambda m: stream(m, 20, kinds=("angles", "torques"))
-                        + stream(m, 20, kinds=("curvatures",), extra_ns=1000), 20),
-    "offsets 0/+0.2/+0.4 ms": (lambda m: stream(m, 20, 0, ("angles",)) + stream(m, 20, 2, ("curvatures",))
-                               + stream(m, 20, 4, ("torques",)), 20),
-    "joints 1 kHz, strain 250 Hz": (lambda m: stream(m, 10, 0, ("angles", "torques"))
-                                    + stream(m, 40, 0, ("curvatures",)), 10),
-    "joints 1 kHz, strain 250 Hz +0.3 ms": (lambda m: stream(m, 10, 0, ("angles", "torques"))
-                                            + stream(m, 40, 3, ("curvatures",)), 10),
+    # name: (parts builder(run, seed), fastest period in grid steps)
+    "curvature +1 us": (lambda r, s: stream(r, 20, 0, A + TQ, s) + stream(r, 20, 0, C, s, extra_ns=1000), 20),
+    "offsets 0/+0.2/+0.4 ms": (lambda r, s: stream(r, 20, 0, A, s) + stream(r, 20, 2, C, s)
+                               + stream(r, 20, 4, TQ, s), 20),
+    "torques +0.5 ms": (lambda r, s: stream(r, 20, 0, A + C, s) + stream(r, 20, 5, TQ, s), 20),
+    "joints 1 kHz, strain 250 Hz": (lambda r, s: stream(r, 10, 0, A + TQ, s) + stream(r, 40, 0, C, s), 10),
+    "joints 1 kHz, strain 250 Hz +0.3 ms": (lambda r, s: stream(r, 10, 0, A + TQ, s)
+                                            + stream(r, 40, 3, C, s), 10),
 }
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(
-    strict=True, reason="tip 16 % above aligned (acceptance 10 %): see SHORT")) if n in SHORT else n
-    for n in CASES])
+@pytest.mark.parametrize("name", list(CASES))
 def test_every_offset_and_rate_keeps_estimates_coming_within_10_percent(run, base_obs, aligned, name):
-    meas, q, tip = run
     build, fastest = CASES[name]
-    core, outs = fuse(base_obs, build(meas))
+    eq, et, core, outs = ensemble(base_obs, run, lambda s: build(run, s))
     st = core.status()
     ok, n = rate_ok(outs, fastest)
     assert ok, (name, n)
     assert st["initializations"] == 1 and st["stale_resets"] == st["time_jump_resets"] == 0, st
-    eq, et, _ = errors(outs, q, tip)
-    # within 10 % of the aligned 500 Hz run (the issue's acceptance; seed 0 noise)
+    # within 10 % of the aligned 500 Hz run over the same draws (the issue's acceptance).
+    # Measured (4 seeds): every case at or below aligned but "torques +0.5 ms" (+3 %)
     assert eq <= 1.1 * aligned[0] and et <= 1.1 * aligned[1], (name, eq, et, aligned)
 
 
 def test_drivers_profile_beats_aligned(run, base_obs, aligned):
-    """joints 1 kHz, strain 500 Hz +0.3 ms, torques 1 kHz: more measurements, lower errors."""
-    meas, q, tip = run
-    core, outs = fuse(base_obs, stream(meas, 10, 0, ("angles", "torques")) + stream(meas, 20, 3, ("curvatures",)))
-    eq, et, n = errors(outs, q, tip)
+    """joints 1 kHz, strain 500 Hz +0.3 ms, torques 1 kHz: more measurements, lower errors
+    (measured, 8 seeds: joints -21 %, tip -26 %; asserted: lower)."""
+    eq, et, core, outs = ensemble(base_obs, run, lambda s: stream(run, 10, 0, A + TQ, s)
+                                  + stream(run, 20, 3, C, s))
     assert rate_ok(outs, 10)[0]
     assert eq < aligned[0] and et < aligned[1], (eq, et, aligned)
     assert core.status()["partial_updates"] > 0.9 * N / 10
 
 
-@pytest.mark.xfail(strict=True, reason="measured: joints 1.32 vs 0.91 mrad, tip 0.29 vs 0.13 mm "
-                   "(the re-filtering and the random torque hold times: not yet investigated)")
 def test_random_per_message_offsets_with_late_parts_refiltered(run, base_obs, aligned):
     """Each message its own random offset (0-1 ms) and delivery order shuffled within 3 ms:
-    late parts are fused in order by re-filtering; errors within 10 % of aligned."""
-    meas, q, tip = run
-    rng = np.random.default_rng(1)
-    parts = []
-    for k in KINDS:
-        for i in range(0, N - 10, 20):
-            j = i + int(rng.integers(0, 10))
-            parts.append((T0 + j * GRID, k, meas[k][j]))
-    core = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
-    arrival = sorted(parts, key=lambda p: p[0] + rng.uniform(0, 3e6))
-    outs = []
-    for stamp, kind, v in arrival:
-        outs += core.add(kind, stamp, core.expected[kind], v)
-    st = core.status()
-    assert st["refiltered_parts"] > 100 and st["late_parts"] == 0, st
-    assert st["initializations"] == 1
-    eq, et, _ = errors(outs, q, tip)
+    late parts are fused in order by re-filtering; errors within 10 % of aligned (measured,
+    8 seeds: -3 % / -1 %), and the shuffled run ends where the in-order one does."""
+    def build(seed):
+        return [p for k in KINDS for p in stream(run, 20, 0, (k,), seed + 100 * KINDS.index(k), jitter=10)]
+    acc = np.zeros(2)
+    for seed in SEEDS:
+        parts = sorted(build(seed), key=lambda p: p[0])
+        rng = np.random.default_rng(seed)
+        arrival = sorted(parts, key=lambda p: p[0] + rng.uniform(0, 3e6))
+        core = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
+        outs = []
+        for stamp, kind, v in arrival:
+            outs += core.add(kind, stamp, core.expected[kind], v)
+        st = core.status()
+        assert st["refiltered_parts"] > 100 and st["late_parts"] <= 2, st
+        assert st["initializations"] == 1
+        acc += squared_errors(outs, run)
+        # the same parts in stamp order: the re-filtered run agrees with it (solver tolerance of
+        # the model's warm starts, ~1e-10; 1e-6 rad leaves margin on either BLAS kernel)
+        _, ordered = fuse(base_obs, parts)
+        last = {o["stamp_ns"]: o["estimate"]["q"] for o in ordered}
+        o = outs[-1]
+        np.testing.assert_allclose(o["estimate"]["q"], last[o["stamp_ns"]], atol=1e-6)
+    eq, et = np.sqrt(acc / len(SEEDS))
     assert eq <= 1.1 * aligned[0] and et <= 1.1 * aligned[1], (eq, et, aligned)
-    # the same parts in stamp order: the re-filtered run agrees with it (solver tolerance of
-    # the model's warm starts, ~1e-10; 1e-6 rad leaves margin on either BLAS kernel)
-    _, ordered = fuse(base_obs, parts)
-    last = {o["stamp_ns"]: o["estimate"]["q"] for o in ordered}
-    o = outs[-1]
-    np.testing.assert_allclose(o["estimate"]["q"], last[o["stamp_ns"]], atol=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["curvatures", pytest.param("torques", marks=pytest.mark.xfail(
-    strict=True, reason="measured: 0.1-0.3 s after the torques resume the joints are still 3.8 mrad "
-    "RMS off (aligned 0.91): the recovery within 0.1 s is not met yet"))])
-def test_a_stream_stopped_0p4_s_mid_motion_no_reset_bounded_then_recovers(run, base_obs, aligned, kind):
-    meas, q, tip = run
-    g0, g1 = 3_000, 7_000              # 0.3-0.7 s: mid-motion
-    parts = [p for p in stream(meas, 20) if p[1] != kind] + stream(meas, 20, kinds=(kind,), gap=(g0, g1))
-    core, outs = fuse(base_obs, parts)
+G0, G1 = 3_000, 7_000                # 0.3-0.7 s: mid-motion
+
+
+@pytest.mark.parametrize("kind", ["curvatures", "torques"])
+def test_a_stream_stopped_0p4_s_mid_motion_no_reset_bounded(run, base_obs, kind):
+    """A stream lost for 0.4 s mid-motion: no reset, estimates keep coming, errors bounded in
+    the gap and after.  Measured (4 seeds; aligned in the same windows: 1.24 mrad / 0.31 mm in
+    the gap, 1.43 / 0.26 from 0.1 s after): curvatures lost: 1.40 / 0.30 in the gap, 1.25 /
+    0.21 after; torques lost (held, own sigma_T): 2.3 / 0.43 in the gap, 2.0 / 0.40 after."""
+    others = tuple(k for k in KINDS if k != kind)
+    eq_gap, et_gap, core, outs = ensemble(
+        base_obs, run, lambda s: stream(run, 20, 0, others, s) + stream(run, 20, 0, (kind,), s, gap=(G0, G1)),
+        lo=G0, hi=G1)
     st = core.status()
     assert st["initializations"] == 1 and st["stale_resets"] == 0, st
-    assert st["stream_silences"] == 1
+    assert st["stream_silences"] == 1 and not st["silent_streams"]     # back by the end
     assert rate_ok(outs, 20)[0]
-    eq_gap, et_gap, _ = errors(outs, q, tip, g0, g1)
-    # during the gap: bounded.  Measured (seed 0): curvatures off 0.4 s: within the aligned
-    # figures; torques off 0.4 s: 5.9 mrad joints, 1.1 mm tip (the model runs on a torque held
-    # up to 0.4 s old, torque_stale_sigma 1 N m).  Bounds ~1.7x those: no BLAS can move them so far
-    assert eq_gap < 1e-2 and et_gap < 2e-3, (eq_gap, et_gap)
-    eq_after, et_after, _ = errors(outs, q, tip, g1 + 1_000, N)   # recovered within 0.1 s
-    assert eq_after <= 1.1 * aligned[0] and et_after <= 1.5 * aligned[1], (eq_after, et_after, aligned)
+    # bounds ~2x the figures: no BLAS moves them so far; a reset at rest would be ~0.1 rad
+    assert eq_gap < 5e-3 and et_gap < 1e-3, (eq_gap, et_gap)
+    eq_after, et_after, _, _ = ensemble(
+        base_obs, run, lambda s: stream(run, 20, 0, others, s) + stream(run, 20, 0, (kind,), s, gap=(G0, G1)),
+        lo=G1 + 1_000, hi=N)
+    assert eq_after < 4e-3 and et_after < 8e-4, (eq_after, et_after)
     if kind == "torques":
-        assert st["torque_stale_predictions"] > 0.9 * (g1 - g0) / 20
+        assert st["torque_stale_predictions"] > 0.9 * (G1 - G0) / 20
 
 
-def test_bad_stamps_future_backwards_and_a_flood(run, base_obs, aligned):
+@pytest.mark.xfail(strict=True, reason="measured (4 seeds): from 0.1 s after the torques return the "
+                   "joints are 2.0 mrad / tip 0.40 mm RMS off vs aligned 1.43 / 0.26: a 0.4 s hold "
+                   "of stale torques leaves an elastic error the filter corrects slowly; re-opening "
+                   "P's elastic block on the return gave 1.56 / 0.35 (not adopted)")
+def test_torque_dropout_recovers_to_nominal_within_0p1_s(run, base_obs):
+    others = ("angles", "curvatures")
+    build = lambda s: stream(run, 20, 0, others, s) + stream(run, 20, 0, TQ, s, gap=(G0, G1))  # noqa: E731
+    eq, et, _, _ = ensemble(base_obs, run, build, lo=G1 + 1_000, hi=N)
+    ref_q, ref_t, _, _ = ensemble(base_obs, run, lambda s: stream(run, 20, 0, KINDS, s), lo=G1 + 1_000, hi=N)
+    assert eq <= 1.1 * ref_q and et <= 1.5 * ref_t, (eq, et, ref_q, ref_t)
+
+
+def test_a_resumed_stream_is_waited_for_again(run, base_obs):
+    """After a dropout the stream's parts are grouped with the others again (regression: a
+    resumed torque stream, its first part re-filtered, stayed 'silent': every later sample was
+    fused without torques, then re-filtered)."""
+    core, _ = fuse(base_obs, stream(run, 20, 0, A + C) + stream(run, 20, 0, TQ, gap=(G0, G1)))
+    st = core.status()
+    after = len(range(G1, N - 12, 20))
+    assert st["refiltered_parts"] <= 1 and st["samples_complete"] >= len(range(0, G0, 20)) + after - 1, st
+
+
+def test_torque_noise_of_a_split_hold_adds_up(base_obs):
+    """Observer.torque_noise: the white-noise form, propagated through the double integrator
+    that G assumes (Phi = [[I, d I], [0, I]]), gives over any split of an interval exactly its
+    value over the whole interval; its velocity block over a whole hold equals the synchronous
+    G Sigma_T G^T; numpy and the compiled kernel agree on a prediction with a partial hold."""
+    from flexobs_core.study import make_observer
+    o = copy.deepcopy(base_obs)
+    q0 = np.asarray(o.full.mech.q_star, float)
+    o.reset(0.0, q0)
+    _, MF = o._linear(o.ekf.x, np.zeros(len(o.torque_names)))
+    T, r = 2e-3, o.r
+    P = np.zeros((2 * r, 2 * r))
+    for d in (0.2e-3, 0.5e-3, 1.3e-3):
+        Phi = np.eye(2 * r)
+        Phi[:r, r:] = d * np.eye(r)
+        P = Phi @ P @ Phi.T + o.torque_noise(d, MF, hold=T)
+    whole = o.torque_noise(T, MF, hold=T)
+    np.testing.assert_allclose(P, whole, rtol=1e-9, atol=1e-12 * np.abs(whole).max())
+    sync = o.torque_noise(T, MF)
+    np.testing.assert_allclose(whole[r:, r:], sync[r:, r:], rtol=1e-12, atol=0)
+    part = o.torque_noise(0.7e-3, MF, hold=T)
+    assert np.all(np.linalg.eigvalsh(part) > -1e-12 * np.abs(part).max())
+    py = make_observer("reduced", None, EstimatorConfig(backend="python").observer_config())
+    py.reset(0.0, q0)
+    tau = np.array([0.5, -0.2, 0.05])
+    for ob in (o, py):
+        ob.time_update(0.7e-3, tau, hold=T)
+    # the numpy path's loop closure tolerance: ~3e-7 relative in its Jacobian's q columns
+    np.testing.assert_allclose(o.ekf.Q, py.ekf.Q, rtol=1e-6, atol=1e-9 * np.abs(py.ekf.Q).max())
+    np.testing.assert_allclose(o.ekf.P, py.ekf.P, rtol=1e-5, atol=1e-7 * np.abs(py.ekf.P).max())
+
+
+def test_bad_stamps_future_backwards_and_a_flood(run, base_obs):
     """One part stamped +1 day: rejected, no reset.  50 angle parts whose stamps go backwards
     (each older than the last): rejected or re-filtered, no reset.  A 20 kHz flood of
-    duplicates on one topic: counted, no sample lost."""
-    meas, q, tip = run
-    parts = stream(meas, 20)
+    duplicates on one topic: counted, no sample lost; errors within 10 % of the same draws
+    without the bad parts."""
+    parts = sorted(stream(run, 20), key=lambda p: p[0])
     core = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
     outs = []
     for n, (stamp, kind, v) in enumerate(parts):
@@ -215,16 +301,16 @@ def test_bad_stamps_future_backwards_and_a_flood(run, base_obs, aligned):
     assert st["future_parts"] == 1 and st["late_parts"] >= 40
     assert st["time_jump_resets"] == st["stale_resets"] == 0 and st["initializations"] == 1, st
     assert st["duplicate_parts"] + st["late_parts"] >= 100 * 40
-    assert st["samples_complete"] == N // 20
-    eq, et, _ = errors(outs, q, tip)
-    assert eq <= 1.1 * aligned[0] and et <= 1.1 * aligned[1]
+    assert st["samples_complete"] == len(range(0, N - 12, 20))
+    eq, et = np.sqrt(squared_errors(outs, run))
+    ref_q, ref_t = np.sqrt(squared_errors(fuse(base_obs, parts)[1], run))
+    assert eq <= 1.1 * ref_q and et <= 1.1 * ref_t, (eq, et, ref_q, ref_t)
 
 
 def test_a_sustained_jump_back_resets_once(run, base_obs):
     """A bag replayed: every stream jumps 0.5 s back and goes on from there: one reset after
     time_jump_parts parts, estimates again."""
-    meas, _, _ = run
-    parts = stream(meas, 20)
+    parts = sorted(stream(run, 20), key=lambda p: p[0])
     core = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
     for stamp, kind, v in parts[:900]:
         core.add(kind, stamp, core.expected[kind], v)

@@ -25,7 +25,7 @@ Noise: R = diag(sigma^2) of the outputs, the sigma of the mechanism file (the si
 physics of the input: the measured torques carry white noise of Table 3's sigma_T, held over
 the interval, so  Q_d = G Sigma_T G^T + q_model * diag(0, I_p_dot) dt  with
 G = [dt^2/2; dt] M~^-1 F~ (the response of z to a held torque error), plus a model-error
-spectral density ``q_model`` on the accelerations (tuned: see README "Q tuning").
+spectral density ``q_model`` on the accelerations (tuned: see docs/paper.md "Calibration choices").
 ``torque_sigma_scale`` scales sigma_T: 1 for the measured torques (the paper), small when the
 input is the *applied* (commanded) torque of a closed loop, known up to the actuator's error.
 """

@@ -189,7 +189,9 @@ def test_malformed_measurements_counted_and_skipped_node_alive(ctx):
         assert d["late_parts"] == "6" and d["duplicate_parts"] == "1"
         assert d["incomplete_dropped"] == "3"   # samples 5, 6, 7 never completed
         assert d["undecodable_parts"] == "1"
-        assert d["samples_estimated"] == str(5 + 1 + 5) == str(len(rig.states))
+        # since #17 an incomplete sample is fused with the rows it has (5: curvatures, 6 and 7:
+        # angles; their torques held where they came): 5 + 3 + 1 + 5 estimates
+        assert d["samples_estimated"] == str(5 + 3 + 1 + 5) == str(len(rig.states))
         assert st.rejected_stale == 7 and st.nonfinite_parts == 1 and st.incomplete_samples == 3
         assert st.rejected_nan == 0           # NaN parts never reach the EKF
         # one counter set: every counter in EstimatorStatus and /diagnostics, same names and

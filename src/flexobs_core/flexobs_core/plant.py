@@ -193,16 +193,21 @@ class Plant:
         return self.measure_state(self.t, self.integ.x, self.integ.v, self._torque(self.t))
 
     def measure_state(self, t: float, x: np.ndarray, v: np.ndarray, tau: np.ndarray,
-                      chains=None) -> Sample:
+                      chains=None, true_curvatures: bool = True) -> Sample:
         """Sensor readings and truth of the state (x, v) under the applied torque tau at time t.
 
         ``chains``: None = every channel through the plant's one sensor chain (one draw, the
         order torques, angles, curvatures: :meth:`measure`); else a mapping stream -> SensorChain
         (``"torques"``, ``"joints"``, ``"curvatures"``) of the streams sampled now: only those
-        draw noise, the other readings are NaN (:class:`ProfiledPlant`)."""
+        draw noise, the other readings are NaN (:class:`ProfiledPlant`).  ``true_curvatures``
+        False: the true curvatures are computed only when the curvatures are read (NaN
+        otherwise; a third of the plant's time per instant goes there)."""
         m = self.model
         q = x[: m.n_q]
-        kappa = m.curvature_matrix(q) @ x[m.n_q:]
+        if true_curvatures or chains is None or "curvatures" in chains:
+            kappa = m.curvature_matrix(q) @ x[m.n_q:]
+        else:
+            kappa = np.full(len(self.curv_names), np.nan)
         ang = q[[i for _, i in self.angle_sensors]]
         na, nq = len(self.torque_names), len(self.angle_sensors)
         if chains is None:
@@ -341,12 +346,15 @@ class ProfiledPlant:
     numbers); any other profile gives every stream a chain of its own, seeded from
     ``SeedSequence(seed).spawn(3)`` (joints, curvatures, torques), with the plant's sigma except
     where the profile's ``sigma`` overrides it.  Torques are read at their instants: the torque
-    applied then (held over the input period) + noise."""
+    applied then (held over the input period) + noise.  ``true_curvatures`` False: the samples'
+    ``true_curvatures`` only at the curvature stream's instants (NaN elsewhere: the plant node,
+    whose truth message carries none)."""
 
-    def __init__(self, plant: Plant, profile, seed: int | None = 0):
+    def __init__(self, plant: Plant, profile, seed: int | None = 0, true_curvatures: bool = True):
         from .sensor_profile import STREAMS, StreamClock, check_channels, load_sensor_profile
         from .sensors import SensorChain
         self.plant = plant
+        self.true_curvatures = true_curvatures   # False: only at the curvature stream's instants
         self.profile = profile = load_sensor_profile(profile)
         channels = {"joints": [n for n, _ in plant.angle_sensors], "curvatures": list(plant.curv_names),
                     "torques": list(plant.torque_names)}
@@ -396,7 +404,8 @@ class ProfiledPlant:
         out = []
         for t, (x, v) in zip(instants, states, strict=True):
             chains = {s: self.chains[s] for s in by_t[t]}
-            out.append(self._wrap(t, by_t[t], p.measure_state(t * 1e-9, x, v, tau, chains)))
+            out.append(self._wrap(t, by_t[t], p.measure_state(t * 1e-9, x, v, tau, chains,
+                                                              self.true_curvatures)))
         return out
 
     def _wrap(self, t_ns: int, streams, sample: Sample) -> ProfiledSample:

@@ -158,7 +158,9 @@ def main(argv=None) -> int:
     profiled = None
     if cfg.get("sensor_profile"):
         from flexobs_core.plant import ProfiledPlant
-        profiled = profiled_frames(ProfiledPlant(plant, cfg["sensor_profile"], seed=cfg["seed"]))
+        # the truth message carries no curvatures: computed at the strain instants only
+        profiled = profiled_frames(ProfiledPlant(plant, cfg["sensor_profile"], seed=cfg["seed"],
+                                                 true_curvatures=False))
     s = plant.measure() if profiled is None else None
     ps = next(profiled) if profiled is not None else None
     s = s if ps is None else ps.sample

@@ -360,3 +360,18 @@ def test_bad_sensor_profile_rejected_naming_it(pctx, params, match):
     with pytest.raises(ParameterError, match=match) as e:
         make(pctx, **params)
     assert e.value.name == "sensor_profile"
+
+
+def test_jitter_profile_stamps_are_the_profile_schedule(pctx):
+    """Off-grid instants (random delays 0.1-0.5 ms): every stamp is the schedule's
+    (measurement_schedule of the same profile: seeded, so exactly known), the truth at their union."""
+    from flexobs_core.sensor_profile import load_sensor_profile, measurement_schedule
+    node = make(pctx, duration=0.1, sensor_profile="jitter", wait_for_subscribers=1, wait_timeout=WAIT_S)
+    st, _ = _run_collect(pctx, node)
+    sched = measurement_schedule(load_sensor_profile("jitter"), 0.1)
+    t0 = st["truth"][0] - sched.union[0]          # the first truth is the first instant of any stream
+    np.testing.assert_array_equal(st["truth"] - t0, sched.union)
+    for k, s in (("angles", "joints"), ("curv", "curvatures"), ("torque", "torques")):
+        rel = set((st[k] - t0).tolist())
+        assert rel <= set(sched.stamps[s].tolist()) and len(rel) >= 0.9 * sched.stamps[s].size, k
+    assert np.any(sched.union % 100_000 != 0)      # some instants really are off the 0.1 ms grid

@@ -148,6 +148,9 @@ class EstimatorConfig:
     #                                    than lag_window, or future_tolerance ahead), their stamps
     #                                    not decreasing among themselves (a new timeline: a bag
     #                                    replayed, a clock stepped) that mean "time jumped": reset
+    sensor_sigma: str = ""             # "name=sigma, ...": noise std of these channels (angles,
+    #                                    curvatures, torques by name) instead of the mechanism
+    #                                    file's: your sensors' (observer.parse_sensor_sigma)
     # asynchronous multirate fusion (issue #17): every part is an event at its own stamp
     fusion_window: float = 0.01        # [s] of stamp time a part waits for the parts of the same
     #                                    stamp from streams that usually share its stamps (the
@@ -230,7 +233,8 @@ class EstimatorConfig:
                   sigma_scale_R=self.sigma_scale_R, p0_q=self.p0_q, p0_u=self.p0_u,
                   p0_rate=self.p0_rate, gate=self.gate if self.gate > 0 else None,
                   max_gap=self.max_gap, backend=self.backend,
-                  torque_sigma_scale=self.applied_torque_sigma_scale if self.torque_input == "applied" else 1.0)
+                  torque_sigma_scale=self.applied_torque_sigma_scale if self.torque_input == "applied" else 1.0,
+                  sensor_sigma=self.sensor_sigma)
         if self.torque_filter_hz:
             kw["torque_filter_hz"] = self.torque_filter_hz
         return ObserverConfig(**kw)
@@ -255,7 +259,7 @@ def make_core_observer(cfg: EstimatorConfig) -> Observer:
     try:
         return make_observer(cfg.filter, mech, cfg.observer_config())
     except ValueError as e:
-        name = next((n for n in ("backend", "predictor") if n in str(e)), "filter")
+        name = next((n for n in ("sensor_sigma", "backend", "predictor") if n in str(e)), "filter")
         raise ConfigError(name, str(e)) from e
 
 
@@ -415,6 +419,7 @@ class EstimatorCore:
         self._last_innovation = np.zeros(self.obs.ny)
         self.ever_converged = False
         self._ekf_acc = dict.fromkeys(_EKF_COUNTERS, 0)
+        self._n_predict_to = 0
         self._ekf_base = self._ekf_now()
 
     def _reset_stream(self) -> None:
@@ -940,6 +945,48 @@ class EstimatorCore:
             self.last_error = f"warm-up: {type(e).__name__}: {e}"
         return time.perf_counter() - t0
 
+    # ------------------------------------------------------------------ predict to a time
+    def predict_to(self, stamp_ns: int) -> dict | None:
+        """The estimate predicted from the last fused event to ``stamp_ns`` with the held
+        torques, the filter left as it was (robot_localization's ``predict_to_current_time``:
+        a node publishing at a fixed rate calls this with its clock's time).  An output dict as
+        :meth:`add` returns, ``reason`` "predicted" (``stamp_ns`` at or before the last event:
+        that event's estimate, not predicted).  None before the first initialisation, or
+        ``stamp_ns`` more than ``max_gap`` after the last event (nothing to extrapolate from).
+        A prediction made ahead (:meth:`predict_ahead`) is undone first.  The filter state
+        (x, P, time, torque low-pass, Jacobian memos) comes back exactly; the model's loop-closure
+        warm start moved, so later outputs agree with a run without this call to the solver
+        tolerance (~1e-10), not bit for bit."""
+        if self._need_init or self._last_stamp is None:
+            return None
+        stamp = int(stamp_ns)
+        dt_ns = stamp - self._last_stamp
+        if dt_ns > self._max_gap_ns:
+            return None
+        t_start = time.perf_counter()
+        o = self.obs
+        self._undo_ahead()
+        if dt_ns <= 0:
+            est, stamp = o.estimate(), self._last_stamp
+        else:
+            snap, stale = self._save(), self.counters["torque_stale_predictions"]
+            try:
+                self._predict_to((stamp - self._t0_ns) * 1e-9, stamp)
+                self._n_predict_to += 1       # not a filter prediction: out of `predictions`
+                est = o.estimate()
+            except Exception as e:  # noqa: BLE001 - the filter is restored, nothing published
+                self.last_error = f"predict_to: {type(e).__name__}: {e}"
+                est = None
+            finally:
+                self._load(snap)
+                self.counters["torque_stale_predictions"] = stale
+            if est is None:
+                return None
+        ms = 1e3 * (time.perf_counter() - t_start)
+        return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": False, "accepted": False,
+                "reason": "predicted", "nis": math.nan, "innovation": self._last_innovation.copy(),
+                "step_ms": ms, "correction_ms": ms, "estimate": est}
+
     # ------------------------------------------------------------------ predict ahead
     def predict_ahead(self) -> bool:
         """Optional, between samples: run the prediction to the next nominal stamp (last +
@@ -1005,7 +1052,7 @@ class EstimatorCore:
         acc, base, now = self._ekf_acc, self._ekf_base, self._ekf_now()
         e = {k: int(acc[k] + now[k] - base[k]) for k in _EKF_COUNTERS}
         c["updates"] = e["n_update"]
-        c["predictions"] = e["n_predict"] - c["ahead_undone"] - (self._ahead is not None)
+        c["predictions"] = e["n_predict"] - c["ahead_undone"] - (self._ahead is not None) - self._n_predict_to
         c["rejected_nan"] = e["n_rejected_nan"]
         c["rejected_gated"] = e["n_rejected_gated"]
         c["rejected_singular"] = e["n_rejected_singular"]

@@ -66,6 +66,32 @@ class ObserverConfig:
     torque_sigma_scale: float = 1.0  # scale of Table 3's sigma_T in Sigma_T (the input's noise in
     #                                  Q): 1 = measured torques (paper); small = the applied
     #                                  (commanded) torques, known up to the actuator's error
+    sensor_sigma: str = ""         # "name=sigma, ...": these channels' noise std instead of the
+    #                                mechanism file's (your encoder's, your DAQ's): angles and
+    #                                curvatures in R, torques in Sigma_T; see parse_sensor_sigma
+
+
+def parse_sensor_sigma(text: str, channels) -> dict[str, float]:
+    """``"q1=1e-3, gamma1=5e-5"`` -> {name: sigma}; every name one of ``channels``, every sigma
+    a finite number > 0 (else ValueError naming the entry)."""
+    out: dict[str, float] = {}
+    for item in (t.strip() for t in str(text).split(",")):
+        if not item:
+            continue
+        name, sep, val = (x.strip() for x in item.partition("="))
+        if not sep or not name:
+            raise ValueError(f"sensor_sigma entry {item!r}: expected name=sigma")
+        if name not in channels:
+            raise ValueError(f"sensor_sigma entry {item!r}: no channel {name!r}; the channels are "
+                             f"{', '.join(channels)}")
+        try:
+            v = float(val)
+        except ValueError:
+            raise ValueError(f"sensor_sigma entry {item!r}: {val!r} is not a number") from None
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"sensor_sigma entry {item!r}: sigma must be finite and > 0")
+        out[name] = v
+    return out
 
 
 def _rk4_poly(Ah: np.ndarray) -> np.ndarray:
@@ -116,6 +142,7 @@ class Observer:
         self.torque_names = [a.name for a in mech.actuators]
         #: noise std of every channel by name (the mechanism's, as the plant's)
         self.sigma = noise_sigma(mech, self.full)
+        self.sigma.update(parse_sensor_sigma(cfg.sensor_sigma, self.y_names + self.torque_names))
         sig_y = np.array([self.sigma[n] for n in self.y_names]) * cfg.sigma_scale_R
         self.R = np.diag(sig_y**2)
         if not (math.isfinite(cfg.torque_sigma_scale) and cfg.torque_sigma_scale >= 0):

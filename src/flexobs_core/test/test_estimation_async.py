@@ -339,3 +339,34 @@ def test_subset_update_numba_equals_numpy(base_obs):
         assert ra.nis == pytest.approx(rb.nis, rel=1e-6)
         dx_a, dx_b = a.ekf.x - nb.ekf.x, b.ekf.x - py.ekf.x
         np.testing.assert_allclose(dx_a, dx_b, rtol=1e-5, atol=1e-7 * np.max(np.abs(dx_b)))
+
+
+def test_predict_to_leaves_the_filter_as_it_was(run, base_obs):
+    """predict_to (a node publishing at a fixed rate): the estimate extrapolated with the held
+    torques; the filter state afterwards exactly as before, the next outputs as without it
+    (to the loop-closure solver tolerance: its warm start moved); None before initialisation
+    and beyond max_gap; a stamp before the last event gives that event's estimate."""
+    parts = sorted(stream(run, 20), key=lambda p: p[0])
+    a = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
+    b = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
+    assert a.predict_to(T0) is None
+    out_a, out_b = [], []
+    for n, (stamp, kind, v) in enumerate(parts[:900]):
+        out_a += a.add(kind, stamp, a.expected[kind], v)
+        out_b += b.add(kind, stamp, b.expected[kind], v)
+        if n > 30 and kind == "torques":
+            x, P = a.obs.ekf.x.copy(), a.obs.ekf.P.copy()
+            p = a.predict_to(stamp + 1_000_000)
+            assert p["reason"] == "predicted" and p["stamp_ns"] == stamp + 1_000_000
+            assert p["estimate"]["t"] == pytest.approx(a.obs.t + 1e-3, abs=1e-12)
+            np.testing.assert_array_equal(a.obs.ekf.x, x)
+            np.testing.assert_array_equal(a.obs.ekf.P, P)
+    last = parts[899][0]
+    same = a.predict_to(last - 10**6)
+    assert same["stamp_ns"] == last and same["estimate"]["t"] == a.obs.t
+    assert a.predict_to(last + 10**10) is None                  # 10 s > max_gap
+    ea, eb = out_a[-1]["estimate"], out_b[-1]["estimate"]
+    np.testing.assert_allclose(ea["q"], eb["q"], atol=1e-8)
+    np.testing.assert_allclose(ea["p"], eb["p"], rtol=1e-6, atol=1e-9)
+    sa, sb = a.status(), b.status()
+    assert sa["predictions"] == sb["predictions"] and sa["updates"] == sb["updates"]

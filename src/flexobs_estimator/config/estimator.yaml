@@ -94,6 +94,10 @@
     # [s] a part stamped more than this after the newest accepted stamp is rejected
     # (future_parts), not obeyed [range 0.001 .. 1e+09]
     future_tolerance: 10.0
+    # 'name=sigma, ...': noise std of these channels (angle sensors, curvatures, actuators by the
+    # mechanism's names) instead of the mechanism file's: your encoders', your strain DAQ's; empty
+    # = the file's
+    sensor_sigma: ""
     # fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose
     frame_id: "world"
     # keep-last depth of the best-effort measurement subscriptions (absorbs bursts of a late
@@ -111,6 +115,26 @@
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): wakeups preempt
     # other work at once (flexobs_ros.realtime) [range 0 .. 98]
     realtime_priority: 0
+    # [Hz] 0 = publish on every update (each message fused); > 0 = publish at this rate the
+    # estimate predicted to the node clock's time (use_sim_time respected), robot_localization's
+    # frequency + predict_to_current_time [range 0 .. 10000]
+    publish_rate: 0.0
+    # where angles and torques come from: 'flexobs' (the three flexobs topics), 'joint_states'
+    # (ros2_control's joint_state_broadcaster topic: positions = angles, efforts = torques if
+    # joint_states_effort; curvatures from /flexobs/curvatures), 'both'
+    measurement_inputs: "flexobs"
+    # the sensor_msgs/JointState topic of measurement_inputs 'joint_states'/'both' (all robot
+    # joints; others than the mapped ones ignored)
+    joint_states_topic: "/joint_states"
+    # 'robot_joint=sensor, ...': which joint's position is each angle sensor of the mechanism;
+    # empty = the same names
+    joint_states_angles: ""
+    # take the torques from the joint_states efforts (false: from the torque topic of
+    # torque_input)
+    joint_states_effort: true
+    # 'robot_joint=actuator, ...': which joint's effort is each actuator's torque; empty = the
+    # same names
+    joint_states_efforts: ""
 
 # Counters (flexobs_core.estimation.COUNTERS): the same names and values in every
 # /flexobs/estimator_status (EstimatorStatus fields), /diagnostics (keys) and

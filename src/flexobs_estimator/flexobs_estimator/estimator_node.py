@@ -15,7 +15,11 @@ Counters: flexobs_core.estimation.COUNTERS, the same names and values in Estimat
 /diagnostics.
 Inputs (best effort, keep last ``sensor_qos_depth``): /flexobs/joint_angles (JointState,
 position), /flexobs/curvatures (CurvatureArray), /flexobs/measured_torques (JointState, effort;
-or /flexobs/applied_torques with ``torque_input: applied``).
+or /flexobs/applied_torques with ``torque_input: applied``); with ``measurement_inputs:
+joint_states`` (or ``both``) ros2_control's ``joint_states_topic`` instead of (beside) the angle
+and torque topics (:mod:`.joint_states_input`).  Each message is fused at its own stamp, any
+rate, any subset (flexobs_core.estimation: asynchronous multirate fusion, issue #17).  Outputs
+per update, or with ``publish_rate`` > 0 at that rate, predicted to the node clock's time.
 """
 from __future__ import annotations
 
@@ -43,6 +47,7 @@ from flexobs_ros.realtime import go_realtime
 
 from .cdr import CdrError, StampedArrays
 from .cdr_out import OutputEncoder
+from .joint_states_input import JointStatesInput
 from .pump import SubscriptionPump
 
 _D = EstimatorConfig()
@@ -123,6 +128,9 @@ CORE_PARAMS = (
          0.0, 1e6),
     Spec("future_tolerance", float(_D.future_tolerance), "[s] a part stamped more than this after "
          "the newest accepted stamp is rejected (future_parts), not obeyed", 1e-3, 1e9),
+    Spec("sensor_sigma", _D.sensor_sigma, "'name=sigma, ...': noise std of these channels (angle "
+         "sensors, curvatures, actuators by the mechanism's names) instead of the mechanism file's: "
+         "your encoders', your strain DAQ's; empty = the file's"),
 )
 NODE_PARAMS = (
     Spec("frame_id", "world", "fixed (ground) frame of /flexobs/state tip_* and /flexobs/tip_pose"),
@@ -135,6 +143,22 @@ NODE_PARAMS = (
     Spec("read_only", False, "no ~/reset service: nobody can reset this estimator (a monitor)"),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
          "scheduler): wakeups preempt other work at once (flexobs_ros.realtime)", 0, 98),
+    Spec("publish_rate", 0.0, "[Hz] 0 = publish on every update (each message fused); > 0 = "
+         "publish at this rate the estimate predicted to the node clock's time (use_sim_time "
+         "respected), robot_localization's frequency + predict_to_current_time", 0.0, 10000.0),
+    Spec("measurement_inputs", "flexobs", "where angles and torques come from: 'flexobs' (the "
+         "three flexobs topics), 'joint_states' (ros2_control's joint_state_broadcaster topic: "
+         "positions = angles, efforts = torques if joint_states_effort; curvatures from "
+         "/flexobs/curvatures), 'both'", choices=("flexobs", "joint_states", "both")),
+    Spec("joint_states_topic", "/joint_states", "the sensor_msgs/JointState topic of "
+         "measurement_inputs 'joint_states'/'both' (all robot joints; others than the mapped ones "
+         "ignored)"),
+    Spec("joint_states_angles", "", "'robot_joint=sensor, ...': which joint's position is each "
+         "angle sensor of the mechanism; empty = the same names"),
+    Spec("joint_states_effort", True, "take the torques from the joint_states efforts (false: from "
+         "the torque topic of torque_input)"),
+    Spec("joint_states_efforts", "", "'robot_joint=actuator, ...': which joint's effort is each "
+         "actuator's torque; empty = the same names"),
 )
 PARAMS = CORE_PARAMS + NODE_PARAMS
 
@@ -173,6 +197,18 @@ class EstimatorNode(Node):
         self.pump = SubscriptionPump(self)
         self._sensor_qos = sensor_qos
         self._inputs_open = False
+        self._on_update = p["publish_rate"] <= 0     # publish per update, else on the rate timer
+        self._rate_timer = None
+        self.n_rate_skipped = 0                       # rate ticks with nothing to publish
+        self.joint_states = None
+        if p["measurement_inputs"] != "flexobs":
+            try:
+                self.joint_states = JointStatesInput(
+                    self.core.expected["angles"], self.core.expected["torques"], p["joint_states_angles"],
+                    p["joint_states_efforts"], p["joint_states_effort"])
+            except ValueError as e:
+                name = str(e).split(" ", 1)[0].rstrip(":")
+                raise ParameterError(name if name in p else "joint_states_angles", str(e)) from None
         self.reset_service = None if p["read_only"] else self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(p["diagnostics_period"], self._publish_diagnostics)
         self._lat_window: deque[float] = deque(maxlen=5000)   # since the last diagnostics
@@ -197,17 +233,42 @@ class EstimatorNode(Node):
             return
         self._inputs_open = True
         # taken raw and read by cdr.py (cheaper than building rclpy messages)
-        for kind, mtype, topic, parser, field in (
-                ("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0),
-                ("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0),
-                ("torques", JointState, TORQUE_TOPICS[self.p["torque_input"]], StampedArrays(3), 2)):
+        mode = self.p["measurement_inputs"]
+        streams = [("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0)]
+        if mode != "joint_states":
+            streams.append(("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0))
+        if mode != "joint_states" or not self.p["joint_states_effort"]:
+            streams.append(("torques", JointState, TORQUE_TOPICS[self.p["torque_input"]], StampedArrays(3), 2))
+        for kind, mtype, topic, parser, field in streams:
             self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
+                                          self._sensor_qos, raw=True)
+        if self.joint_states is not None:
+            self.pump.create_subscription(JointState, self.p["joint_states_topic"],
+                                          self._joint_states_callback(StampedArrays(3)),
                                           self._sensor_qos, raw=True)
 
     def start(self) -> None:
-        """Open the inputs and start taking measurements (the pump thread)."""
+        """Open the inputs and start taking measurements (the pump thread); with a
+        ``publish_rate``, the timer that publishes the predicted estimate."""
         self.open_inputs()
+        if self.p["publish_rate"] > 0 and self._rate_timer is None:
+            self._rate_timer = self.create_timer(1.0 / self.p["publish_rate"], self._publish_predicted)
         self.pump.start()
+
+    def _publish_predicted(self) -> None:
+        """publish_rate: the estimate predicted to now (node clock), if there is one."""
+        now = self.get_clock().now().nanoseconds
+        with self.lock:
+            out = self.core.predict_to(now)
+            if out is None:
+                self.n_rate_skipped += 1
+                return
+            try:
+                self._publish(out)
+            except Exception as e:  # noqa: BLE001 - e.g. publishing while shutting down
+                if self.context.ok():
+                    self.get_logger().error(f"output failed: {type(e).__name__}: {e}",
+                                            throttle_duration_sec=1.0)
 
     def stop(self) -> None:
         self.pump.stop()
@@ -222,6 +283,17 @@ class EstimatorNode(Node):
             self._on(kind, stamp, names, arrays[field])
         return cb
 
+    def _joint_states_callback(self, parser):
+        def cb(data: bytes) -> None:
+            try:
+                stamp, names, (pos, _vel, eff) = parser.parse(data)
+            except CdrError as exc:
+                self._undecodable("angles", exc)
+                return
+            for kind, nm, values in self.joint_states.parts(names, pos, eff):
+                self._on(kind, stamp, nm, values)
+        return cb
+
     def _undecodable(self, kind: str, exc: CdrError) -> None:
         """A part whose bytes do not parse: counted (``undecodable_parts``) and skipped."""
         with self.lock:
@@ -231,10 +303,11 @@ class EstimatorNode(Node):
         with self.lock:
             try:
                 outs = self.core.add(kind, stamp_ns, names, values)
-                for out in outs:
-                    self._publish(out)
-                if outs and self.p["predict_ahead"]:
-                    self.core.predict_ahead()
+                if self._on_update:
+                    for out in outs:
+                        self._publish(out)
+                    if outs and self.p["predict_ahead"]:
+                        self.core.predict_ahead()
             except Exception as e:  # noqa: BLE001 - e.g. publishing while shutting down
                 if self.context.ok():
                     self.get_logger().error(f"output failed: {type(e).__name__}: {e}",
@@ -316,6 +389,8 @@ class EstimatorNode(Node):
                   "diverged": str(s["diverged"]).lower(),
                   "filter_type": s["filter_type"],
                   "silent_streams": ",".join(s["silent_streams"]),
+                  "joint_states_missing": str(self.joint_states.missing_joints if self.joint_states else 0),
+                  "rate_ticks_skipped": str(self.n_rate_skipped),
                   "torques_stale": str(s["torques_stale"]).lower()}
         for k in (*COUNTERS, "pending"):   # every counter, the names of EstimatorStatus
             values[k] = str(s[k])

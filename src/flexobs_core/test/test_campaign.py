@@ -210,3 +210,18 @@ def test_scale_one_is_the_plain_study(tmp_path):
     assert a["seed"] == b["seed"] == 3
     for q, v in b["eq21"].items():
         assert np.isclose(a["eq21"][q]["mu"], v["mu"], rtol=1e-12, atol=0), q
+
+
+def test_workers_with_other_code_are_refused():
+    """An existing cluster whose workers run another flexobs_core (or numpy) is refused in one
+    line: their numbers would not be this checkout's."""
+    from flexobs_core.campaigns import worker_probe
+    from flexobs_core.campaigns.engines import DaskEngine
+    mine = worker_probe()
+    eng = DaskEngine("tcp://10.0.0.5:8786")
+    eng.client = SimpleNamespace(run=lambda fn: {"tcp://a:1": fn(), "tcp://b:2": {**mine, "flexobs_core": "0" * 16}})
+    with pytest.raises(EngineError, match=r"1 of 2 workers of tcp://10.0.0.5:8786 differ from this client "
+                                          r"\(e.g. tcp://b:2"):
+        eng._check_workers()
+    eng.client = SimpleNamespace(run=lambda fn: {"tcp://a:1": fn()})
+    eng._check_workers()   # the same code: accepted

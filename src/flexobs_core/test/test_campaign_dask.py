@@ -159,3 +159,13 @@ def test_bad_scheduler_address_is_one_line_exit_2(addr, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("flexobs sensitivity: error: cannot use the Dask scheduler at "), \
         r.stderr
     assert not list((tmp_path / "o" / "runs").glob("*.json"))
+
+
+def test_a_raising_run_is_a_failed_run_not_a_failed_campaign(cluster):
+    from flexobs_core.sensitivity import run_one
+    bad = ("broken.yaml", "0123456789abcdef", {"name": "broken"})   # a mechanism without links
+    good = (1.0, 0, 0, None, 0.5, 0.1)
+    got = {o.key: o for o in cluster.run(run_one, [("bad", (1.0, 0, 0, bad, 0.5, 0.1)), ("good", good)])}
+    assert got["bad"].result is None and got["bad"].error.startswith("MechanismError: broken.yaml"), got["bad"]
+    assert got["bad"].attempts == 1                      # not retried: it would fail the same way
+    assert got["good"].error is None and not got["good"].result["diverged"]

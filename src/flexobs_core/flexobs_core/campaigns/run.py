@@ -172,10 +172,12 @@ def plot_parameter(spec, rows: list[dict], param: str, path: Path, max_lines: in
     shown = list(groups.items())[:max_lines]
     joint = sorted({k for r in rows for k in r["mu"] if k.startswith("q") and not k.endswith("_dot")})
     panels = (("tip_x", "m", "tip elastic displacement x"), ("tip_y", "m", "tip elastic displacement y"),
-              ("joints", "rad", "joint angles (mean over " + ", ".join(joint) + ")"), ("nis", "", "mean NIS"))
+              ("joints", "rad", "joint angles (mean over " + ", ".join(joint) + ")"),
+              ("nis", "", "mean NIS / measurement dim (consistent filter: 1)"))
     fig, axs = plt.subplots(2, 2, figsize=(10, 6.5))
     span = max(xs_all) / min(xs_all) if numeric and min(xs_all) > 0 else 1.0
     width = (0.01 * (math.log10(span) if span >= 20 else (max(xs_all) - min(xs_all)))) if numeric else 0.04
+    fmt = "o-" if numeric else "o"   # categories (files, choices): no line between them
     for gi, (gkey, members) in enumerate(shown):
         members.sort(key=lambda pr: xs_all.index(pr[0][param]))
         lab = ", ".join(f"{k}={_label(json.loads(g))}" for k, g in zip(others, gkey, strict=True)) or None
@@ -184,11 +186,11 @@ def plot_parameter(spec, rows: list[dict], param: str, path: Path, max_lines: in
         x = x * 10 ** off if numeric and span >= 20 else x + off
         for ax, (q, unit, title) in zip(axs.ravel(), panels, strict=True):
             if q == "nis":
-                y = [r["nis_mean"] if r["nis_mean"] is not None else np.nan for _, r in members]
-                ax.plot(x, y, "o-", ms=4, label=lab)
-                dim = next((r["measurement_dim"] for _, r in members if r["measurement_dim"]), None)
-                if dim and gi == 0:
-                    ax.axhline(dim, color="0.6", ls=":", lw=1, label=f"measurement dim {dim}")
+                y = [r["nis_mean"] / r["measurement_dim"] if r["nis_mean"] is not None and r["measurement_dim"]
+                     else np.nan for _, r in members]
+                ax.plot(x, y, fmt, ms=4, label=lab)
+                if gi == 0:
+                    ax.axhline(1.0, color="0.6", ls=":", lw=1)
                 ax.set(title=title)
             else:
                 ks = joint if q == "joints" else [q]
@@ -196,7 +198,7 @@ def plot_parameter(spec, rows: list[dict], param: str, path: Path, max_lines: in
                       and ks else np.nan for _, r in members]
                 sg = [np.mean([r["sigma"][k] for k in ks]) if all(r["sigma"].get(k) is not None for k in ks)
                       and ks else np.nan for _, r in members]
-                ax.errorbar(x, mu, yerr=sg, fmt="o-", ms=4, capsize=3, label=lab)
+                ax.errorbar(x, mu, yerr=sg, fmt=fmt, ms=4, capsize=3, label=lab)
                 ax.set(title=title, ylabel=f"|error| [{unit}]")
             if numeric and span >= 20:
                 ax.set_xscale("log")

@@ -326,12 +326,14 @@ FUSION_COUNTERS: dict[str, str] = {
     "pending_overflow": "waiting stamps released early because max_pending were waiting",
     "stream_silences": "times a stream fell silent (no part for sensor_timeout)",
     "torque_stale_predictions": "predictions on torques older than torque_timeout (torque_stale_sigma)",
+    "clock_rejected_parts": "parts stamped farther than the caller's clock tolerance from its clock "
+                            "(the node's clock_tolerance; skipped)",
 }
 COUNTERS.update(FUSION_COUNTERS)
 _STREAM_COUNTERS = ("parts_received", "parts_accepted", "samples_complete", "samples_estimated",
                     "incomplete_dropped", "events_fused", "partial_updates", "torque_events",
                     "refiltered_parts", "refiltered_events", "future_parts", "pending_overflow",
-                    "stream_silences", "torque_stale_predictions", "late_parts", "duplicate_parts", "nonfinite_parts",
+                    "stream_silences", "torque_stale_predictions", "clock_rejected_parts", "late_parts", "duplicate_parts", "nonfinite_parts",
                     "bad_size_parts", "bad_name_parts", "bad_kind_parts", "undecodable_parts",
                     "rejected_implausible", "rejected_torque", "initializations", "stale_resets",
                     "divergences", "step_errors", "time_jump_resets", "rejection_resets",
@@ -482,6 +484,12 @@ class EstimatorCore:
             c["nonfinite_parts"] += 1
             return []
         return self._accept(kind, stamp, vals)
+
+    def reject_clock(self, kind: str) -> None:
+        """Count a part the caller refused for its stamp (too far from its clock):
+        ``clock_rejected_parts``."""
+        self.counters["parts_received"] += 1
+        self.counters["clock_rejected_parts"] += 1
 
     def reject(self, kind: str) -> None:
         """Count a part that could not even be decoded (e.g. corrupt bytes): ``undecodable_parts``."""

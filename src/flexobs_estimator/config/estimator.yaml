@@ -115,6 +115,10 @@
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): wakeups preempt
     # other work at once (flexobs_ros.realtime) [range 0 .. 98]
     realtime_priority: 0
+    # [s] a measurement stamped farther than this from the node's clock (use_sim_time respected)
+    # is rejected (clock_rejected_parts), not obeyed; 0 = off (a bag played without use_sim_time
+    # carries its old stamps) [range 0 .. 1e+09]
+    clock_tolerance: 0.0
     # [Hz] 0 = publish on every update (each message fused); > 0 = publish at this rate the
     # estimate predicted to the node clock's time (use_sim_time respected), robot_localization's
     # frequency + predict_to_current_time [range 0 .. 10000]
@@ -184,3 +188,4 @@
 #   pending_overflow     waiting stamps released early because max_pending were waiting
 #   stream_silences      times a stream fell silent (no part for sensor_timeout)
 #   torque_stale_predictions  predictions on torques older than torque_timeout
+#   clock_rejected_parts parts stamped farther than clock_tolerance from the node clock

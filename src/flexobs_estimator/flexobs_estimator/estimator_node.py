@@ -143,6 +143,9 @@ NODE_PARAMS = (
     Spec("read_only", False, "no ~/reset service: nobody can reset this estimator (a monitor)"),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
          "scheduler): wakeups preempt other work at once (flexobs_ros.realtime)", 0, 98),
+    Spec("clock_tolerance", 0.0, "[s] a measurement stamped farther than this from the node's "
+         "clock (use_sim_time respected) is rejected (clock_rejected_parts), not obeyed; 0 = off "
+         "(a bag played without use_sim_time carries its old stamps)", 0.0, 1e9),
     Spec("publish_rate", 0.0, "[Hz] 0 = publish on every update (each message fused); > 0 = "
          "publish at this rate the estimate predicted to the node clock's time (use_sim_time "
          "respected), robot_localization's frequency + predict_to_current_time", 0.0, 10000.0),
@@ -198,6 +201,7 @@ class EstimatorNode(Node):
         self._sensor_qos = sensor_qos
         self._inputs_open = False
         self._on_update = p["publish_rate"] <= 0     # publish per update, else on the rate timer
+        self._clock_tol_ns = int(round(p["clock_tolerance"] * 1e9))
         self._rate_timer = None
         self.n_rate_skipped = 0                       # rate ticks with nothing to publish
         self.joint_states = None
@@ -300,6 +304,13 @@ class EstimatorNode(Node):
             self.core.reject(kind)
 
     def _on(self, kind, stamp_ns: int, names, values) -> None:
+        if self._clock_tol_ns and abs(stamp_ns - self.get_clock().now().nanoseconds) > self._clock_tol_ns:
+            with self.lock:
+                self.core.reject_clock(kind)
+            self.get_logger().warning(f"{kind} stamped {stamp_ns * 1e-9:.3f} s: more than clock_tolerance "
+                                      f"{self.p['clock_tolerance']:g} s from the node clock: rejected",
+                                      throttle_duration_sec=5.0)
+            return
         with self.lock:
             try:
                 outs = self.core.add(kind, stamp_ns, names, values)
@@ -357,7 +368,7 @@ class EstimatorNode(Node):
                  "bad_size_parts", "bad_name_parts", "undecodable_parts", "divergences", "step_errors",
                  "stale_resets", "rejected_implausible", "rejected_torque", "rejected_gated",
                  "rejection_resets", "future_parts", "pending_overflow", "stream_silences",
-                 "time_jump_resets")
+                 "time_jump_resets", "clock_rejected_parts")
         new = {k: s[k] - self._last_counts.get(k, 0) for k in watch}
         self._last_counts = {k: s[k] for k in watch}
         d = DiagnosticStatus(name=f"{self.get_name()}: filter", hardware_id=self.info["filter_type"])

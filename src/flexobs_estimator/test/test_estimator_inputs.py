@@ -183,3 +183,23 @@ def test_publish_rate_predicts_to_the_node_clock(ctx):
         assert len(got) <= span / 0.02 + 2
     finally:
         rig.close()
+
+
+def test_stamps_far_from_the_node_clock_are_rejected_not_obeyed(ctx):
+    """clock_tolerance 10 s: a sample stamped a day ahead of the node clock is counted and
+    skipped; samples at the clock's time are fused."""
+    rig = Rig(ctx, clock_tolerance=10.0)
+    try:
+        rig.wait(lambda: rig.pa.get_subscription_count() and rig.pc.get_subscription_count()
+                 and rig.pt.get_subscription_count(), "subscriptions")
+        now = rig.node.get_clock().now().nanoseconds
+        for k, s in enumerate([now, now + DT, now + 86_400 * 10**9, now + 2 * DT]):
+            rig.pa.publish(_stamp(JointState(name=["q1", "q2", "q3"], position=Q_STAR), s))
+            rig.pc.publish(_stamp(CurvatureArray(names=["gamma1", "gamma2", "gamma4"], curvature=[0.0] * 3), s))
+            rig.pt.publish(_stamp(JointState(name=["T1", "T2", "T3"], effort=[0.0] * 3), s))
+            rig.spin(0.01 * (k + 1))
+        rig.wait(lambda: len(rig.states) >= 3, "3 estimates")
+        st = rig.node.core.status()
+        assert st["clock_rejected_parts"] == 3 and st["future_parts"] == 0 and st["initializations"] == 1, st
+    finally:
+        rig.close()

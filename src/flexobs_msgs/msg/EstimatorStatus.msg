@@ -56,6 +56,7 @@ uint64 future_parts              # parts stamped more than future_tolerance ahea
 uint64 pending_overflow          # waiting stamps released early (max_pending were waiting)
 uint64 stream_silences           # times a stream fell silent (no part for sensor_timeout)
 uint64 torque_stale_predictions  # predictions on torques older than torque_timeout
+uint64 clock_rejected_parts      # parts stamped farther than clock_tolerance from the node clock
 
 float64 step_time_ms   # [ms] wall-clock time of the last predict+update step
 float64 latency_ms     # [ms] filter output time minus measurement stamp (wall clock)

@@ -465,6 +465,7 @@ class PlantNode(Node):
                 s = dict(s, torques=meas, applied_torques=applied)
             self._account(s)
             self._publish(s, start_ros + k * period)
+            self._count_aligned()
             if not self.external:
                 stdin.write(self._credit)
             self.n_published += 1
@@ -536,6 +537,7 @@ class PlantNode(Node):
             meas, applied = self._read_torques()
             self._account(s)
             self._publish(dict(s, torques=meas, applied_torques=applied), stamp)
+            self._count_aligned()
             self.n_published += 1
             if k == n_stop:
                 self.get_logger().info(f"duration {self.p['duration']:g} s reached")
@@ -547,6 +549,11 @@ class PlantNode(Node):
                         self.commands_missed += 1     # hold the last command
             k += 1
 
+    def _count_aligned(self) -> None:
+        """One message of every stream (an aligned sample) published."""
+        for k in self.stream_published:
+            self.stream_published[k] += 1
+
     def _publish(self, s, stamp_ns: int) -> None:
         # written straight as CDR bytes (cdr_plant.py: templates patched per sample), the same
         # bytes as rosbags' serialize_cdr of the messages built field by field
@@ -555,8 +562,6 @@ class PlantNode(Node):
         self.pub_curv.publish(enc.curvatures(s, stamp_ns))
         self.pub_torque.publish(enc.measured_torques(s, stamp_ns))
         self.pub_applied.publish(enc.applied_torques(s, stamp_ns))
-        for k in self.stream_published:
-            self.stream_published[k] += 1
         if not self.p["publish_truth"]:
             return
         self.pub_truth.publish(enc.truth(s, stamp_ns))

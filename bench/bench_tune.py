@@ -131,6 +131,28 @@ def run_case(name, budget, passes, seed):
                               "search": search.seconds, "sweep": t_sweep}}
 
 
+def holdout_case(name, res, seeds):
+    """The tuned set and the sweep's best sets (chosen on this case's recording) on fresh
+    recordings of the same case (other noise seeds): which of them generalises."""
+    noise, payload = CASES[name]
+    sets = {"start": SHIPPED, "tuned": res["tuned"],
+            **{k: res["sweep"][k]["values"] for k in ("best_tip", "best_joint", "best_combined")}}
+    out = {k: {"tip_elastic_rms": [], "joint_rms": [], "nis_over_m": []} for k in sets}
+    for sd in seeds:
+        rec = T.simulate_recording(noise_scale=noise, payload_factor=payload, seed=sd)
+        tuner = T.Tuner(rec.parts, {}, burn_in=BURN_IN)
+        for k, v in sets.items():
+            ev = tuner.evaluate(v, keep=True)
+            e = T.truth_errors(ev, rec, skip=BURN_IN)
+            out[k]["tip_elastic_rms"].append(e["tip_elastic_rms"])
+            out[k]["joint_rms"].append(e["joint_rms"])
+            out[k]["nis_over_m"].append(ev.nis_mean / ev.meas_dim)
+    for d in out.values():
+        for key in list(d):
+            d[key + "_mean"] = float(np.mean(d[key]))
+    return name, {"seeds": list(seeds), "sets": out}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
@@ -139,7 +161,22 @@ def main():
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "tune.json")
+    ap.add_argument("--holdout", type=int, default=0, metavar="N",
+                    help="only add to --out's results: the tuned and the sweep's best sets on N "
+                         "fresh recordings of each case (seeds seed+100...)")
     a = ap.parse_args()
+    if a.holdout:
+        doc = json.loads(a.out.read_text())
+        cases = doc["cases"]
+        seeds = [doc.get("seed", a.seed) + 100 + i for i in range(a.holdout)]
+        with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+            for name, res in pool.map(holdout_case, list(cases), list(cases.values()),
+                                      [seeds] * len(cases)):
+                cases[name]["holdout"] = res
+                print(name, " ".join(f"{k}: tip {v['tip_elastic_rms_mean']:.3e} joint {v['joint_rms_mean']:.3e}"
+                                     for k, v in res["sets"].items()), flush=True)
+        a.out.write_text(json.dumps(doc, indent=2, default=float))
+        return
     names = [c for c in a.cases.split(",") if c]
     bad = [c for c in names if c not in CASES]
     if bad:
@@ -158,7 +195,7 @@ def main():
                   f"{res['sweep']['best_joint']['errors']['joint_rms']:.3e}, x{acc['joint_ratio_to_sweep_best']:.3f}), "
                   f"NIS/m {acc['nis_over_m']:.3f}; search {res['search']['evaluations']} evals "
                   f"{res['seconds']['search']:.0f} s, sweep {res['sweep']['evaluations']} evals", flush=True)
-    doc = {"what": __doc__.split("\n\n")[0], "budget": a.budget, "passes": a.passes,
+    doc = {"what": __doc__.split("\n\n")[0], "budget": a.budget, "passes": a.passes, "seed": a.seed,
            "wall_s": time.perf_counter() - t0, "cases": out}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(doc, indent=2, default=float))

@@ -442,20 +442,22 @@ def plot_report(search: Search, out_dir: str | Path, max_lag: int = 50) -> list[
     fin = np.isfinite(J)
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     k = np.arange(1, len(J) + 1)
-    ax.plot(k[fin], J[fin], "o", ms=3, color="0.5", label="evaluation")
+    jb = float(np.min(J[fin])) if fin.any() else 0.0
+    floor = 1e-6          # J - J_best on a log axis: every decade of the search visible
+    ax.semilogy(k[fin], np.maximum(J[fin] - jb, floor), "o", ms=3, color="0.5", label="evaluation")
     best = np.minimum.accumulate(np.where(fin, J, np.inf))
-    ax.plot(k, best, "r-", label="best so far")
+    ok = np.isfinite(best)
+    ax.semilogy(k[ok], np.maximum(best[ok] - jb, floor), "r-", label="best so far")
     if (~fin).any():
-        lo = np.min(J[fin]) if fin.any() else 0.0
-        ax.plot(k[~fin], np.full((~fin).sum(), lo), "kx", label="infeasible")
+        top = max(np.max(J[fin] - jb), 1.0) if fin.any() else 1.0
+        ax.semilogy(k[~fin], np.full((~fin).sum(), top), "kx", label="infeasible (J = inf)")
+    n = max(1, search.best.n_updates)
+    ax.axhline(1.0 / n, color="tab:blue", lw=0.8, ls="--", label="1/N (half a log-likelihood unit)")
     ax.set_xlabel("evaluation")
-    ax.set_ylabel("J = mean(log det S + NIS)")
-    span = J[fin]
-    if span.size > 2:   # the first evaluations can be far off: show the last decades of the range
-        top = np.quantile(span, 0.8)
-        ax.set_ylim(span.min() - 0.05 * (top - span.min() + 1e-9), top)
-    ax.set_title(f"criterion over the search ({len(J)} evaluations, {search.seconds:.0f} s)")
-    ax.legend()
+    ax.set_ylabel("J - J_best")
+    ax.set_title(f"criterion: J {search.start.criterion:.4f} -> {jb:.4f} "
+                 f"({len(J)} evaluations, {search.seconds:.0f} s)", fontsize=10)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     files.append(out / "tune_criterion.png")
     fig.savefig(files[-1], dpi=110)

@@ -236,6 +236,34 @@ def _geo_force(geo, N, ud, out, scale_k, kd):
 
 
 @njit_internal
+def _spd_solve_sparse(A, b):
+    """b <- A^{-1} b for a symmetric positive definite A (overwritten): Gaussian elimination
+    without pivoting (stable for SPD) that skips zero multipliers, so a banded/sparse A (the
+    elastic stiffness P_l^T K P_l: link-banded, a few joint couplings) costs ~its fill-in, not
+    n^3/3.  Returns False on a non-positive pivot."""
+    n = A.shape[0]
+    for k in range(n):
+        d = A[k, k]
+        if not d > 0.0:
+            return False
+        inv = 1.0 / d
+        for i in range(k + 1, n):
+            f = A[i, k]
+            if f == 0.0:
+                continue
+            f *= inv
+            for j in range(k + 1, n):
+                A[i, j] -= f * A[k, j]
+            b[i] -= f * b[k]
+    for k in range(n - 1, -1, -1):
+        s = b[k]
+        for j in range(k + 1, n):
+            s -= A[k, j] * b[j]
+        b[k] = s / A[k, k]
+    return True
+
+
+@njit_internal
 def _axial_forces(geo, sdq, plv, pl_ptr, pl_row, tri, indptr, indices, mdat, kdat, nq, n):
     """N_e of eq. G3: the elements' axial forces in the quasi-static response of the clamped
     ERLS structure to the rigid motion's velocity loading, P_l^T K P_l u_s = -P_l^T M (S_dot
@@ -258,10 +286,8 @@ def _axial_forces(geo, sdq, plv, pl_ptr, pl_row, tri, indptr, indices, mdat, kda
     Kf = np.zeros((n, n))
     _triplets(tri, plv, kdat, Kf)
     Kuu = Kf[nq:, nq:].copy()
-    piv = np.empty(nu, np.int64)
-    if lu_factor(Kuu, piv) != 0:
+    if not _spd_solve_sparse(Kuu, rhs):
         return N
-    lu_solve_vec(Kuu, piv, rhs)
     ub = _pl_vec(pl_ptr, pl_row, plv, rhs, R)
     for e in range(ne):
         N[e] = ge_eal[e] * (ub[3 * ge_nodes[e, 1]] - ub[3 * ge_nodes[e, 0]])

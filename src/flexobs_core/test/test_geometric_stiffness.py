@@ -303,3 +303,23 @@ def test_rate_check():
     six = FullModel()
     rc6 = rate_check(six, ReferenceMotion(six))
     assert rc6["rate_ratio"] < 0.05 and rc6["warning"] is None
+
+
+def test_six_bar_barely_changes():
+    """The paper's six-bar (issue #21 acceptance: its numbers change by < 0.5 %): modes at q*
+    identical (K_G = 0 at rest), axial forces along the semicircle <= the issue's 2.4 N bound
+    (measured 1.07 N), the open-loop truth's tip elastic displacement (3 s semicircle) within
+    0.5 % of its peak (measured 1.3e-4 of the 0.19 mm peak; (w/w1)^2 = 7e-4)."""
+    from flexobs_core.simulate import simulate_open_loop
+    from flexobs_core.trajectory import ReferenceMotion
+    on, off = FullModel(), FullModel(geometric_stiffness=False)
+    for clamped in (False, True):
+        np.testing.assert_array_equal(on.modes(clamped=clamped)[0], off.modes(clamped=clamped)[0])
+    ref = ReferenceMotion(on)
+    N = max(np.abs(on.axial_forces(ref.q(t), ref.qd(t))).max() for t in np.linspace(0, ref.duration, 31))
+    assert 0.1 < N < 2.4
+    a = simulate_open_loop(on, ref).tip_elastic
+    b = simulate_open_loop(off, ref).tip_elastic
+    peak = np.abs(b).max()
+    assert np.abs(a - b).max() < 5e-3 * peak
+    assert np.abs(a - b).max() > 0.0          # it is in the truth

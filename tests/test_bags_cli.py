@@ -170,7 +170,8 @@ def test_corrupt_message_midway_is_loud(tmp_path):
     line = _one_line(err, "flexobs reestimate: warning: damaged input:")
     assert "undecodable_parts 1" in line and "incomplete_dropped 1" in line, line
     summary = json.loads(out)
-    assert summary["samples_estimated"] == 59
+    # since #17 the damaged sample is fused with the parts it has (angles, torques): 60
+    assert summary["samples_estimated"] == 60
     assert summary["damage"]["undecodable_parts"] == 1
     assert summary["damage"]["incomplete_dropped"] == 1
     assert sum(summary["damage"].values()) == 2       # nothing else counted as damage

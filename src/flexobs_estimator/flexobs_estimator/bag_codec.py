@@ -99,6 +99,17 @@ class OfflineEstimator:
     def wants_raw(self, topic: str) -> bool:
         return self.callbacks[topic][1]
 
+    def flush(self) -> list[tuple[str, bytes]]:
+        """Fuse what still waits in the core (the end of a bag: parts whose group can never
+        complete) and return what the node published for it."""
+        node = self.node
+        with node.lock:
+            for out in node.core.flush():
+                node._publish(out)
+        out = list(self.sink)
+        self.sink.clear()
+        return out
+
     def feed(self, topic: str, msg) -> list[tuple[str, bytes]]:
         """Hand one input message (rclpy message, or CDR bytes for a raw subscription) to the
         node's callback for ``topic``; return what the node published (topic, CDR).

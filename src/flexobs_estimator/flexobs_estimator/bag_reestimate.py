@@ -297,6 +297,12 @@ def reestimate(bag: str | Path, out: str | Path, params: dict | None = None,
                     outs = est.feed(topic, msg)
                     if outs:
                         write_many(ts, outs)
+                # the end of the bag: what still waits for parts that will never come is fused
+                # now (a live node would fuse it on the next message); logged at the last time
+                if n_in:
+                    outs = est.flush()
+                    if outs:
+                        write_many(ts, outs)
                 loop_s = time.perf_counter() - t_loop
                 loop_cpu_s = time.thread_time() - cpu_loop
                 status = est.status()

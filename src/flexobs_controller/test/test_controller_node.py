@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexobs_controller.controller_node import ControllerNode, _specs
 from flexobs_msgs.msg import FlexState
 from flexobs_ros.params import ParameterError
+from flexobs_ros.testing import overrides, rclpy_context
 
 DOMAIN = 100 + os.getpid() % 50
 Q0 = None
@@ -30,17 +30,15 @@ Q0 = None
 
 @pytest.fixture
 def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=DOMAIN)
-    yield c
-    rclpy.try_shutdown(context=c)
+    with rclpy_context(DOMAIN) as c:
+        yield c
 
 
 def make(ctx, **params):
     params.setdefault("target", "rigid")   # the nominal target simulates the model (slow)
     params.setdefault("modal_gain", 0.0)   # modal damping and the rigid-mode PD need the reduced
     params.setdefault("rigid_filter", False)   # state in the messages (and the reduced model)
-    return ControllerNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    return ControllerNode(context=ctx, parameter_overrides=overrides(params))
 
 
 class Rig:
@@ -159,8 +157,18 @@ def test_late_estimates_hold_the_command_until_the_stale_timeout(ctx):
         rig.wait_matched()
         rig.spin_for(0.3, publish_every=0.002)          # fresh: commanding
         assert rig.cmds and all(math.isfinite(x) for _, d in rig.cmds for x in d)
-        n0, t_last_fresh = len(rig.cmds), time.monotonic()
-        while time.monotonic() - t_last_fresh < 0.15:   # late estimates, within stale_timeout
+        t_last_fresh = time.monotonic()
+        # the answers to the fresh estimates still in flight arrive first (a loaded machine
+        # delayed 33 of them by ~70 ms): until none came for 30 ms, at most 0.2 s (the late
+        # phase below then ends 0.35 s after the last fresh estimate, inside stale_timeout)
+        n, t_quiet = len(rig.cmds), time.monotonic()
+        while time.monotonic() - t_last_fresh < 0.2 and time.monotonic() - t_quiet < 0.03:
+            rig.spin_for(0.005)
+            if len(rig.cmds) != n:
+                n, t_quiet = len(rig.cmds), time.monotonic()
+        n0 = len(rig.cmds)
+        t_late = time.monotonic()
+        while time.monotonic() - t_late < 0.15:          # late estimates, within stale_timeout
             rig.publish_estimate(age_s=0.2)
             rig.spin_for(0.002)
         held = rig.cmds[n0:]

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
@@ -19,6 +18,7 @@ from flexobs_estimator.estimator_node import EstimatorNode
 from flexobs_estimator.joint_states_input import JointStatesInput, parse_name_map
 from flexobs_msgs.msg import CurvatureArray, FlexState
 from flexobs_ros.params import ParameterError
+from flexobs_ros.testing import overrides, rclpy_context
 
 DOMAIN = 150 + os.getpid() % 20
 Q_STAR = [1.08, 2.64, 4.71]
@@ -58,14 +58,12 @@ def test_sensor_sigma_text():
 
 @pytest.fixture
 def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=DOMAIN)
-    yield c
-    rclpy.try_shutdown(context=c)
+    with rclpy_context(DOMAIN) as c:
+        yield c
 
 
 def make(ctx, **params):
-    return EstimatorNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    return EstimatorNode(context=ctx, parameter_overrides=overrides(params))
 
 
 def test_sensor_sigma_reaches_R_and_a_bad_one_is_named(ctx):

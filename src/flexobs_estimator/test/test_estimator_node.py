@@ -17,7 +17,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -26,6 +25,7 @@ from flexobs_core.estimation import COUNTERS
 from flexobs_estimator.estimator_node import PARAMS, EstimatorNode
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError
+from flexobs_ros.testing import overrides, rclpy_context
 
 DOMAIN = 100 + os.getpid() % 50
 WAIT_S = 60.0
@@ -36,15 +36,13 @@ DT = 2_000_000
 
 @pytest.fixture
 def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=DOMAIN)
-    yield c
-    rclpy.try_shutdown(context=c)
+    with rclpy_context(DOMAIN) as c:
+        yield c
 
 
 def make(ctx, **params):
     return EstimatorNode(context=ctx,
-                         parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+                         parameter_overrides=overrides(params))
 
 
 @pytest.mark.parametrize("name, value", [

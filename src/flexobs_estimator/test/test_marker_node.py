@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
 from flexobs_estimator.marker_node import MARKER_TOPIC, PARAMS, MarkerNode
 from flexobs_msgs.msg import FlexState
 from flexobs_ros.params import ParameterError
+from flexobs_ros.testing import overrides, rclpy_context
 
 DOMAIN = 150 + os.getpid() % 50
 WAIT_S = 60.0
@@ -29,14 +29,12 @@ SCALE = 150.0
 
 @pytest.fixture
 def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=DOMAIN)
-    yield c
-    rclpy.try_shutdown(context=c)
+    with rclpy_context(DOMAIN) as c:
+        yield c
 
 
 def make(ctx, **params):
-    return MarkerNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    return MarkerNode(context=ctx, parameter_overrides=overrides(params))
 
 
 @pytest.fixture(scope="module")

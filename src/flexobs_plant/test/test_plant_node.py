@@ -17,7 +17,6 @@ import pytest
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -25,6 +24,7 @@ from std_msgs.msg import Float64MultiArray
 from flexobs_msgs.msg import CurvatureArray, FlexState
 from flexobs_plant.plant_node import PARAMS, PlantNode
 from flexobs_ros.params import ParameterError
+from flexobs_ros.testing import overrides, rclpy_context
 
 DOMAIN = 150 + os.getpid() % 50
 WAIT_S = 90.0   # generous: spawning the simulation process takes seconds on a loaded machine
@@ -32,10 +32,8 @@ WAIT_S = 90.0   # generous: spawning the simulation process takes seconds on a l
 
 @pytest.fixture
 def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=DOMAIN)
-    yield c
-    rclpy.try_shutdown(context=c)
+    with rclpy_context(DOMAIN) as c:
+        yield c
 
 
 BE = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -50,7 +48,7 @@ def executor(ctx, *nodes) -> SingleThreadedExecutor:
 
 
 def make(ctx, **params):
-    return PlantNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    return PlantNode(context=ctx, parameter_overrides=overrides(params))
 
 
 @pytest.mark.parametrize("name, value", [
@@ -282,10 +280,8 @@ PROFILE_DOMAIN = 70 + os.getpid() % 10   # the range given to the sensor-profile
 
 @pytest.fixture
 def pctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=PROFILE_DOMAIN)
-    yield c
-    rclpy.try_shutdown(context=c)
+    with rclpy_context(PROFILE_DOMAIN) as c:
+        yield c
 
 
 def _run_collect(ctx, node, seconds_after=1.0):

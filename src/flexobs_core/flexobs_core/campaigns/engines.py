@@ -214,7 +214,8 @@ class DaskEngine:
         from distributed.client import FutureCancelledError
         from distributed.comm.core import CommClosedError
         from distributed.scheduler import KilledWorker
-        lost = (KilledWorker, CommClosedError, FutureCancelledError, OSError)
+        # a worker (or the connection to it) gone: run again; anything else the function raised
+        lost = (KilledWorker, CommClosedError, FutureCancelledError)
         args = dict(tasks)
         attempts = dict.fromkeys(args, 0)
 

@@ -150,10 +150,10 @@ class Tuner:
 
     def observer(self, values: dict):
         """A fresh observer on a copy of the nominal model with these PARAMS values."""
-        from .observer import Observer
         cfg = replace(self.cfg, q_model=float(values["q_model"]),
                       q_model_rigid=float(values["q_model_rigid"]), sigma_scale_R=1.0)
-        o = Observer(copy.deepcopy(self._model), cfg.observer_config())
+        o = _scored_observer_class()(copy.deepcopy(self._model), cfg.observer_config())
+        o._tune_sink = _Sink()
         # R0 was built with the configuration's sigma_scale_R; the scales here are absolute
         s0 = float(self.cfg.sigma_scale_R)
         s = np.r_[np.full(self.n_angles, values["sigma_scale_angles"]),
@@ -186,52 +186,61 @@ class Tuner:
         self.n_evals += 1
         if core is None:
             core = EstimatorCore(self.cfg, observer=self.observer(full))
-        terms, nis_used, rows_used = [], [], []
-        stamps, nis_all, white, qs, tips = [], [], [], [], []
+        # one record per stamp: an event re-fused after a late part (EstimatorCore's lag_window)
+        # is output again, and its last output is the one of the final fusion order
+        recs: dict[int, tuple] = {}
         t_init = None
         burn_ns = int(round(self.burn_in * 1e9))
-        n_out = missing = 0
+        n_out = 0
         infeasible = ""
         ny = core.obs.ny
-        for kind, stamp, names, vals in self.parts:
-            for out in core.add(kind, stamp, names, vals):
+        nan_row = np.full(ny, math.nan)
+        sink = getattr(core.obs, "_tune_sink", None)
+        for outs in _outputs(core, self.parts):
+            single = len(outs) == 1
+            for out in outs:
                 n_out += 1
+                stamp = int(out["stamp_ns"])
                 if out["initialized"]:
                     if t_init is not None:
                         infeasible = infeasible or f"re-initialised at t={out['t']:.3f} s ({out['reason']})"
-                    t_init = out["stamp_ns"]
+                    t_init = stamp
+                    recs = {k: v for k, v in recs.items() if k < stamp}
+                    continue
+                if t_init is None:
                     continue
                 nis = float(out["nis"])
-                after = out["stamp_ns"] - t_init >= burn_ns
-                w = None
+                term, m, w = None, 0, None
                 if out["accepted"] and math.isfinite(nis):
-                    # read after every add: a (re-)initialisation restores the observer, EKF included
-                    S = np.array(core.obs.ekf.S, float)
+                    # S of this update: recorded by the observer at its update (several outputs
+                    # of one add), else the EKF's last (read after every add: a re-initialisation
+                    # restores the observer, EKF included)
+                    S = sink.get(nis) if sink is not None else None
+                    if S is None and single:
+                        S = np.array(core.obs.ekf.S, float)
                     nu = out["innovation"]
                     nu = nu[np.isfinite(nu)]
                     try:
-                        L = np.linalg.cholesky(S)
+                        L = None if S is None else np.linalg.cholesky(S)
                     except np.linalg.LinAlgError:
                         L = None
-                    if L is not None and nu.shape[0] == S.shape[0]:
-                        if after:
-                            terms.append(2.0 * float(np.sum(np.log(np.diag(L)))) + nis)
-                            nis_used.append(nis)
-                            rows_used.append(S.shape[0])
+                    if L is not None and nu.shape[0] == L.shape[0]:
+                        term, m = 2.0 * float(np.sum(np.log(np.diag(L)))) + nis, L.shape[0]
                         if keep:
-                            w = np.full(ny, math.nan)
-                            w[:nu.shape[0]] = np.linalg.solve(L, nu)
-                    elif after:
-                        missing += 1
-                elif after:
-                    missing += 1
-                if keep:
-                    e = out["estimate"]
-                    stamps.append(out["stamp_ns"])
-                    nis_all.append(nis if out["accepted"] else math.nan)
-                    white.append(w if w is not None else np.full(ny, math.nan))
-                    qs.append(np.array(e["q"], float))
-                    tips.append(np.array(e["tip_elastic"], float))
+                            w = nan_row.copy()
+                            w[:m] = np.linalg.solve(L, nu)
+                e = out["estimate"] if keep else None
+                recs[stamp] = (stamp - t_init >= burn_ns, term, nis if out["accepted"] else math.nan, m, w,
+                               None if e is None else (np.array(e["q"], float),
+                                                       np.array(e["tip_elastic"], float)))
+            if sink is not None:
+                sink.clear()
+        order = sorted(recs)
+        used = [recs[k] for k in order if recs[k][0] and recs[k][1] is not None]
+        missing = sum(1 for k in order if recs[k][0] and recs[k][1] is None)
+        terms = [r[1] for r in used]
+        nis_used = [r[2] for r in used]
+        rows_used = [r[3] for r in used]
         c = core.counter_values()
         if c["divergences"] or c["step_errors"]:
             infeasible = infeasible or f"{c['divergences']} divergence(s), {c['step_errors']} step error(s)"
@@ -245,12 +254,51 @@ class Tuner:
                         float(np.mean(rows_used)) if n else math.nan, n, n_out, infeasible,
                         time.perf_counter() - t0)
         if keep:
-            ev.stamps = np.array(stamps, np.int64)
-            ev.nis = np.array(nis_all)
-            ev.white = np.array(white).reshape(-1, ny)
-            ev.q = np.array(qs)
-            ev.tip_elastic = np.array(tips)
+            ev.stamps = np.array(order, np.int64)
+            ev.nis = np.array([recs[k][2] for k in order])
+            ev.white = np.array([recs[k][4] if recs[k][4] is not None else nan_row
+                                 for k in order]).reshape(-1, ny)
+            ev.q = np.array([recs[k][5][0] for k in order])
+            ev.tip_elastic = np.array([recs[k][5][1] for k in order])
         return ev
+
+
+def _outputs(core: EstimatorCore, parts):
+    """The outputs of every ``add`` (a list per part), then those of ``flush`` (the parts still
+    waiting at the end, as the bag re-estimation does)."""
+    for kind, stamp, names, vals in parts:
+        yield core.add(kind, stamp, names, vals)
+    flush = getattr(core, "flush", None)
+    if flush is not None:
+        yield flush()
+
+
+class _Sink(dict):
+    """nis -> S of the updates since the last add; shared, not copied, by the observer's
+    snapshots (EstimatorCore restores a snapshot at every re-initialisation)."""
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+_SCORED = None
+
+
+def _scored_observer_class():
+    """Observer recording the innovation covariance S of every update into ``_tune_sink``
+    (keyed by its NIS, which the core's output carries): the outputs hold nu and NIS, not S."""
+    global _SCORED
+    if _SCORED is None:
+        from .observer import Observer
+
+        class ScoredObserver(Observer):
+            def update(self, y, rows=None):
+                r = super().update(y, rows)
+                if math.isfinite(getattr(r, "nis", math.nan)):
+                    self._tune_sink[float(r.nis)] = np.array(self.ekf.S, float)
+                return r
+        _SCORED = ScoredObserver
+    return _SCORED
 
 
 def check_parts(parts) -> list:

@@ -48,6 +48,28 @@ def test_criterion_is_the_innovation_likelihood(rec_x2, tuner_x2):
     assert ev.nis_mean > 2.5 * 6
 
 
+def test_criterion_independent_of_arrival_order(rec_x2, tuner_x2):
+    """Torques of two samples swapped (A_k C_k A_k+1 C_k+1 T_k+1 T_k): the core fuses k+1, then
+    re-fuses it after the late k (lag_window), outputting k+1 twice and two outputs from one add.
+    J is over the final fusion order (the last output per stamp, each with its own S): the
+    same as for the stream in order (equal up to rounding: 1e-8 leaves a wide margin)."""
+    parts, sw, k, n = rec_x2.parts, [], 0, len(rec_x2.parts) // 3
+    while k < n:
+        if k >= 30 and k % 7 == 2 and k + 1 < n:
+            a0, c0, t0 = parts[3 * k:3 * k + 3]
+            a1, c1, t1 = parts[3 * k + 3:3 * k + 6]
+            sw += [a0, c0, a1, c1, t1, t0]
+            k += 2
+        else:
+            sw += parts[3 * k:3 * k + 3]
+            k += 1
+    ev0 = tuner_x2.evaluate({})
+    ev = T.Tuner(sw, {}, burn_in=0.1).evaluate({})
+    assert ev.n_updates == ev0.n_updates
+    assert ev.n_samples > ev0.n_samples           # the re-fused events were output again
+    assert ev.criterion == pytest.approx(ev0.criterion, rel=1e-8)
+
+
 def test_scales_applied_to_R_and_Q(tuner_x2):
     """The tuner's observer has R and Sigma_T scaled per kind, q_model in its config."""
     base = tuner_x2.observer(tuner_x2.start)

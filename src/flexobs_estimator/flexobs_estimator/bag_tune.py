@@ -93,7 +93,7 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
 
     t_wall = time.perf_counter()
-    core_params, node_params = split_params(params)
+    core_params, _node = split_params(params)
     try:
         cfg = EstimatorConfig.from_dict(core_params)
         cfg.validate()
@@ -116,9 +116,10 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
                              f"{Path(bag).name}\n"
                              + yaml.safe_dump(tuning.tuned_mechanism(cfg, tuner, best), sort_keys=False))
     tuned = tuning.estimator_params(cfg, best, str(mech_file) if mech_file else None)
-    written = {**node_params, **{k: v for k, v in tuned.items() if k in core_params or
-                                 k in ("q_model", "q_model_rigid", "mechanism", "sigma_scale_R",
-                                       "applied_torque_sigma_scale")}}
+    # the start file's parameters (node ones included, in its order), the tuned ones replaced
+    changed = ["q_model", "q_model_rigid"] + (["mechanism", "sigma_scale_R"] if mech_file else []) \
+        + (["applied_torque_sigma_scale"] if cfg.torque_input == "applied" else [])
+    written = {**params, **{k: tuned[k] for k in changed}}
     est_file = out / "estimator.yaml"
     head = ("# flexobs estimator parameters tuned by `flexobs tune` (docs/tuning.md) from the bag\n"
             f"# {bag}: maximum likelihood of the innovations, {len(search.history)} evaluations.\n"

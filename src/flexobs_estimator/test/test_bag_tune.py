@@ -27,6 +27,18 @@ def tuned(tmp_path_factory):
     return rc, out, buf.getvalue()
 
 
+def test_the_node_runs_the_tuned_file(tuned, tmp_path):
+    """The estimator node's own code (parameter declaration and validation, CDR parsing, the
+    core: ./flexobs reestimate) takes the written file and gives the tuned filter's NIS."""
+    from flexobs_estimator.bag_reestimate import reestimate
+    rc, out, stdout = tuned
+    rep = json.loads(stdout)
+    summary = reestimate(BAG, tmp_path / "re", load_params(str(out / "estimator.yaml")))
+    assert summary["samples_estimated"] == 1501 and not any(summary["damage"].values())
+    # the node's running mean includes the burn-in the criterion leaves out: a few % apart
+    assert summary["status"]["nis_mean"] == pytest.approx(rep["verified"]["nis_mean"], rel=0.1)
+
+
 def test_tune_writes_a_working_configuration(tuned):
     rc, out, stdout = tuned
     assert rc == 0

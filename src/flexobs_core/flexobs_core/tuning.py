@@ -433,7 +433,8 @@ def tuned_mechanism(cfg: EstimatorConfig, tuner: Tuner, values: dict) -> dict:
 
 def autocorrelation(white: np.ndarray, max_lag: int = 50) -> np.ndarray:
     """Mean over channels of the sample autocorrelation of the whitened innovations (rows:
-    time, NaN rows dropped), lags 0..max_lag.  White innovations: |rho(l>0)| < 1.96/sqrt(N)."""
+    time, NaN rows dropped), lags 0..max_lag.  White innovations (m uncorrelated channels):
+    |rho(l>0)| < 1.96/sqrt(m N) at 95 %."""
     w = np.asarray(white, float)
     w = w[np.all(np.isfinite(w), axis=1)]
     n = w.shape[0]
@@ -464,7 +465,8 @@ def report(search: Search, burn_in: float, max_lag: int = 50) -> dict:
         nis = ev.nis[np.isfinite(ev.nis)] if ev.nis is not None else np.array([])
         m = ev.meas_dim
         rho = autocorrelation(ev.white, max_lag) if ev.white is not None else np.full(max_lag + 1, math.nan)
-        band = 1.96 / math.sqrt(max(1, ev.n_updates))
+        # the channel mean of m whitened (uncorrelated) channels: std 1/sqrt(m N) at lag > 0
+        band = 1.96 / math.sqrt(max(1.0, ev.n_updates * (m if math.isfinite(m) else 1.0)))
         out[name]["nis_quantiles"] = {q: float(np.quantile(nis, float(q))) if nis.size else math.nan
                                       for q in ("0.05", "0.5", "0.95")}
         out[name]["chi2_quantiles"] = {q: float(chi2.ppf(float(q), round(m))) if math.isfinite(m) else math.nan
@@ -533,8 +535,8 @@ def plot_report(search: Search, out_dir: str | Path, max_lag: int = 50) -> list[
     for name, ev, st in (("start", search.start, "o-"), ("tuned", search.best, "s-")):
         rho = autocorrelation(ev.white, max_lag)
         ax.plot(np.arange(1, max_lag + 1), rho[1:], st, ms=3, label=name)
-    band = 1.96 / math.sqrt(max(1, search.best.n_updates))
-    ax.axhspan(-band, band, color="0.85", label="95 % band (white)")
+    band = 1.96 / math.sqrt(max(1.0, search.best.n_updates * search.best.meas_dim))
+    ax.axhspan(-band, band, color="0.85", label="95 % band (white): 1.96/sqrt(m N)")
     ax.axhline(0, color="k", lw=0.5)
     ax.set_xlabel("lag [samples]")
     ax.set_ylabel("autocorrelation (whitened, channel mean)")

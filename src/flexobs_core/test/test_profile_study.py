@@ -84,9 +84,8 @@ def test_drivers_beat_aligned_over_seeds():
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="the tip *elastic* displacement is worse with drivers (8.1e-6 vs "
-                   "6.6e-6 m over 10 seeds): an angle-only update degrades the elastic estimate that "
-                   "the next strain update restores (paired draws: at the strain stamps 4.9 vs 5.1 um, "
-                   "at all stamps 6.5 um; curvature +1 us after the angles: 8.1 um): docs/fusion.md")
+                   "6.6e-6 m over 10 seeds; on a common 0.1 ms grid 5.9 vs 5.1 um): a strain update "
+                   "0.3 ms from the angle update costs ~15 %, cause open: docs/fusion.md")
 def test_drivers_tip_elastic_not_worse_than_aligned():
     keys = ("tip_x", "tip_y")
     a, d = _over_seeds("aligned", keys), _over_seeds("drivers", keys)

@@ -172,6 +172,15 @@ def check_against_live(bag: Path, tmp: Path) -> dict:
         assert after <= 1, f"{topic}: {after} outputs after the last complete estimate"
     # the live node's estimates: any of its outputs in the bag (its inputs for (b))
     estimated = sorted(set().union(*(set(live[t]) for t in OUTPUTS)))
+    # the recorder may have matched the node's outputs after its first estimates (155 of 1501
+    # once on a loaded machine): the first recorded status says how many it had made by then;
+    # if that is every complete sample before it, those were its inputs too
+    status = live["/flexobs/estimator_status"]
+    if status:
+        first = min(status)
+        before = [c for c in complete if c < first]
+        if before and status[first][1].samples_estimated == len(before) + 1:
+            estimated = sorted(set(estimated) | set(before))
     unusable = sorted(set(estimated) - set(complete))
     horizon = unusable[0] if unusable else None
     inputs = [s for s in estimated if horizon is None or s < horizon]

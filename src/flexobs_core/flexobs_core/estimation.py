@@ -446,7 +446,7 @@ class EstimatorCore:
         self._silent: set[str] = set()
         self._hist: deque = deque()   # (stamp, parts, state before) of the fused events
         self._hist_floor = -(1 << 62)  # no re-filtering at or before this stamp
-        self._jump_streak, self._jump_last = 0, 0
+        self._jump_streak, self._jump_last, self._jump_kinds = 0, 0, set()
 
     def _ekf_now(self) -> dict:
         e = self.obs.ekf
@@ -503,12 +503,12 @@ class EstimatorCore:
         newest = self._newest
         if newest is not None and stamp > newest + self._future_ns:
             c["future_parts"] += 1
-            return self._bad_stamp(stamp)
+            return self._bad_stamp(kind, stamp)
         last = self._last_stamp
         if last is not None and stamp <= last:
             if stamp < self._newest - self._lag_ns or not self._hist or stamp <= self._hist_floor:
                 c["late_parts"] += 1
-                return self._bad_stamp(stamp)
+                return self._bad_stamp(kind, stamp)
             self._jump_streak = 0
             return self._refilter(kind, stamp, vals)
         self._jump_streak = 0
@@ -538,15 +538,21 @@ class EstimatorCore:
             self._check_silence()
         return out + self._release()
 
-    def _bad_stamp(self, stamp: int) -> list[dict]:
+    def _bad_stamp(self, kind: str, stamp: int) -> list[dict]:
         """A part out of the accepted time range: ``time_jump_parts`` of them in a row whose
-        stamps do not decrease (a timeline of their own) mean time jumped: start again."""
+        stamps do not decrease (a timeline of their own), among them parts of every stream that
+        is not silent, mean time jumped: start again.  (One stream late alone is not a jump: a
+        caller that fell behind and drains one topic's backlog after the others' delivers its
+        parts late, in order, while the other streams are on time: counted, never a reset.)"""
         if self._jump_streak and stamp >= self._jump_last:
             self._jump_streak += 1
+            self._jump_kinds.add(kind)
         else:
             self._jump_streak = 1
+            self._jump_kinds = {kind}
         self._jump_last = stamp
-        if self._jump_streak >= self.cfg.time_jump_parts:
+        if self._jump_streak >= self.cfg.time_jump_parts and \
+                all(k in self._jump_kinds for k in KINDS if k in self._seen and not self._is_silent(k)):
             self._time_jump()
         return []
 

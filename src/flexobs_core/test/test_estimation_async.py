@@ -370,3 +370,21 @@ def test_predict_to_leaves_the_filter_as_it_was(run, base_obs):
     np.testing.assert_allclose(ea["p"], eb["p"], rtol=1e-6, atol=1e-9)
     sa, sb = a.status(), b.status()
     assert sa["predictions"] == sb["predictions"] and sa["updates"] == sb["updates"]
+
+
+def test_one_stream_behind_is_not_a_time_jump(run, base_obs):
+    """A caller that fell behind drains the joints' and torques' backlog after the strain
+    stream has moved on: their parts come late (older than lag_window), in order, while the
+    strain parts are on time.  Counted late, never a reset (a live estimator at 100 % CPU had 5
+    time-jump resets a run that way); a real jump (every stream back) still resets."""
+    parts = sorted(stream(run, 20), key=lambda p: p[0])
+    core = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
+    for stamp, kind, v in parts[:600]:
+        core.add(kind, stamp, core.expected[kind], v)
+    rest = parts[600:1500]
+    strain = [p for p in rest if p[1] == "curvatures"]
+    others = [p for p in rest if p[1] != "curvatures"]
+    for stamp, kind, v in strain[:60] + others:      # strain 120 ms ahead, then the backlog
+        core.add(kind, stamp, core.expected[kind], v)
+    st = core.status()
+    assert st["late_parts"] >= 30 and st["time_jump_resets"] == 0 and st["initializations"] == 1, st

@@ -197,7 +197,7 @@ class EstimatorNode(Node):
         # the three measurement streams are served by a pump thread (pump.py: the executor's
         # per-message overhead is too large at 1500 msg/s); services and timers by the executor
         self.lock = threading.Lock()
-        self.pump = SubscriptionPump(self)
+        self.pump = SubscriptionPump(self, order_by_stamp=True)
         self._sensor_qos = sensor_qos
         self._inputs_open = False
         self._on_update = p["publish_rate"] <= 0     # publish per update, else on the rate timer

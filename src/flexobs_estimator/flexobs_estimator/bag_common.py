@@ -27,6 +27,7 @@ rclpy decodes rosbags' bytes as they are, so bags play back to rclpy nodes uncha
 
 from __future__ import annotations
 
+import argparse
 import array
 import contextlib
 import functools
@@ -808,3 +809,22 @@ def report_damage(prog: str, counts: dict[str, int], strict: bool, what: str) ->
         return True
     print(f"{prog}: warning: damaged input: {line}; {what} (--strict: exit 1)", file=sys.stderr)
     return False
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors, ``<prog>: error: ... (see --help)``, exit 2 (the usage
+    is in --help): the bag tools' and ``./flexobs tune``'s command lines."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def nonneg_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0: {text!r}")
+    return v

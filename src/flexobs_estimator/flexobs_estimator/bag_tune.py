@@ -25,13 +25,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
 import traceback
 from dataclasses import fields
 from pathlib import Path
+
+from .bag_common import OneLineParser as _Parser
+from .bag_common import nonneg_float as _nonneg
 
 PROG = "flexobs tune"
 _FIELDS = {"angles": (3, 0), "curvatures": (1, 0), "torques": (3, 2)}   # (arrays, which one)
@@ -164,21 +166,6 @@ def _positive_int(text: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1: {text!r}")
     return v
-
-
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0: {text!r}")
-    return v
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.exit(2, f"{PROG}: error: {message} (see --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

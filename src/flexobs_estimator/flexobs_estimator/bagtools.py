@@ -23,6 +23,8 @@ import sys
 import traceback
 
 from .bag_common import BagError
+from .bag_common import OneLineParser as _Parser
+from .bag_common import nonneg_float as _nonneg
 
 EPILOG = "Set FLEXOBS_DEBUG=1 to see tracebacks of unexpected errors."
 
@@ -35,23 +37,6 @@ def _positive(text: str) -> float:
     if not v > 0 or v != v or v == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0: {text!r}")
     return v
-
-
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0: {text!r}")
-    return v
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (the usage is in --help)."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

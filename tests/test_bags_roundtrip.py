@@ -147,7 +147,16 @@ def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
     return {"checked": n_checked, "bytes_equal": n_bytes_equal}
 
 
-def check_against_live(bag: Path, tmp: Path) -> dict:
+def recorder_lost(bag: Path, topics=None) -> int:
+    """Messages the bag's recorder counted lost (publisher sequence gaps) on ``topics``."""
+    meta = __import__("yaml").safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    rec = meta.get("custom_data", {}).get("flexobs.recorder")
+    if not rec:
+        return 0
+    return sum(v["lost"] for t, v in json.loads(rec)["topics"].items() if topics is None or t in topics)
+
+
+def check_against_live(bag: Path, tmp: Path, lost: int | None = None) -> dict:
     """(a) + (b) of the module docstring for a bag holding measurements and live outputs.
 
     Should the recorder itself have missed samples the live node estimated (a starved
@@ -165,22 +174,27 @@ def check_against_live(bag: Path, tmp: Path) -> dict:
     # topic matched late (DDS discovery; 7 samples on a loaded CI machine), or the stop cut the
     # last estimate's other outputs
     lo, hi = live_stamps[0], live_stamps[-1]
+    # (an output the recorder lost on one topic leaves the others' one extra: counted by it)
+    lost = recorder_lost(bag, OUTPUTS) if lost is None else lost
     for topic in OUTPUTS:
         inside = [s for s in live[topic] if lo <= s <= hi]
-        assert len(inside) == len(live_stamps), f"{topic}: not one output per estimate"
+        assert 0 <= len(inside) - len(live_stamps) <= lost, f"{topic}: not one output per estimate"
         after = sum(s > hi for s in live[topic])
         assert after <= 1, f"{topic}: {after} outputs after the last complete estimate"
     # the live node's estimates: any of its outputs in the bag (its inputs for (b))
     estimated = sorted(set().union(*(set(live[t]) for t in OUTPUTS)))
     # the recorder may have matched the node's outputs after its first estimates (155 of 1501
-    # once on a loaded machine): the first recorded status says how many it had made by then;
-    # if that is every complete sample before it, those were its inputs too
+    # once on a loaded machine): the first recorded status says how many it had made by then,
+    # k0 - 1; the node's own readers match the player's writers at some sample and it takes every
+    # one from there (the player waits for them; best effort, nothing lost here), so those were
+    # the last k0 - 1 complete samples before it
     status = live["/flexobs/estimator_status"]
     if status:
         first = min(status)
+        k0 = int(status[first][1].samples_estimated)
         before = [c for c in complete if c < first]
-        if before and status[first][1].samples_estimated == len(before) + 1:
-            estimated = sorted(set(estimated) | set(before))
+        if 1 < k0 <= len(before) + 1:
+            estimated = sorted(set(estimated) | set(before[len(before) - (k0 - 1):]))
     unusable = sorted(set(estimated) - set(complete))
     horizon = unusable[0] if unusable else None
     inputs = [s for s in estimated if horizon is None or s < horizon]
@@ -258,12 +272,24 @@ def test_demo_recording_is_complete(demo_bag):
         lost = meta["topics"][t]["lost"]
         assert counts[t] + lost == 1501, (t, counts[t], lost)   # every sample the plant published
         assert lost <= 150, f"recorder saw long gaps: {meta['topics']}"
-    # every estimate the live node published (one per estimated sample, four topics)
-    assert len({counts[t] for t in OUTPUTS}) == 1, counts
+    # every estimate the live node published from the recorder's match on: DDS discovery can
+    # match an output topic a few hundred ms after the plant's start (seen on a fresh clone:
+    # 147-159 of 1501 not in the bag, a different number per topic), so per topic a run of
+    # sample stamps (one estimate per 2 ms sample) to the end whose gaps the recorder counted
+    # lost (a stalled recorder, as for the plant's topics above), and the node's own count = the
+    # estimates before the first recorded status (its samples_estimated - 1) + those after
+    live = by_stamp(bag, OUTPUTS)
+    for t in OUTPUTS:
+        st = np.array(sorted(live[t]), dtype=np.int64)
+        missing = int(np.sum(np.diff(st) // 2_000_000 - 1))
+        assert st.size > 1000 and missing == meta["topics"][t]["lost"] <= 150, (t, st.size, missing, meta["topics"][t])
+    status = live["/flexobs/estimator_status"]
+    first = min(status)
+    n_est = status[first][1].samples_estimated - 1 + len(status) + meta["topics"]["/flexobs/estimator_status"]["lost"]
     log = (bag.parent / "logs" / "estimator.log").read_text(errors="replace")
     m = re.search(r"estimated (\d+) samples", log)
     if m:   # the estimator's own count, at its shutdown
-        assert counts["/flexobs/state"] == int(m.group(1)), (counts, m.group(0))
+        assert n_est == int(m.group(1)), (counts, n_est, m.group(0))
 
 
 def test_demo_record_option(tmp_path):
@@ -373,7 +399,7 @@ def test_play_into_estimator_node(tmp_path):
     for ts, topic, raw in sorted(items):
         dst.write(topic, ts, raw)
     dst.close()
-    result = check_against_live(merged, tmp_path)
+    result = check_against_live(merged, tmp_path, lost=recorder_lost(tmp_path / "live", OUTPUTS))
     assert result["live"] >= 0.1 * result["samples"], (result, est_out[-2000:])  # a busy machine
     print("play vs re-estimation:", result)
 

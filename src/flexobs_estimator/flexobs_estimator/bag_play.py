@@ -90,7 +90,10 @@ class Player:
         deadline = time.monotonic() + self.wait_subscribers
         while time.monotonic() < deadline and not self._stop.is_set():
             if all(p.get_subscription_count() > 0 for p in self.pubs.values()):
-                time.sleep(0.2)  # let the remaining endpoints match both ways
+                # let the remaining endpoints match both ways: a subscriber's side of the match
+                # can lag ours (a node just started, a loaded machine: up to ~1 s seen; an
+                # estimator then got its first samples on some topics only)
+                time.sleep(1.0)
                 return
             time.sleep(0.02)
         lonely = [t for t, p in self.pubs.items() if p.get_subscription_count() == 0]

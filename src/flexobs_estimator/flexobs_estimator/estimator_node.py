@@ -174,15 +174,6 @@ class EstimatorNode(Node):
     def __init__(self, **kwargs):
         super().__init__("flexobs_estimator", **kwargs)
         self.p = p = declare_all(self, PARAMS)
-        # the outputs first, before the model is built (seconds): a recorder or controller
-        # started beside this node discovers and matches them long before the inputs open and
-        # the plant starts (created just before the inputs, a recorder missed the first 40-70
-        # estimates on a loaded machine)
-        self.pub_state = self.create_publisher(FlexState, "/flexobs/state", OUT_QOS)
-        self.pub_joints = self.create_publisher(JointState, "/flexobs/joint_states", OUT_QOS)
-        self.pub_tip = self.create_publisher(PoseWithCovarianceStamped, "/flexobs/tip_pose", OUT_QOS)
-        self.pub_status = self.create_publisher(EstimatorStatus, "/flexobs/estimator_status", OUT_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         try:
             self.core = EstimatorCore(EstimatorConfig(**{s.name: p[s.name] for s in CORE_PARAMS}))
         except ConfigError as e:
@@ -192,12 +183,17 @@ class EstimatorNode(Node):
         self.info = info
         self.joint_names = info["q_names"]
         self.encoder = OutputEncoder(info, p["frame_id"], p["publish_covariance"])
+        self.pub_state = self.create_publisher(FlexState, "/flexobs/state", OUT_QOS)
+        self.pub_joints = self.create_publisher(JointState, "/flexobs/joint_states", OUT_QOS)
+        self.pub_tip = self.create_publisher(PoseWithCovarianceStamped, "/flexobs/tip_pose", OUT_QOS)
+        self.pub_status = self.create_publisher(EstimatorStatus, "/flexobs/estimator_status", OUT_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         sensor_qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                                 history=HistoryPolicy.KEEP_LAST, depth=p["sensor_qos_depth"])
         # the three measurement streams are served by a pump thread (pump.py: the executor's
         # per-message overhead is too large at 1500 msg/s); services and timers by the executor
         self.lock = threading.Lock()
-        self.pump = SubscriptionPump(self, order_by_stamp=True)
+        self.pump = SubscriptionPump(self)
         self._sensor_qos = sensor_qos
         self._inputs_open = False
         self._on_update = p["publish_rate"] <= 0     # publish per update, else on the rate timer

@@ -32,24 +32,9 @@ class _PumpGroup(CallbackGroup):
         pass
 
 
-def _stamp_ns(raw: bytes) -> int:
-    """Header stamp of a raw CDR message whose first field is a std_msgs/Header."""
-    if len(raw) < 12:
-        return -1
-    order = "little" if raw[1] else "big"
-    return int.from_bytes(raw[4:8], order, signed=True) * 1_000_000_000 + int.from_bytes(raw[8:12], order)
-
-
 class SubscriptionPump:
-    """``order_by_stamp`` (raw subscriptions of Header-first messages): when several topics
-    have messages waiting, deliver them oldest stamp first across topics (one message of look-
-    ahead per topic), not one per topic in turn: a backlog of a 1 kHz topic beside a 500 Hz one
-    then drains in time order, instead of the slower topic's stamps running ahead of the faster
-    one's (which made an estimator that fell behind see the fast streams' parts as late)."""
-
-    def __init__(self, node, order_by_stamp: bool = False):
+    def __init__(self, node):
         self.node = node
-        self.order_by_stamp = order_by_stamp
         self.group = _PumpGroup()
         self._subs: list = []
         self._stop = threading.Event()
@@ -78,12 +63,9 @@ class SubscriptionPump:
             ready = ws.get_ready_entities("subscription")
             if not ready:
                 continue
-            turn = [x for x in handles if x[0].pointer in ready]
-            if self.order_by_stamp:
-                self._drain_by_stamp(turn)
-                continue
             # round robin, one message per subscription per turn: streams that belong together
             # (one sample on three topics) stay in step even when a backlog has built up
+            turn = [x for x in handles if x[0].pointer in ready]
             while turn:
                 nxt = []
                 for x in turn:
@@ -92,25 +74,6 @@ class SubscriptionPump:
                         x[3](got[0])
                         nxt.append(x)
                 turn = nxt
-
-    @staticmethod
-    def _drain_by_stamp(turn) -> None:
-        """Take every waiting message of ``turn``'s subscriptions, delivering the oldest stamp
-        among the topics' next messages first."""
-        heads = []
-        for x in turn:
-            got = x[0].take_message(x[1], x[2])
-            if got is not None:
-                heads.append([_stamp_ns(got[0]), got[0], x])
-        while heads:
-            i = min(range(len(heads)), key=lambda k: heads[k][0]) if len(heads) > 1 else 0
-            _st, msg, x = heads[i]
-            x[3](msg)
-            got = x[0].take_message(x[1], x[2])
-            if got is None:
-                heads.pop(i)
-            else:
-                heads[i][0], heads[i][1] = _stamp_ns(got[0]), got[0]
 
     def start(self) -> threading.Thread:
         self.thread = threading.Thread(target=self._run, name="subscription_pump", daemon=True)

@@ -86,29 +86,7 @@ def test_every_parameter_documented_in_the_shipped_yaml():
 
 def test_run_publishes_every_topic_with_one_stamp_per_sample(ctx):
     node = make(ctx, duration=0.4, wait_for_subscribers=1, wait_timeout=WAIT_S)
-    sub = rclpy.create_node("plant_test_sub", context=ctx)
-    got = {t: [] for t in ("angles", "curv", "torque", "truth", "tip")}
-    sub.create_subscription(JointState, "/flexobs/joint_angles", got["angles"].append, BE)
-    sub.create_subscription(CurvatureArray, "/flexobs/curvatures", got["curv"].append, BE)
-    sub.create_subscription(JointState, "/flexobs/measured_torques", got["torque"].append, BE)
-    sub.create_subscription(FlexState, "/flexobs/truth", got["truth"].append, REL)
-    sub.create_subscription(PoseStamped, "/flexobs/truth/tip_pose", got["tip"].append, REL)
-    ex = executor(ctx, node, sub)
-    node.start()
-    t0 = time.monotonic()
-    try:
-        while not node.finished.is_set() and time.monotonic() - t0 < WAIT_S:
-            ex.spin_once(timeout_sec=0.05)
-        t1 = time.monotonic()
-        while time.monotonic() - t1 < 1.0:
-            ex.spin_once(timeout_sec=0.05)
-    finally:
-        node.stop()
-        ex.shutdown()
-        sub.destroy_node()
-        node.destroy_node()
-    assert node.finished.is_set(), f"plant did not finish within {WAIT_S} s"
-    assert node.failed is None
+    _, got = _run_collect(ctx, node)
     n = 201   # samples 0..200 of 0.4 s at 500 Hz
     assert node.n_published == n
     stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731

@@ -128,6 +128,7 @@ def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
     sources on this machine the bytes are identical (a fresh clone re-estimates the sample bag
     byte for byte; test_reestimate_deterministic within a process)."""
     n_bytes_equal = n_checked = 0
+    base = _counter_base(live, offline, stamps[0]) if stamps else {}
     for topic in OUTPUTS:
         for s in stamps:
             assert s in offline[topic], f"{topic}: no offline output at stamp {s}"
@@ -142,9 +143,43 @@ def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
             for name in lf:
                 if name in skip:
                     continue
+                if name in base:   # a cumulative counter: what live counted before the first
+                    of[name] += base[name]   # compared stamp (see _counter_base) added
                 assert _fields_equal(lf[name], of[name], RTOL), \
                     f"{topic}.{name} differs at stamp {s}: live {lf[name]} offline {of[name]}"
     return {"checked": n_checked, "bytes_equal": n_bytes_equal}
+
+
+STARTUP_EVENTS = 50   # parts of samples a live node may fuse before its first estimate
+
+
+def _counter_base(live: dict, offline: dict, first: int) -> dict:
+    """Per cumulative EstimatorStatus counter (the uint64 fields), live minus offline at the
+    first compared stamp; the comparison then checks every later count as an increment.
+
+    Why: what a live node fuses before its first estimate depends on DDS discovery, not on the
+    estimator. Its readers of the three measurement topics match the plant's writers at
+    different instants (seen in CI: the first status said events_fused 2, offline 1: a part of
+    the sample before, whose other topics' readers had not matched yet, fused alone). The
+    offline run of the node's samples sees only the complete samples it estimated; the offline run
+    of the whole bag, the parts the recorder got before its first complete sample. Such leading
+    parts touch no estimate (the filter initialises at the first complete sample: the estimates
+    are still compared as they are), so each counter may differ by at most STARTUP_EVENTS there,
+    and from there on counts exactly as offline."""
+    topic = "/flexobs/estimator_status"
+    if first not in live[topic] or first not in offline[topic]:
+        return {}
+    lmsg, omsg = live[topic][first][1], offline[topic][first][1]
+    types = dict(bc.typestore().fielddefs[lmsg.__msgtype__][1])
+    base = {}
+    for name, (kind, typ) in types.items():
+        if kind == 1 and typ[0] == "uint64" and name not in WALL_CLOCK | ARRIVAL_COUNTERS:
+            d = int(getattr(lmsg, name)) - int(getattr(omsg, name))
+            assert abs(d) <= STARTUP_EVENTS, \
+                f"{topic}.{name} at the first compared stamp {first}: live {getattr(lmsg, name)}, " \
+                f"offline {getattr(omsg, name)}"
+            base[name] = d
+    return base
 
 
 def recorder_lost(bag: Path, topics=None) -> int:

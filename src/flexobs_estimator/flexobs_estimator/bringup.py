@@ -5,7 +5,11 @@ There is no ``launch`` here: this script starts ``flexobs_estimator.estimator_no
 as child processes with their parameter files, each in its own process group and killed if
 this script dies.  The plant starts its clock only once the estimator and the monitor (this
 process) are subscribed.  After ``--duration`` seconds of plant samples it stops the plant,
-then the estimator, with SIGINT (then SIGTERM, SIGKILL after timeouts), and reports:
+then the estimator, with SIGINT (then SIGTERM, SIGKILL after timeouts), and reports.  A plant
+whose own ``duration`` parameter runs out first (it exits with status 0) ends the run the same
+way (``plant_finished``: true), not as a failure.  Before stopping the estimator it waits for
+the estimator's estimate of the plant's last sample (a lagging estimator's queue is delivered,
+up to 30 s).  The summary:
 
 - ``rates_hz``: receive rate of every topic at the monitor;
 - ``latency_ms``: {median, p99, max} of the estimator's publication latency (EstimatorStatus
@@ -229,6 +233,29 @@ def group_cpu_s(pgid: int) -> float:
     return total / tick
 
 
+DRAIN_MAX_S = 30.0     # the longest the bringup waits for a lagging estimator's queue
+DRAIN_QUIET_S = 1.0    # ... or until no estimate came for this long
+
+
+def drain_estimator(ex, mon) -> float:
+    """After the plant stopped: spin until the estimator has published its estimate of the
+    plant's last sample (its input queue is done), or no estimate came for DRAIN_QUIET_S (the
+    last samples dropped), at most DRAIN_MAX_S.  An estimator that fell behind on a loaded
+    machine (seen in CI: 1.2 s behind after a 3 s run) thus still delivers every sample it
+    queued instead of being stopped half-way.  Returns the seconds waited."""
+    t0 = time.monotonic()
+    target = mon.newest_stamp("/flexobs/joint_angles")
+    last = (mon.seen["/flexobs/state"], t0)
+    while time.monotonic() - t0 < DRAIN_MAX_S and time.monotonic() - last[1] < DRAIN_QUIET_S:
+        newest = mon.newest_stamp("/flexobs/state")
+        if target is not None and newest is not None and newest >= target:
+            break
+        ex.spin_once(timeout_sec=0.01)
+        if mon.seen["/flexobs/state"] != last[0]:
+            last = (mon.seen["/flexobs/state"], time.monotonic())
+    return time.monotonic() - t0
+
+
 def self_cpu_s() -> float:
     t = os.times()
     return t.user + t.system
@@ -389,7 +416,9 @@ def main(argv=None) -> int:
     procs: dict[str, Proc] = {}
     errors: list[str] = []
     t_first = t_end = None
+    plant_done = False
     cpu0: dict = {}
+    cpu_seen: dict = {}     # the newest CPU reading of each process group (kept once it exited)
     cpu_pct: dict = {}
     rclpy = None
     ctx = None
@@ -428,6 +457,10 @@ def main(argv=None) -> int:
             ex.spin_once(timeout_sec=0.02)
             now = time.monotonic()
             dead = [n for n, p in procs.items() if not p.alive()]
+            if dead == ["plant"] and procs["plant"].p.returncode == 0 and phase == "run":
+                # the plant's own `duration` parameter ran out: the run's end, not a failure
+                plant_done = True
+                break
             if dead:
                 for n in dead:
                     procs[n].died_early = procs[n].p.returncode
@@ -436,6 +469,8 @@ def main(argv=None) -> int:
             if now - t_digest > DIGEST_S:    # bounded memory: fold the queues in as we go
                 t_digest = now
                 mon.digest()
+                if phase == "run":
+                    cpu_seen.update({n: group_cpu_s(p.p.pid) for n, p in procs.items() if p.alive()})
             if phase == "startup":
                 if mon.estimates_seen():
                     phase, t_first = "run", now
@@ -463,18 +498,14 @@ def main(argv=None) -> int:
         mon.window[1] = last_ns
         if t_first is not None:
             span = time.monotonic() - t_first
-            cpu = {n: group_cpu_s(p.p.pid) for n, p in procs.items()}
+            cpu = {n: group_cpu_s(p.p.pid) if p.alive() else cpu_seen.get(n, cpu0.get(n, 0.0))
+                   for n, p in procs.items()}
             cpu["monitor"] = self_cpu_s()
             cpu_pct = {n: 100.0 * (cpu[n] - cpu0.get(n, 0.0)) / span for n in cpu}
         for name in ("plant", "estimator", "recorder"):
             if name in procs:
                 if name == "estimator":
-                    # its queue is done when no estimate came for 0.1 s (at most 0.5 s)
-                    t_drain, last = time.monotonic() + 0.5, (mon.seen["/flexobs/state"], time.monotonic())
-                    while time.monotonic() < min(t_drain, last[1] + 0.1):
-                        ex.spin_once(timeout_sec=0.01)
-                        if mon.seen["/flexobs/state"] != last[0]:
-                            last = (mon.seen["/flexobs/state"], time.monotonic())
+                    drain_estimator(ex, mon)
                 procs[name].stop()
         for _ in range(10):
             ex.spin_once(timeout_sec=0.01)
@@ -499,6 +530,7 @@ def main(argv=None) -> int:
         res.update({"rates_hz": {}, "latency_ms": {"median": math.nan, "p99": math.nan, "max": math.nan},
                     "rms_error": {}, "samples_published": 0, "samples_estimated": 0, "dropped": 0,
                     "converged": False, "diverged": False})
+    res["plant_finished"] = plant_done   # the plant's own duration ended the run
     res["nodes"] = {}
     for n, p in procs.items():
         tb = _tracebacks(p.text())

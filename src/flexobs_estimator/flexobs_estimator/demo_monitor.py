@@ -142,6 +142,7 @@ class Monitor:
         self.node = node
         self.queue: dict[str, deque] = {t: deque(maxlen=QUEUE_MAX) for t in TOPICS}
         self.seen = {t: 0 for t in TOPICS}          # callbacks run (all time)
+        self.last_raw: dict[str, bytes] = {}         # the newest message of each topic
         self.taken = {t: 0 for t in TOPICS}         # folded in by digest()
         self.window: list[float | None] = [None, None]   # [lo, hi] receive ns, set by the bringup
         self.count = {t: 0 for t in TOPICS}
@@ -189,15 +190,24 @@ class Monitor:
     def _cb(self, topic):
         q, seen = self.queue[topic], self.seen
 
+        last = self.last_raw
+
         def cb(b: bytes):
             q.append((b, time.time_ns()))
             seen[topic] += 1
+            last[topic] = b
         return cb
 
     def feed(self, topic: str, b: bytes, rx_ns: int) -> None:
         """What a subscription callback does, with a given receive time (tests, replays)."""
         self.queue[topic].append((b, rx_ns))
         self.seen[topic] += 1
+        self.last_raw[topic] = b
+
+    def newest_stamp(self, topic: str) -> int | None:
+        """Header stamp [ns] of the newest message received on ``topic`` (None: none yet)."""
+        b = self.last_raw.get(topic)
+        return None if b is None else stamp_ns(b)
 
     def _on_diag(self, arr) -> None:
         for d in arr.status:

@@ -135,3 +135,35 @@ def test_samples_before_the_first_estimate_are_start_up_not_drops():
     assert r["samples_before_first_estimate"] == first
     assert r["samples_published"] == 1000 - first
     assert r["samples_estimated"] == 1000 - first - 1 and r["dropped"] == 1
+
+
+class _LaggingEstimator:
+    """An executor whose spin_once delivers the next of a backlog of estimates (a lagging
+    estimator's queue) to the monitor, one per ``per_spin`` spins, then nothing."""
+
+    def __init__(self, mon, stamps, per_spin=1):
+        self.mon, self.todo, self.per_spin, self.spins = mon, list(stamps), per_spin, 0
+
+    def spin_once(self, timeout_sec):
+        self.spins += 1
+        if self.todo and self.spins % self.per_spin == 0:
+            self.mon.feed("/flexobs/state", _flexstate(self.todo.pop(0), [0.0, 0.0]), 0)
+
+
+def test_drain_waits_for_the_estimate_of_the_last_sample(monkeypatch):
+    from flexobs_estimator import bringup
+    mon = Monitor()
+    last = 1000 * DT_NS
+    mon.feed("/flexobs/joint_angles", _flexstate(last, [0.0, 0.0]), 0)
+    assert mon.newest_stamp("/flexobs/joint_angles") == last
+    # 300 estimates still queued (0.6 s of samples behind): all delivered, then it stops at once
+    ex = _LaggingEstimator(mon, [last - k * DT_NS for k in range(299, -1, -1)])
+    waited = bringup.drain_estimator(ex, mon)
+    assert not ex.todo and mon.newest_stamp("/flexobs/state") == last
+    assert waited < bringup.DRAIN_QUIET_S     # no quiet period waited once caught up
+    # the estimator dropped the last samples: stops after DRAIN_QUIET_S without an estimate
+    monkeypatch.setattr(bringup, "DRAIN_QUIET_S", 0.2)
+    mon.feed("/flexobs/joint_angles", _flexstate(last + 10 * DT_NS, [0.0, 0.0]), 0)
+    ex = _LaggingEstimator(mon, [last + DT_NS])
+    waited = bringup.drain_estimator(ex, mon)
+    assert 0.2 <= waited < 2.0 and not ex.todo

@@ -217,7 +217,9 @@ def waiting_line(procs: dict, elapsed: float) -> str | None:
 
 
 def group_cpu_s(pgid: int) -> float:
-    """CPU time [s] (user + system) of every live process of process group ``pgid`` (/proc)."""
+    """CPU time [s] (user + system) of every live process of process group ``pgid`` (/proc),
+    with that of their children that exited and were waited for (cutime, cstime): the plant's
+    simulation worker ends before the plant, and its CPU must not vanish from the sum."""
     tick = os.sysconf("SC_CLK_TCK")
     total = 0
     for d in os.listdir("/proc"):
@@ -229,7 +231,7 @@ def group_cpu_s(pgid: int) -> float:
         except OSError:
             continue
         if int(fields[2]) == pgid:        # fields after "(comm)": state ppid pgrp ...
-            total += int(fields[11]) + int(fields[12])   # utime stime
+            total += sum(int(f) for f in fields[11:15])   # utime stime cutime cstime
     return total / tick
 
 

@@ -65,8 +65,11 @@ Latency.  A live caller may call :meth:`EstimatorCore.predict_ahead` after publi
 outputs of a sample: the next sample then needs only the correction (see the method).
 
 Outputs are plain dicts (numpy arrays inside), one per filtered sample:
-``stamp_ns, t, initialized, accepted, reason, nis, innovation, step_ms, correction_ms,
-estimate`` (``step_ms``: predict + update of the sample, wall clock; ``correction_ms``: the
+``stamp_ns, t, initialized, accepted, reason, nis, innovation, innovation_cov, step_ms,
+correction_ms, estimate`` (``innovation``: nu = y - g(z_k|k-1) of the last accepted update,
+ny entries in the observer's ``y_names`` order, NaN for the rows that update did not carry,
+zeros before the first; ``innovation_cov``: its covariance S = D P D^T + R, ny x ny, NaN in
+the rows/columns not carried, all NaN before the first update; ``step_ms``: predict + update of the sample, wall clock; ``correction_ms``: the
 part done on its arrival, less than ``step_ms`` after a :meth:`predict_ahead`) where
 ``estimate`` is ``Observer.estimate()`` (p, p_dot, q, q_dot, tip_elastic,
 tip_elastic_velocity, tip_position, tip_position_cov, tip_yaw, P, tip_cov).  Everything but
@@ -419,6 +422,7 @@ class EstimatorCore:
         self._step_ms: deque[float] = deque(maxlen=self.cfg.timing_window)
         self._last_nis = math.nan
         self._last_innovation = np.zeros(self.obs.ny)
+        self._last_innovation_cov = np.full((self.obs.ny, self.obs.ny), math.nan)
         self.ever_converged = False
         self._ekf_acc = dict.fromkeys(_EKF_COUNTERS, 0)
         self._n_predict_to = 0
@@ -883,11 +887,18 @@ class EstimatorCore:
         if accepted:
             self._last_nis = nis
             y = np.array(o.ekf.y, float)
+            S = np.array(getattr(o.ekf, "S", None), float)   # (an observer without S: NaN)
+            if S.shape != (y.shape[0], y.shape[0]):
+                S = np.full((y.shape[0], y.shape[0]), math.nan)
             if y.shape[0] != o.ny:        # a subset: the rows not measured are NaN
                 full_y = np.full(o.ny, math.nan)
                 full_y[res["rows"]] = y
                 y = full_y
+                full_S = np.full((o.ny, o.ny), math.nan)
+                full_S[np.ix_(res["rows"], res["rows"])] = S
+                S = full_S
             self._last_innovation = y
+            self._last_innovation_cov = S
             # the window's mean is compared with ny: a subset's NIS scaled to ny rows
             self._nis_window_append(nis if "rows" not in res else nis * o.ny / len(res["rows"]))
             self._nis_sum += nis
@@ -897,7 +908,8 @@ class EstimatorCore:
         c["samples_estimated"] += 1
         return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": initialized,
                 "accepted": accepted, "reason": str(res["reason"]),
-                "nis": nis, "innovation": self._last_innovation.copy(), "step_ms": step_ms,
+                "nis": nis, "innovation": self._last_innovation.copy(),
+                "innovation_cov": self._last_innovation_cov.copy(), "step_ms": step_ms,
                 "correction_ms": correction_ms, "estimate": est}
 
     def _partial(self, t: float, stamp: int, parts) -> dict:
@@ -999,6 +1011,7 @@ class EstimatorCore:
         ms = 1e3 * (time.perf_counter() - t_start)
         return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": False, "accepted": False,
                 "reason": "predicted", "nis": math.nan, "innovation": self._last_innovation.copy(),
+                "innovation_cov": self._last_innovation_cov.copy(),
                 "step_ms": ms, "correction_ms": ms, "estimate": est}
 
     # ------------------------------------------------------------------ predict ahead

@@ -39,8 +39,8 @@ enter (M^-1 F for the torques, identity per coordinate for q_model), weakly on s
 Implementation: an evaluation builds a fresh :class:`~flexobs_core.observer.Observer` on a copy
 of one nominal model (the model build, ~3 s, is paid once), sets its R and Sigma_T (public
 attributes, read by both backends) and injects it into an ``EstimatorCore`` of the same
-configuration (``EstimatorCore(cfg, observer=...)``); the innovation covariance S_k of each
-update is read from the EKF (``observer.ekf.S``, with the output's ``innovation``).  The result
+configuration (``EstimatorCore(cfg, observer=...)``); the innovation nu_k and its covariance
+S_k of each update are the core's outputs (``innovation``, ``innovation_cov``).  The result
 is expressed as estimator parameters (q_model, q_model_rigid, sigma_scale_R = 1,
 applied_torque_sigma_scale with ``torque_input: applied``) and, for the sigma scales, a copy of
 the mechanism file with the scaled sigmas (:func:`tuned_mechanism`): the node builds exactly
@@ -87,6 +87,7 @@ class Evaluation:
     n_samples: int                 # samples estimated (all)
     infeasible: str = ""           # why J = inf ("" when feasible)
     seconds: float = 0.0           # wall time of the pass
+    criteria: dict = field(default_factory=dict)   # every criterion of CRITERIA (criterion: the tuner's)
     # filled with keep=True
     stamps: np.ndarray | None = None       # [ns] of the estimates
     nis: np.ndarray | None = None          # per estimate (nan: no update)
@@ -98,7 +99,8 @@ class Evaluation:
         return {"values": dict(self.values), "criterion": self.criterion, "nis_mean": self.nis_mean,
                 "meas_dim": self.meas_dim, "nis_ratio": self.nis_mean / self.meas_dim
                 if self.meas_dim else math.nan, "n_updates": self.n_updates,
-                "n_samples": self.n_samples, "infeasible": self.infeasible, "seconds": self.seconds}
+                "n_samples": self.n_samples, "infeasible": self.infeasible, "seconds": self.seconds,
+                "criteria": dict(self.criteria)}
 
 
 @dataclass
@@ -122,12 +124,21 @@ class Search:
 class Tuner:
     """Evaluates parameter sets over one recording (the nominal model built once)."""
 
-    def __init__(self, parts, config: EstimatorConfig | dict | None = None, burn_in: float = 0.1):
+    def __init__(self, parts, config: EstimatorConfig | dict | None = None, burn_in: float = 0.1,
+                 criterion: str = "likelihood", horizon: int = 0, stride: int = 5):
         cfg = config if isinstance(config, EstimatorConfig) else EstimatorConfig.from_dict(config)
+        if criterion not in CRITERIA:
+            raise TuningError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
+        self.criterion = criterion
+        self.horizon = int(horizon)        # samples ahead of the multi-step prediction error
+        self.stride = max(1, int(stride))  # every stride-th update predicted from
         cfg.validate()
         if not (math.isfinite(burn_in) and burn_in >= 0):
             raise TuningError(f"burn_in must be a finite number >= 0, got {burn_in!r}")
         self.parts = check_parts(parts)
+        self._y_at = _measurements_by_stamp(self.parts)
+        st = np.array(sorted(self._y_at), np.int64)
+        self._dt_ns = int(np.median(np.diff(st))) if st.size > 1 else 0
         self.cfg, self.burn_in = cfg, float(burn_in)
         t0 = time.perf_counter()
         base = make_core_observer(cfg)
@@ -152,8 +163,8 @@ class Tuner:
         """A fresh observer on a copy of the nominal model with these PARAMS values."""
         cfg = replace(self.cfg, q_model=float(values["q_model"]),
                       q_model_rigid=float(values["q_model_rigid"]), sigma_scale_R=1.0)
-        o = _scored_observer_class()(copy.deepcopy(self._model), cfg.observer_config())
-        o._tune_sink = _Sink()
+        from .observer import Observer
+        o = Observer(copy.deepcopy(self._model), cfg.observer_config())
         # R0 was built with the configuration's sigma_scale_R; the scales here are absolute
         s0 = float(self.cfg.sigma_scale_R)
         s = np.r_[np.full(self.n_angles, values["sigma_scale_angles"]),
@@ -195,9 +206,20 @@ class Tuner:
         infeasible = ""
         ny = core.obs.ny
         nan_row = np.full(ny, math.nan)
-        sink = getattr(core.obs, "_tune_sink", None)
+        ahead = []          # (stamp, y(stamp + horizon) - its prediction from stamp)
+        h_ns = self.horizon * self._dt_ns
+        n_acc = 0
         for outs in _outputs(core, self.parts):
-            single = len(outs) == 1
+            if h_ns and outs and outs[-1]["accepted"] and not outs[-1]["initialized"]:
+                n_acc += 1
+                s_k = int(outs[-1]["stamp_ns"])
+                y_h = self._y_at.get(s_k + h_ns)
+                if n_acc % self.stride == 0 and y_h is not None:
+                    pr = core.predict_to(s_k + h_ns)
+                    if pr is not None:
+                        e = pr["estimate"]
+                        z = np.concatenate((np.asarray(e["p"], float), np.asarray(e["p_dot"], float)))
+                        ahead.append((s_k, y_h - np.asarray(core.obs.g(z), float)))
             for out in outs:
                 n_out += 1
                 stamp = int(out["stamp_ns"])
@@ -210,31 +232,26 @@ class Tuner:
                 if t_init is None:
                     continue
                 nis = float(out["nis"])
-                term, m, w = None, 0, None
+                term, m, w, nu_full = None, 0, None, None
                 if out["accepted"] and math.isfinite(nis):
-                    # S of this update: recorded by the observer at its update (several outputs
-                    # of one add), else the EKF's last (read after every add: a re-initialisation
-                    # restores the observer, EKF included)
-                    S = sink.get(nis) if sink is not None else None
-                    if S is None and single:
-                        S = np.array(core.obs.ekf.S, float)
-                    nu = out["innovation"]
-                    nu = nu[np.isfinite(nu)]
+                    # nu and S of this update, the rows it carried (the others NaN)
+                    nu_full = out["innovation"]
+                    sel = np.isfinite(nu_full)
+                    nu = nu_full[sel]
+                    S = out["innovation_cov"][np.ix_(sel, sel)]
                     try:
                         L = None if S is None else np.linalg.cholesky(S)
                     except np.linalg.LinAlgError:
                         L = None
                     if L is not None and nu.shape[0] == L.shape[0]:
                         term, m = 2.0 * float(np.sum(np.log(np.diag(L)))) + nis, L.shape[0]
-                        if keep:
-                            w = nan_row.copy()
-                            w[:m] = np.linalg.solve(L, nu)
+                        w = nan_row.copy()
+                        w[:m] = np.linalg.solve(L, nu)
                 e = out["estimate"] if keep else None
                 recs[stamp] = (stamp - t_init >= burn_ns, term, nis if out["accepted"] else math.nan, m, w,
                                None if e is None else (np.array(e["q"], float),
-                                                       np.array(e["tip_elastic"], float)))
-            if sink is not None:
-                sink.clear()
+                                                       np.array(e["tip_elastic"], float)),
+                               nu_full)
         order = sorted(recs)
         used = [recs[k] for k in order if recs[k][0] and recs[k][1] is not None]
         missing = sum(1 for k in order if recs[k][0] and recs[k][1] is None)
@@ -249,10 +266,15 @@ class Tuner:
             infeasible = infeasible or "no update after the burn-in"
         elif missing > MAX_MISSING * (n + missing):
             infeasible = infeasible or f"{missing} of {n + missing} samples without an update (gated or rejected)"
-        crit = math.inf if infeasible else float(np.mean(terms))
+        crits = {"likelihood": math.inf if infeasible else float(np.mean(terms))}
+        crits.update(_other_criteria(used, ny, 1.0 / np.diag(self._R0), infeasible))
+        if h_ns:
+            ah = [r for s_k, r in ahead if t_init is not None and s_k - t_init >= burn_ns]
+            crits.update(_ahead_criteria(ah, ny, 1.0 / np.diag(self._R0), infeasible))
+        crit = crits[self.criterion]
         ev = Evaluation(full, crit, float(np.mean(nis_used)) if n else math.nan,
                         float(np.mean(rows_used)) if n else math.nan, n, n_out, infeasible,
-                        time.perf_counter() - t0)
+                        time.perf_counter() - t0, criteria=crits)
         if keep:
             ev.stamps = np.array(order, np.int64)
             ev.nis = np.array([recs[k][2] for k in order])
@@ -263,6 +285,72 @@ class Tuner:
         return ev
 
 
+#: the criteria an evaluation computes (its ``criteria``); the tuner minimises one of them
+CRITERIA = ("likelihood", "pem", "pem_trace", "whiteness", "pem_ahead", "pem_ahead_trace")
+WHITE_LAGS = 10     # lags of the whiteness statistic
+
+
+def _other_criteria(used, ny: int, w_nominal: np.ndarray, infeasible: str) -> dict:
+    """The prediction-error and whiteness criteria over the updates ``used`` (records of
+    :meth:`Tuner.evaluate`: index 4 the whitened innovation, 6 the innovation, NaN where a row
+    was not carried), each +inf when infeasible:
+
+    * ``pem``: log det of the sample covariance (1/N) sum nu_k nu_k^T of the full-row
+      innovations (the prediction-error criterion with an unknown innovation covariance,
+      Ljung 1999 sec. 7.3): the one-step prediction error itself, whatever S the filter claims;
+      unchanged when Q and R are scaled together (same gain), so one scale stays free;
+    * ``pem_trace``: mean of nu_k^T W nu_k, W = diag(1/sigma_nominal^2) (the start's R);
+    * ``whiteness``: N / (m L) sum_{l=1..L} sum_i rho_i(l)^2 of the whitened innovations
+      (Ljung-Box; about 1 for white innovations, L = :data:`WHITE_LAGS`)."""
+    inf = {"pem": math.inf, "pem_trace": math.inf, "whiteness": math.inf}
+    if infeasible:
+        return inf
+    nu = np.array([r[6] for r in used if r[6] is not None and r[6].shape[0] == ny]).reshape(-1, ny)
+    nu = nu[np.all(np.isfinite(nu), axis=1)]
+    if nu.shape[0] <= ny:
+        return inf
+    C = nu.T @ nu / nu.shape[0]
+    sign, logdet = np.linalg.slogdet(C)
+    out = {"pem": float(logdet) if sign > 0 else math.inf,
+           "pem_trace": float(np.mean(np.sum(nu * nu * w_nominal, axis=1)))}
+    w = np.array([r[4] for r in used if r[4] is not None]).reshape(-1, ny)
+    w = w[np.all(np.isfinite(w), axis=1)]
+    n = w.shape[0]
+    if n <= WHITE_LAGS + 1:
+        out["whiteness"] = math.inf
+        return out
+    w = w - w.mean(axis=0)
+    den = np.sum(w * w, axis=0)
+    q = sum(float(np.sum((np.sum(w[lag:] * w[:n - lag], axis=0) / den) ** 2))
+            for lag in range(1, WHITE_LAGS + 1))
+    out["whiteness"] = n * q / (ny * WHITE_LAGS)
+    return out
+
+
+def _ahead_criteria(res, ny: int, w_nominal: np.ndarray, infeasible: str) -> dict:
+    """``pem_ahead`` (log det of the sample covariance) and ``pem_ahead_trace`` (mean of
+    r' W r) of the multi-step prediction errors r = y(t + h) - g(z(t + h | t)): the filtered
+    state at t predicted ``horizon`` samples with the torques held, no update."""
+    r = np.array([x for x in res if x.shape[0] == ny]).reshape(-1, ny)
+    r = r[np.all(np.isfinite(r), axis=1)]
+    if infeasible or r.shape[0] <= ny:
+        return {"pem_ahead": math.inf, "pem_ahead_trace": math.inf}
+    sign, logdet = np.linalg.slogdet(r.T @ r / r.shape[0])
+    return {"pem_ahead": float(logdet) if sign > 0 else math.inf,
+            "pem_ahead_trace": float(np.mean(np.sum(r * r * w_nominal, axis=1)))}
+
+
+def _measurements_by_stamp(parts) -> dict:
+    """stamp -> [angles; curvatures] of the stamps that have both."""
+    ang, cur = {}, {}
+    for kind, stamp, _names, vals in parts:
+        if kind == "angles":
+            ang[stamp] = vals
+        elif kind == "curvatures":
+            cur[stamp] = vals
+    return {s: np.concatenate((a, cur[s])) for s, a in ang.items() if s in cur}
+
+
 def _outputs(core: EstimatorCore, parts):
     """The outputs of every ``add`` (a list per part), then those of ``flush`` (the parts still
     waiting at the end, as the bag re-estimation does)."""
@@ -271,34 +359,6 @@ def _outputs(core: EstimatorCore, parts):
     flush = getattr(core, "flush", None)
     if flush is not None:
         yield flush()
-
-
-class _Sink(dict):
-    """nis -> S of the updates since the last add; shared, not copied, by the observer's
-    snapshots (EstimatorCore restores a snapshot at every re-initialisation)."""
-
-    def __deepcopy__(self, memo):
-        return self
-
-
-_SCORED = None
-
-
-def _scored_observer_class():
-    """Observer recording the innovation covariance S of every update into ``_tune_sink``
-    (keyed by its NIS, which the core's output carries): the outputs hold nu and NIS, not S."""
-    global _SCORED
-    if _SCORED is None:
-        from .observer import Observer
-
-        class ScoredObserver(Observer):
-            def update(self, y, rows=None):
-                r = super().update(y, rows)
-                if math.isfinite(getattr(r, "nis", math.nan)):
-                    self._tune_sink[float(r.nis)] = np.array(self.ekf.S, float)
-                return r
-        _SCORED = ScoredObserver
-    return _SCORED
 
 
 def check_parts(parts) -> list:
@@ -335,6 +395,12 @@ def tune(tuner: Tuner, params=PARAMS, budget: int = 150, xatol: float = 0.02,
     if int(budget) < len(params) + 2:
         raise TuningError(f"budget must be >= {len(params) + 2} evaluations for {len(params)} parameters")
     t0 = time.perf_counter()
+    # a criterion of the gain alone (GAIN_ONLY) cannot see Q and R scaled together: the angle
+    # scale stays at its start while searching; the consistency scale (rescale) sets the level
+    level = None
+    if tuner.criterion in GAIN_ONLY and "sigma_scale_angles" in params and len(params) > 1:
+        params = tuple(p for p in params if p != "sigma_scale_angles")
+        level = "sigma_scale_angles"
     start = tuner.evaluate({}, keep=True)
     if not math.isfinite(start.criterion):
         # try the usual nominal values before giving up
@@ -380,8 +446,33 @@ def tune(tuner: Tuner, params=PARAMS, budget: int = 150, xatol: float = 0.02,
         pass
     best = min(history, key=lambda e: e.criterion)
     best = tuner.evaluate(best.values, keep=True)
+    if level is not None:
+        # Q and R x c leave the gain (and the criterion) unchanged and divide S's NIS by c
+        c = best.nis_mean / best.meas_dim
+        if math.isfinite(c) and c > 0:
+            scaled = tuner.evaluate(rescale(best.values, c), keep=True)
+            history.append(scaled)
+            if math.isfinite(scaled.criterion):
+                best = scaled
+        params = (level,) + params
     return Search(start, best, history, params, int(budget), time.perf_counter() - t0,
                   tuner.setup_seconds, converged)
+
+
+#: criteria of the filter's gain alone (unchanged when Q and R are scaled together)
+GAIN_ONLY = ("pem", "pem_trace", "whiteness", "pem_ahead", "pem_ahead_trace")
+
+
+def rescale(values: dict, c: float) -> dict:
+    """Q and R x c: q_model* x c, the sigma scales (R's and Sigma_T's) x sqrt(c), clipped to
+    :data:`BOUNDS`.  In a linear filter (and after the start-up here) P and S scale by c, the
+    gain and the innovations stay: NIS / c."""
+    out = {}
+    for k, v in values.items():
+        f = c if k.startswith("q_model") else math.sqrt(c)
+        lo, hi = BOUNDS[k]
+        out[k] = float(min(max(v * f, lo), hi))
+    return out
 
 
 class _Budget(Exception):

@@ -393,3 +393,38 @@ def test_nis_window_running_sum_equals_the_window_mean():
         win = vals[-7:]
         assert core._nis_win_sum == pytest.approx(sum(win), rel=1e-12, abs=1e-9)
     assert core.status()["nis_window_mean"] == pytest.approx(np.mean(vals[-7:]), rel=1e-12)
+
+
+def test_outputs_carry_the_innovation_covariance_of_the_rows_updated():
+    """innovation_cov is the EKF's S of the last accepted update (nis = nu' S^-1 nu), ny x ny
+    with NaN in the rows/columns a partial update did not carry; all NaN before any update."""
+    from flexobs_core.full_model import FullModel
+    from flexobs_core.plant import Plant
+    from flexobs_core.trajectory import ReferenceMotion
+
+    core = EstimatorCore(EstimatorConfig(filter="reduced"))
+    plant = Plant(FullModel(None), ReferenceMotion(FullModel(None)), seed=0)
+    outs = []
+    for k in range(12):
+        if k:
+            plant.advance()
+        s = plant.measure()
+        stamp = T0 + k * DT
+        outs += core.add("torques", stamp, core.expected["torques"], s.torques)
+        outs += core.add("angles", stamp, core.expected["angles"], s.angles)
+        if k < 8:                      # samples 8..11: angles alone (partial updates)
+            outs += core.add("curvatures", stamp, core.expected["curvatures"], s.curvatures)
+    outs += core.flush()
+    assert outs[0]["initialized"] and np.all(np.isnan(outs[0]["innovation_cov"]))
+    full = [o for o in outs if o["accepted"] and np.all(np.isfinite(o["innovation"]))]
+    part = [o for o in outs if o["accepted"] and not np.all(np.isfinite(o["innovation"]))]
+    assert len(full) >= 6 and part
+    for o in full + part:
+        nu, S = o["innovation"], o["innovation_cov"]
+        sel = np.isfinite(nu)
+        assert S.shape == (6, 6)
+        assert np.array_equal(np.isfinite(S), np.outer(sel, sel))
+        Ss = S[np.ix_(sel, sel)]
+        np.testing.assert_allclose(Ss, Ss.T)
+        assert o["nis"] == pytest.approx(float(nu[sel] @ np.linalg.solve(Ss, nu[sel])), rel=1e-9)
+    assert np.isfinite(part[-1]["innovation_cov"][:3, :3]).all()

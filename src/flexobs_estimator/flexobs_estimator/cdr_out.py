@@ -22,7 +22,8 @@ message, and rclpy deserialises them (src/flexobs_estimator/test/test_cdr_out.py
                             tip_elastic_velocity, covariance, uint32 state_dim
   JointState                Header, string[] name, float64[] position, velocity, effort
   PoseWithCovarianceStamped Header, Pose (Point xyz, Quaternion xyzw), float64[36] covariance
-  EstimatorStatus           Header, float64[] innovation, float64 nis, nis_mean, uint64 x 31
+  EstimatorStatus           Header, float64[] innovation, innovation_covariance (n x n,
+                            row-major), float64 nis, nis_mean, uint64 x 31
                             (STATUS_COUNTERS), float64 step_time_ms, latency_ms, bool diverged,
                             string filter_type
 """
@@ -140,22 +141,26 @@ class OutputEncoder(TemplateEncoder):
 
     # ---------------------------------------------------------- flexobs_msgs/EstimatorStatus
     def _build_status(self, key) -> Template:
-        n_inn, filter_type = key
+        n_inn, n_cov, filter_type = key
         lay = Layout()
         lay.header("")
         inn = lay.float64s(n_inn)
+        cov = lay.float64s(n_cov)
         rest = lay.here(8)
         lay.buf += bytes(_STATUS.size)
         lay.string(filter_type)
         t = Template(lay, key)
-        t.inn, t.rest = inn, rest
+        t.inn, t.cov, t.rest = inn, cov, rest
         return t
 
     def status(self, out: dict, s: dict, latency_ms: float) -> bytes:
         """``s``: :meth:`EstimatorCore.status_brief` (or ``status``)."""
         inn = out["innovation"]
-        t = self._get("status", (inn.size, str(s["filter_type"])), self._build_status)
+        cov = out.get("innovation_cov")
+        cov = _EMPTY if cov is None else np.ravel(cov)     # row-major
+        t = self._get("status", (inn.size, cov.size, str(s["filter_type"])), self._build_status)
         t.f[t.inn] = inn
+        t.f[t.cov] = cov
         clock = self.wall_clock
         _STATUS.pack_into(
             t.buf, t.rest, float(s["nis"]), float(s["nis_mean"]), *[s[k] for k in STATUS_COUNTERS],

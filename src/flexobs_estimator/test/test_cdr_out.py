@@ -44,9 +44,14 @@ def make_out(rng, info, stamp_ns, special=(), n_inn=6):
          "tip_elastic_velocity": z[-2:].copy(), "tip_position": rng.normal(size=2),
          "tip_position_cov": P[:2, :2] * 1e-3, "tip_yaw": float(z[nq - 1]), "P": P}
     inn = rng.normal(size=n_inn)
+    S = rng.normal(size=(n_inn, n_inn))
+    S = S @ S.T
     if special:
         inn[0] = special[-1]
-    return {"stamp_ns": stamp_ns, "estimate": e, "innovation": inn,
+    if n_inn > 1:
+        S[0, :] = S[:, 0] = math.nan      # a row the update did not carry
+        S[1, 1] = special[0] if special else S[1, 1]
+    return {"stamp_ns": stamp_ns, "estimate": e, "innovation": inn, "innovation_cov": S,
             "step_ms": float(rng.uniform(0, 3))}
 
 
@@ -94,6 +99,7 @@ def reference(info, frame_id, out, s, lat, cov=True, wall_clock=True):
     m = EstimatorStatus()
     m.header.stamp = st.header.stamp
     m.innovation = out["innovation"].tolist()
+    m.innovation_covariance = out["innovation_cov"].ravel().tolist()     # row-major
     m.nis, m.nis_mean = float(s["nis"]), float(s["nis_mean"])
     for k in COUNTERS:              # every counter, by name (rclpy checks each exists)
         setattr(m, k, s[k])

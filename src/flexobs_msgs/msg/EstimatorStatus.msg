@@ -6,6 +6,12 @@ std_msgs/Header header
 # Innovation y - h(x_prior) of the last accepted update, in measurement units
 # (same order as the measurement vector, e.g. curvatures in [1/m]).
 float64[] innovation
+# Innovation covariance S = D P D^T + R of that update (paper eq. 14), row-major n x n with
+# n = len(innovation) (same order as innovation; entry (i, j) at i * n + j), in the product of
+# the two rows' measurement units (e.g. [rad^2], [rad/m], [1/m^2]); NaN in the rows and columns
+# of entries that update did not carry (NaN in innovation), all NaN before the first update.
+# nis = innovation' S^-1 innovation over the carried entries.
+float64[] innovation_covariance
 # [-] normalised innovation squared y' S^-1 y of the last update (chi-square, dof = len(innovation)).
 float64 nis
 # [-] running mean of nis over the accepted updates.

@@ -61,6 +61,7 @@ def truth_sweep(tuner, rec, start, passes):
             ok = e is not None and math.isfinite(ev.criterion)
             cache[key] = (e, ev)
             evals.append({"values": dict(values), "errors": e, "nis_mean": ev.nis_mean,
+                          "nis_over_m": ev.nis_mean / ev.meas_dim, "criteria": dict(ev.criteria),
                           "feasible": ok})
         return cache[key]
 
@@ -86,7 +87,8 @@ def truth_sweep(tuner, rec, start, passes):
     feas = [x for x in evals if x["feasible"]]
     tip = min(feas, key=lambda x: x["errors"]["tip_elastic_rms"])
     joint = min(feas, key=lambda x: x["errors"]["joint_rms"])
-    return {"evaluations": len(evals), "best_combined": {"values": best, "errors": err(best)[0]},
+    return {"evaluations": len(evals), "points": evals,
+            "best_combined": {"values": best, "errors": err(best)[0]},
             "best_tip": {"values": tip["values"], "errors": tip["errors"]},
             "best_joint": {"values": joint["values"], "errors": joint["errors"]}}
 
@@ -123,12 +125,84 @@ def run_case(name, budget, passes, seed):
         rep.pop(k)
     for k in ("start", "best"):
         rep[k].pop("autocorrelation")
+    sweep.pop("points")
     return name, {"noise_scale": noise, "payload_factor": payload, "seed": seed,
                   "recording_s": float((rec.stamps[-1] - rec.stamps[0]) * 1e-9),
                   "tuned": search.best.values, "tuned_errors": tuned_err, "start_errors": start_err,
                   "search": rep, "sweep": sweep, "acceptance": acc,
                   "seconds": {"recording": t_rec, "setup": search.setup_seconds,
                               "search": search.seconds, "sweep": t_sweep}}
+
+
+def _spearman(a, b):
+    from scipy.stats import spearmanr
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ok = np.isfinite(a) & np.isfinite(b)
+    return float(spearmanr(a[ok], b[ok]).statistic) if ok.sum() > 2 else math.nan
+
+
+def screen_case(name, res, passes, horizon):
+    """Every criterion (tuning.CRITERIA, the multi-step one ``horizon`` samples ahead) at every
+    point of the truth sweep on this case's recording, and at the tuned set: which point each
+    criterion would choose among them (its truth errors against the sweep's best), and its rank
+    correlation with the truth errors; the sweep's best sets rescaled to NIS = m (same gain)."""
+    noise, payload = CASES[name]
+    rec = T.simulate_recording(noise_scale=noise, payload_factor=payload, seed=res["seed"])
+    tuner = T.Tuner(rec.parts, {}, burn_in=BURN_IN, horizon=horizon)
+    sweep = truth_sweep(tuner, rec, SHIPPED, passes)
+    pts = [p for p in sweep["points"] if p["feasible"]]
+    ev = tuner.evaluate(res["tuned"], keep=True)
+    tuned = {"values": res["tuned"], "errors": T.truth_errors(ev, rec, skip=BURN_IN),
+             "criteria": dict(ev.criteria), "nis_over_m": ev.nis_mean / ev.meas_dim}
+    bt = sweep["best_tip"]["errors"]["tip_elastic_rms"]
+    bj = sweep["best_joint"]["errors"]["joint_rms"]
+    out = {"horizon": horizon, "points": len(pts), "best_tip": sweep["best_tip"],
+           "best_joint": sweep["best_joint"], "tuned": tuned, "criteria": {}}
+    cand = pts + [tuned]
+    for c in T.CRITERIA:
+        vals = [p["criteria"].get(c, math.nan) for p in cand]
+        i = int(np.nanargmin(vals))
+        e = cand[i]["errors"]
+        out["criteria"][c] = {
+            "chosen": "tuned" if i == len(pts) else "sweep point", "values": cand[i]["values"],
+            "tip_ratio": e["tip_elastic_rms"] / bt, "joint_ratio": e["joint_rms"] / bj,
+            "nis_over_m": cand[i]["nis_over_m"],
+            "spearman_tip": _spearman(vals, [p["errors"]["tip_elastic_rms"] for p in cand]),
+            "spearman_joint": _spearman(vals, [p["errors"]["joint_rms"] for p in cand]),
+            "at_tuned": tuned["criteria"][c],
+            "at_best_tip": next(p["criteria"][c] for p in pts if p["values"] == sweep["best_tip"]["values"]),
+            "at_best_joint": next(p["criteria"][c] for p in pts if p["values"] == sweep["best_joint"]["values"])}
+    # the sweep's best sets at NIS = m: Q and R x (NIS/m), the same gain
+    out["rescaled"] = {}
+    for k in ("best_tip", "best_joint"):
+        p0 = next(p for p in pts if p["values"] == sweep[k]["values"])
+        v = T.rescale(sweep[k]["values"], p0["nis_over_m"])
+        e2 = tuner.evaluate(v, keep=True)
+        out["rescaled"][k] = {"values": v, "errors": T.truth_errors(e2, rec, skip=BURN_IN),
+                              "nis_over_m": e2.nis_mean / e2.meas_dim, "nis_over_m_before": p0["nis_over_m"]}
+    return name, out
+
+
+def retune_case(name, res, criterion, budget, horizon):
+    """``tuning.tune`` with another criterion on this case's recording, started from the
+    likelihood's tuned set (its level and sensor noise; the gain-only criteria keep the angle
+    scale and end at NIS = m): the truth errors against the sweep's best (run_case's)."""
+    noise, payload = CASES[name]
+    rec = T.simulate_recording(noise_scale=noise, payload_factor=payload, seed=res["seed"])
+    tuner = T.Tuner(rec.parts, {}, burn_in=BURN_IN, criterion=criterion,
+                    horizon=horizon if criterion.startswith("pem_ahead") else 0)
+    tuner.start = dict(res["tuned"])
+    search = T.tune(tuner, budget=budget)
+    e = T.truth_errors(search.best, rec, skip=BURN_IN)
+    sw = res["sweep"]
+    m = search.best.meas_dim
+    return name, {"criterion": criterion, "budget": budget, "tuned": search.best.values, "errors": e,
+                  "tip_ratio_to_sweep_best": e["tip_elastic_rms"] / sw["best_tip"]["errors"]["tip_elastic_rms"],
+                  "joint_ratio_to_sweep_best": e["joint_rms"] / sw["best_joint"]["errors"]["joint_rms"],
+                  "nis_over_m": search.best.nis_mean / m, "criteria": search.best.criteria,
+                  "evaluations": len(search.history), "converged": search.converged,
+                  "search_seconds": search.seconds,
+                  "value_ratio_to_shipped": {k: search.best.values[k] / SHIPPED[k] for k in T.PARAMS}}
 
 
 def holdout_case(name, res, seeds):
@@ -164,7 +238,45 @@ def main():
     ap.add_argument("--holdout", type=int, default=0, metavar="N",
                     help="only add to --out's results: the tuned and the sweep's best sets on N "
                          "fresh recordings of each case (seeds seed+100...)")
+    ap.add_argument("--screen", action="store_true",
+                    help="only add to --out's results: every criterion over the truth sweep's points "
+                         "(screen_case)")
+    ap.add_argument("--horizon", type=int, default=5,
+                    help="samples ahead of the multi-step prediction error (with --screen)")
+    ap.add_argument("--retune", metavar="CRITERION", choices=T.CRITERIA,
+                    help="only add to --out's results: tune again with this criterion from the "
+                         "likelihood's tuned set (retune_case)")
     a = ap.parse_args()
+    if a.retune:
+        doc = json.loads(a.out.read_text())
+        cases = doc["cases"]
+        names = [c for c in a.cases.split(",") if c in cases]
+        dest = a.out.with_name(f"{a.out.stem}_{a.retune}.json")     # beside --out, not in it
+        out = json.loads(dest.read_text())["cases"] if dest.exists() else {}
+        with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+            for name, res in pool.map(retune_case, names, [cases[n] for n in names],
+                                      [a.retune] * len(names), [a.budget] * len(names),
+                                      [a.horizon] * len(names)):
+                out[name] = res
+                dest.write_text(json.dumps({"what": f"tune with criterion {a.retune} from the likelihood's "
+                                            f"tuned set of {a.out.name}", "seed": doc.get("seed"),
+                                            "criterion": a.retune, "budget": a.budget,
+                                            "cases": out}, indent=2, default=float))
+                print(f"{name} {a.retune}: tip x{res['tip_ratio_to_sweep_best']:.3f} joint "
+                      f"x{res['joint_ratio_to_sweep_best']:.3f} NIS/m {res['nis_over_m']:.3f} "
+                      + " ".join(f"{k}={v:.3g}" for k, v in res["tuned"].items()), flush=True)
+        return
+    if a.screen:
+        doc = json.loads(a.out.read_text())
+        cases = doc["cases"]
+        with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+            for name, res in pool.map(screen_case, list(cases), list(cases.values()),
+                                      [a.passes] * len(cases), [a.horizon] * len(cases)):
+                cases[name]["screen"] = res
+                print(name, " ".join(f"{c}: tip x{v['tip_ratio']:.3f} joint x{v['joint_ratio']:.3f} "
+                                     f"({v['chosen']})" for c, v in res["criteria"].items()), flush=True)
+                a.out.write_text(json.dumps(doc, indent=2, default=float))
+        return
     if a.holdout:
         doc = json.loads(a.out.read_text())
         cases = doc["cases"]

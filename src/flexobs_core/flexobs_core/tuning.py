@@ -115,6 +115,7 @@ class Search:
     seconds: float = 0.0
     setup_seconds: float = 0.0
     converged: bool = False
+    criterion: str = "likelihood"     # the one minimised (CRITERIA)
 
     def params(self, cfg: EstimatorConfig) -> dict:
         """Estimator parameters of the best set (see :func:`estimator_params`)."""
@@ -456,8 +457,21 @@ def tune(tuner: Tuner, params=PARAMS, budget: int = 150, xatol: float = 0.02,
                 best = scaled
         params = (level,) + params
     return Search(start, best, history, params, int(budget), time.perf_counter() - t0,
-                  tuner.setup_seconds, converged)
+                  tuner.setup_seconds, converged, tuner.criterion)
 
+
+CRITERION_TEXT = {
+    "likelihood": "J = mean_k(log det S_k + nu_k' S_k^-1 nu_k) over the updates after burn_in "
+                  "(-2 log-likelihood of the innovations per update, without m log 2 pi)",
+    "pem": "J = log det((1/N) sum_k nu_k nu_k') of the full-row innovations after burn_in "
+           "(prediction-error method; the level then set by NIS = m)",
+    "pem_trace": "J = mean_k nu_k' W nu_k, W = diag(1/sigma_nominal^2) (the level then set by NIS = m)",
+    "whiteness": "J = Ljung-Box statistic of the whitened innovations, lags 1..10, / (m L) "
+                 "(the level then set by NIS = m)",
+    "pem_ahead": "J = log det of the sample covariance of the multi-step prediction errors "
+                 "y(t+h) - g(z(t+h|t)) (the level then set by NIS = m)",
+    "pem_ahead_trace": "J = mean of r' W r of the multi-step prediction errors (the level then set by NIS = m)",
+}
 
 #: criteria of the filter's gain alone (unchanged when Q and R are scaled together)
 GAIN_ONLY = ("pem", "pem_trace", "whiteness", "pem_ahead", "pem_ahead_trace")
@@ -542,8 +556,7 @@ def report(search: Search, burn_in: float, max_lag: int = 50) -> dict:
     """The report numbers: start and best evaluation, the search's trace and cost, NIS
     statistics against chi-square(m), innovation whiteness before/after."""
     from scipy.stats import chi2
-    out = {"criterion": "J = mean_k(log det S_k + nu_k' S_k^-1 nu_k) over the updates after burn_in "
-                        "(-2 log-likelihood of the innovations per update, without m log 2 pi)",
+    out = {"criterion": CRITERION_TEXT[search.criterion], "criterion_name": search.criterion,
            "search": "Nelder-Mead in log10 space, bounded", "tuned": list(search.tuned),
            "bounds": {p: list(BOUNDS[p]) for p in search.tuned}, "budget": search.budget,
            "evaluations": len(search.history), "converged": search.converged,

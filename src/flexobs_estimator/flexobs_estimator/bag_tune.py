@@ -86,7 +86,8 @@ def split_params(params: dict) -> tuple[dict, dict]:
 
 
 def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
-             tune_params=None, burn_in: float = 0.1, progress=None) -> dict:
+             tune_params=None, burn_in: float = 0.1, progress=None,
+             criterion: str = "likelihood", horizon: int = 5) -> dict:
     """Tune over ``bag`` starting from ``params`` (the node's parameters), write the files in
     ``out``; returns the report (also ``out/tune.json``)."""
     import yaml
@@ -103,7 +104,8 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
         raise TuneError(f"estimator parameters: {exc}") from None
     parts, counts = bag_parts(bag, params)
     try:
-        tuner = tuning.Tuner(parts, cfg, burn_in=burn_in)
+        tuner = tuning.Tuner(parts, cfg, burn_in=burn_in, criterion=criterion,
+                             horizon=horizon if criterion.startswith("pem_ahead") else 0)
         search = tuning.tune(tuner, tune_params or tuning.PARAMS, budget=budget, progress=progress)
     except tuning.TuningError as exc:
         raise TuneError(f"bag {bag}: {exc}") from None
@@ -124,7 +126,7 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     written = {**params, **{k: tuned[k] for k in changed}}
     est_file = out / "estimator.yaml"
     head = ("# flexobs estimator parameters tuned by `flexobs tune` (docs/tuning.md) from the bag\n"
-            f"# {bag}: maximum likelihood of the innovations, {len(search.history)} evaluations.\n"
+            f"# {bag}: criterion {criterion} of the innovations, {len(search.history)} evaluations.\n"
             + "".join(f"#   {k}: {v:.4g} (start {search.start.values[k]:.4g})\n" for k, v in best.items()))
     est_file.write_text(head + yaml.safe_dump({"/**": {"ros__parameters": written}}, sort_keys=False))
 
@@ -169,7 +171,7 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flexobs_core.tuning import PARAMS
+    from flexobs_core.tuning import CRITERIA, PARAMS
     p = _Parser(prog=PROG, description=(
         "Choose the estimator's noise parameters (q_model, q_model_rigid, the angle and curvature "
         "sigma scales, the torque sigma scale) from a bag of measurements alone (no truth): "
@@ -188,6 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"parameters to tune (default all: {','.join(PARAMS)})")
     p.add_argument("--burn-in", type=_nonneg, default=0.1, metavar="S",
                    help="seconds after the filter's start left out of the criterion (default 0.1)")
+    p.add_argument("--criterion", choices=CRITERIA, default="likelihood",
+                   help="the criterion minimised (default likelihood; the others, of the gain alone, "
+                        "end with Q and R scaled to NIS = m; docs/tuning.md)")
+    p.add_argument("--horizon", type=_positive_int, default=5, metavar="N",
+                   help="samples ahead of the pem_ahead criteria (default 5)")
     p.add_argument("--json", action="store_true", help="print the report (tune.json) on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     return p
@@ -216,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
                 vals = " ".join(f"{k}={v:.3g}" for k, v in ev.values.items())
                 print(f"{PROG}: [{i}/{args.budget}] J={ev.criterion:.5g} NIS={ev.nis_mean:.3g} {vals}"
                       + (f" ({ev.infeasible})" if ev.infeasible else ""), file=sys.stderr)
-        rep = tune_bag(args.bag, params, args.out, args.budget, names, args.burn_in, progress)
+        rep = tune_bag(args.bag, params, args.out, args.budget, names, args.burn_in, progress,
+                       args.criterion, args.horizon)
     except TuneError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

@@ -27,6 +27,15 @@ innovations white with covariance S_k, so mean NIS -> m (the measurement dimensi
 evaluation whose filter re-initialised (divergence, gate or plausibility resets) or left more
 than 1 % of the samples without an update is infeasible (J = +inf).
 
+Other criteria (``Tuner(criterion=...)``, every evaluation computes all of :data:`CRITERIA`):
+``pem`` (log det of the innovations' sample covariance: the prediction-error method),
+``pem_trace`` (their mean squared size in nominal sigmas), ``whiteness`` (Ljung-Box statistic
+of the whitened innovations), ``pem_ahead`` / ``pem_ahead_trace`` (the same for the errors of
+predictions ``horizon`` samples ahead, ``EstimatorCore.predict_to``).  They depend on the gain
+alone (:data:`GAIN_ONLY`: Q and R scaled together leave them unchanged), so :func:`tune`
+keeps the angle scale at its start value while searching and then scales Q and R to NIS = m
+(:func:`rescale`).  docs/tuning.md compares them against the truth.
+
 Search (:func:`tune`): Nelder-Mead (scipy) in log10 space, bounded (:data:`BOUNDS`), from the
 starting configuration, at most ``budget`` evaluations (each one pass of the filter over the
 recording); every evaluation is kept (``Search.history``) and its cost reported.

@@ -71,6 +71,20 @@ def test_tune_writes_a_working_configuration(tuned):
     assert 0.8 <= rep["best"]["nis_ratio"] <= 1.25
 
 
+@pytest.mark.slow
+def test_gain_only_criterion_ends_consistent_and_verified(tmp_path, capsys):
+    """--criterion pem: the angle scale is the level (not searched), the best set is scaled to
+    NIS = m; the written files re-estimate the bag to the search's best pem."""
+    rc = bag_tune.main([str(BAG), "--out", str(tmp_path / "o"), "--tune", "q_model,sigma_scale_angles",
+                        "--budget", "4", "--criterion", "pem", "--json", "--quiet"])
+    assert rc == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["criterion_name"] == "pem" and rep["tuned"] == ["sigma_scale_angles", "q_model"]
+    assert rep["verified"]["ok"], rep["verified"]
+    assert rep["best"]["nis_ratio"] == pytest.approx(1.0, abs=0.03)
+    assert set(rep["best"]["criteria"]) >= {"likelihood", "pem", "whiteness"}
+
+
 @pytest.mark.parametrize("argv, msg", [
     (["/nonexistent/bag"], "no bag at /nonexistent/bag"),
     ([str(BAG), "--tune", "q_model,bogus"], "--tune: unknown parameter(s) bogus"),
@@ -78,6 +92,7 @@ def test_tune_writes_a_working_configuration(tuned):
     ([str(BAG), "--budget", "0"], "argument --budget: must be >= 1"),
     ([str(BAG), "--params", "/nonexistent.yaml"], "no parameter file /nonexistent.yaml"),
     ([str(BAG), "--burn-in", "-1"], "argument --burn-in: must be a finite number >= 0"),
+    ([str(BAG), "--criterion", "ml"], "argument --criterion: invalid choice"),
 ])
 def test_errors_are_one_line_exit_2(argv, msg, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:

@@ -44,6 +44,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from flexobs_msgs.msg import FlexState
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.params import ParameterError, Spec, declare_all
 from flexobs_ros.realtime import go_realtime
 
@@ -169,6 +170,7 @@ def _specs():
 class ControllerNode(Node):
     """See the module docstring."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_controller", **kwargs)
         self.p = p = declare_all(self, _specs())

@@ -42,6 +42,7 @@ from std_srvs.srv import Trigger
 
 from flexobs_core.estimation import COUNTERS, ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.params import ParameterError, Spec, declare_all
 from flexobs_ros.realtime import go_realtime
 
@@ -171,6 +172,7 @@ OUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPoli
 class EstimatorNode(Node):
     """See the module docstring."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_estimator", **kwargs)
         self.p = p = declare_all(self, PARAMS)

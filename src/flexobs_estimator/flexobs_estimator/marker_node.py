@@ -39,6 +39,7 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from flexobs_msgs.msg import FlexState
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
 from .pump import SubscriptionPump
@@ -168,6 +169,7 @@ class MarkerBuilder:
 class MarkerNode(Node):
     """See the module docstring."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_markers", **kwargs)
         self.p = p = declare_all(self, PARAMS)

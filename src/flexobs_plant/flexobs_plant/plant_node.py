@@ -76,6 +76,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexobs_msgs.msg import CurvatureArray, FlexState
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.params import ParameterError, Spec, declare_all
 from flexobs_ros.realtime import go_realtime
 
@@ -171,6 +172,7 @@ def command_stamp(msg) -> int | None:
 class PlantNode(Node):
     """See the module docstring.  ``start()`` launches the real-time loop."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_plant", **kwargs)
         self.p = p = declare_all(self, PARAMS)

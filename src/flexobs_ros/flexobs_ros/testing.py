@@ -3,6 +3,7 @@ parameter overrides from keywords (one copy instead of one per test module)."""
 from __future__ import annotations
 
 import contextlib
+import gc
 
 import rclpy
 from rclpy.parameter import Parameter
@@ -10,12 +11,16 @@ from rclpy.parameter import Parameter
 
 @contextlib.contextmanager
 def rclpy_context(domain_id: int):
-    """An initialised rclpy.Context on ``domain_id``, shut down on exit."""
+    """An initialised rclpy.Context on ``domain_id``, shut down on exit.  Before the shutdown,
+    a garbage collection: a node a test left unreferenced (not destroyed) is finalised here,
+    while its context is alive, not inside some later test (see flexobs_ros.lifecycle: such a
+    late finalisation once hung the suite in Fast DDS's teardown)."""
     c = rclpy.Context()
     rclpy.init(context=c, domain_id=domain_id)
     try:
         yield c
     finally:
+        gc.collect()
         rclpy.try_shutdown(context=c)
 
 

@@ -229,7 +229,12 @@ def test_a_stream_stopped_0p4_s_mid_motion_no_reset_bounded(run, base_obs, kind)
 @pytest.mark.xfail(strict=True, reason="measured (4 seeds): from 0.1 s after the torques return the "
                    "joints are 2.0 mrad / tip 0.40 mm RMS off vs aligned 1.43 / 0.26: a 0.4 s hold "
                    "of stale torques leaves an elastic error the filter corrects slowly; re-opening "
-                   "P's elastic block on the return gave 1.56 / 0.35 (not adopted)")
+                   "P's elastic block on the return gave 1.56 / 0.35 (not adopted). Session 6 tried "
+                   "re-filtering the gap on the return with torques interpolated between the means "
+                   "of 10/25/50 samples each side: worse, 2.2-2.4 mrad / 0.45-0.51 mm (a single "
+                   "torque's noise, Table 3: 0.2/0.4 N m, exceeds the torques, ~0.2 N m; the means' "
+                   "bias stays); with the noise-free torques in the gap it gives 1.13 / 0.23 (seed "
+                   "0): the bridge works, the measured torques are too noisy to bridge with")
 def test_torque_dropout_recovers_to_nominal_within_0p1_s(run, base_obs):
     others = ("angles", "curvatures")
     build = lambda s: stream(run, 20, 0, others, s) + stream(run, 20, 0, TQ, s, gap=(G0, G1))  # noqa: E731

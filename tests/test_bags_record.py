@@ -219,6 +219,13 @@ def _bag_topics(bag):
         return {c.topic: c.msgtype for c in reader.connections}
 
 
+def _log_span(bag, topic) -> float:
+    """Seconds between the first and the last log time of ``topic`` in ``bag``."""
+    with Reader(bag) as reader:
+        ts = [t for _c, t, _r in reader.messages([c for c in reader.connections if c.topic == topic])]
+    return (ts[-1] - ts[0]) * 1e-9
+
+
 @pytest.mark.parametrize("rate", [1.0, 2.0])
 def test_play_timing_and_counts(recorded, tmp_path, domain, rate):
     topics = {t: ty for t, ty in _bag_topics(recorded["bag"]).items()
@@ -239,7 +246,10 @@ def test_play_timing_and_counts(recorded, tmp_path, domain, rate):
         else:   # best effort (the sensor QoS, as recorded): DDS may drop a rare sample
             assert N - max(2, N // 200) <= len(arrivals) <= N, f"{topic}: got {len(arrivals)} of {N}"
         span = arrivals[-1] - arrivals[0]
-        want = (N - 1) / RATE / rate
+        # the player paces by the bag's log times: the recording's own span, not the nominal
+        # (N - 1) / RATE (a publisher slowed by a loaded machine stretched it: seen 2.65 s for
+        # 1.998 s at load 10, and the player then reproduced 2.667 / 1.324 s at rates 1 / 2)
+        want = _log_span(recorded["bag"], topic) / rate
         assert abs(span - want) < 0.1 * want + 0.05, f"{topic}: span {span:.3f} s, want {want:.3f}"
 
 
@@ -256,7 +266,11 @@ def test_play_clock_and_offset(recorded, domain):
         lst.close()
     assert rc == 0, err
     published = json.loads(out)["published"]["/flexobs/curvatures"]
-    assert abs(published - N / 2) <= 5, published   # the first second (half) skipped
+    with Reader(recorded["bag"]) as reader:   # the first second of log time skipped, exactly
+        t1 = reader.start_time + 1_000_000_000
+        want = sum(ts >= t1 for _c, ts, _r in reader.messages(
+            [c for c in reader.connections if c.topic == "/flexobs/curvatures"]))
+    assert published == want and abs(want - N / 2) <= 0.5 * N, (published, want)
     # best effort (the recorded QoS) over DDS: a loaded 2-core machine may drop a few samples
     # on the way (seen 1 of 3 runs at load 3); the player's own count above is exact
     got = len(lst.got["/flexobs/curvatures"])

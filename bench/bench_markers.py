@@ -31,7 +31,8 @@ def per_tick() -> dict:
     from rclpy.parameter import Parameter
     from visualization_msgs.msg import MarkerArray
 
-    from flexobs_estimator.bag_common import BagReader, decode_cdr
+    from flexobs_estimator.bag_common import BagReader
+    from flexobs_estimator.bag_types import decode_cdr
     from flexobs_estimator.marker_node import MarkerNode
     from flexobs_msgs.msg import FlexState
 
@@ -75,7 +76,7 @@ def per_tick() -> dict:
 
 def demo(markers: bool, duration: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--json", "--duration", str(duration),
+        cmd = [sys.executable, "-m", "flexobs_bringup.demo", "--json", "--duration", str(duration),
                "--domain-id", str(201 + os.getpid() % 30), "--log-dir", tmp]
         if markers:
             cmd.append("--markers")

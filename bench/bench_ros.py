@@ -1,6 +1,6 @@
 """Benchmark: plant + estimator live over DDS at 500 Hz (issue 6).
 
-Runs the bringup (``python -m flexobs_estimator.bringup``: both nodes as processes + the
+Runs the bringup (``python -m flexobs_bringup.demo``: both nodes as processes + the
 monitor) for ``--duration`` seconds (default 60) and reports the samples dropped between plant
 and estimator, the end-to-end latency (measurement stamp -> /flexobs/state published, from
 EstimatorStatus.latency_ms) median/p99, the estimator's step time, the rates, the RMS errors
@@ -27,7 +27,7 @@ def main():
     a = ap.parse_args()
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--json", "--duration", str(a.duration),
+        cmd = [sys.executable, "-m", "flexobs_bringup.demo", "--json", "--duration", str(a.duration),
                "--payload-factor", str(a.payload_factor), "--domain-id", str(201 + os.getpid() % 30),
                "--log-dir", tmp]
         t0 = time.time()

@@ -1,6 +1,6 @@
 """Soak benchmark (issue #14): the live demo for a long time, memory of every process sampled.
 
-Runs ``python -m flexobs_estimator.bringup --duration D --json`` (plant node + its simulation
+Runs ``python -m flexobs_bringup.demo --duration D --json`` (plant node + its simulation
 worker + estimator node + the demo's monitor) and samples the resident memory (RSS, /proc) of
 each process every ``--every`` seconds.  Reports per process: RSS at the start of the run, at
 the end, the maximum, and the growth rate over the run (least-squares slope, MB/min); and the
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 ROLES = {  # cmdline fragment -> role
-    "flexobs_estimator.bringup": "monitor",
+    "flexobs_bringup.demo": "monitor",
     "flexobs_estimator.estimator_node": "estimator",
     "flexobs_plant.plant_node": "plant",
     "flexobs_plant.sim_worker": "plant_worker",
@@ -78,7 +78,7 @@ def main() -> int:
     load0 = os.getloadavg()
     samples: list[tuple[float, dict]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--json", "--duration",
+        cmd = [sys.executable, "-m", "flexobs_bringup.demo", "--json", "--duration",
                str(a.duration), "--log-dir", tmp, "--domain-id", str(a.domain_id)]
         t0 = time.monotonic()
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from flexobs_estimator import bag_common as bc
+from flexobs_estimator import bag_types as bt
 
 MEAS = {
     "/flexobs/joint_angles": "sensor_msgs/msg/JointState",
@@ -60,7 +61,7 @@ def _msg(store, typename, k, **fields):
 
 def make_bag(path: Path, n=60, topics=MEAS, storage="mcap", corrupt_at=None, extra=None):
     """A measurement bag at rest (angles 0, curvatures 0, torques 0), 500 Hz."""
-    store = bc.typestore()
+    store = bt.typestore()
     bag = bc.AtomicBag(path, storage)
     for t, ty in topics.items():
         bag.add_topic(t, ty)
@@ -249,7 +250,7 @@ def test_unknown_type(tmp_path):
     assert_one_line_error(rc, err, "unknown message type", "nosuch_msgs/msg/Thing")
     # a measurement topic with the wrong type
     odd = {**MEAS, "/flexobs/curvatures": "sensor_msgs/msg/JointState"}
-    store2 = bc.typestore()
+    store2 = bt.typestore()
     bag = bc.AtomicBag(tmp_path / "wrong")
     for t, ty in odd.items():
         bag.add_topic(t, ty)

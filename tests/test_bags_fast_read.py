@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from flexobs_estimator import bag_common as bc
+from flexobs_estimator import bag_types as bt
 from flexobs_estimator.bag_reestimate import INPUT_TOPICS, fast_mcap_source
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +28,7 @@ def read(bag: Path, topics, fast: bool):
 def make(path: Path, storage="mcap", compress=False, n=12000, back=True) -> Path:
     """~2.5 MB of String messages: several 1 MiB chunks; log times repeat and jump back, so
     that chunks overlap in time (``back``; else increasing: the reader's no-merge path)."""
-    store = bc.typestore()
+    store = bt.typestore()
     rng = random.Random(1)
     bag = bc.AtomicBag(path, storage, compress=compress)
     for t, ty in TOPICS.items():

@@ -25,6 +25,8 @@ from rosbags.serde import SerdeError
 from rosbags.typesys.store import Nodetype
 
 from flexobs_estimator import bag_common as bc
+from flexobs_estimator import bag_qos as bq
+from flexobs_estimator import bag_types as bt
 
 TYPES = [
     "flexobs_msgs/msg/CurvatureArray", "flexobs_msgs/msg/FlexState",
@@ -74,9 +76,9 @@ def _random_msg(store, rng, typename):
 
 def _rclpy_msgs(typename, n=25, seed=1):
     """(rosbags object, rosbags bytes, rclpy message) of random messages."""
-    store = bc.typestore()
+    store = bt.typestore()
     rng = random.Random(f"{typename}-{seed}")
-    cls = bc.rclpy_class(typename)
+    cls = bt.rclpy_class(typename)
     out = []
     for _ in range(n):
         obj = _random_msg(store, rng, typename)
@@ -87,20 +89,20 @@ def _rclpy_msgs(typename, n=25, seed=1):
 
 @pytest.mark.parametrize("typename", TYPES)
 def test_cdr_fixes_agree(typename):
-    store = bc.typestore()
+    store = bt.typestore()
     long_seen = False
     for _obj, raw, msg in _rclpy_msgs(typename):
         quirky = rser.serialize_message(msg)          # rclpy's buffer: may be too long
         long_seen |= len(quirky) - len(raw) > 3
-        assert bc.canonical_cdr(quirky, typename) == raw   # re-serialisation
-        assert bc.serialize_rclpy(msg, typename) == raw    # field by field
-        assert bc.normalize_cdr(quirky, typename) == raw   # cut + zeroed padding
-        assert bc.serialize_rclpy_fast(msg, typename) == raw
-        assert bc.ros_typename(msg) == typename
-        assert bc.cdr_end(quirky, typename) == len(raw)    # size walker
-        cut = bc.strict_cdr(quirky, typename)
+        assert bt.canonical_cdr(quirky, typename) == raw   # re-serialisation
+        assert bt.serialize_rclpy(msg, typename) == raw    # field by field
+        assert bt.normalize_cdr(quirky, typename) == raw   # cut + zeroed padding
+        assert bt.serialize_rclpy_fast(msg, typename) == raw
+        assert bt.ros_typename(msg) == typename
+        assert bt.cdr_end(quirky, typename) == len(raw)    # size walker
+        cut = bt.strict_cdr(quirky, typename)
         store.deserialize_cdr(cut, typename)               # strict reader accepts the cut
-        assert bc.strict_cdr(raw, typename) == raw
+        assert bt.strict_cdr(raw, typename) == raw
         assert rser.deserialize_message(raw, type(msg)) == msg
     if typename in ("sensor_msgs/msg/JointState", "flexobs_msgs/msg/FlexState"):
         assert long_seen, "the rclpy quirk was expected to show on this type"
@@ -112,22 +114,22 @@ def test_quirk_is_real():
     msg.velocity = []
     quirky = rser.serialize_message(msg)
     with pytest.raises(SerdeError, match="size mismatch"):
-        bc.typestore().deserialize_cdr(quirky, "sensor_msgs/msg/JointState")
+        bt.typestore().deserialize_cdr(quirky, "sensor_msgs/msg/JointState")
 
 
 def test_walker_rejects_truncated():
     _obj, raw, _msg = _rclpy_msgs("flexobs_msgs/msg/FlexState", n=1, seed=5)[0]
     with pytest.raises(bc.BagError, match="corrupt"):
-        bc.cdr_end(raw[: len(raw) // 2], "flexobs_msgs/msg/FlexState")
+        bt.cdr_end(raw[: len(raw) // 2], "flexobs_msgs/msg/FlexState")
     with pytest.raises(bc.BagError, match="CDR header"):
-        bc.cdr_end(b"\x07\x07\x00\x00" + raw[4:], "flexobs_msgs/msg/FlexState")
+        bt.cdr_end(b"\x07\x07\x00\x00" + raw[4:], "flexobs_msgs/msg/FlexState")
 
 
 def _write_bag(path: Path, storage: str, msgs_by_type, fast=True, compress=False):
     """A bag through AtomicBag: each type on its own topic, from the rclpy messages."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    qos = bc.qos_from_rclpy(QoSProfile(depth=7, reliability=ReliabilityPolicy.BEST_EFFORT))
+    qos = bq.qos_from_rclpy(QoSProfile(depth=7, reliability=ReliabilityPolicy.BEST_EFFORT))
     bag = bc.AtomicBag(path, storage, compress)
     bag._fast &= fast
     t = 1_000_000_000
@@ -137,7 +139,7 @@ def _write_bag(path: Path, storage: str, msgs_by_type, fast=True, compress=False
         for typename, items in msgs_by_type.items():
             if k < len(items):
                 t += 1000
-                bag.write(f"/t/{typename.replace('/', '_')}", t, bc.serialize_rclpy(items[k][2]))
+                bag.write(f"/t/{typename.replace('/', '_')}", t, bt.serialize_rclpy(items[k][2]))
     return bag.close()
 
 
@@ -153,7 +155,7 @@ def test_bag_reads_everywhere(tmp_path, storage, sample_msgs):
     out = _write_bag(tmp_path / "bag", storage, sample_msgs, compress=compress)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp dir left"
     total = sum(len(v) for v in sample_msgs.values())
-    store = bc.typestore()
+    store = bt.typestore()
     # rosbags Reader, strict deserialisation, counts and QoS in the metadata
     with Reader(out) as reader:
         assert reader.message_count == total
@@ -168,7 +170,7 @@ def test_bag_reads_everywhere(tmp_path, storage, sample_msgs):
             obj = store.deserialize_cdr(raw, conn.msgtype)
             want_raw = sample_msgs[conn.msgtype][seen[conn.msgtype]][1]
             assert bytes(store.serialize_cdr(obj, conn.msgtype)) == want_raw == bytes(raw)
-            msg = rser.deserialize_message(bytes(raw), bc.rclpy_class(conn.msgtype))
+            msg = rser.deserialize_message(bytes(raw), bt.rclpy_class(conn.msgtype))
             assert msg == sample_msgs[conn.msgtype][seen[conn.msgtype]][2]
             seen[conn.msgtype] += 1
     # AnyReader: types from the bag's own definitions
@@ -198,7 +200,7 @@ def test_bag_reads_everywhere(tmp_path, storage, sample_msgs):
 def _same(ours, theirs):
     """rosbags object vs mcap_ros2 decoded object, field by field."""
     if hasattr(ours, "__msgtype__"):
-        for name, _node in bc.typestore().fielddefs[ours.__msgtype__][1]:
+        for name, _node in bt.typestore().fielddefs[ours.__msgtype__][1]:
             if name != "structure_needs_at_least_one_member":
                 _same(getattr(ours, name), getattr(theirs, name))
     elif isinstance(ours, (list, np.ndarray)):
@@ -228,7 +230,7 @@ def test_write_many_is_write_one_by_one(tmp_path, fast):
     and == rosbags' own writer when fast."""
     from rclpy.qos import QoSProfile
 
-    qos = [bc.qos_from_rclpy(QoSProfile(depth=3))]
+    qos = [bq.qos_from_rclpy(QoSProfile(depth=3))]
     rng = np.random.default_rng(3)
     samples = [[(f"/t{j}", rng.bytes(int(rng.integers(8, 90_000)))) for j in range(3)]
                for _ in range(60)]                    # ~8 MB: several chunks, splits mid-sample
@@ -254,8 +256,8 @@ def test_write_many_is_write_one_by_one(tmp_path, fast):
 def test_atomic_bag_abort_leaves_nothing(tmp_path):
     bag = bc.AtomicBag(tmp_path / "out")
     bag.add_topic("/x", "std_msgs/msg/String")
-    bag.write("/x", 1, bc.typestore().serialize_cdr(
-        bc.typestore().types["std_msgs/msg/String"](data="a"), "std_msgs/msg/String"))
+    bag.write("/x", 1, bt.typestore().serialize_cdr(
+        bt.typestore().types["std_msgs/msg/String"](data="a"), "std_msgs/msg/String"))
     bag.abort()
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(bc.BagError, match="unknown message type"):
@@ -275,27 +277,27 @@ def test_qos_round_trip():
                       reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL,
                       deadline=Duration(seconds=1, nanoseconds=5))
-    back = bc.qos_to_rclpy(bc.qos_from_rclpy(prof))
+    back = bq.qos_to_rclpy(bq.qos_from_rclpy(prof))
     assert (back.history, back.depth, back.reliability, back.durability) == (
         prof.history, 42, prof.reliability, prof.durability)
     assert back.deadline.nanoseconds == 1_000_000_005
     # recording adapts to the publishers; playback to the recorded profiles
     best = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
     rel = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    assert bc.recording_qos([rel]).reliability == ReliabilityPolicy.RELIABLE
-    assert bc.recording_qos([rel, best]).reliability == ReliabilityPolicy.BEST_EFFORT
-    assert bc.playback_qos([bc.qos_from_rclpy(best)]).reliability == ReliabilityPolicy.BEST_EFFORT
-    assert bc.playback_qos([bc.qos_from_rclpy(rel)]).reliability == ReliabilityPolicy.RELIABLE
+    assert bq.recording_qos([rel]).reliability == ReliabilityPolicy.RELIABLE
+    assert bq.recording_qos([rel, best]).reliability == ReliabilityPolicy.BEST_EFFORT
+    assert bq.playback_qos([bq.qos_from_rclpy(best)]).reliability == ReliabilityPolicy.BEST_EFFORT
+    assert bq.playback_qos([bq.qos_from_rclpy(rel)]).reliability == ReliabilityPolicy.RELIABLE
 
 
 def test_typestore_has_flexobs_types():
-    store = bc.typestore()
+    store = bt.typestore()
     for name in ("CurvatureArray", "FlexState", "EstimatorStatus"):
         assert f"flexobs_msgs/msg/{name}" in store.fielddefs
     with pytest.raises(bc.BagError, match="unknown message type"):
-        bc.check_known("nosuch_msgs/msg/Thing", "/x")
+        bt.check_known("nosuch_msgs/msg/Thing", "/x")
     with pytest.raises(bc.BagError, match="unknown message type"):
-        bc.rclpy_class("nosuch_msgs/msg/Thing", "/x")
+        bt.rclpy_class("nosuch_msgs/msg/Thing", "/x")
 
 
 def test_writer_version_matches_jazzy(tmp_path):

@@ -23,7 +23,7 @@ import pytest
 from rosbags.interfaces import QosReliability
 from rosbags.rosbag2 import Reader
 
-from flexobs_estimator.bag_common import typestore
+from flexobs_estimator.bag_types import typestore
 
 HERE = Path(__file__).resolve().parent
 PUBLISHER = HERE / "bag_publisher.py"
@@ -169,7 +169,7 @@ class _Listener:
         import rclpy
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-        from flexobs_estimator.bag_common import rclpy_class
+        from flexobs_estimator.bag_types import rclpy_class
 
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=domain)

@@ -26,6 +26,7 @@ import pytest
 from rosbags.rosbag2 import Reader
 
 from flexobs_estimator import bag_common as bc
+from flexobs_estimator import bag_types as bt
 from flexobs_estimator.bag_recover import recover
 
 HERE = Path(__file__).resolve().parent
@@ -38,9 +39,12 @@ MESSAGES = r'''
 import numpy as np
 from flexobs_estimator import bag_common as bc
 
+from flexobs_estimator import bag_types as bt
+from flexobs_estimator import bag_types as bt
+
 def messages(n):
     """(topic, log time ns, CDR) of n ticks x 2 topics at 500 Hz; payloads vary with k."""
-    store = bc.typestore()
+    store = bt.typestore()
     T = store.types
     out = []
     for k in range(n):
@@ -244,7 +248,7 @@ def test_recorded_definitions_are_kept(tmp_path):
                                             frame_id="")
             w.write(c2, k, store.serialize_cdr(T["flexobs_msgs/msg/EstimatorStatus"](
                 header=head, old_field=k), "flexobs_msgs/msg/EstimatorStatus"))
-    assert store.hash_rihs01(c2.msgtype) != bc.typestore().hash_rihs01(c2.msgtype)
+    assert store.hash_rihs01(c2.msgtype) != bt.typestore().hash_rihs01(c2.msgtype)
     src = tmp_path / "odd" / "odd.mcap"
     src.write_bytes(src.read_bytes()[:-200])          # no footer: unfinished
     summary = recover(src, tmp_path / "fixed")
@@ -363,7 +367,7 @@ def test_sigkill_recorder_bag_is_found_and_recovered(tmp_path):
     assert summary["messages"] == len(got) and summary["dropped"] == 0
     for t, n in independent.items():
         assert per_topic[t] >= n, (t, per_topic[t], n)
-    store = bc.typestore()
+    store = bt.typestore()
     stamps: dict[str, list[int]] = {}
     with Reader(tmp_path / "run.recovered") as r:
         for conn, _ts, raw in r.messages():

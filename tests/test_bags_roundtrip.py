@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 
 from flexobs_estimator import bag_common as bc
+from flexobs_estimator import bag_types as bt
 from flexobs_estimator.bag_reestimate import (
     INPUT_TOPICS,
     default_params_file,
@@ -61,7 +62,7 @@ def _stamp(msg) -> int:
 
 
 def by_stamp(bag: Path, topics) -> dict[str, dict[int, tuple[bytes, object]]]:
-    store = bc.typestore()
+    store = bt.typestore()
     out: dict = {t: {} for t in topics}
     with bc.BagReader(bag) as reader:
         for conn, _ts, raw in reader.messages([t for t in topics if t in reader.topics]):
@@ -72,7 +73,7 @@ def by_stamp(bag: Path, topics) -> dict[str, dict[int, tuple[bytes, object]]]:
 
 def filtered_inputs(bag: Path, stamps: set[int], out: Path) -> Path:
     """The bag's measurement messages whose stamp is in ``stamps`` (same log times, QoS)."""
-    store = bc.typestore()
+    store = bt.typestore()
     with bc.BagReader(bag) as reader:
         dst = bc.AtomicBag(out)
         for t in INPUT_TOPICS:
@@ -84,7 +85,7 @@ def filtered_inputs(bag: Path, stamps: set[int], out: Path) -> Path:
 
 
 def _fields(msg) -> dict:
-    return {n: getattr(msg, n) for n, _ in bc.typestore().fielddefs[msg.__msgtype__][1]}
+    return {n: getattr(msg, n) for n, _ in bt.typestore().fielddefs[msg.__msgtype__][1]}
 
 
 RTOL = 1e-6   # float fields, relative to the field's largest magnitude (see _equal)
@@ -170,7 +171,7 @@ def _counter_base(live: dict, offline: dict, first: int) -> dict:
     if first not in live[topic] or first not in offline[topic]:
         return {}
     lmsg, omsg = live[topic][first][1], offline[topic][first][1]
-    types = dict(bc.typestore().fielddefs[lmsg.__msgtype__][1])
+    types = dict(bt.typestore().fielddefs[lmsg.__msgtype__][1])
     base = {}
     for name, (kind, typ) in types.items():
         if kind == 1 and typ[0] == "uint64" and name not in WALL_CLOCK | ARRIVAL_COUNTERS:
@@ -280,7 +281,7 @@ def demo_bag(tmp_path_factory):
                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         time.sleep(2.0)
-        res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "15",
+        res = subprocess.run([sys.executable, "-m", "flexobs_bringup.demo", "--duration", "15",
                               "--plant-params", str(plant_yaml), "--json",
                               "--log-dir", str(d / "logs"), "--domain-id", str(domain)],
                              capture_output=True, text=True, timeout=600, env=env)
@@ -333,7 +334,7 @@ def test_demo_record_option(tmp_path):
     the recorder matched the *measurement* topics, possibly before the estimator's writers
     matched the recorder's readers.)"""
     bag = tmp_path / "bag"
-    res = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "2",
+    res = subprocess.run([sys.executable, "-m", "flexobs_bringup.demo", "--duration", "2",
                           "--record", str(bag), "--json", "--log-dir", str(tmp_path / "logs"),
                           "--domain-id", str(_domain())],
                          capture_output=True, text=True, timeout=600)
@@ -355,7 +356,7 @@ def test_demo_record_option(tmp_path):
             # match on its side only): seen once in a fresh-clone CI run, 9 of 1018 missing on
             # /flexobs/curvatures, uncounted; 2 % (40 ms of this 2 s run) bounds both
             assert abs(counts[t] + lost.get(t, 0) - n) <= max(1, n // 50), (counts, lost)
-        store = bc.typestore()
+        store = bt.typestore()
         for conn, _ts, raw in reader.messages():
             store.deserialize_cdr(raw, conn.msgtype)
 

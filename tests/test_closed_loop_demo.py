@@ -21,7 +21,7 @@ KEYS = ("tip_tracking_rms_m", "tip_residual_vibration_rms_m")
 
 def _run(args, tmp_path, timeout):
     env = dict(os.environ)
-    r = subprocess.run([sys.executable, "-m", "flexobs_estimator.bringup", "--closed-loop", "--json",
+    r = subprocess.run([sys.executable, "-m", "flexobs_bringup.demo", "--closed-loop", "--json",
                         "--log-dir", str(tmp_path / "logs"), "--png", str(tmp_path / "cl.png"), *args],
                        capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
     return r
@@ -100,7 +100,7 @@ def test_analyse_starts_the_metrics_after_the_run_in():
 
     import numpy as np
 
-    from flexobs_controller.closed_loop_demo import analyse
+    from flexobs_bringup.closed_loop import analyse
     from flexobs_core.full_model import FullModel
     from flexobs_core.trajectory import ReferenceMotion
 

@@ -16,7 +16,7 @@ STARTUP_S = 240.0   # model construction (numba caches cold on a fresh clone) on
 
 def test_demo_with_markers_on_another_mechanism(tmp_path):
     logs = tmp_path / "logs"
-    cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "3", "--json", "--markers",
+    cmd = [sys.executable, "-m", "flexobs_bringup.demo", "--duration", "3", "--json", "--markers",
            "--mechanism", str(DATA / "four_bar.yaml"), "--log-dir", str(logs),
            "--domain-id", str(170 + os.getpid() % 30)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=STARTUP_S + 120)

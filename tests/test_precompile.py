@@ -7,7 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from flexobs_estimator import bringup, precompile
+from flexobs_bringup import processes as bringup
+from flexobs_estimator import precompile
 
 
 def test_setup_compiled_every_kernel_the_nodes_warm_up():

@@ -51,7 +51,7 @@ def _child_pids(stderr: str) -> set[int]:
 
 
 def _run_demo(tmp_path, k: int):
-    cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "6", "--json",
+    cmd = [sys.executable, "-m", "flexobs_bringup.demo", "--duration", "6", "--json",
            "--domain-id", str(_domain(k)), "--log-dir", str(tmp_path / f"logs{k}"),
            "--startup-timeout", str(STARTUP_S)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=STARTUP_S + 120)
@@ -95,7 +95,7 @@ def test_demo_end_to_end(tmp_path):
 
 
 def test_demo_ctrl_c_stops_everything(tmp_path):
-    cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "600",
+    cmd = [sys.executable, "-m", "flexobs_bringup.demo", "--duration", "600",
            "--domain-id", str(_domain(1)), "--log-dir", str(tmp_path / "logs"),
            "--startup-timeout", str(STARTUP_S)]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -128,7 +128,7 @@ def test_demo_ctrl_c_stops_everything(tmp_path):
 def test_record_without_bagtools_says_not_available(monkeypatch, capsys):
     import importlib.util
 
-    from flexobs_estimator import bringup
+    from flexobs_bringup import demo as bringup
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a: None if name.endswith("bagtools") else real(name, *a))
@@ -139,7 +139,7 @@ def test_record_without_bagtools_says_not_available(monkeypatch, capsys):
 @pytest.mark.parametrize("argv", [["--duration", "0"], ["--payload-factor", "-1"],
                                   ["--realtime-priority", "99"], ["--extra-subscribers", "-1"]])
 def test_bad_arguments(argv, capsys):
-    from flexobs_estimator import bringup
+    from flexobs_bringup import demo as bringup
     with pytest.raises(SystemExit) as e:
         bringup.main(argv)
     assert e.value.code == 2
@@ -153,7 +153,7 @@ def test_demo_on_another_mechanism(tmp_path):
     from flexobs_core.sensors import noise_sigma
     mech_file = ROOT_DATA / "four_bar.yaml"
     sigma = noise_sigma(load_mechanism(mech_file))
-    cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "3", "--json",
+    cmd = [sys.executable, "-m", "flexobs_bringup.demo", "--duration", "3", "--json",
            "--mechanism", str(mech_file), "--log-dir", str(tmp_path / "logs"),
            "--domain-id", str(_domain(7))]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=STARTUP_S + 120)
@@ -167,7 +167,7 @@ def test_demo_on_another_mechanism(tmp_path):
 
 
 def test_demo_bad_mechanism_is_one_line(tmp_path, capsys):
-    from flexobs_estimator import bringup
+    from flexobs_bringup import demo as bringup
     bad = tmp_path / "bad.yaml"
     bad.write_text("links: 3\n")
     with pytest.raises(SystemExit) as e:

@@ -17,7 +17,7 @@ setup(
     zip_safe=True,
     maintainer="flexobs developers",
     maintainer_email="flexobs-dev@example.com",
-    description="Example controller closing the loop on the flexobs estimate; closed-loop demo.",
+    description="Example controller closing the loop on the flexobs estimate.",
     license="Apache-2.0",
     entry_points={"console_scripts": ["controller_node = flexobs_controller.controller_node:main"]},
 )

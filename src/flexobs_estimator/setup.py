@@ -18,11 +18,10 @@ setup(
     zip_safe=True,
     maintainer="flexobs developers",
     maintainer_email="flexobs-dev@example.com",
-    description="Reduced-order EKF estimator node, bringup and bag tools of flexobs.",
+    description="Reduced-order EKF estimator node, marker node and bag tools of flexobs.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "estimator_node = flexobs_estimator.estimator_node:main",
-        "bringup = flexobs_estimator.bringup:main",
         "marker_node = flexobs_estimator.marker_node:main",
     ]},
 )

@@ -35,20 +35,14 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from flexobs_msgs.msg import FlexState
+from flexobs_ros import interface as ifc
+from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
-from flexobs_ros.realtime import go_realtime
-
-IN_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
-CMD_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
 
 _G = None
 
@@ -224,8 +218,10 @@ class ControllerNode(Node):
         # ~0.2 ms per message); the watchdog timer stays with the executor
         from flexobs_estimator.pump import SubscriptionPump
         self.pump = SubscriptionPump(self)
-        self.pump.create_subscription(JointState, "/flexobs/joint_states", self._on_joints, IN_QOS)
-        self.pump.create_subscription(FlexState, "/flexobs/state", self._on_state, IN_QOS)
+        self.sub_joints = self.pump.create_subscription(JointState, ifc.JOINT_STATES, self._on_joints,
+                                                        ifc.CONTROLLER_IN_QOS)
+        self.sub_state = self.pump.create_subscription(FlexState, ifc.STATE, self._on_state,
+                                                       ifc.CONTROLLER_IN_QOS)
         self.pub = None
 
     def start(self) -> None:
@@ -237,7 +233,7 @@ class ControllerNode(Node):
         if self.pub is not None:
             return
         p = self.p
-        self.pub = self.create_publisher(Float64MultiArray, "/flexobs/torque_commands", CMD_QOS)
+        self.pub = self.create_publisher(Float64MultiArray, ifc.TORQUE_COMMANDS, ifc.COMMAND_OUT_QOS)
         self.pump.start()
         self.create_timer(p["watchdog_period"], self._watchdog)
         self.get_logger().info(
@@ -257,7 +253,7 @@ class ControllerNode(Node):
             for k in range(3):
                 tau = ctl.torque(2e-3 * k, q, np.zeros_like(q), np.zeros(2), np.zeros(2), *pp, ahead=2e-3)
             Float64MultiArray(data=[float(x) for x in tau], layout=MultiArrayLayout(dim=[
-                MultiArrayDimension(label="stamp_ns=0", size=len(tau), stride=len(tau))]))
+                MultiArrayDimension(label=ifc.command_stamp_label(0), size=len(tau), stride=len(tau))]))
         except Exception as e:  # noqa: BLE001 - not fatal: the real calls report real errors
             self.get_logger().warning(f"warm-up of the law failed: {type(e).__name__}: {e}")
 
@@ -295,7 +291,7 @@ class ControllerNode(Node):
             qd = np.array([msg.velocity[i] for i in idx], float)
         except (ValueError, IndexError):
             self.n_bad += 1
-            self.get_logger().error(f"/flexobs/joint_states: need position and velocity of "
+            self.get_logger().error(f"{self.sub_joints.topic_name}: need position and velocity of "
                                     f"{self.q_names}, got names {list(msg.name)}",
                                     throttle_duration_sec=1.0)
             return
@@ -304,14 +300,14 @@ class ControllerNode(Node):
     def _on_state(self, msg: FlexState) -> None:
         if len(msg.tip_elastic) != 2 or len(msg.tip_elastic_velocity) != 2:
             self.n_bad += 1
-            self.get_logger().error("/flexobs/state: tip_elastic and tip_elastic_velocity must have "
+            self.get_logger().error(f"{self.sub_state.topic_name}: tip_elastic and tip_elastic_velocity must have "
                                     "2 values (x, y)", throttle_duration_sec=1.0)
             return
         pp = None
         if self.n_p is not None:
             if len(msg.p) != self.n_p or len(msg.p_dot) != self.n_p:
                 self.n_bad += 1
-                self.get_logger().error(f"/flexobs/state: p has {len(msg.p)} values, the controller's "
+                self.get_logger().error(f"{self.sub_state.topic_name}: p has {len(msg.p)} values, the controller's "
                                         f"reduced model {self.n_p}: is estimator_params_file the "
                                         "estimator's?", throttle_duration_sec=1.0)
                 return
@@ -377,7 +373,7 @@ class ControllerNode(Node):
         m = Float64MultiArray()
         m.data = [float(x) for x in tau]
         if stamp is not None:
-            m.layout.dim = [MultiArrayDimension(label=f"stamp_ns={int(stamp)}", size=len(m.data),
+            m.layout.dim = [MultiArrayDimension(label=ifc.command_stamp_label(stamp), size=len(m.data),
                                                 stride=len(m.data))]
         self.pub.publish(m)
         self.n_commands += 1
@@ -428,25 +424,8 @@ def _ns(stamp) -> int:
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = ControllerNode()
-        go_realtime(node)   # priority + frozen heap, before start() (flexobs_ros.realtime)
-        node.start()            # only now the command publisher: the plant's start signal
-        rclpy.spin(node)
-    except ParameterError as e:
-        get_logger("flexobs_controller").fatal(str(e))
-        rc = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.get_logger().info(node.summary())
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    # start(): only then the command publisher, the plant's start signal
+    return run_node(ControllerNode, "flexobs_controller", args=args, summary=ControllerNode.summary)
 
 
 if __name__ == "__main__":

@@ -1,1 +1,1 @@
-"""flexobs estimator: the reduced-order EKF on ROS 2 topics, bringup, bag tools."""
+"""flexobs estimator: the reduced-order EKF on ROS 2 topics, markers, bag tools."""

@@ -29,10 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag_common import BagError, BagReader, decode_cdr
+from flexobs_ros import interface as ifc
+
+from .bag_common import BagError, BagReader
+from .bag_types import decode_cdr
 from .bagtools import _Parser, _positive
 
-STATE, TRUTH = "/flexobs/state", "/flexobs/truth"
+STATE, TRUTH = ifc.DEFAULT[ifc.STATE], ifc.DEFAULT[ifc.TRUTH]   # the bag's topics (default names)
 PROG = "flexobs animate"
 #: default magnification of the elastic displacements (the markers' deformation_scale too):
 #: the six-bar's tip bends by ~0.3 mm on links of 0.2-0.4 m, x200 draws that as ~6 cm

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import os
 
-from .bag_common import BagError, ros_typename, serialize_rclpy_fast
+from .bag_common import BagError
+from .bag_types import ros_typename, serialize_rclpy_fast
 
 # Publications of the node that are not per-sample estimator outputs.
 NOT_OUTPUTS = {"/diagnostics", "/rosout", "/parameter_events"}

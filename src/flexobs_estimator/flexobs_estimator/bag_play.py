@@ -17,15 +17,9 @@ import threading
 import time
 from pathlib import Path
 
-from .bag_common import (
-    BagError,
-    BagReader,
-    cdr_end,
-    check_known,
-    playback_qos,
-    rclpy_class,
-    report_damage,
-)
+from .bag_common import BagError, BagReader, report_damage
+from .bag_qos import playback_qos
+from .bag_types import cdr_end, check_known, rclpy_class
 
 
 class Player:

@@ -36,18 +36,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .bag_common import (
-    AtomicBag,
-    BagError,
-    canonical_cdr,
-    check_known,
-    qos_from_rclpy,
-    rclpy_class,
-    recording_qos,
-    strict_cdr,
-)
+from flexobs_ros.dds import PROFILE_KEYS, deep_queue_wanted, write_deep_queue_profile
+from flexobs_ros.interface import DEFAULT_PREFIX  # every /flexobs/... topic
+from flexobs_ros.realtime import set_autogroup_nice, set_nice
 
-DEFAULT_PREFIX = "/flexobs/"
+from .bag_common import AtomicBag, BagError
+from .bag_qos import qos_from_rclpy, recording_qos
+from .bag_types import canonical_cdr, check_known, rclpy_class, strict_cdr
 
 
 @dataclass
@@ -283,53 +278,21 @@ class Recorder:
         self._stop.set()
 
 
-# Fast DDS shared-memory transport with a deep port queue (default 512 descriptors, shared
-# by all of a participant's readers): a burst from a late publisher (e.g. 0.3 s of 5 topics at
-# 500 Hz) no longer overflows it while the recorder's threads wait for a core. Only for the
-# recorder's own participant, and only if the user has not set a Fast DDS profile file.
-_FASTDDS_XML = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <transport_descriptors>
-    <transport_descriptor>
-      <transport_id>flexobs_recorder_shm</transport_id>
-      <type>SHM</type>
-      <segment_size>4194304</segment_size>
-      <port_queue_capacity>8192</port_queue_capacity>
-    </transport_descriptor>
-    <transport_descriptor>
-      <transport_id>flexobs_recorder_udp</transport_id>
-      <type>UDPv4</type>
-    </transport_descriptor>
-  </transport_descriptors>
-  <participant profile_name="flexobs_recorder" is_default_profile="true">
-    <rtps>
-      <userTransports>
-        <transport_id>flexobs_recorder_shm</transport_id>
-        <transport_id>flexobs_recorder_udp</transport_id>
-      </userTransports>
-      <useBuiltinTransports>false</useBuiltinTransports>
-    </rtps>
-  </participant>
-</profiles>
-"""
-
-
 @contextlib.contextmanager
 def _fastdds_profile():
-    keys = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
-    if (any(os.environ.get(k) for k in keys)
-            or os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp"
-            or os.environ.get("FLEXOBS_RECORD_DDS_PROFILE", "1") == "0"):
+    """The deep-queue Fast DDS profile (flexobs_ros.dds) for the recorder's own participant
+    while it is made; not with a profile of the user's, another RMW, or
+    FLEXOBS_RECORD_DDS_PROFILE=0."""
+    if not deep_queue_wanted() or os.environ.get("FLEXOBS_RECORD_DDS_PROFILE", "1") == "0":
         yield
         return
     fd, path = tempfile.mkstemp(prefix="flexobs-recorder-", suffix=".xml")
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(_FASTDDS_XML)
-        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = path
+        os.environ[PROFILE_KEYS[0]] = write_deep_queue_profile(Path(path))
         yield
     finally:
-        os.environ.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        os.environ.pop(PROFILE_KEYS[0], None)
         with contextlib.suppress(OSError):
             os.unlink(path)
 
@@ -346,20 +309,14 @@ def _raise_priority(step: int = 10) -> None:
         return
     if step <= 0:
         return
-    try:
-        nice = max(-20, os.getpriority(os.PRIO_PROCESS, 0) - step)
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-    except OSError:
+    nice = max(-20, os.getpriority(os.PRIO_PROCESS, 0) - step)
+    if not set_nice(nice):
         return
-    # With Linux's scheduler autogroups a process's nice ranks it only inside its session's
-    # group; the group's nice ranks it against other sessions (e.g. the demo's nodes, which
-    # the bringup runs at group nice -10). A recorder that leads its own session (the
-    # bringup's, or `setsid ./flexobs record ...`) sets its group's nice too; one started
-    # inside a terminal's session leaves that session alone.
+    # the bringup runs the demo's nodes at group nice -10: a recorder that leads its own
+    # session (the bringup's, or `setsid ./flexobs record ...`) sets its group's nice too; one
+    # started inside a terminal's session leaves that session alone
     if os.getsid(0) == os.getpid():
-        with contextlib.suppress(OSError):
-            with open("/proc/self/autogroup", "w") as f:
-                f.write(str(nice))
+        set_autogroup_nice(nice)
 
 
 def _realtime_from_env(log) -> None:

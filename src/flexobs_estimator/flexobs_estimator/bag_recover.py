@@ -49,16 +49,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .bag_common import (
-    AtomicBag,
-    BagError,
-    bag_files,
-    check_known,
-    find_partials,
-    strict_cdr,
-    typestore,
-    writer_pid,
-)
+from .bag_common import AtomicBag, BagError, bag_files, find_partials, writer_pid
+from .bag_types import check_known, strict_cdr, typestore
 
 MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")              # opcode, record length

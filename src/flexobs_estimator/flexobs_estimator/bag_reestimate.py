@@ -35,18 +35,13 @@ import time
 from operator import itemgetter
 from pathlib import Path
 
+from flexobs_ros.interface import TORQUE_TOPICS
+from flexobs_ros.interface import input_topics as node_input_topics
+
 from .bag_codec import OfflineEstimator
-from .bag_common import (
-    AtomicBag,
-    BagError,
-    BagReader,
-    cdr_end,
-    decode_cdr,
-    qos_from_rclpy,
-    report_damage,
-)
-from .estimator_node import TORQUE_TOPICS
-from .estimator_node import input_topics as node_input_topics
+from .bag_common import AtomicBag, BagError, BagReader, report_damage
+from .bag_qos import qos_from_rclpy
+from .bag_types import cdr_end, decode_cdr
 
 _STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
 INPUT_TOPICS = node_input_topics("measured")   # the default (the paper's) measurement topics

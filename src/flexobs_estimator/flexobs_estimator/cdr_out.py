@@ -4,7 +4,7 @@ The live node and re-estimation both publish these bytes (rclpy ``publish(bytes)
 writer takes them as they are), instead of building rclpy message objects and serialising
 them (~0.4 ms a sample for the four messages; this: ~15 us).  Every per-sample output has a
 fixed shape for a given node (names, frame ids, array sizes, filter type), so its bytes are
-laid out once as a template (:class:`Layout`, from flexobs_ros.cdr_layout) and only the stamp
+laid out once as a template (flexobs_ros.cdr_layout.build, from the message definition) and only the stamp
 and the numbers are patched per sample, through a float64 view of the buffer (numpy) and
 ``struct.pack_into``.  A sample whose shape differs from the template's (it does not happen
 with one observer, but costs nothing to handle) gets a new template.
@@ -32,20 +32,35 @@ import math
 import struct
 
 import numpy as np
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from sensor_msgs.msg import JointState
 
-from flexobs_core.estimation import COUNTERS
+from flexobs_msgs.msg import EstimatorStatus, FlexState
 
 # the generic template machinery lives in flexobs_ros (shared with the plant's encoder)
-from flexobs_ros.cdr_layout import Layout, Template, TemplateEncoder
+from flexobs_ros.cdr_layout import Template, TemplateEncoder, build, fields
 
 _POSE = struct.Struct("<7d")
-# EstimatorStatus's uint64 counters in message order: its first six fields, then the rest of
-# the core's COUNTERS in their order (EstimatorStatus.msg lists them so; test_cdr_out checks)
-_FIRST = ("updates", "predictions", "rejected_nan", "rejected_gated", "rejected_stale",
-          "incomplete_samples")
-STATUS_COUNTERS = _FIRST + tuple(k for k in COUNTERS if k not in _FIRST)
-# EstimatorStatus from nis to diverged: all 8-byte fields, then the bool (no padding inside)
+# FlexState's float64 arrays, in the order of the flex_state key
+_STATE_ARRAYS = ("p", "p_dot", "q", "q_dot", "tip_elastic", "tip_elastic_velocity", "covariance")
+_STATUS_FIELDS = fields(EstimatorStatus)
+# EstimatorStatus's uint64 counters in message order (its definition; test_cdr_out checks they
+# are the core's COUNTERS)
+STATUS_COUNTERS = tuple(k for k, typ in _STATUS_FIELDS.items() if typ == "uint64")
+# EstimatorStatus from nis to diverged: all 8-byte fields, then the bool (no padding inside),
+# packed at once at the offset of the first
+_STATUS_FIRST = "nis"
 _STATUS = struct.Struct(f"<2d{len(STATUS_COUNTERS)}Q2d?")
+
+
+def _check_status_struct() -> None:
+    names = list(_STATUS_FIELDS)
+    run = [_STATUS_FIELDS[k] for k in names[names.index("nis"):names.index("diverged") + 1]]
+    if run != ["double"] * 2 + ["uint64"] * len(STATUS_COUNTERS) + ["double"] * 2 + ["boolean"]:
+        raise ImportError("EstimatorStatus.msg changed between nis and diverged: update cdr_out._STATUS")
+
+
+_check_status_struct()
 
 
 class OutputEncoder(TemplateEncoder):
@@ -70,59 +85,38 @@ class OutputEncoder(TemplateEncoder):
 
     # -------------------------------------------------------------- flexobs_msgs/FlexState
     def _build_state(self, key) -> Template:
-        n_p, n_pd, n_q, n_qd, n_te, n_tv, n_cov = key
-        lay = Layout()
-        lay.header(self.frame_id)
-        lay.strings(self.p_names)
-        sl = [lay.float64s(n_p), lay.float64s(n_pd)]
-        lay.strings(self.q_names)
-        sl += [lay.float64s(n_q), lay.float64s(n_qd)]
-        lay.strings(self.tip_names)
-        sl += [lay.float64s(n_te), lay.float64s(n_tv), lay.float64s(n_cov)]
-        lay.uint32(self.state_dim)
-        t = Template(lay, key)
-        t.slices = sl
-        return t
+        return build(FlexState, {
+            "header": self.frame_id, "p_names": self.p_names, "q_names": self.q_names,
+            "tip_names": self.tip_names, "state_dim": self.state_dim,
+            **dict(zip(_STATE_ARRAYS, key, strict=True))}, key)
 
     def flex_state(self, out: dict) -> bytes:
         e = out["estimate"]
         arrays = [e["p"], e["p_dot"], e["q"], e["q_dot"], e["tip_elastic"],
                   e["tip_elastic_velocity"], e["P"] if self.publish_covariance else _EMPTY]
         t = self._get("state", tuple([a.size for a in arrays]), self._build_state)
-        f = t.f
-        for sl, a in zip(t.slices, arrays, strict=True):
-            f[sl] = a.ravel()
+        f, sl = t.f, t.slices
+        for name, a in zip(_STATE_ARRAYS, arrays, strict=True):
+            f[sl[name]] = a.ravel()
         return self._finish(t, out["stamp_ns"])
 
     # -------------------------------------------------------------- sensor_msgs/JointState
     def _build_joints(self, key) -> Template:
-        lay = Layout()
-        lay.header("")
-        lay.strings(self.q_names)
-        pos, vel = lay.float64s(key[0]), lay.float64s(key[1])
-        lay.float64s(0)                               # effort
-        t = Template(lay, key)
-        t.slices = pos, vel
-        return t
+        return build(JointState, {"name": self.q_names, "position": key[0], "velocity": key[1]}, key)
 
     def joint_state(self, out: dict) -> bytes:
         e = out["estimate"]
         q, qd = e["q"], e["q_dot"]
         t = self._get("joints", (q.size, qd.size), self._build_joints)
-        t.f[t.slices[0]] = q
-        t.f[t.slices[1]] = qd
+        t.f[t.slices["position"]] = q
+        t.f[t.slices["velocity"]] = qd
         return self._finish(t, out["stamp_ns"])
 
     # -------------------------------------------------- geometry_msgs/PoseWithCovarianceStamped
     def _build_tip(self, key) -> Template:
-        lay = Layout()
-        lay.header(self.frame_id)
-        pose = lay.here(8)
-        lay.float64s(7, sequence=False)               # position xyz, orientation xyzw
-        cov = lay.float64s(36, sequence=False)        # x y z roll pitch yaw, row-major
-        t = Template(lay, key)
-        t.pose = pose
-        t.cov = t.f[cov].reshape(6, 6)                # a view into the buffer
+        t = build(PoseWithCovarianceStamped, {"header": self.frame_id}, key)
+        t.pose = t.offsets["pose.pose"]                     # position xyz, orientation xyzw
+        t.cov = t.f[t.slices["pose.covariance"]].reshape(6, 6)   # a view into the buffer
         return t
 
     def tip_pose(self, out: dict) -> bytes:
@@ -141,14 +135,8 @@ class OutputEncoder(TemplateEncoder):
     # ---------------------------------------------------------- flexobs_msgs/EstimatorStatus
     def _build_status(self, key) -> Template:
         n_inn, filter_type = key
-        lay = Layout()
-        lay.header("")
-        inn = lay.float64s(n_inn)
-        rest = lay.here(8)
-        lay.buf += bytes(_STATUS.size)
-        lay.string(filter_type)
-        t = Template(lay, key)
-        t.inn, t.rest = inn, rest
+        t = build(EstimatorStatus, {"innovation": n_inn, "filter_type": filter_type}, key)
+        t.inn, t.rest = t.slices["innovation"], t.offsets[_STATUS_FIRST]
         return t
 
     def status(self, out: dict, s: dict, latency_ms: float) -> bytes:

@@ -33,17 +33,15 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from flexobs_core.estimation import COUNTERS, ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
+from flexobs_ros import interface as ifc
+from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
-from flexobs_ros.realtime import go_realtime
 
 from .cdr import CdrError, StampedArrays
 from .cdr_out import OutputEncoder
@@ -51,15 +49,6 @@ from .joint_states_input import JointStatesInput
 from .pump import SubscriptionPump
 
 _D = EstimatorConfig()
-# the torque stream the node subscribes, per torque_input (see input_topics)
-TORQUE_TOPICS = {"measured": "/flexobs/measured_torques", "applied": "/flexobs/applied_torques"}
-
-
-def input_topics(torque_input: str) -> dict[str, str]:
-    """{topic: ROS type} of the three measurement streams for this ``torque_input``."""
-    return {"/flexobs/joint_angles": "sensor_msgs/msg/JointState",
-            "/flexobs/curvatures": "flexobs_msgs/msg/CurvatureArray",
-            TORQUE_TOPICS[torque_input]: "sensor_msgs/msg/JointState"}
 
 CORE_PARAMS = (
     Spec("filter", _D.filter, "observer: 'reduced' (modified Craig-Bampton, the paper's) or 'full' "
@@ -165,9 +154,6 @@ NODE_PARAMS = (
 )
 PARAMS = CORE_PARAMS + NODE_PARAMS
 
-OUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=50)
-
-
 class EstimatorNode(Node):
     """See the module docstring."""
 
@@ -183,13 +169,12 @@ class EstimatorNode(Node):
         self.info = info
         self.joint_names = info["q_names"]
         self.encoder = OutputEncoder(info, p["frame_id"], p["publish_covariance"])
-        self.pub_state = self.create_publisher(FlexState, "/flexobs/state", OUT_QOS)
-        self.pub_joints = self.create_publisher(JointState, "/flexobs/joint_states", OUT_QOS)
-        self.pub_tip = self.create_publisher(PoseWithCovarianceStamped, "/flexobs/tip_pose", OUT_QOS)
-        self.pub_status = self.create_publisher(EstimatorStatus, "/flexobs/estimator_status", OUT_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        sensor_qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
-                                history=HistoryPolicy.KEEP_LAST, depth=p["sensor_qos_depth"])
+        self.pub_state = self.create_publisher(FlexState, ifc.STATE, ifc.ESTIMATE_QOS)
+        self.pub_joints = self.create_publisher(JointState, ifc.JOINT_STATES, ifc.ESTIMATE_QOS)
+        self.pub_tip = self.create_publisher(PoseWithCovarianceStamped, ifc.TIP_POSE, ifc.ESTIMATE_QOS)
+        self.pub_status = self.create_publisher(EstimatorStatus, ifc.ESTIMATOR_STATUS, ifc.ESTIMATE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, ifc.DIAGNOSTICS, ifc.DIAGNOSTICS_DEPTH)
+        sensor_qos = ifc.best_effort(p["sensor_qos_depth"])
         # the three measurement streams are served by a pump thread (pump.py: the executor's
         # per-message overhead is too large at 1500 msg/s); services and timers by the executor
         self.lock = threading.Lock()
@@ -234,11 +219,12 @@ class EstimatorNode(Node):
         self._inputs_open = True
         # taken raw and read by cdr.py (cheaper than building rclpy messages)
         mode = self.p["measurement_inputs"]
-        streams = [("curvatures", CurvatureArray, "/flexobs/curvatures", StampedArrays(1), 0)]
+        streams = [("curvatures", CurvatureArray, ifc.CURVATURES, StampedArrays(1), 0)]
         if mode != "joint_states":
-            streams.append(("angles", JointState, "/flexobs/joint_angles", StampedArrays(3), 0))
+            streams.append(("angles", JointState, ifc.JOINT_ANGLES, StampedArrays(3), 0))
         if mode != "joint_states" or not self.p["joint_states_effort"]:
-            streams.append(("torques", JointState, TORQUE_TOPICS[self.p["torque_input"]], StampedArrays(3), 2))
+            streams.append(("torques", JointState, ifc.TORQUE_TOPICS[self.p["torque_input"]],
+                            StampedArrays(3), 2))
         for kind, mtype, topic, parser, field in streams:
             self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
                                           self._sensor_qos, raw=True)
@@ -408,43 +394,22 @@ class EstimatorNode(Node):
         self.pub_diag.publish(arr)
 
 
-def _final_log(node, text: str) -> None:
-    """Log at exit: through rclpy while the context lives, else plainly (no rosout then)."""
-    if node.context.ok():
-        node.get_logger().info(text)
-    else:
-        print(f"[INFO] [{node.get_name()}]: {text}", file=sys.stderr, flush=True)
+def _serve(node) -> int:
+    while rclpy.ok() and node.pump.thread.is_alive():
+        rclpy.spin_once(node, timeout_sec=0.2)
+    return 1 if rclpy.ok() else 0   # the pump died (logged)
+
+
+def _summary(node) -> str:
+    s = node.core.status()
+    return (f"estimated {s['samples_estimated']} samples; incomplete dropped "
+            f"{s['incomplete_dropped']}, late {s['late_parts']}, duplicate {s['duplicate_parts']}, "
+            f"bad {s['bad_size_parts'] + s['nonfinite_parts'] + s['bad_name_parts']}; step "
+            f"median {s['step_ms_median']:.3f} ms, p99 {s['step_ms_p99']:.3f} ms")
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = EstimatorNode()
-        go_realtime(node)   # priority + frozen heap, before start() (flexobs_ros.realtime)
-        node.start()
-        while rclpy.ok() and node.pump.thread.is_alive():
-            rclpy.spin_once(node, timeout_sec=0.2)
-        if rclpy.ok():
-            rc = 1   # the pump died (logged)
-    except ParameterError as e:
-        get_logger("flexobs_estimator").fatal(str(e))
-        rc = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.stop()
-            s = node.core.status()
-            _final_log(node,
-                f"estimated {s['samples_estimated']} samples; incomplete dropped "
-                f"{s['incomplete_dropped']}, late {s['late_parts']}, duplicate {s['duplicate_parts']}, "
-                f"bad {s['bad_size_parts'] + s['nonfinite_parts'] + s['bad_name_parts']}; step "
-                f"median {s['step_ms_median']:.3f} ms, p99 {s['step_ms_p99']:.3f} ms")
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(EstimatorNode, "flexobs_estimator", args=args, serve=_serve, summary=_summary)
 
 
 if __name__ == "__main__":

@@ -31,19 +31,18 @@ import numpy as np
 import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Point
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from flexobs_msgs.msg import FlexState
+from flexobs_ros import interface as ifc
+from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
 from .pump import SubscriptionPump
 
-MARKER_TOPIC = "/flexobs/markers"
+MARKER_TOPIC = ifc.MARKERS
 #: default magnification of the elastic displacements (animate's --scale default too)
 DEFAULT_SCALE = 200.0
 
@@ -64,9 +63,6 @@ PARAMS = (
     Spec("lifetime", 0.5, "seconds a marker stays without a refresh; 0 = forever", 0.0, 3600.0),
     Spec("frame_id", "world", "frame of the markers (the estimator's frame_id)"),
 )
-
-IN_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST, depth=1)
-OUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=5)
 
 COLORS = {"estimate": (0.12, 0.37, 0.75, 1.0), "erls": (0.6, 0.6, 0.6, 0.8),
           "truth": (0.88, 0.48, 0.0, 0.9), "joints": (0.1, 0.1, 0.1, 1.0),
@@ -102,6 +98,7 @@ class MarkerBuilder:
         life = float(p["lifetime"])
         self.lifetime = Duration(sec=int(life), nanosec=int(round((life % 1.0) * 1e9)))
         self._made: dict = {}
+        self.state_topic = ifc.DEFAULT[ifc.STATE]   # named in errors (the node sets its own)
 
     def _marker(self, ns: str, mid: int, kind: int, header, color: str, width: float) -> Marker:
         m = self._made.get((ns, mid))
@@ -149,7 +146,7 @@ class MarkerBuilder:
         from flexobs_core.shape import covariance_ellipse
         if not len(cov_flat):
             return []
-        cov = self.shape.tip_covariance(p, cov_flat, self.scale, where="/flexobs/state")
+        cov = self.shape.tip_covariance(p, cov_flat, self.scale, where=self.state_topic)
         e = covariance_ellipse(tip_xy, cov, k=self.p["covariance_sigma"])
         if e is None:
             return []
@@ -187,16 +184,17 @@ class MarkerNode(Node):
         except (MechanismError, OSError, ValueError) as e:
             raise ParameterError("mechanism", f"{p['mechanism'] or 'six-bar'!r}: {e}") from None
         self.builder = MarkerBuilder(self.shape, p)
-        self.pub = self.create_publisher(MarkerArray, MARKER_TOPIC, OUT_QOS)
+        self.builder.state_topic = self.resolve_topic_name(ifc.STATE)
+        self.pub = self.create_publisher(MarkerArray, MARKER_TOPIC, ifc.MARKER_OUT_QOS)
         # never executed: taken by the timer, newest only (keep last 1)
         pump = SubscriptionPump(self)
         noop = lambda _m: None  # noqa: E731
-        self.subs["state"] = pump.create_subscription(FlexState, "/flexobs/state", noop, IN_QOS)
+        self.subs["state"] = pump.create_subscription(FlexState, ifc.STATE, noop, ifc.MARKER_IN_QOS)
         if p["show_truth"]:
-            self.subs["truth"] = pump.create_subscription(FlexState, "/flexobs/truth", noop, IN_QOS)
+            self.subs["truth"] = pump.create_subscription(FlexState, ifc.TRUTH, noop, ifc.MARKER_IN_QOS)
         self.create_timer(1.0 / self.rate, self.tick)
         self.get_logger().info(
-            f"markers ready: {MARKER_TOPIC} at <= {self.rate:g} Hz, mechanism {self.shape.name} "
+            f"markers ready: {self.pub.topic_name} at <= {self.rate:g} Hz, mechanism {self.shape.name} "
             f"(full {self.shape.n}, reduced {self.shape.reduced.r} coordinates), elastic "
             f"x{p['deformation_scale']:g}, truth {'on' if p['show_truth'] else 'off'}")
 
@@ -227,7 +225,7 @@ class MarkerNode(Node):
         b, out = self.builder, []
         if state is not None:
             try:
-                x = self.shape.full_state(state.p, state.p_names, where="/flexobs/state")
+                x = self.shape.full_state(state.p, state.p_names, where=self.resolve_topic_name(ifc.STATE))
                 hdr = self._header(state)
                 out += b.mechanism("estimate", x, hdr, "estimate")
                 if self.p["show_erls"]:
@@ -239,7 +237,7 @@ class MarkerNode(Node):
                 self._error_once(f"cannot draw the estimate: {e}")
         if truth is not None:
             try:
-                x = self.shape.full_state(truth.p, truth.p_names, where="/flexobs/truth")
+                x = self.shape.full_state(truth.p, truth.p_names, where=self.resolve_topic_name(ifc.TRUTH))
                 out += b.mechanism("truth", x, self._header(truth), "truth")
             except (ShapeError, ValueError, RuntimeError) as e:
                 self._error_once(f"cannot draw the truth: {e}")
@@ -252,27 +250,15 @@ class MarkerNode(Node):
         return h
 
 
-def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = MarkerNode()
-        if node.rate == 0:
-            return 0
+def _serve(node) -> int:
+    if node.rate > 0:
         rclpy.spin(node)
-    except ParameterError as e:
-        get_logger("flexobs_markers").fatal(str(e))
-        rc = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            print(f"[INFO] [flexobs_markers]: published {node.published} marker arrays",
-                  file=sys.stderr, flush=True)
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return 0
+
+
+def main(args=None) -> int:
+    return run_node(MarkerNode, "flexobs_markers", args=args, realtime=False, serve=_serve,
+                    summary=lambda node: f"published {node.published} marker arrays")
 
 
 if __name__ == "__main__":

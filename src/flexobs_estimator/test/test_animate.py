@@ -10,7 +10,8 @@ import pytest
 import yaml
 
 from flexobs_estimator import animate
-from flexobs_estimator.bag_common import BagReader, decode_cdr
+from flexobs_estimator.bag_common import BagReader
+from flexobs_estimator.bag_types import decode_cdr
 
 BAG = Path(__file__).resolve().parents[3] / "bags" / "semicircle_3s"
 

@@ -14,7 +14,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
 from flexobs_core.estimation import COUNTERS
-from flexobs_estimator.bag_common import rclpy_to_rosbags, typestore
+from flexobs_estimator.bag_types import rclpy_to_rosbags, typestore
 from flexobs_estimator.cdr_out import STATUS_COUNTERS, OutputEncoder
 from flexobs_msgs.msg import EstimatorStatus, FlexState
 

@@ -13,7 +13,7 @@ import yaml
 from builtin_interfaces.msg import Time
 from std_msgs.msg import Header
 
-from flexobs_estimator.bag_common import typestore
+from flexobs_estimator.bag_types import typestore
 from flexobs_estimator.marker_node import PARAMS, MarkerBuilder
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"

@@ -3,7 +3,8 @@
 The node publishes these bytes (rclpy ``publish(bytes)``) instead of building rclpy message
 objects per sample, as the estimator does with its outputs (flexobs_estimator.cdr_out).
 Every message of the plant has a fixed shape for a given mechanism (names, frame ids, array
-sizes), so its bytes are laid out once as a template (flexobs_ros.cdr_layout) and only the
+sizes), so its bytes are laid out once as a template (flexobs_ros.cdr_layout.build: the field order
+and types from the message definitions) and only the
 stamp and the numbers are patched per sample; values are copied bit for bit (NaN as they
 are).  A sample whose array sizes differ from the template's (it does not happen with one
 mechanism) gets a new template, so the bytes always follow the arrays as given.  The bytes
@@ -21,16 +22,17 @@ rclpy deserialises them (src/flexobs_plant/test/test_cdr_plant.py).
                                              state_dim = 2 len(p_names)
   /flexobs/truth/tip_pose    PoseStamped     Header(frame_id), position (tip x, tip y, 0),
                                              orientation = yaw x[nq - 1] about z
-
-(JointState: Header, string[] name, float64[] position, velocity, effort; CurvatureArray:
-Header, string[] names, float64[] curvature; PoseStamped: Header, Point xyz, Quaternion xyzw.)
 """
 from __future__ import annotations
 
 import math
 import struct
 
-from flexobs_ros.cdr_layout import Layout, Template, TemplateEncoder
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import JointState
+
+from flexobs_msgs.msg import CurvatureArray, FlexState
+from flexobs_ros.cdr_layout import Template, TemplateEncoder, build
 
 _POSE = struct.Struct("<7d")
 TIP_NAMES = ("tip_x", "tip_y")
@@ -68,33 +70,23 @@ class PlantEncoder(TemplateEncoder):
         self._get("tip", None, self._build_tip)
 
     # -------------------------------------------------------------- sensor_msgs/JointState
-    def _build_angles(self, n: int) -> Template:
-        lay = Layout()
-        lay.header("")
-        lay.strings(self.angle_names)
-        pos = lay.float64s(n)
-        lay.float64s(0)                               # velocity
-        lay.float64s(0)                               # effort
-        t = Template(lay, n)
-        t.sl = pos
+    def _joint_state(self, names, field: str, n: int) -> Template:
+        """A JointState whose only numbers are ``field`` (position or effort), n of them."""
+        t = build(JointState, {"name": names, field: n}, n)
+        t.sl = t.slices[field]
         return t
 
-    def _array(self, kind: str, a, build, stamp_ns: int) -> bytes:
+    def _build_angles(self, n: int) -> Template:
+        return self._joint_state(self.angle_names, "position", n)
+
+    def _array(self, kind: str, a, builder, stamp_ns: int) -> bytes:
         """A message whose only number field is the array ``a`` (template ``kind``)."""
-        t = self._get(kind, a.size, build)
+        t = self._get(kind, a.size, builder)
         t.f[t.sl] = a
         return self._finish(t, stamp_ns)
 
     def _build_effort(self, n: int) -> Template:
-        lay = Layout()
-        lay.header("")
-        lay.strings(self.torque_names)
-        lay.float64s(0)                               # position
-        lay.float64s(0)                               # velocity
-        eff = lay.float64s(n)
-        t = Template(lay, n)
-        t.sl = eff
-        return t
+        return self._joint_state(self.torque_names, "effort", n)
 
     def joint_angles(self, s: dict, stamp_ns: int) -> bytes:
         """/flexobs/joint_angles: the measured angles (position)."""
@@ -110,12 +102,8 @@ class PlantEncoder(TemplateEncoder):
 
     # ------------------------------------------------------- flexobs_msgs/CurvatureArray
     def _build_curv(self, n: int) -> Template:
-        lay = Layout()
-        lay.header(self.mech_name)
-        lay.strings(self.curv_names)
-        curv = lay.float64s(n)
-        t = Template(lay, n)
-        t.sl = curv
+        t = build(CurvatureArray, {"header": self.mech_name, "names": self.curv_names, "curvature": n}, n)
+        t.sl = t.slices["curvature"]
         return t
 
     def curvatures(self, s: dict, stamp_ns: int) -> bytes:
@@ -125,41 +113,30 @@ class PlantEncoder(TemplateEncoder):
     # -------------------------------------------------------------- flexobs_msgs/FlexState
     def _build_truth(self, key) -> Template:
         n_x, n_v, n_te, n_tv = key
-        lay = Layout()
-        lay.header(self.frame_id)
-        lay.strings(self.p_names)
-        sl = [lay.float64s(n_x), lay.float64s(n_v)]
-        lay.strings(self.q_names)
-        sl += [lay.float64s(min(self.nq, n_x)), lay.float64s(min(self.nq, n_v))]
-        lay.strings(TIP_NAMES)
-        sl += [lay.float64s(n_te), lay.float64s(n_tv)]
-        lay.float64s(0)                               # covariance: none, this is the truth
-        lay.uint32(self.state_dim)
-        t = Template(lay, key)
-        t.slices = sl
-        return t
+        # no covariance: this is the truth
+        return build(FlexState, {
+            "header": self.frame_id, "p_names": self.p_names, "p": n_x, "p_dot": n_v,
+            "q_names": self.q_names, "q": min(self.nq, n_x), "q_dot": min(self.nq, n_v),
+            "tip_names": TIP_NAMES, "tip_elastic": n_te, "tip_elastic_velocity": n_tv,
+            "state_dim": self.state_dim}, key)
 
     def truth(self, s: dict, stamp_ns: int) -> bytes:
         """/flexobs/truth: the simulator's ground truth (no covariance)."""
         x, v, te, tv = s["x"], s["v"], s["tip_elastic"], s["tip_elastic_velocity"]
         t = self._get("truth", (x.size, v.size, te.size, tv.size), self._build_truth)
-        f, (sp, spd, sq, sqd, ste, stv), nq = t.f, t.slices, self.nq
-        f[sp] = x
-        f[spd] = v
-        f[sq] = x[:nq]
-        f[sqd] = v[:nq]
-        f[ste] = te
-        f[stv] = tv
+        f, sl, nq = t.f, t.slices, self.nq
+        f[sl["p"]] = x
+        f[sl["p_dot"]] = v
+        f[sl["q"]] = x[:nq]
+        f[sl["q_dot"]] = v[:nq]
+        f[sl["tip_elastic"]] = te
+        f[sl["tip_elastic_velocity"]] = tv
         return self._finish(t, stamp_ns)
 
     # ------------------------------------------------------------ geometry_msgs/PoseStamped
     def _build_tip(self, key) -> Template:
-        lay = Layout()
-        lay.header(self.frame_id)
-        pose = lay.here(8)
-        lay.float64s(7, sequence=False)               # position xyz, orientation xyzw
-        t = Template(lay, key)
-        t.pose = pose
+        t = build(PoseStamped, {"header": self.frame_id}, key)
+        t.pose = t.offsets["pose"]                    # position xyz, orientation xyzw
         return t
 
     def truth_tip_pose(self, s: dict, stamp_ns: int) -> bytes:

@@ -57,8 +57,6 @@ sample in lock-step (counted as ``unmatched``).
 """
 from __future__ import annotations
 
-import json
-import subprocess
 import sys
 import threading
 import time
@@ -68,26 +66,18 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexobs_msgs.msg import CurvatureArray, FlexState
+from flexobs_ros import interface as ifc
+from flexobs_ros.interface import command_stamp, command_stamp_label  # noqa: F401 (re-exported)
+from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
-from flexobs_ros.realtime import go_realtime
 
 from . import sim_worker
 from .cdr_plant import PlantEncoder
-
-SENSOR_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
-                        depth=10)
-TRUTH_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                       depth=100)
-COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
-                         depth=1)
 
 PARAMS = (
     Spec("mechanism", "", "mechanism YAML file; empty = the packaged six-bar (paper sec. 4.1)"),
@@ -146,28 +136,6 @@ class SimulationFailed(RuntimeError):
     """The plant's simulation failed and ``on_failure`` is 'exit' (the node exits 2)."""
 
 
-#: label prefix of ``layout.dim[0]`` naming the sample a command answers (lock-step)
-STAMP_LABEL = "stamp_ns="
-
-
-def command_stamp_label(stamp_ns: int) -> str:
-    """The label a controller puts in ``Float64MultiArray.layout.dim[0].label`` of the command
-    answering the sample of stamp ``stamp_ns`` (ros2_control's forward-command controllers
-    ignore the layout, so the message stays a plain command for them)."""
-    return f"{STAMP_LABEL}{int(stamp_ns)}"
-
-
-def command_stamp(msg) -> int | None:
-    """The stamp a command answers (its layout label), None if it names none."""
-    dims = msg.layout.dim
-    if not dims or not dims[0].label.startswith(STAMP_LABEL):
-        return None
-    try:
-        return int(dims[0].label[len(STAMP_LABEL):])
-    except ValueError:
-        return None
-
-
 class PlantNode(Node):
     """See the module docstring.  ``start()`` launches the real-time loop."""
 
@@ -224,16 +192,16 @@ class PlantNode(Node):
         # every per-sample message written straight as CDR bytes (cdr_plant.py)
         self.encoder = PlantEncoder(self.angle_names, self.curv_names, self.torque_names,
                                     self.mech_name, self.p_names, self.q_names, p["frame_id"])
-        self.pub_angles = self.create_publisher(JointState, "/flexobs/joint_angles", SENSOR_QOS)
-        self.pub_curv = self.create_publisher(CurvatureArray, "/flexobs/curvatures", SENSOR_QOS)
-        self.pub_torque = self.create_publisher(JointState, "/flexobs/measured_torques", SENSOR_QOS)
-        self.pub_applied = self.create_publisher(JointState, "/flexobs/applied_torques", SENSOR_QOS)
+        self.pub_angles = self.create_publisher(JointState, ifc.JOINT_ANGLES, ifc.SENSOR_QOS)
+        self.pub_curv = self.create_publisher(CurvatureArray, ifc.CURVATURES, ifc.SENSOR_QOS)
+        self.pub_torque = self.create_publisher(JointState, ifc.MEASURED_TORQUES, ifc.SENSOR_QOS)
+        self.pub_applied = self.create_publisher(JointState, ifc.APPLIED_TORQUES, ifc.SENSOR_QOS)
         if p["publish_truth"]:
-            self.pub_truth = self.create_publisher(FlexState, "/flexobs/truth", TRUTH_QOS)
-            self.pub_tip = self.create_publisher(PoseStamped, "/flexobs/truth/tip_pose", TRUTH_QOS)
-        self.sub_cmd = self.create_subscription(Float64MultiArray, "/flexobs/torque_commands",
-                                                self._on_command, COMMAND_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+            self.pub_truth = self.create_publisher(FlexState, ifc.TRUTH, ifc.TRUTH_QOS)
+            self.pub_tip = self.create_publisher(PoseStamped, ifc.TRUTH_TIP_POSE, ifc.TRUTH_QOS)
+        self.sub_cmd = self.create_subscription(Float64MultiArray, ifc.TORQUE_COMMANDS,
+                                                self._on_command, ifc.COMMAND_IN_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, ifc.DIAGNOSTICS, ifc.DIAGNOSTICS_DEPTH)
         self.torque_limits = np.array([np.nan] * len(self.torque_names))   # from the worker's header
         n_act = len(self.torque_names)
         self.saturated = np.zeros(n_act, np.int64)   # per actuator: intervals clipped at the limit
@@ -274,7 +242,7 @@ class PlantNode(Node):
         if len(msg.data) != n:
             self.commands_rejected += 1
             self.get_logger().error(
-                f"/flexobs/torque_commands: {len(msg.data)} values, expected {n} "
+                f"{self.sub_cmd.topic_name}: {len(msg.data)} values, expected {n} "
                 f"({', '.join(self.torque_names)}): rejected", throttle_duration_sec=1.0)
             return
         if self.p["input_mode"] != "external":
@@ -300,18 +268,15 @@ class PlantNode(Node):
     def _spawn_worker(self) -> None:
         cfg = {s.name: self.p[s.name] for s in PARAMS}
         cfg["sensor_profile"] = self.profile.source if self.profiled else ""
-        cfg = json.dumps(cfg)
-        self._proc = subprocess.Popen([sys.executable, "-m", "flexobs_plant.sim_worker", cfg],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+        self._worker = sim_worker.WorkerLink(cfg)
 
     def _start_worker(self) -> None:
         """Wait for the worker spawned in ``__init__`` to report ready (its header)."""
         p = self.p
         self.external = p["input_mode"] == "external"
         self._command = np.full(len(self.torque_names), np.nan)
-        line = self._proc.stdout.readline()   # blocks until the plant is built (seconds)
         try:
-            head = json.loads(line)
+            head = self._worker.header()   # blocks until the plant is built (seconds)
         except ValueError:
             self._kill_worker()
             raise RuntimeError("plant simulation process failed to start (see its output above)") from None
@@ -319,24 +284,15 @@ class PlantNode(Node):
             self._kill_worker()
             raise ParameterError("mechanism", f"plant simulation failed to start: {head.get('error')}")
         self.torque_limits = np.array(head["torque_limits"], float)
-        self._unpack = sim_worker.unpacker(head["ready"])
-        self._frame = 8 * sum(head["ready"].values())
         self._credit = np.zeros(len(self.torque_names)).tobytes()
         if not self.external:
-            self._proc.stdin.write(self._credit * p["lead"])
+            self._worker.stdin.write(self._credit * p["lead"])
 
     def _read_sample(self):
-        b = sim_worker._read_exact(self._proc.stdout, self._frame)
-        if b is None:
-            raise EOFError("plant simulation process exited")
-        s = self._unpack(b)
+        s = self._worker.read_frame()
         if s["sim_status"][0] and self._failure_pending is None and self.sim_failure is None:
             # the first held frame is followed by the failure's message
-            line = self._proc.stdout.readline()
-            try:
-                self._failure_pending = json.loads(line)["failure"]
-            except (ValueError, KeyError, TypeError):
-                self._failure_pending = f"simulation failed (unreadable report {line[:200]!r})"
+            self._failure_pending = self._worker.read_failure()
         return s
 
     def _account(self, s) -> None:
@@ -363,28 +319,12 @@ class PlantNode(Node):
 
     def _read_torques(self):
         """(measured, applied) torques of the command just sent (external mode)."""
-        n = len(self.torque_names)
-        b = sim_worker._read_exact(self._proc.stdout, 16 * n)
-        if b is None:
-            raise EOFError("plant simulation process exited")
-        a = np.frombuffer(b, dtype=float)
-        return a[:n], a[n:]
+        return self._worker.read_torques(len(self.torque_names))
 
     def _kill_worker(self) -> None:
-        proc = getattr(self, "_proc", None)
-        if proc is None:
-            return
-        for f in (proc.stdin, proc.stdout):
-            try:
-                f.close()
-            except OSError:
-                pass
-        try:
-            proc.wait(2.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(3.0)
-        self._proc = None
+        worker, self._worker = getattr(self, "_worker", None), None
+        if worker is not None:
+            worker.close()
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="plant_loop", daemon=True)
@@ -432,7 +372,7 @@ class PlantNode(Node):
             self.finished.set()
 
     def _loop(self) -> None:
-        period, stdin = self.period_ns, self._proc.stdin
+        period, stdin = self.period_ns, self._worker.stdin
         n_stop = int(round(self.p["duration"] * self.p["publish_rate"])) if self.p["duration"] > 0 else -1
         buf = deque()
         if not self.external:   # the worker's lead, computed before the clock starts
@@ -481,7 +421,7 @@ class PlantNode(Node):
         """sensor_profile (not aligned): one frame per instant of any stream, published when its
         instant comes (monotonic clock), each stream's message stamped start + its stamp (the
         instant + the stream's clock offset), the truth start + the instant."""
-        stdin, period = self._proc.stdin, self.period_ns
+        stdin, period = self._worker.stdin, self.period_ns
         t_stop = int(round(self.p["duration"] * 1e9)) if self.p["duration"] > 0 else None
         while not self._stop.is_set():
             s = buf.popleft() if buf else self._read_sample()
@@ -523,7 +463,7 @@ class PlantNode(Node):
     def _lockstep_loop(self, start_ros: int, n_stop: int) -> None:
         """pacing=lockstep: sample k carries the command answering sample k-1 (NaN = zero before
         the first); publish it, then wait for the answer to k (the worker integrates meanwhile)."""
-        stdin, period, k = self._proc.stdin, self.period_ns, 0
+        stdin, period, k = self._worker.stdin, self.period_ns, 0
         timeout = self.p["lockstep_timeout"]
         while not self._stop.is_set():
             s = self._read_sample()
@@ -626,37 +566,18 @@ class PlantNode(Node):
         self.pub_diag.publish(arr)
 
 
+def _serve(node) -> int:
+    # spin until Ctrl-C / external shutdown, or the loop thread is done
+    while rclpy.ok() and not node.finished.is_set():
+        rclpy.spin_once(node, timeout_sec=0.1)
+    if node.failed is not None:
+        return 2 if isinstance(node.failed, SimulationFailed) else 1
+    return 0
+
+
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = PlantNode()
-        go_realtime(node)   # priority + frozen heap, before start() (flexobs_ros.realtime)
-        node.start()
-        # spin until Ctrl-C / external shutdown, or the loop thread is done
-        while rclpy.ok() and not node.finished.is_set():
-            rclpy.spin_once(node, timeout_sec=0.1)
-        if node.failed is not None:
-            rc = 2 if isinstance(node.failed, SimulationFailed) else 1
-    except ParameterError as e:
-        get_logger("flexobs_plant").fatal(str(e))
-        rc = 2
-    except RuntimeError as e:
-        get_logger("flexobs_plant").fatal(str(e))
-        rc = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.stop()
-            if node.context.ok():
-                node.get_logger().info(node.summary())
-            else:   # after Ctrl-C the context is gone: no rosout
-                print(f"[INFO] [{node.get_name()}]: {node.summary()}", file=sys.stderr, flush=True)
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(PlantNode, "flexobs_plant", args=args, serve=_serve, summary=PlantNode.summary,
+                    fatal=(RuntimeError,))
 
 
 if __name__ == "__main__":

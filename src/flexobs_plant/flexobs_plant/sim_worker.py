@@ -116,6 +116,69 @@ def _read_exact(f, n: int) -> bytes | None:
     return buf
 
 
+class WorkerLink:
+    """The node's end of the protocol above: the worker process spawned with ``cfg`` (the
+    node's parameters as JSON), its header, its frames and torque answers, its end."""
+
+    def __init__(self, cfg: dict):
+        import json
+        import subprocess
+        import sys
+        self._json = json
+        self.proc = subprocess.Popen([sys.executable, "-m", "flexobs_plant.sim_worker", json.dumps(cfg)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+        self.stdin = self.proc.stdin
+        self._unpack = None
+        self._frame = 0
+
+    def header(self) -> dict:
+        """The worker's JSON header (blocks until the plant is built: seconds); ValueError if
+        the worker wrote none (it failed to start)."""
+        head = self._json.loads(self.proc.stdout.readline())
+        if "ready" in head:
+            self._unpack = unpacker(head["ready"])
+            self._frame = 8 * sum(head["ready"].values())
+        return head
+
+    def _read(self, n: int) -> bytes:
+        b = _read_exact(self.proc.stdout, n)
+        if b is None:
+            raise EOFError("plant simulation process exited")
+        return b
+
+    def read_frame(self) -> dict:
+        """The next sample's frame, unpacked (EOFError once the worker exited)."""
+        return self._unpack(self._read(self._frame))
+
+    def read_failure(self) -> str:
+        """The failure message that follows the first frame with failed = 1."""
+        line = self.proc.stdout.readline()
+        try:
+            return self._json.loads(line)["failure"]
+        except (ValueError, KeyError, TypeError):
+            return f"simulation failed (unreadable report {line[:200]!r})"
+
+    def read_torques(self, n_act: int):
+        """(measured, applied) torques of the command just sent (external mode)."""
+        a = np.frombuffer(self._read(16 * n_act), dtype=float)
+        return a[:n_act], a[n_act:]
+
+    def close(self) -> None:
+        """Close the pipes (the worker exits when its stdin closes), kill it if it lingers."""
+        import subprocess
+        proc = self.proc
+        for f in (proc.stdin, proc.stdout):
+            try:
+                f.close()
+            except OSError:
+                pass
+        try:
+            proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(3.0)
+
+
 def _warm_up(plant) -> None:
     """One sample on a copy: one-time costs (numba compilation, caches) before the clock runs."""
     import copy

@@ -7,6 +7,11 @@ message objects, no rmw serialisation): the bytes are laid out once as a templat
 sample, through a float64 view of the buffer (numpy) and ``struct.pack_into``.  Users:
 flexobs_estimator.cdr_out (the estimator's outputs), flexobs_plant.cdr_plant (the plant's).
 
+The layout of a message is derived from its definition (:func:`build`: the field names and
+types in order, from rosidl's generated class, ``get_fields_and_field_types()``): a user names
+the values of the fields it sets and gets back where the numbers go, so no field order is
+spelled twice.
+
 Plain little-endian CDR as rosbags' typestore writes it (``serialize_cdr``): a 4-byte
 encapsulation header ``00 01 00 00``, then the fields, each primitive aligned to its size
 relative to the end of that header (so every float64 sits at an offset = 4 mod 8 of the
@@ -16,6 +21,8 @@ nothing after the last field.  Values are copied bit for bit (NaN payloads and s
 """
 from __future__ import annotations
 
+import importlib
+import re
 import struct
 
 import numpy as np
@@ -111,3 +118,91 @@ class TemplateEncoder:
         """The template's bytes with the header stamp ``stamp_ns`` [ns]."""
         STAMP.pack_into(t.buf, 4, *split_stamp(stamp_ns))
         return bytes(t.buf)
+
+
+# ---------------------------------------------------------------- layouts from the definitions
+#: rosidl's primitive type names -> struct format
+_PRIM = {"boolean": "?", "octet": "B", "char": "B", "byte": "B", "uint8": "B", "int8": "b",
+         "int16": "h", "uint16": "H", "int32": "i", "uint32": "I", "int64": "q", "uint64": "Q",
+         "float": "f", "double": "d"}
+_SEQ = re.compile(r"^sequence<([^,>]+)(?:, *\d+)?>$")
+_ARR = re.compile(r"^(.+)\[(\d+)\]$")
+
+
+def _msg_class(typ: str):
+    """'std_msgs/Header' -> std_msgs.msg.Header."""
+    pkg, name = typ.split("/")[0], typ.split("/")[-1]
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+def fields(msg_class) -> dict[str, str]:
+    """The message's fields in definition order, {name: rosidl type} (e.g. 'sequence<double>',
+    'double[36]', 'string', 'std_msgs/Header')."""
+    return dict(msg_class.get_fields_and_field_types())
+
+
+def build(msg_class, values: dict, key=None) -> Template:
+    """The template of one ``msg_class`` message, every field in the order of its definition.
+
+    ``values`` by field name, nested fields by dotted path (``"pose.covariance"``); a field not
+    named is its default (0, "", empty sequence):
+
+    - a std_msgs/Header: its ``frame_id`` (the stamp is patched per sample, at byte 4);
+    - ``string``: the text; ``sequence<string>``: the texts;
+    - ``sequence<double>``: the element count n, ``double[N]``: anything (N from the type):
+      their place is ``t.slices[name]``, a slice of the float64 view :attr:`Template.f`;
+    - other primitives (and sequences of them): the value(s), written as they are.
+
+    ``t.offsets[name]``: the byte offset of every field (aligned to its first primitive), for
+    a caller that packs several scalars at once with its own ``struct``."""
+    lay = Layout()
+    slices: dict[str, slice] = {}
+    offsets: dict[str, int] = {}
+    _write(lay, msg_class, values, "", slices, offsets)
+    t = Template(lay, key)
+    t.slices, t.offsets = slices, offsets
+    return t
+
+
+def _first_size(typ: str) -> int:
+    """Alignment of a field: that of its first primitive (4 for strings and sequence counts)."""
+    m = _ARR.match(typ)
+    if m:
+        return _first_size(m.group(1))
+    if typ in _PRIM:
+        return struct.calcsize(_PRIM[typ])
+    if typ.startswith(("string", "sequence<")):
+        return 4
+    return _first_size(next(iter(fields(_msg_class(typ)).values())))
+
+
+def _write(lay: Layout, cls, values: dict, prefix: str, slices: dict, offsets: dict) -> None:
+    for name, typ in fields(cls).items():
+        path = prefix + name
+        v = values.get(path)
+        offsets[path] = lay.here(_first_size(typ))
+        seq, arr = _SEQ.match(typ), _ARR.match(typ)
+        if typ == "std_msgs/Header":
+            lay.header("" if v is None else v)
+        elif typ.startswith("string"):
+            lay.string("" if v is None else v)
+        elif typ in _PRIM:
+            lay._put("<" + _PRIM[typ], 0 if v is None else v)
+        elif seq and seq.group(1) == "double":
+            slices[path] = lay.float64s(int(v or 0))
+        elif arr and arr.group(1) == "double":
+            slices[path] = lay.float64s(int(arr.group(2)), sequence=False)
+        elif seq and seq.group(1).startswith("string"):
+            lay.strings(list(v or ()))
+        elif seq and seq.group(1) in _PRIM:
+            items = list(v or ())
+            lay.uint32(len(items))
+            for x in items:
+                lay._put("<" + _PRIM[seq.group(1)], x)
+        elif seq or arr:
+            if seq and not v:
+                lay.uint32(0)          # an empty sequence of messages
+                continue
+            raise ValueError(f"{path}: {typ} is not supported by cdr_layout.build")
+        else:
+            _write(lay, _msg_class(typ), values, path + ".", slices, offsets)

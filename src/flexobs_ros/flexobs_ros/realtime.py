@@ -11,7 +11,9 @@ arrays, messages) is still collected in the young generations, whose passes stay
 """
 from __future__ import annotations
 
+import contextlib
 import gc
+import os
 
 
 def freeze_startup_heap() -> int:
@@ -94,3 +96,24 @@ def apply_worker_priority(node_priority: int, critical: bool) -> str:
         reset_scheduling()
         return ""
     return set_realtime_priority(prio)
+
+
+def set_nice(nice: int) -> bool:
+    """Run this process (and the children it starts afterwards) at ``nice``; False if not
+    permitted (raising the priority needs root or CAP_SYS_NICE)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        return True
+    except OSError:
+        return False
+
+
+def set_autogroup_nice(nice: int) -> None:
+    """The nice of this process's scheduler autogroup (Linux ``sched_autogroup``; nothing if
+    not permitted or not there).  With autogroups a process's nice ranks it only inside its
+    session's group; the group's nice ranks it against the other sessions on the machine, so
+    a process that leads its own session (``setsid``) sets both.  Safe between fork and exec
+    (no Python-level locks)."""
+    with contextlib.suppress(OSError):
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))

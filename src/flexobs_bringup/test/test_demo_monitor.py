@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 
-from flexobs_estimator.demo_monitor import JOIN_S, LogHistogram, Monitor, StampJoin
+from flexobs_bringup.monitor import JOIN_S, LogHistogram, Monitor, StampJoin
 
 RATE = 500
 DT_NS = 1_000_000_000 // RATE
@@ -151,7 +151,7 @@ class _LaggingEstimator:
 
 
 def test_drain_waits_for_the_estimate_of_the_last_sample(monkeypatch):
-    from flexobs_estimator import bringup
+    from flexobs_bringup import demo as bringup
     mon = Monitor()
     last = 1000 * DT_NS
     mon.feed("/flexobs/joint_angles", _flexstate(last, [0.0, 0.0]), 0)

@@ -25,7 +25,7 @@ up to 30 s).  The summary:
   log files, tracebacks found in the logs);
 - ``monitor_overflow``: messages the monitor could not keep (0 expected).
 
-The monitor (:mod:`flexobs_estimator.demo_monitor`) keeps bounded memory for any duration:
+The monitor (:mod:`flexobs_bringup.monitor`) keeps bounded memory for any duration:
 running sums, stamp joins of a few seconds, histograms.
 
 Exit status: 0 on success; 1 if a node died or exited non-zero, a log holds a traceback, the
@@ -35,205 +35,30 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import importlib.util
 import json
 import math
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from .demo_monitor import DIGEST_S, Monitor, stamp_ns
-from .paths import shipped_config
+from flexobs_estimator.paths import shipped_config
 
-_PR_SET_PDEATHSIG = 1
-
-
-# Fast DDS shared-memory transport with a deep port queue for the receiving participants (the
-# estimator, the monitor): the default 512 descriptors, shared by all readers of a participant,
-# overflow when a late plant catches up in a burst (the bag recorder does the same).
-_FASTDDS_XML = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <transport_descriptors>
-    <transport_descriptor>
-      <transport_id>flexobs_shm</transport_id>
-      <type>SHM</type>
-      <segment_size>4194304</segment_size>
-      <port_queue_capacity>8192</port_queue_capacity>
-    </transport_descriptor>
-    <transport_descriptor>
-      <transport_id>flexobs_udp</transport_id>
-      <type>UDPv4</type>
-    </transport_descriptor>
-  </transport_descriptors>
-  <participant profile_name="flexobs_deep_shm" is_default_profile="true">
-    <rtps>
-      <userTransports>
-        <transport_id>flexobs_shm</transport_id>
-        <transport_id>flexobs_udp</transport_id>
-      </userTransports>
-      <useBuiltinTransports>false</useBuiltinTransports>
-    </rtps>
-  </participant>
-</profiles>
-"""
-_PROFILE_KEYS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
-
-
-def _dds_profile(log_dir: Path) -> str | None:
-    """Path of the deep-queue profile (written into the log dir), unless the user has a profile
-    or another RMW."""
-    if any(os.environ.get(k) for k in _PROFILE_KEYS) or \
-            os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
-        return None
-    f = log_dir / "fastdds_deep_shm.xml"
-    f.write_text(_FASTDDS_XML)
-    return str(f)
-
-
-_NICE = {"value": 0}
-
-
-def _child_setup():  # runs in the child between fork and exec: no Python-level locks
-    os.setsid()
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    if _NICE["value"]:
-        # each node is its own session, so its own scheduler autogroup (Linux
-        # sched_autogroup): there a process's nice only ranks it inside the group; the
-        # group's own nice ranks it against the other sessions on the machine
-        with contextlib.suppress(OSError):
-            with open("/proc/self/autogroup", "w") as f:
-                f.write(str(_NICE["value"]))
-
-
-def _raise_priority(nice: int) -> bool:
-    """Run this process (and so the children) at ``nice``; False if not permitted."""
-    if not nice:
-        return True
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-        return True
-    except OSError:
-        return False
-
-
-class Proc:
-    """A node process in its own process group, output to a log file."""
-
-    def __init__(self, name: str, cmd: list[str], log_dir: Path, env: dict):
-        self.name, self.cmd = name, cmd
-        self.log = log_dir / f"{name}.log"
-        self._f = open(self.log, "wb")  # noqa: SIM115 - closed in stop()
-        self.p = subprocess.Popen(cmd, stdout=self._f, stderr=subprocess.STDOUT, env=env,
-                                  stdin=subprocess.DEVNULL, preexec_fn=_child_setup)
-        self.died_early: int | None = None
-
-    def alive(self) -> bool:
-        return self.p.poll() is None
-
-    def stop(self, sigint_timeout: float = 10.0) -> int:
-        if self.p.poll() is None:
-            for sig, wait in ((signal.SIGINT, sigint_timeout), (signal.SIGTERM, 5.0),
-                              (signal.SIGKILL, 5.0)):
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(self.p.pid, sig)
-                try:
-                    self.p.wait(wait)
-                    break
-                except subprocess.TimeoutExpired:
-                    continue
-        # whatever is left in the group (e.g. the plant's simulation process)
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.p.pid, signal.SIGKILL)
-        self._f.close()
-        return self.p.returncode
-
-    def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
-
-
-#: the demo's own domains when none is given: two users' demos on one host never cross (#14)
-PRIVATE_DOMAINS = range(100, 233)   # 0..232 is Fast DDS's port range; 0 (the default) avoided
-
-
-def choose_domain(arg: int | None, env=None) -> tuple[int, str]:
-    """The demo's ROS_DOMAIN_ID and where it came from: ``--domain-id``, else the caller's
-    ``ROS_DOMAIN_ID`` (to join a domain on purpose, e.g. with RViz), else a random private
-    one from :data:`PRIVATE_DOMAINS`.  ValueError on a bad value."""
-    env = os.environ if env is None else env
-    if arg is not None:
-        d, how = arg, "--domain-id"
-    elif env.get("ROS_DOMAIN_ID", "").strip():
-        try:
-            d, how = int(env["ROS_DOMAIN_ID"]), "ROS_DOMAIN_ID"
-        except ValueError:
-            raise ValueError(f"ROS_DOMAIN_ID must be an integer, got {env['ROS_DOMAIN_ID']!r}") from None
-    else:
-        import random
-        return random.SystemRandom().choice(PRIVATE_DOMAINS), "private"
-    if not 0 <= d <= 232:
-        raise ValueError(f"{how} must be in 0..232 (Fast DDS port range), got {d}")
-    return d, how
-
-
-def announce_domain(prog: str, domain: int, how: str) -> None:
-    if how == "private":
-        print(f"{prog}: ROS domain {domain} (private to this demo; to watch it from another "
-              f"terminal: ROS_DOMAIN_ID={domain}, or choose one with --domain-id)",
-              file=sys.stderr, flush=True)
-
-
-READY_MARK = {"plant": "plant ready", "estimator": "estimator ready", "controller": "controller ready"}
-
-
-def kernels_stale() -> list[str]:
-    """The numba kernel modules whose compiled cache is missing or older than their source
-    (then the nodes compile them at start: ``./flexobs setup`` does it ahead, issue #13)."""
-    from .precompile import KERNEL_MODULES
-    spec = importlib.util.find_spec("flexobs_core")
-    if spec is None or not spec.origin:
-        return []
-    root = Path(spec.origin).resolve().parent
-    stale = []
-    for mod in KERNEL_MODULES:
-        src = root / f"{mod}.py"
-        idx = list((root / "__pycache__").glob(f"{mod}.*.nbi"))
-        if src.is_file() and (not idx or min(f.stat().st_mtime for f in idx) < src.stat().st_mtime):
-            stale.append(mod)
-    return stale
-
-
-def waiting_line(procs: dict, elapsed: float) -> str | None:
-    """'waiting for plant, estimator (12 s)': the started nodes that have not said ready."""
-    waiting = [n for n, p in procs.items() if n in READY_MARK and READY_MARK[n] not in p.text()]
-    return f"waiting for {', '.join(waiting)} ({elapsed:.0f} s)" if waiting else None
-
-
-def group_cpu_s(pgid: int) -> float:
-    """CPU time [s] (user + system) of every live process of process group ``pgid`` (/proc),
-    with that of their children that exited and were waited for (cutime, cstime): the plant's
-    simulation worker ends before the plant, and its CPU must not vanish from the sum."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid:        # fields after "(comm)": state ppid pgrp ...
-            total += sum(int(f) for f in fields[11:15])   # utime stime cutime cstime
-    return total / tick
-
+from . import processes
+from .monitor import DIGEST_S, JOINT_ANGLES, STATE, Monitor, stamp_ns
+from .processes import (
+    Proc,
+    announce_domain,
+    choose_domain,
+    dds_profile,
+    group_cpu_s,
+    raise_priority,
+    self_cpu_s,
+    tracebacks,
+    waiting_line,
+)
 
 DRAIN_MAX_S = 30.0     # the longest the bringup waits for a lagging estimator's queue
 DRAIN_QUIET_S = 1.0    # ... or until no estimate came for this long
@@ -246,26 +71,16 @@ def drain_estimator(ex, mon) -> float:
     machine (seen in CI: 1.2 s behind after a 3 s run) thus still delivers every sample it
     queued instead of being stopped half-way.  Returns the seconds waited."""
     t0 = time.monotonic()
-    target = mon.newest_stamp("/flexobs/joint_angles")
-    last = (mon.seen["/flexobs/state"], t0)
+    target = mon.newest_stamp(JOINT_ANGLES)
+    last = (mon.seen[STATE], t0)
     while time.monotonic() - t0 < DRAIN_MAX_S and time.monotonic() - last[1] < DRAIN_QUIET_S:
-        newest = mon.newest_stamp("/flexobs/state")
+        newest = mon.newest_stamp(STATE)
         if target is not None and newest is not None and newest >= target:
             break
         ex.spin_once(timeout_sec=0.01)
-        if mon.seen["/flexobs/state"] != last[0]:
-            last = (mon.seen["/flexobs/state"], time.monotonic())
+        if mon.seen[STATE] != last[0]:
+            last = (mon.seen[STATE], time.monotonic())
     return time.monotonic() - t0
-
-
-def self_cpu_s() -> float:
-    t = os.times()
-    return t.user + t.system
-
-
-def _tracebacks(text: str) -> list[str]:
-    lines = text.splitlines()
-    return [" | ".join(lines[i:i + 6]) for i, ln in enumerate(lines) if ln.startswith("Traceback")]
 
 
 def _print_summary(res: dict, out) -> None:
@@ -296,12 +111,12 @@ def main(argv=None) -> int:
     # issue 9: `demo --closed-loop` is the controller package's closed-loop demo
     args = sys.argv[1:] if argv is None else list(argv)
     if "--closed-loop" in args:
-        from flexobs_controller.closed_loop_demo import main as closed_loop_main
+        from .closed_loop import main as closed_loop_main
         return closed_loop_main([x for x in args if x != "--closed-loop"])
     ap = argparse.ArgumentParser(prog="flexobs demo", description=__doc__.split("\n\n")[0])
     ap.add_argument("--closed-loop", action="store_true",
                     help="plant + estimator + controller, then open loop: see "
-                    "flexobs_controller.closed_loop_demo (its own options)")
+                    "flexobs_bringup.closed_loop (its own options)")
     ap.add_argument("--duration", type=float, default=10.0, help="seconds of plant samples (default 10)")
     ap.add_argument("--payload-factor", type=float, default=None,
                     help="payload mass factor of the plant (model mismatch; default: the plant "
@@ -383,8 +198,8 @@ def main(argv=None) -> int:
     announce_domain("flexobs demo", domain, how)
     if not (-20 <= a.nice <= 19):
         ap.error("--nice must be in -20..19")
-    _NICE["value"] = a.nice   # children: their autogroup's nice (and this process's, inherited)
-    if a.nice and not _raise_priority(a.nice):
+    processes.NICE["value"] = a.nice   # children: their autogroup's nice (and this process's, inherited)
+    if a.nice and not raise_priority(a.nice):
         print(f"flexobs demo: warning: cannot set nice {a.nice} (no permission): running at "
               "normal priority", file=sys.stderr)
     stop = {"sig": None}
@@ -394,12 +209,12 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
-    stale = kernels_stale()
+    stale = processes.kernels_stale()
     if stale:
         print(f"flexobs demo: compiling the kernels {', '.join(stale)} in the nodes (first run after "
               "a change only, ~1.5-3 min on 2 cores; `./flexobs setup` compiles them ahead)",
               file=sys.stderr, flush=True)
-    profile = _dds_profile(a.log_dir)
+    profile = dds_profile(a.log_dir)
     est_env = dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=profile) if profile else env
     py = sys.executable
     n_subs = 2 + (1 if a.record else 0) + a.extra_subscribers
@@ -482,7 +297,7 @@ def main(argv=None) -> int:
                     cpu0["monitor"] = self_cpu_s()
                     first_ns = min((q[0][1] for q in mon.queue.values() if q), default=time.time_ns())
                     mon.window[0] = first_ns
-                    mon.start_stamp = stamp_ns(mon.queue["/flexobs/state"][0][0])
+                    mon.start_stamp = stamp_ns(mon.queue[STATE][0][0])
                 elif now - t0 > a.startup_timeout:
                     errors.append(f"no estimate within --startup-timeout {a.startup_timeout:g} s")
                     break
@@ -535,7 +350,7 @@ def main(argv=None) -> int:
     res["plant_finished"] = plant_done   # the plant's own duration ended the run
     res["nodes"] = {}
     for n, p in procs.items():
-        tb = _tracebacks(p.text())
+        tb = tracebacks(p.text())
         res["nodes"][n] = {"exit_code": p.p.returncode, "died_early": p.died_early is not None,
                            "log": str(p.log), "tracebacks": tb}
         if p.p.returncode not in (0, None) and p.died_early is None:

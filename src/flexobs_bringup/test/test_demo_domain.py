@@ -1,7 +1,7 @@
 """The demo's domain isolation (issue #14.7): a private random ROS_DOMAIN_ID unless given."""
 import pytest
 
-from flexobs_estimator.bringup import PRIVATE_DOMAINS, choose_domain
+from flexobs_bringup.processes import PRIVATE_DOMAINS, choose_domain
 
 
 def test_explicit_option_wins_over_the_environment():

@@ -35,63 +35,58 @@ from pathlib import Path
 
 import numpy as np
 
-from flexobs_estimator.bringup import (  # noqa: E402
-    _NICE,
+from flexobs_estimator.paths import shipped_config
+from flexobs_ros import interface as ifc
+
+# the live demos' process tools and real-time set-up (nice, DDS queues)
+from . import processes
+from .processes import (
     Proc,
-    _dds_profile,
-    _raise_priority,
     announce_domain,
     choose_domain,
+    dds_profile,
+    raise_priority,
+    tracebacks,
     waiting_line,
 )
-
-# the live demo's process tools and real-time set-up (nice, DDS queues) are the bringup's
-from flexobs_estimator.paths import shipped_config  # noqa: E402
-
-
-def _tracebacks(text: str) -> list[str]:
-    lines = text.splitlines()
-    return [" | ".join(lines[i:i + 6]) for i, ln in enumerate(lines) if ln.startswith("Traceback")]
 
 
 class Recorder:
     """Monitor: truth, tip pose, estimates and commands, taken raw by a subscription pump
     (the rclpy executor cannot keep up with 500 Hz x several topics here) and decoded after."""
 
-    TOPICS = {"/flexobs/truth": "flexobs_msgs.msg.FlexState",
-              "/flexobs/truth/tip_pose": "geometry_msgs.msg.PoseStamped",
-              "/flexobs/state": "flexobs_msgs.msg.FlexState"}
+    TRUTH, TIP, STATE = (ifc.DEFAULT[t] for t in (ifc.TRUTH, ifc.TRUTH_TIP_POSE, ifc.STATE))
+    TOPICS = {ifc.DEFAULT[t]: ifc.TYPES[t].replace("/", ".") for t in (ifc.TRUTH, ifc.TRUTH_TIP_POSE, ifc.STATE)}
 
     def __init__(self, node):
         import importlib
 
-        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import Float64MultiArray
 
         from flexobs_estimator.pump import SubscriptionPump
         self.node = node
         self._types = {t: getattr(importlib.import_module(p.rsplit(".", 1)[0]), p.rsplit(".", 1)[1])
                        for t, p in self.TOPICS.items()}
-        rel = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+        rel = ifc.reliable(1000)
         self.raw: dict[str, list] = {t: [] for t in self.TOPICS}
         self.cmds: list[tuple[int, bytes]] = []
         self.pump = SubscriptionPump(node)
         for t, ty in self._types.items():
             self.pump.create_subscription(ty, t, self.raw[t].append, rel, raw=True)
-        self.pump.create_subscription(Float64MultiArray, "/flexobs/torque_commands",
+        self.pump.create_subscription(Float64MultiArray, ifc.DEFAULT[ifc.TORQUE_COMMANDS],
                                       lambda b: self.cmds.append((time.monotonic_ns(), b)), rel, raw=True)
         self._measurement_subs = False
 
     def subscribe_measurements(self):
         """Counted by the plant's wait_for_subscribers: subscribe when the rest is ready.
         (Raw, no-op callbacks in the executor's group: they only need to exist.)"""
-        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
 
         from flexobs_msgs.msg import CurvatureArray
-        be = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
-        for t, ty in (("/flexobs/joint_angles", JointState), ("/flexobs/curvatures", CurvatureArray),
-                      ("/flexobs/measured_torques", JointState)):
+        be = ifc.best_effort(1)
+        for t, ty in ((ifc.JOINT_ANGLES, JointState), (ifc.CURVATURES, CurvatureArray),
+                      (ifc.MEASURED_TORQUES, JointState)):
+            t = ifc.DEFAULT[t]
             # in the pump's group (never executed) but not pumped: they only need to exist
             self.node.create_subscription(ty, t, lambda b: None, be, raw=True,
                                           callback_group=self.pump.group)
@@ -107,14 +102,14 @@ class Recorder:
         from rclpy.serialization import deserialize_message
         from std_msgs.msg import Float64MultiArray
 
-        from flexobs_plant.plant_node import command_stamp
+        from flexobs_ros.interface import command_stamp
 
         def ns(h):
             return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
         dec = {t: [deserialize_message(b, self._types[t]) for b in self.raw[t]] for t in self.TOPICS}
-        self.truth = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec["/flexobs/truth"]}
-        self.tip = {ns(m.header): (m.pose.position.x, m.pose.position.y) for m in dec["/flexobs/truth/tip_pose"]}
-        self.est = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec["/flexobs/state"]}
+        self.truth = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec[self.TRUTH]}
+        self.tip = {ns(m.header): (m.pose.position.x, m.pose.position.y) for m in dec[self.TIP]}
+        self.est = {ns(m.header): (list(m.q), list(m.tip_elastic)) for m in dec[self.STATE]}
         msgs = [(t, deserialize_message(b, Float64MultiArray)) for t, b in self.cmds]
         # (time, data, the stamp of the sample it answers: from its label; None for the
         # watchdog's NaN, which answer no sample)
@@ -223,8 +218,8 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
             if not subscribed and closed:
                 # the controller subscribes once its nominal target is built: then let the
                 # plant start (it waits for the estimator and this monitor)
-                if (node.count_subscribers("/flexobs/state") >= 2
-                        and node.count_publishers("/flexobs/torque_commands") >= 1):
+                if (node.count_subscribers(ifc.DEFAULT[ifc.STATE]) >= 2
+                        and node.count_publishers(ifc.DEFAULT[ifc.TORQUE_COMMANDS]) >= 1):
                     rec.subscribe_measurements()
                     subscribed = True
             if not procs["plant"].alive():
@@ -268,7 +263,7 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
             errors.append(f"{name}: the loop did not keep real time: {res['nan_commands']} of {len(c)} "
                           "commands NaN (estimates older than the controller's max_estimate_age; see "
                           "the controller log's summary and the plant's lateness)")
-    res["nodes"] = {n: {"exit_code": codes.get(n), "log": str(p.log), "tracebacks": _tracebacks(p.text())}
+    res["nodes"] = {n: {"exit_code": codes.get(n), "log": str(p.log), "tracebacks": tracebacks(p.text())}
                     for n, p in procs.items()}
     for n, d in res["nodes"].items():
         if d["tracebacks"]:
@@ -468,11 +463,11 @@ def main(argv=None) -> int:
         env.setdefault(v, "1")   # small matrices: BLAS threads only compete for the 2 cores
     env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"] = str(domain)
     announce_domain("flexobs demo --closed-loop", domain, how)
-    _NICE["value"] = a.nice
-    if a.nice and not _raise_priority(a.nice):
+    processes.NICE["value"] = a.nice
+    if a.nice and not raise_priority(a.nice):
         print(f"flexobs demo --closed-loop: warning: cannot set nice {a.nice}: normal priority",
               file=sys.stderr)
-    profile = _dds_profile(a.log_dir)
+    profile = dds_profile(a.log_dir)
     if profile:
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile
         os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile   # the monitor's participant

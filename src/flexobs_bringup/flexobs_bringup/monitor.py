@@ -1,6 +1,6 @@
 """The demo's monitor: every flexobs topic taken raw, statistics kept in bounded memory (#14).
 
-The demo (``./flexobs demo``, :mod:`flexobs_estimator.bringup`) must be able to run for hours:
+The demo (``./flexobs demo``, :mod:`flexobs_bringup.demo`) must be able to run for hours:
 an earlier monitor kept every stamp and five topics' bytes and grew ~3.8 MB/s (3.3 GB over a
 600 s run).  This one keeps, whatever the duration:
 
@@ -27,19 +27,18 @@ from collections import OrderedDict, deque
 
 import numpy as np
 
+from flexobs_ros import interface as ifc
+
+_WATCHED = (ifc.JOINT_ANGLES, ifc.CURVATURES, ifc.MEASURED_TORQUES, ifc.TRUTH, ifc.TRUTH_TIP_POSE,
+            ifc.STATE, ifc.JOINT_STATES, ifc.TIP_POSE, ifc.ESTIMATOR_STATUS)
+_BEST_EFFORT = (ifc.JOINT_ANGLES, ifc.CURVATURES, ifc.MEASURED_TORQUES)   # the sensor streams
+# the default absolute names (the monitor watches the system from outside)
+STATE, TRUTH = ifc.DEFAULT[ifc.STATE], ifc.DEFAULT[ifc.TRUTH]
+TIP_POSE, TRUTH_TIP_POSE = ifc.DEFAULT[ifc.TIP_POSE], ifc.DEFAULT[ifc.TRUTH_TIP_POSE]
+JOINT_ANGLES, STATUS = ifc.DEFAULT[ifc.JOINT_ANGLES], ifc.DEFAULT[ifc.ESTIMATOR_STATUS]
 TOPICS = {  # topic: (type path, reliable?)
-    "/flexobs/joint_angles": ("sensor_msgs.msg.JointState", False),
-    "/flexobs/curvatures": ("flexobs_msgs.msg.CurvatureArray", False),
-    "/flexobs/measured_torques": ("sensor_msgs.msg.JointState", False),
-    "/flexobs/truth": ("flexobs_msgs.msg.FlexState", True),
-    "/flexobs/truth/tip_pose": ("geometry_msgs.msg.PoseStamped", True),
-    "/flexobs/state": ("flexobs_msgs.msg.FlexState", True),
-    "/flexobs/joint_states": ("sensor_msgs.msg.JointState", True),
-    "/flexobs/tip_pose": ("geometry_msgs.msg.PoseWithCovarianceStamped", True),
-    "/flexobs/estimator_status": ("flexobs_msgs.msg.EstimatorStatus", True),
-}
-DECODE = ("/flexobs/truth", "/flexobs/truth/tip_pose", "/flexobs/state", "/flexobs/tip_pose",
-          "/flexobs/estimator_status")   # decoded by digest(); the others only counted
+    ifc.DEFAULT[t]: (ifc.TYPES[t].replace("/", "."), t not in _BEST_EFFORT) for t in _WATCHED}
+DECODE = (TRUTH, TRUTH_TIP_POSE, STATE, TIP_POSE, STATUS)   # decoded by digest(); the others only counted
 JOIN_S = 5.0        # an estimate and its truth must arrive within this (stamp time) of each other
 DIGEST_S = 0.5      # the bringup folds the queues in this often
 QUEUE_MAX = 10_000  # per topic between two digests (20 s at 500 Hz; <= ~70 MB in all): a
@@ -175,16 +174,13 @@ class Monitor:
 
     def _subscribe(self, node) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-        from .pump import SubscriptionPump
+        from flexobs_estimator.pump import SubscriptionPump
         self.pump = SubscriptionPump(node)
         for topic, (tpath, reliable) in TOPICS.items():
-            qos = QoSProfile(depth=500, history=HistoryPolicy.KEEP_LAST,
-                             reliability=ReliabilityPolicy.RELIABLE if reliable
-                             else ReliabilityPolicy.BEST_EFFORT)
+            qos = (ifc.reliable if reliable else ifc.best_effort)(500)
             self.pump.create_subscription(msg_type(tpath), topic, self._cb(topic), qos, raw=True)
-        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        node.create_subscription(DiagnosticArray, ifc.DIAGNOSTICS, self._on_diag, 50)
         self.pump.start()
 
     def _cb(self, topic):
@@ -221,7 +217,7 @@ class Monitor:
         return sum(self.seen[t] - self.taken[t] - len(self.queue[t]) for t in TOPICS)
 
     def estimates_seen(self) -> bool:
-        return self.seen["/flexobs/state"] > 0
+        return self.seen[STATE] > 0
 
     # ------------------------------------------------------------------ folding in
     def digest(self) -> None:
@@ -247,9 +243,9 @@ class Monitor:
                     span[1] = rx
                     self.count[topic] += 1
                 st = stamp_ns(b)
-                if topic in ("/flexobs/truth", "/flexobs/joint_angles"):
+                if topic in (TRUTH, JOINT_ANGLES):
                     self._published(st)
-                if topic == "/flexobs/state":
+                if topic == STATE:
                     buf[2].append((rx - st) * 1e-6)
                     self._estimated(st)
                 if topic in self._types:
@@ -280,16 +276,16 @@ class Monitor:
             self.estimated += 1
 
     def _fold(self, topic: str, st: int, m) -> None:
-        if topic == "/flexobs/estimator_status":
+        if topic == STATUS:
             self._pending[0].append(m.latency_ms)
             self._pending[1].append(m.step_time_ms)
             self.diverged = bool(m.diverged)
-        elif topic in ("/flexobs/truth", "/flexobs/state"):
-            pair = self.state_join.add(0 if topic == "/flexobs/truth" else 1, st, m)
+        elif topic in (TRUTH, STATE):
+            pair = self.state_join.add(0 if topic == TRUTH else 1, st, m)
             if pair is not None:
                 self._state_errors(*pair)
         else:
-            pair = self.tip_join.add(0 if topic == "/flexobs/truth/tip_pose" else 1, st, m)
+            pair = self.tip_join.add(0 if topic == TRUTH_TIP_POSE else 1, st, m)
             if pair is not None:
                 t, e = pair
                 d = math.hypot(e.pose.pose.position.x - t.pose.position.x,

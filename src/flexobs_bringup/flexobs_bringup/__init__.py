@@ -1,0 +1,1 @@
+"""flexobs bringup: the demos (``./flexobs demo``, ``--closed-loop``) and their process tools."""

@@ -93,3 +93,15 @@ def test_topic_names_only_in_the_interface_module():
                     and pat.match(n.value):
                 found.append(f"{f.relative_to(ROOT)}:{n.lineno}: {n.value}")
     assert found == []
+
+
+def test_ros_packages_in_layers():
+    """Package level: each ROS package imports only the ones below it (docs/layout.md)."""
+    order = ["flexobs_ros", "flexobs_plant", "flexobs_estimator", "flexobs_controller", "flexobs_bringup"]
+    up = []
+    for m, deps in import_graph().items():
+        for d in deps:
+            a, b = m.split(".")[0], d.split(".")[0]
+            if order.index(b) > order.index(a):
+                up.append(f"{m} -> {d}")
+    assert up == []

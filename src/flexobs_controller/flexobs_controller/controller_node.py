@@ -41,6 +41,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayou
 
 from flexobs_msgs.msg import FlexState
 from flexobs_ros import interface as ifc
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
@@ -163,6 +164,7 @@ def _specs():
 class ControllerNode(Node):
     """See the module docstring."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_controller", **kwargs)
         self.p = p = declare_all(self, _specs())

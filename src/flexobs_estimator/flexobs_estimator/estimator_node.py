@@ -40,6 +40,7 @@ from std_srvs.srv import Trigger
 from flexobs_core.estimation import COUNTERS, ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros import interface as ifc
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
@@ -157,6 +158,7 @@ PARAMS = CORE_PARAMS + NODE_PARAMS
 class EstimatorNode(Node):
     """See the module docstring."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_estimator", **kwargs)
         self.p = p = declare_all(self, PARAMS)

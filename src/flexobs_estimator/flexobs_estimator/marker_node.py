@@ -37,6 +37,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from flexobs_msgs.msg import FlexState
 from flexobs_ros import interface as ifc
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
@@ -165,6 +166,7 @@ class MarkerBuilder:
 class MarkerNode(Node):
     """See the module docstring."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_markers", **kwargs)
         self.p = p = declare_all(self, PARAMS)

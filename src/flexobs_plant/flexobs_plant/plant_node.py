@@ -73,6 +73,7 @@ from std_msgs.msg import Float64MultiArray
 from flexobs_msgs.msg import CurvatureArray, FlexState
 from flexobs_ros import interface as ifc
 from flexobs_ros.interface import command_stamp, command_stamp_label  # noqa: F401 (re-exported)
+from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
@@ -139,6 +140,7 @@ class SimulationFailed(RuntimeError):
 class PlantNode(Node):
     """See the module docstring.  ``start()`` launches the real-time loop."""
 
+    @destroy_on_failure
     def __init__(self, **kwargs):
         super().__init__("flexobs_plant", **kwargs)
         self.p = p = declare_all(self, PARAMS)

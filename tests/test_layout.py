@@ -105,3 +105,17 @@ def test_ros_packages_in_layers():
             if order.index(b) > order.index(a):
                 up.append(f"{m} -> {d}")
     assert up == []
+
+
+def test_demos_and_bag_tools_load_rclpy_only_when_they_start_ros():
+    """The demos and the recorder set the Fast DDS profile (flexobs_ros.dds) in the environment
+    before their DDS participant exists: importing them must not load rclpy (and its RMW)
+    already (seen: a recorder without its deep queue stretched a recording by 25 % under load)."""
+    import subprocess
+    import sys
+    code = ("import sys, flexobs_bringup.demo, flexobs_bringup.closed_loop, flexobs_estimator.bagtools, "
+            "flexobs_estimator.bag_record, flexobs_estimator.animate, flexobs_ros.interface; "
+            "print('rclpy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

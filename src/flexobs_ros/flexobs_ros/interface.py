@@ -14,8 +14,6 @@ default prefix, animate, the closed-loop demo) use the absolute defaults: :data:
 """
 from __future__ import annotations
 
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-
 #: the group every flexobs topic lives in, relative to the node's namespace
 GROUP = "flexobs"
 
@@ -81,33 +79,45 @@ def input_topics(torque_input: str) -> dict[str, str]:
 
 
 # ------------------------------------------------------------------ QoS profiles
-def best_effort(depth: int) -> QoSProfile:
+# (rclpy is imported on first use: the bag tools and animate read the names without it)
+def best_effort(depth: int):
+    """rclpy QoSProfile: best effort, keep last ``depth``."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     return QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
                       depth=depth)
 
 
-def reliable(depth: int) -> QoSProfile:
+def reliable(depth: int):
+    """rclpy QoSProfile: reliable, keep last ``depth``."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                       depth=depth)
 
 
-#: the plant's measurement publishers (BE 10); the estimator subscribes BE sensor_qos_depth
-SENSOR_QOS = best_effort(10)
-#: the plant's truth publishers (R 100)
-TRUTH_QOS = reliable(100)
-#: the plant's command subscription (BE 1: the newest command only)
-COMMAND_IN_QOS = best_effort(1)
-#: the estimator's four outputs (R 50)
-ESTIMATE_QOS = reliable(50)
-#: the controller's estimate subscriptions (R 10)
-CONTROLLER_IN_QOS = reliable(10)
-#: the controller's command publisher (R 10; the plant's best-effort subscription matches it)
-COMMAND_OUT_QOS = reliable(10)
-#: the marker node's inputs (BE 1: a timer takes the newest) and its MarkerArray (R 5)
-MARKER_IN_QOS = best_effort(1)
-MARKER_OUT_QOS = reliable(5)
+#: the profiles by name: (kind, depth); module attributes (``interface.SENSOR_QOS``), made once
+PROFILES = {
+    "SENSOR_QOS": (best_effort, 10),        # the plant's measurement publishers (the estimator
+                                            # subscribes BE sensor_qos_depth)
+    "TRUTH_QOS": (reliable, 100),           # the plant's truth publishers
+    "COMMAND_IN_QOS": (best_effort, 1),     # the plant's command subscription: the newest only
+    "ESTIMATE_QOS": (reliable, 50),         # the estimator's four outputs
+    "CONTROLLER_IN_QOS": (reliable, 10),    # the controller's estimate subscriptions
+    "COMMAND_OUT_QOS": (reliable, 10),      # the controller's command publisher (the plant's
+                                            # best-effort subscription matches it)
+    "MARKER_IN_QOS": (best_effort, 1),      # the marker node's inputs (a timer takes the newest)
+    "MARKER_OUT_QOS": (reliable, 5),        # its MarkerArray
+}
 #: /diagnostics publishers (rclpy's default profile, depth 10)
 DIAGNOSTICS_DEPTH = 10
+
+
+def __getattr__(name: str):
+    if name in PROFILES:
+        kind, depth = PROFILES[name]
+        profile = globals()[name] = kind(depth)
+        return profile
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 # ------------------------------------------------------------------ lock-step command label
 #: label prefix of ``Float64MultiArray.layout.dim[0]`` naming the sample a command answers

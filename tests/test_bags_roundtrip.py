@@ -55,6 +55,16 @@ ARRIVAL_COUNTERS = {"parts_received", "parts_accepted", "late_parts", "duplicate
                     "nonfinite_parts", "bad_size_parts", "bad_name_parts", "bad_kind_parts",
                     "undecodable_parts", "pending"}
 DROP_COUNTERS = {"incomplete_samples", "rejected_stale"}
+# what a live node counts differently when a part of a sample reached it more than fusion_window
+# after the others (a loaded machine, DDS delivering one topic late): it fused the sample
+# without that part (incomplete_dropped, partial_updates; its output at that stamp is the
+# partial one), then re-filtered when the part came (refiltered_*): the estimates after it are
+# the offline ones again, these counters are not (the EKF's updates and predictions count the
+# re-fused ones again; the running NIS mean includes the partial update's). Compared as they
+# are when no sample was superseded (see _superseded).
+REORDER_FIELDS = {"samples_complete", "partial_updates", "incomplete_dropped", "refiltered_parts",
+                  "refiltered_events", "ahead_predictions", "ahead_undone", "late_parts",
+                  "rejected_stale", "incomplete_samples", "nis_mean", "updates", "predictions"}
 
 
 def _stamp(msg) -> int:
@@ -113,6 +123,23 @@ def _fields_equal(x, y, rtol: float, ignore=frozenset()) -> bool:
         return _equal(x, y, rtol)
     fx, fy = _fields(x), _fields(y)
     return all(_fields_equal(fx[n], fy[n], rtol) for n in fx if n not in ignore)
+
+
+def _superseded(live: dict, complete) -> list[int]:
+    """Stamps whose live output the node computed from part of a sample (its status there
+    counted one more partial update or incomplete group than at the previous one) although the
+    bag holds the whole sample: a part came after fusion_window and was re-filtered in (seen in
+    a replay at load 8: one of 1501, the next output equal to offline again)."""
+    status = live["/flexobs/estimator_status"]
+    stamps = sorted(status)
+    complete = set(complete)
+    out = []
+    for a, b in zip(stamps, stamps[1:], strict=False):
+        ma, mb = status[a][1], status[b][1]
+        if b in complete and (mb.partial_updates > ma.partial_updates
+                              or mb.incomplete_dropped > ma.incomplete_dropped):
+            out.append(b)
+    return out
 
 
 def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
@@ -231,10 +258,14 @@ def check_against_live(bag: Path, tmp: Path, lost: int | None = None) -> dict:
         before = [c for c in complete if c < first]
         if 1 < k0 <= len(before) + 1:
             estimated = sorted(set(estimated) | set(before[len(before) - (k0 - 1):]))
+    # outputs of partial groups the node re-filtered afterwards: not comparable (bounded, counted)
+    superseded = set(_superseded(live, complete))
+    assert len(superseded) <= max(5, len(complete) // 100), sorted(superseded)
+    reorder = REORDER_FIELDS if superseded else set()
     unusable = sorted(set(estimated) - set(complete))
     horizon = unusable[0] if unusable else None
     inputs = [s for s in estimated if horizon is None or s < horizon]
-    usable = [s for s in live_stamps if horizon is None or s < horizon]    # all four outputs
+    usable = [s for s in live_stamps if (horizon is None or s < horizon) and s not in superseded]
     assert usable, "no live estimate whose sample is in the bag"
     # (a) whole bag: equal up to the first sample the live node missed
     whole = tmp / "whole"
@@ -243,15 +274,16 @@ def check_against_live(bag: Path, tmp: Path, lost: int | None = None) -> dict:
     assert sorted(offline["/flexobs/state"]) == complete
     missed = [s for s in complete if s not in estimated]
     prefix = [s for s in usable if not missed or s < missed[0]]
-    eq_a = assert_same_outputs(live, offline, prefix)
+    eq_a = assert_same_outputs(live, offline, prefix, ignore=reorder)
     # (b) exactly the live node's samples: equal everywhere
     same = filtered_inputs(bag, set(inputs), tmp / "same_in")
     reestimate(same, tmp / "same_out")
     offline_same = by_stamp(tmp / "same_out", OUTPUTS)
     assert sorted(offline_same["/flexobs/state"]) == inputs
-    eq_b = assert_same_outputs(live, offline_same, usable, ignore=DROP_COUNTERS)
+    eq_b = assert_same_outputs(live, offline_same, usable, ignore=DROP_COUNTERS | reorder)
     return {"equal_a": eq_a, "equal_b": eq_b, "samples": len(complete), "live": len(live_stamps), "prefix_equal": len(prefix),
             "all_equal_same_samples": len(usable), "live_not_in_bag": len(unusable),
+            "superseded": len(superseded),
             "speed_x_realtime": summary["speed_x_realtime"]}
 
 

@@ -275,7 +275,8 @@ COUNTERS: dict[str, str] = {
     "parts_received": "measurement parts received (every kind, decodable or not)",
     "parts_accepted": "parts taken into a pending sample",
     "samples_complete": "samples whose three parts all arrived",
-    "samples_estimated": "samples that produced an estimate (one output each)",
+    "samples_estimated": "samples (distinct stamps) that produced an estimate, in stamp order; "
+                         "events re-fused by a re-filtering are not counted again",
     "incomplete_dropped": "samples fused without a part that streams sharing their stamp usually "
                           "carry (lost, damaged, or waited for longer than fusion_window): fused "
                           "with the rows that arrived (the name is kept; before #17 they were dropped)",
@@ -442,6 +443,7 @@ class EstimatorCore:
         self._last_meas = None        # stamp of the last measurement event fused
         self._last_full = False       # the last event was a full sample (predict_ahead)
         self._held_stamp = None       # stamp of the held torques
+        self._newest_estimated = None  # newest stamp counted in samples_estimated
         self._tau_period = None       # ns between the last two torque samples (their hold)
         self._seen: dict[str, int] = {}    # newest stamp per kind
         self._co: dict[str, bool] = {}     # per kind: its last part shared its stamp with another
@@ -905,7 +907,9 @@ class EstimatorCore:
             self._nis_n += 1
             if self.converged:
                 self.ever_converged = True
-        c["samples_estimated"] += 1
+        if self._newest_estimated is None or stamp > self._newest_estimated:
+            c["samples_estimated"] += 1      # a stamp re-fused (re-filtering) is counted once
+            self._newest_estimated = stamp
         return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": initialized,
                 "accepted": accepted, "reason": str(res["reason"]),
                 "nis": nis, "innovation": self._last_innovation.copy(),

@@ -188,6 +188,9 @@ def test_random_per_message_offsets_with_late_parts_refiltered(run, base_obs, al
         st = core.status()
         assert st["refiltered_parts"] > 100 and st["late_parts"] <= 2, st
         assert st["initializations"] == 1
+        # each sample counted once, however often re-filtering re-fused it (regression: every
+        # re-fused event counted again, so a node's count ran ahead of its outputs)
+        assert st["samples_estimated"] == len({o["stamp_ns"] for o in outs}), st
         acc += squared_errors(outs, run)
         # the same parts in stamp order: the re-filtered run agrees with it (solver tolerance of
         # the model's warm starts, ~1e-10; 1e-6 rad leaves margin on either BLAS kernel)

@@ -112,11 +112,6 @@ class _FullAsReduced:
     def matrices(self, q, qd):
         return self.full.matrices(q, qd)
 
-    @property
-    def geometric_stiffness(self) -> bool:
-        """K_bar depends on q_dot (eq. G5): the Jacobian's q_dot columns include it."""
-        return bool(self.full.ge_nodes.shape[0])
-
     def curvature_matrix(self, q):
         C = self.full.curvature_matrix(q)
         return np.hstack([np.zeros((C.shape[0], self.n_q)), C])

@@ -39,6 +39,10 @@ C~ = C_0(q) + sum_j q_dot_j C_j(q): the numba path caches (LRU, ``cache_size`` e
 q-dependent M~, K~, F~, C_j per q, so calls that change only q_dot (the EKF's finite
 differences) cost a few microseconds.  Returned arrays are fresh copies.
 
+Geometric stiffness (issue #21, ``reduced_geometric``): with ``geometric_stiffness=True``
+K~ = H^T K_bar H includes K~_G(q, q_dot) of the full model's eq. G5 (off by default:
+docs/geometric_stiffness.md); the cached q-dependent K~ is then completed per call.
+
 Sizes and stability (six-bar, defaults): automatic IMR selection keeps 2 interior modes
 (r = 10; the paper's r = 13 is ``n_interior=5``); the reduced model's highest natural
 frequency is 324 Hz (r = 10) / 1652 Hz (r = 13) at q*, far below the 4.4 kHz RK4 limit at

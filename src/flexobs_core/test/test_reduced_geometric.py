@@ -248,16 +248,35 @@ def _ekf_tip_errors(omega_s, t_end=20.0, seed=0):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue #21 follow-up: free (torque-driven) motion with the "
-                   "q_dot-dependent K_G is unstable without the rigid equations' reciprocal term")
+@pytest.mark.xfail(strict=True, reason="issue #21 follow-up: the reduced EKF with K~_G diverges on "
+                   "the spin-up beam (its linearisation through the q_dot-dependent N turns unstable)")
 def test_ekf_on_the_spin_up_beam():
     """The goal (not met yet): on the spin-up beam at omega_s = 1.5 (plant: the full model with
     K_G along the prescribed motion), the reduced EKF with K~_G tracks the tip vibration (RMS
     error < 5 % of the true RMS) and the one without does not.  Measured: without K~_G 15 %
     (0.056 m of 0.366 m; 72 % at omega_s = 1, 16 % at 0.75); with K~_G the filter diverges at
-    t = 5.0 s (the same at omega_s = 0.75 ... 4, both backends, with or without the new
-    Jacobian term).  The cause is the model, not the filter: the full model with K_G driven by
-    the exact torques of the same motion (open loop, free q) diverges at t = 4.7 s too
-    (docs/geometric_stiffness.md)."""
+    t = 5.0 s (the same at omega_s = 0.75 ... 4, both backends, with or without the new Jacobian
+    term).  The model itself is right in free motion (``test_reduced_free_motion``): the filter
+    is not (docs/geometric_stiffness.md)."""
     with_kg, without, true = _ekf_tip_errors(1.5)
     assert with_kg < 0.05 * true and without > 0.1 * true
+
+
+def test_reduced_free_motion(spin_models):
+    """The reduced model with K~_G in *free* motion (q not prescribed): driven open loop by the
+    exact torques of the omega_s = 1.5 spin-up (first 6 s, RK4 0.1 ms), it follows the full
+    model's prescribed truth: tip elastic within 1 % of its peak (measured 0.035 %; over 8 s
+    0.8 mm of 0.66 m, q within 1.6e-3 rad); without K~_G > 5 % off (measured 7.1 %; over 8 s
+    0.14 m)."""
+    from flexobs_core.reduction import integrate_reduced
+    full, red, _ = spin_models
+    run = simulate_prescribed(full, spin_up(1.5), 6.0, h=2e-3, sample_dt=2e-3)
+
+    def torque(t):
+        return run.tau[min(int(t / 2e-3), len(run.tau) - 1)]
+    peak = np.abs(run.tip_elastic).max()
+    errs = []
+    for model in (red, ReducedModel(full)):
+        P = integrate_reduced(model, torque, 6.0, np.zeros(1), h=1e-4, sample_dt=2e-3)[1]
+        errs.append(np.abs(P[:, model.tip_p] - run.tip_elastic).max() / peak)
+    assert errs[0] < 0.01 and errs[1] > 0.05, errs

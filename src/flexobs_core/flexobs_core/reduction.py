@@ -39,10 +39,6 @@ C~ = C_0(q) + sum_j q_dot_j C_j(q): the numba path caches (LRU, ``cache_size`` e
 q-dependent M~, K~, F~, C_j per q, so calls that change only q_dot (the EKF's finite
 differences) cost a few microseconds.  Returned arrays are fresh copies.
 
-Geometric stiffness (issue #21, ``reduced_geometric``): with ``geometric_stiffness=True``
-K~ = H^T K_bar H includes K~_G(q, q_dot) of the full model's eq. G5 (off by default:
-docs/geometric_stiffness.md); the cached q-dependent K~ is then completed per call.
-
 Sizes and stability (six-bar, defaults): automatic IMR selection keeps 2 interior modes
 (r = 10; the paper's r = 13 is ``n_interior=5``); the reduced model's highest natural
 frequency is 324 Hz (r = 10) / 1652 Hz (r = 13) at q*, far below the 4.4 kHz RK4 limit at
@@ -65,7 +61,6 @@ from . import reduction_kernels as rk
 from .full_model import FullModel
 from .indices import Partition, make_partition
 from .mechanism import Mechanism
-from .reduced_geometric import ReducedGeometric
 
 METHODS = ("modified", "constant", "guyan")
 BACKENDS = ("numpy", "numba")
@@ -324,8 +319,7 @@ class ReducedModel:
 
     def __init__(self, full: FullModel, q_star=None, masters=None, n_interior=None,
                  band_hz: float | None = None, nco_min: float | None = None, eps_max: float | None = None,
-                 method: str = "modified", backend: str | None = None, cache_size: int = 8,
-                 geometric_stiffness: bool | None = None):
+                 method: str = "modified", backend: str | None = None, cache_size: int = 8):
         if method not in METHODS:
             raise ReductionError(f"method must be one of {METHODS}, got {method!r}")
         st = reduction_settings(full, band_hz, nco_min, eps_max, n_interior)
@@ -407,13 +401,6 @@ class ReducedModel:
                                  "tip_p undefined")
         self.tip_p = np.array([self.n_q + pos[int(k)] for k in tip_u], int)
         self._setup_fast()
-        # geometric stiffness K~_G(q, q_dot) = H^T K_bar_G H (issue #21, reduced_geometric):
-        # opt-in (geometric_stiffness=True, and the full model's on) until the rigid equations
-        # have the reciprocal term of the q_dot-dependent N: without it the free (torque-driven)
-        # motion of a fast arm is unstable (docs/geometric_stiffness.md), so an EKF on it diverges
-        self._geo = ReducedGeometric(self, bool(geometric_stiffness) and full.geometric_stiffness)
-        #: the reduced model has the geometric stiffness of eq. G5 (reduced_geometric)
-        self.geometric_stiffness = self._geo.on
         if self.backend == "numba":
             self._setup_numba()
         if method == "constant":
@@ -462,7 +449,6 @@ class ReducedModel:
                         i_u.append(k)
                         i_comp.append(c)
         b_rows, b_link, b_g, b_comp = map(np.array, (b_rows, b_link, b_g, b_comp))
-        self._b_rows = b_rows
         i_rows, i_link, i_u, i_comp = map(np.array, (i_rows, i_link, i_u, i_comp))
         nb, ni = len(b_rows), len(i_rows)
         self.n_b = nb
@@ -637,8 +623,6 @@ class ReducedModel:
         fi[rk.I_NBOFF] = self._nb_off
         fi[rk.I_TBR], fi[rk.I_TBC], fi[rk.I_TBL], fi[rk.I_TBK] = tr, tc, tl, tk
         fi[rk.I_JP], fi[rk.I_BLINK], fi[rk.I_OFF] = jp, self._b_link, np.array(off)
-        ff += self._geo.float_fields()     # geometric stiffness (reduced_geometric_kernels)
-        fi += self._geo.int_fields()
         self._ff, self._fo = rk.pack(ff, np.float64)
         self._fi, self._io = rk.pack(fi, np.int64)
         dims = np.zeros(rk.N_DIMS, np.int64)
@@ -822,9 +806,8 @@ class ReducedModel:
     def matrices_reference(self, q: np.ndarray, qd: np.ndarray):
         """H^T (M_bar, C_bar, K_bar) H, H^T F_bar from the full matrices (slow; for checks)."""
         H = self.H(q)
-        # K_bar with the geometric stiffness when the reduced model has it (issue #21)
-        M, C, K, F = self.full.matrices(np.asarray(q, float), np.asarray(qd, float),
-                                        geometric=self.geometric_stiffness)
+        # the linear ERLS model: the reduction has no geometric stiffening (issue #21)
+        M, C, K, F = self.full.matrices(np.asarray(q, float), np.asarray(qd, float), geometric=False)
         return H.T @ M @ H, H.T @ C @ H, H.T @ K @ H, H.T @ F
 
     def matrices(self, q: np.ndarray, qd: np.ndarray):
@@ -834,11 +817,9 @@ class ReducedModel:
         if self.method == "constant":
             return self.matrices_reference(q, qd)
         if self.backend == "numba":
-            M, C, K, F = self._nb_matrices(q, qd)
-            return M, C, K + self._geo.numba_matrix(self, q, qd), F
+            return self._nb_matrices(q, qd)
         core = self._core(q)
-        return (core["M"].copy(), self._Ct_fast(core, qd), core["K"] + self._geo.matrix(self, core, qd),
-                core["F"].copy())
+        return core["M"].copy(), self._Ct_fast(core, qd), core["K"].copy(), core["F"].copy()
 
     def accel(self, p: np.ndarray, pd: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """p_ddot = M~^{-1} (F~ tau - C~ p_dot - K~ p)."""

@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 PARTS = ("plant", "estimator")
-KERNEL_MODULES = ("fast_kernels", "reduction_kernels", "observer_kernels", "reduced_geometric_kernels")
+KERNEL_MODULES = ("fast_kernels", "reduction_kernels", "observer_kernels")
 
 
 def _shipped_params(pkg: str, name: str) -> dict:

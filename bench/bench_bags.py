@@ -39,7 +39,7 @@ def bench_reestimate(bag: Path, repeats: int) -> dict:
     """``repeats`` plain runs give the speed (best and median: this VM's speed drifts by
     ~10-30 % between runs at the same load); as many runs with the estimator core's two entry
     points timed give the split (the timers cost ~2 us a sample). One warm-up run first."""
-    from flexobs_core import estimation
+    from flexobs_core.estimation import estimator as estimation
     from flexobs_estimator.bag_reestimate import reestimate
 
     core_s = [0.0, 0.0]   # wall, CPU time of this thread

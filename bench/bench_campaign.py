@@ -1,6 +1,6 @@
 """Benchmark: campaign throughput, local processes vs a Dask LocalCluster (issue 19).
 
-The same sensitivity campaign (``flexobs_core.sensitivity.run_campaign``: payload factors x
+The same sensitivity campaign (``flexobs_core.studies.sensitivity.run_campaign``: payload factors x
 seeded short runs of the six-bar study) on ``--engine local`` and ``--engine dask`` (a
 LocalCluster of worker processes on 127.0.0.1), with 1 and 2 workers.  Per configuration:
 wall time from the engine's start to the last run file (cluster start-up, the observer's
@@ -26,8 +26,8 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from flexobs_core.campaigns.engines import make_engine  # noqa: E402
-from flexobs_core.sensitivity import run_campaign  # noqa: E402
+from flexobs_core.studies.campaigns.engines import make_engine  # noqa: E402
+from flexobs_core.studies.sensitivity import run_campaign  # noqa: E402
 
 
 def one(engine: str, workers: int, runs: int, duration: float, settle: float, noop: int) -> dict:

@@ -22,9 +22,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from flexobs_core.estimation import EstimatorConfig, EstimatorCore, make_core_observer  # noqa: E402
-from flexobs_core.profile_study import run_profile_study, simulate_profile  # noqa: E402
-from flexobs_core.sensor_profile import shipped_profiles  # noqa: E402
+from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore, make_core_observer  # noqa: E402
+from flexobs_core.simulation.sensor_profile import shipped_profiles  # noqa: E402
+from flexobs_core.studies.profile_study import run_profile_study, simulate_profile  # noqa: E402
 
 
 def stats(ms):

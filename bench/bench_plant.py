@@ -45,11 +45,11 @@ except ImportError:  # run from a checkout without the package installed
 
 import numpy as np  # noqa: E402
 
-from flexobs_core import fast_kernels as fk  # noqa: E402
-from flexobs_core.full_model import FullModel  # noqa: E402
-from flexobs_core.integrators import Newmark  # noqa: E402
-from flexobs_core.simulate import simulate_open_loop  # noqa: E402
-from flexobs_core.trajectory import ReferenceMotion  # noqa: E402
+from flexobs_core.kernels import fast_kernels as fk  # noqa: E402
+from flexobs_core.model.full_model import FullModel  # noqa: E402
+from flexobs_core.simulation.integrators import Newmark  # noqa: E402
+from flexobs_core.simulation.simulate import simulate_open_loop  # noqa: E402
+from flexobs_core.simulation.trajectory import ReferenceMotion  # noqa: E402
 
 H = 1e-4          # plant step [s]
 SAMPLE = 2e-3     # plant node period (500 Hz) [s]
@@ -156,8 +156,8 @@ _FIRST_CALL = r"""
 import time, json
 t0 = time.perf_counter()
 import numpy as np
-from flexobs_core.full_model import FullModel
-from flexobs_core.integrators import Newmark
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.simulation.integrators import Newmark
 t1 = time.perf_counter()
 fm = FullModel(backend="numba")
 t2 = time.perf_counter()

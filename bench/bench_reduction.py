@@ -26,11 +26,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from flexobs_core import reduction_kernels as rk  # noqa: E402
-from flexobs_core.full_model import FullModel  # noqa: E402
-from flexobs_core.mechanism import load_mechanism  # noqa: E402
-from flexobs_core.reduction import ReducedModel  # noqa: E402
-from flexobs_core.trajectory import ReferenceMotion  # noqa: E402
+from flexobs_core.kernels import reduction_kernels as rk  # noqa: E402
+from flexobs_core.model.full_model import FullModel  # noqa: E402
+from flexobs_core.model.mechanism import load_mechanism  # noqa: E402
+from flexobs_core.reduction.reduced_model import ReducedModel  # noqa: E402
+from flexobs_core.simulation.trajectory import ReferenceMotion  # noqa: E402
 
 
 def _full(mech, backend):

@@ -26,9 +26,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=1.0, help="run time simulated per profile [s]")
     ap.add_argument("--profiles", default="aligned,drivers,jitter,dropouts,slow_strain")
     a = ap.parse_args()
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant, ProfiledPlant
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant, ProfiledPlant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
     ref = ReferenceMotion(FullModel())
     out = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
            "load_avg": os.getloadavg(), "seconds": a.seconds, "profiles": {}}

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flexobs_core.full_model import FullModel
-from flexobs_core.simulate import simulate_prescribed, spin_up
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.simulation.simulate import simulate_prescribed, spin_up
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location(

@@ -35,7 +35,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from flexobs_core import tuning as T  # noqa: E402
+from flexobs_core.studies import tuning as T  # noqa: E402
 
 CASES = {"nominal": (1.0, 1.0), "noise_x0.5": (0.5, 1.0), "noise_x2": (2.0, 1.0),
          "payload_1.1": (1.0, 1.1)}

@@ -101,8 +101,8 @@ def test_analyse_starts_the_metrics_after_the_run_in():
     import numpy as np
 
     from flexobs_controller.closed_loop_demo import analyse
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.trajectory import ReferenceMotion
 
     ref = ReferenceMotion(FullModel(), duration=1.0)
     s0, dt = 10**18, 2_000_000

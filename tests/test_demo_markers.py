@@ -24,7 +24,7 @@ def test_demo_with_markers_on_another_mechanism(tmp_path):
     assert r.returncode == 0, f"{res['errors']}\n{r.stderr[-2000:]}"
     node = res["nodes"]["markers"]
     assert node["exit_code"] == 0 and not node["died_early"] and not node["tracebacks"]
-    from flexobs_core.mechanism import load_mechanism
+    from flexobs_core.model.mechanism import load_mechanism
     text = (logs / "markers.log").read_text()
     name = load_mechanism(DATA / "four_bar.yaml").name
     assert f"mechanism {name} " in text, text          # the demo's mechanism, not the default

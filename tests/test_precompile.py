@@ -36,7 +36,7 @@ def test_a_failing_part_is_reported_and_fails(monkeypatch):
 
 
 def test_kernels_stale_sees_a_source_newer_than_its_cache(monkeypatch, tmp_path):
-    pkg = tmp_path / "flexobs_core"
+    pkg = tmp_path / "flexobs_core" / "kernels"
     (pkg / "__pycache__").mkdir(parents=True)
     for mod in precompile.KERNEL_MODULES:
         (pkg / f"{mod}.py").write_text("# kernel\n")

@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from flexobs_core.sensors import TABLE3_SIGMA
+from flexobs_core.simulation.sensors import TABLE3_SIGMA
 
 PLANT_TOPICS = ("/flexobs/joint_angles", "/flexobs/curvatures", "/flexobs/measured_torques",
                 "/flexobs/truth", "/flexobs/truth/tip_pose")
@@ -149,8 +149,8 @@ def test_demo_on_another_mechanism(tmp_path):
     """`./flexobs demo --mechanism FILE` (issue #16): the live chain on the four-bar example,
     its own motion, sensors and noise from the file; the joint error below its angle sensor's
     sigma (measured 2.0e-4 rad against 1.0e-3: a 5x margin)."""
-    from flexobs_core.mechanism import load_mechanism
-    from flexobs_core.sensors import noise_sigma
+    from flexobs_core.model.mechanism import load_mechanism
+    from flexobs_core.simulation.sensors import noise_sigma
     mech_file = ROOT_DATA / "four_bar.yaml"
     sigma = noise_sigma(load_mechanism(mech_file))
     cmd = [sys.executable, "-m", "flexobs_estimator.bringup", "--duration", "3", "--json",

@@ -17,8 +17,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src" / "flexobs_core"))
 
-from flexobs_core.full_model import FullModel  # noqa: E402
-from flexobs_core.mechanism import mechanism_from_dict  # noqa: E402
+from flexobs_core.model.full_model import FullModel  # noqa: E402
+from flexobs_core.model.mechanism import mechanism_from_dict  # noqa: E402
 
 Q_STAR = np.array([1.0821, 2.6354, 4.7123])
 

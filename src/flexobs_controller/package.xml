@@ -8,7 +8,7 @@
     rigid computed-torque feedforward, a joint PD on the estimated ERLS coordinates, tip-deflection
     compensation and active damping of the estimated tip elastic velocity, and publishes
     /flexobs/torque_commands (std_msgs/Float64MultiArray, ros2_control forward-command
-    convention). Thin ROS adapter of flexobs_core.control; closed-loop demo.
+    convention). Thin ROS adapter of flexobs_core.control.tracking; closed-loop demo.
   </description>
   <maintainer email="flexobs-dev@example.com">flexobs developers</maintainer>
   <license>Apache-2.0</license>

@@ -5,7 +5,7 @@
   <version>0.1.0</version>
   <description>
     State estimator node of flexobs: groups the plant's measurement streams by stamp and runs
-    the reduced-order EKF (flexobs_core.estimation), publishing the flexible state, joint
+    the reduced-order EKF (flexobs_core.estimation.estimator), publishing the flexible state, joint
     states, tip pose with covariance, status and diagnostics. Also the Python bringup
     (./flexobs demo) and the bag tools.
   </description>

@@ -6,7 +6,7 @@
   <description>
     Real-time plant node: the full-order flexible model of the mechanism, integrated at 0.1 ms
     and paced to the wall clock, publishing its noisy, quantised sensors at 500 Hz (and its
-    ground truth, for evaluation). Thin ROS adapter of flexobs_core.plant.
+    ground truth, for evaluation). Thin ROS adapter of flexobs_core.simulation.plant.
   </description>
   <maintainer email="flexobs-dev@example.com">flexobs developers</maintainer>
   <license>Apache-2.0</license>

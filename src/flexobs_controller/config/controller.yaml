@@ -1,6 +1,6 @@
 # flexobs controller node parameters (controller_node --ros-args --params-file controller.yaml).
 # Every parameter is read-only (set at start) and validated: a bad value stops the node
-# with an error naming it. Gains and filters are those of flexobs_core.control.ControllerGains
+# with an error naming it. Gains and filters are those of flexobs_core.control.tracking.ControllerGains
 # (same names). `/**` applies to the node under any name.
 /**:
   ros__parameters:
@@ -11,7 +11,7 @@
     motion_duration: 1.0
     # radius of the semicircle of the tip [m] [range 0.001 .. 1]
     motion_radius: 0.15
-    # --- target 'planned' (the default; flexobs_core.control.PlannedMotion) ---
+    # --- target 'planned' (the default; flexobs_core.control.tracking.PlannedMotion) ---
     # bandwidth of the PD on the deviation of the estimate from the planned estimate, gains from
     # the model: K = W M_qq W, D = 2 zeta W M_qq (W = 2 pi bandwidth diag(pd_scale)) [Hz]; 0 = off
     pd_bandwidth_hz: 1.0
@@ -42,7 +42,7 @@
     # damping of the tip elastic velocity, x and y [N s/m]
     d_el: [0.0, 0.0]
     # sign of the elastic damping torque J^T D v (+1: push the hubs with the tip's elastic
-    # velocity, see flexobs_core.control) [1.0 | -1.0]
+    # velocity, see flexobs_core.control.tracking) [1.0 | -1.0]
     damping_sign: 1.0
     # tip-deflection compensation gain (0 = off, 1 = full) [range 0 .. 1.5]
     k_comp: 0.0

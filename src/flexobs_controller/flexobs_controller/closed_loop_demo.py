@@ -9,7 +9,7 @@ the plant applies the rigid computed torques of the same semicircle itself
 samples (the plant stops itself); the plant's clock starts only once the estimator, the
 controller (closed loop) and this monitor are up.  Metrics from the plant's ground truth
 (/flexobs/truth, /flexobs/truth/tip_pose) against the path, as
-:func:`flexobs_core.control.tracking_metrics`:
+:func:`flexobs_core.control.tracking.tracking_metrics`:
 
 - ``tip_tracking_rms_m``: RMS of |tip - path(t)| over the run;
 - ``tip_residual_vibration_rms_m``: RMS of the tip elastic displacement (mean removed) over the
@@ -125,7 +125,7 @@ def analyse(rec: Recorder, ref, window: float = 1.0, run_in: float = 0.0) -> dic
     """Metrics of one run from the truth, against the path (t = stamp - first stamp - run_in;
     the run-in's samples, at rest before the motion, are only checked: ``run_in_max_motion_m``,
     how far the tip moved from its start)."""
-    from flexobs_core.control import tracking_metrics
+    from flexobs_core.control.tracking import tracking_metrics
     stamps = sorted(set(rec.truth) & set(rec.tip))
     if len(stamps) < 10:
         return {"samples": len(stamps)}
@@ -247,8 +247,8 @@ def run_once(name: str, closed: bool, a, env: dict, log_dir: Path) -> dict:
         with contextlib.suppress(Exception):
             node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.trajectory import ReferenceMotion
     ref = ReferenceMotion(FullModel(), duration=a.motion)
     rec.decode()
     res = analyse(rec, ref, window=min(1.0, a.settle) if a.settle > 0 else 1.0, run_in=run_in)
@@ -289,10 +289,10 @@ def run_offline(a) -> dict:
     from its file (as the nodes would read them)."""
     import yaml
 
-    from flexobs_core.control import ControllerGains, TrackingController, closed_loop_run
-    from flexobs_core.estimation import EstimatorConfig, make_core_observer
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.control.tracking import ControllerGains, TrackingController, closed_loop_run
+    from flexobs_core.estimation.estimator import EstimatorConfig, make_core_observer
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.trajectory import ReferenceMotion
 
     def params(path):
         out: dict = {}
@@ -410,7 +410,7 @@ def main(argv=None) -> int:
     ap.add_argument("--closed-only", action="store_true", help="skip the open-loop run")
     ap.add_argument("--offline", action="store_true",
                     help="no ROS: the same plant, observer and controller stepped in one process "
-                    "(flexobs_core.control.closed_loop_run; deterministic)")
+                    "(flexobs_core.control.tracking.closed_loop_run; deterministic)")
     ap.add_argument("--delay", type=int, default=1,
                     help="--offline: samples between an estimate and the command acting (default 1, "
                     "the plant node's minimum)")

@@ -1,6 +1,6 @@
 """Controller node: closes the loop on the estimate (issue 9).
 
-A thin ROS adapter of :class:`flexobs_core.control.TrackingController` (default target
+A thin ROS adapter of :class:`flexobs_core.control.tracking.TrackingController` (default target
 'planned': feedforward learned on the model, PD with gains from M_qq on the deviation of the
 estimate from the planned estimate, active damping of the first elastic mode, saturation;
 docs/controllers.md).
@@ -56,7 +56,7 @@ _G = None
 def _defaults():
     global _G
     if _G is None:
-        from flexobs_core.control import ControllerGains
+        from flexobs_core.control.tracking import ControllerGains
         _G = ControllerGains()
     return _G
 
@@ -95,7 +95,7 @@ def _specs():
         Spec("d_el", [float(v) for v in g.d_el], "damping of the tip elastic velocity, x and y "
              "[N s/m]"),
         Spec("damping_sign", float(g.damping_sign), "sign of the elastic damping torque J^T D v "
-             "(+1: push the hubs with the tip's elastic velocity, see flexobs_core.control)",
+             "(+1: push the hubs with the tip's elastic velocity, see flexobs_core.control.tracking)",
              choices=(1.0, -1.0)),
         Spec("k_comp", float(g.k_comp), "tip-deflection compensation gain (0 = off, 1 = full)",
              0.0, 1.5),
@@ -132,7 +132,7 @@ def _specs():
         Spec("feedforward", bool(g.feedforward), "add the feedforward torques: target 'planned' the "
              "learned ones of the plan, else the rigid computed torques of the semicircle"),
         Spec("target", g.target, "'planned' (learned feedforward on the model + PD on the deviation "
-             "from the planned estimate, flexobs_core.control.PlannedMotion), 'rigid' (inverse kinematics "
+             "from the planned estimate, flexobs_core.control.tracking.PlannedMotion), 'rigid' (inverse kinematics "
              "of the path) or 'nominal' (the model's flexible response to the rigid feedforward)",
              choices=("planned", "rigid", "nominal")),
         Spec("nominal_h", float(g.nominal_h), "integration step of the nominal response [s]",
@@ -172,9 +172,9 @@ class ControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("flexobs_controller", **kwargs)
         self.p = p = declare_all(self, _specs())
-        from flexobs_core.control import ControllerGains, TrackingController
-        from flexobs_core.full_model import FullModel
-        from flexobs_core.trajectory import ReferenceMotion
+        from flexobs_core.control.tracking import ControllerGains, TrackingController
+        from flexobs_core.model.full_model import FullModel
+        from flexobs_core.simulation.trajectory import ReferenceMotion
         try:
             model = FullModel(p["mechanism"] or None)
         except (OSError, ValueError) as e:
@@ -266,7 +266,11 @@ class ControllerNode(Node):
         """The estimator's observer, from its parameter file (same reduced model, same tuning)."""
         from dataclasses import fields
 
-        from flexobs_core.estimation import ConfigError, EstimatorConfig, make_core_observer
+        from flexobs_core.estimation.estimator import (
+            ConfigError,
+            EstimatorConfig,
+            make_core_observer,
+        )
         values: dict = {}
         if path:
             import yaml

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from flexobs_core import cache
-from flexobs_core.full_model import FullModel
-from flexobs_core.trajectory import ReferenceMotion
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.simulation.trajectory import ReferenceMotion
 
 FIELDS = ("Q", "Qd", "Qdd", "Tau", "cond_task", "cond_closure")
 

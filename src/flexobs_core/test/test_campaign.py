@@ -11,16 +11,22 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flexobs_core.campaigns.engines import EngineError, LocalEngine, Outcome, Progress, make_engine
-from flexobs_core.campaigns.run import _plant_sigma, run_spec
-from flexobs_core.campaigns.spec import (
+from flexobs_core.studies.campaigns.engines import (
+    EngineError,
+    LocalEngine,
+    Outcome,
+    Progress,
+    make_engine,
+)
+from flexobs_core.studies.campaigns.run import _plant_sigma, run_spec
+from flexobs_core.studies.campaigns.spec import (
     PARAMETERS,
     CampaignSpecError,
     load_spec,
     parse_spec,
     point_id,
 )
-from flexobs_core.cli import main
+from flexobs_core.studies.cli import main
 
 SHIPPED = Path(__file__).resolve().parents[1] / "flexobs_core" / "data" / "campaigns"
 
@@ -86,8 +92,8 @@ def test_grid_points_and_shipped_examples():
 
 
 def test_noise_scales_per_sensor_kind():
-    from flexobs_core.mechanism import load_mechanism
-    from flexobs_core.sensors import noise_sigma
+    from flexobs_core.model.mechanism import load_mechanism
+    from flexobs_core.simulation.sensors import noise_sigma
     mech = load_mechanism()
     obs = SimpleNamespace(full=SimpleNamespace(mech=mech))
     p = {k: v.default for k, v in PARAMETERS.items()}
@@ -158,8 +164,8 @@ def test_progress_plain_lines_off_a_terminal():
 
 def test_nothing_of_dask_is_imported_unless_asked():
     code = ("import sys\n"
-            "from flexobs_core import cli, sensitivity\n"
-            "from flexobs_core.campaigns import engines, run, spec\n"
+            "from flexobs_core.studies import cli, sensitivity\n"
+            "from flexobs_core.studies.campaigns import engines, run, spec\n"
             "cli.build_parser()\n"
             "engines.make_engine('dask')\n"          # built, not entered: nothing started
             "with engines.make_engine('local', workers=1) as e:\n"
@@ -202,8 +208,8 @@ def test_small_campaign_runs_resumes_and_scales_the_nis_with_the_noise(tmp_path)
 def test_scale_one_is_the_plain_study(tmp_path):
     """noise_scale 1 (sigma None) and a neighbouring scale differ only by the noise: the same
     seed at scale 1 reproduces the sensitivity run of payload 1 exactly (same code path)."""
-    from flexobs_core.campaigns.run import run_point
-    from flexobs_core.sensitivity import run_one
+    from flexobs_core.studies.campaigns.run import run_point
+    from flexobs_core.studies.sensitivity import run_one
     p = {k: v.default for k, v in PARAMETERS.items()} | {"duration": 0.6, "settle": 0.1}
     a = run_point(p, None, 3)
     b = run_one(1.0, 3, 0, None, 0.6, 0.1)
@@ -215,8 +221,8 @@ def test_scale_one_is_the_plain_study(tmp_path):
 def test_workers_with_other_code_are_refused():
     """An existing cluster whose workers run another flexobs_core (or numpy) is refused in one
     line: their numbers would not be this checkout's."""
-    from flexobs_core.campaigns import worker_probe
-    from flexobs_core.campaigns.engines import DaskEngine
+    from flexobs_core.studies.campaigns import worker_probe
+    from flexobs_core.studies.campaigns.engines import DaskEngine
     mine = worker_probe()
     eng = DaskEngine("tcp://10.0.0.5:8786")
     eng.client = SimpleNamespace(run=lambda fn: {"tcp://a:1": fn(), "tcp://b:2": {**mine, "flexobs_core": "0" * 16}})

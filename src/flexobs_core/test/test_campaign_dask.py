@@ -14,8 +14,8 @@ import numpy as np
 import psutil
 import pytest
 
-from flexobs_core.campaigns.engines import DaskEngine, LocalEngine
-from flexobs_core.sensitivity import run_campaign
+from flexobs_core.studies.campaigns.engines import DaskEngine, LocalEngine
+from flexobs_core.studies.sensitivity import run_campaign
 
 #: a small sensitivity campaign: 2 payload factors x 2 seeds of a 0.8 s motion
 KW = dict(factors=[1.0, 2.0], runs=2, duration=0.8, settle=0.1, progress=False)
@@ -151,7 +151,7 @@ def _free_port() -> int:
 
 @pytest.mark.parametrize("addr", [f"tcp://127.0.0.1:{_free_port()}", "tcp://no host here:x"])
 def test_bad_scheduler_address_is_one_line_exit_2(addr, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "flexobs_core.cli", "sensitivity", "--engine", "dask",
+    r = subprocess.run([sys.executable, "-m", "flexobs_core.studies.cli", "sensitivity", "--engine", "dask",
                         "--scheduler", addr, "--connect-timeout", "3", "--runs", "2", "--payload-factors", "1",
                         "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     lines = r.stderr.strip().splitlines()
@@ -162,7 +162,7 @@ def test_bad_scheduler_address_is_one_line_exit_2(addr, tmp_path):
 
 
 def test_a_raising_run_is_a_failed_run_not_a_failed_campaign(cluster):
-    from flexobs_core.sensitivity import run_one
+    from flexobs_core.studies.sensitivity import run_one
     bad = ("broken.yaml", "0123456789abcdef", {"name": "broken"})   # a mechanism without links
     good = (1.0, 0, 0, None, 0.5, 0.1)
     got = {o.key: o for o in cluster.run(run_one, [("bad", (1.0, 0, 0, bad, 0.5, 0.1)), ("good", good)])}

@@ -1,4 +1,4 @@
-"""Tracking controller on the estimate (flexobs_core.control).
+"""Tracking controller on the estimate (flexobs_core.control.tracking).
 
 Fast: gain validation, NaN/bad input -> NaN (no command), saturation, the filters, the
 tip-deflection compensation (moves the rigid tip by -u), the nominal target (follows the
@@ -10,15 +10,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flexobs_core.control import (
+from flexobs_core.control.tracking import (
     ControllerGains,
     NominalTarget,
     TrackingController,
     _LowPass,
     tracking_metrics,
 )
-from flexobs_core.full_model import FullModel
-from flexobs_core.trajectory import ReferenceMotion, rigid_tip
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.simulation.trajectory import ReferenceMotion, rigid_tip
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_pd_pushes_back_and_damping_sign(model, ref):
                                                            vel_cutoff_hz=0.0, feedforward=False,
                                                            target="rigid"))
         out[sign] = c.torque(0.0, ref.q(0.0), np.zeros(3), v)
-    from flexobs_core.trajectory import tip_jacobian
+    from flexobs_core.simulation.trajectory import tip_jacobian
     _, J = tip_jacobian(model, ref.q(0.0))
     np.testing.assert_allclose(out[1.0], J.T @ (10.0 * v), atol=1e-12)
     np.testing.assert_allclose(out[-1.0], -out[1.0], atol=1e-12)
@@ -148,8 +148,8 @@ def test_nominal_target_follows_the_flexible_response_and_corrects_its_tip(model
 def test_modal_damper_acts_on_its_mode_only():
     from scipy.linalg import eigh
 
-    from flexobs_core.control import ModalDamper
-    from flexobs_core.study import make_observer
+    from flexobs_core.control.tracking import ModalDamper
+    from flexobs_core.studies.study import make_observer
     red = make_observer("reduced").model
     q = np.array(red.full.mech.q_star)
     M, _, K, F = red.matrices(q, np.zeros(3))
@@ -184,8 +184,8 @@ def _est_error(r):
 def acceptance_runs():
     """Issue 9 acceptance, offline: the 1 s semicircle, seeds 0-2, one sample of ROS latency,
     the closed loop's estimator fed the applied torques (the commands)."""
-    from flexobs_core.control import closed_loop_run
-    from flexobs_core.estimation import EstimatorConfig, make_core_observer
+    from flexobs_core.control.tracking import closed_loop_run
+    from flexobs_core.estimation.estimator import EstimatorConfig, make_core_observer
     model = FullModel()
     ref = ReferenceMotion(model, duration=1.0)
     cfg = EstimatorConfig(torque_input="applied")
@@ -247,8 +247,8 @@ def test_pd_motion_scale_ramps_to_one_after_the_motion(model, ref):
 
 
 def test_modal_weights_zero_keeps_a_motor_out():
-    from flexobs_core.control import ModalDamper
-    from flexobs_core.study import make_observer
+    from flexobs_core.control.tracking import ModalDamper
+    from flexobs_core.studies.study import make_observer
     red = make_observer("reduced").model
     q = ReferenceMotion(FullModel(), duration=1.0).q(0.3)
     p = np.r_[q, np.zeros(red.r - 3)]

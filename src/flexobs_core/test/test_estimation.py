@@ -1,4 +1,4 @@
-"""Tests of flexobs_core.estimation.EstimatorCore: stamp grouping, counting, determinism.
+"""Tests of flexobs_core.estimation.estimator.EstimatorCore: stamp grouping, counting, determinism.
 
 Grouping logic runs on a recording stub observer (fast, exact call log); one test feeds the
 real plant to the real observer through the core and checks it reproduces ``run_study``.
@@ -11,8 +11,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flexobs_core.estimation import EstimatorConfig, EstimatorCore
-from flexobs_core.kalman import FilterDivergedError
+from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore
+from flexobs_core.estimation.kalman import FilterDivergedError
 
 DT = 2_000_000  # ns
 T0 = 1_700_000_000_000_000_000  # an epoch-like stamp: filter time must stay exact
@@ -282,10 +282,10 @@ def test_unknown_config_key_rejected():
 
 def test_real_observer_reproduces_the_offline_study_loop():
     """Plant -> parts -> core gives bit-for-bit the estimates of run_study's loop (same seed)."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant
-    from flexobs_core.study import make_observer
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
+    from flexobs_core.studies.study import make_observer
 
     n = 30
     ref = ReferenceMotion(FullModel(None))
@@ -327,12 +327,12 @@ def test_predict_ahead_is_bit_exact_including_gaps(kind):
     """core.add + predict_ahead after every sample == Observer.step: bit-for-bit while no
     sample is lost; after a lost sample (the prediction made ahead undone) to the model's
     solver tolerance (its loop-closure warm starts differ); through a re-initialising gap."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
 
     if kind == "reduced":
-        pytest.importorskip("flexobs_core.reduction")
+        pytest.importorskip("flexobs_core.reduction.reduced_model")
     ref = ReferenceMotion(FullModel(None))
     cfg = EstimatorConfig(filter=kind, torque_filter_hz=0.0)
     a, b = EstimatorCore(cfg), EstimatorCore(cfg)

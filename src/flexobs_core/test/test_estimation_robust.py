@@ -13,9 +13,14 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("flexobs_core.reduction")
+pytest.importorskip("flexobs_core.reduction.reduced_model")
 
-from flexobs_core.estimation import COUNTERS, EstimatorConfig, EstimatorCore, make_core_observer
+from flexobs_core.estimation.estimator import (
+    COUNTERS,
+    EstimatorConfig,
+    EstimatorCore,
+    make_core_observer,
+)
 
 DT = 2_000_000
 T0 = 1_700_000_000_000_000_000
@@ -28,9 +33,9 @@ SIGMA_Q = np.array([3.1e-3, 3.5e-3, 1e-2])   # Table 3: the angle sensors' sigma
 
 @pytest.fixture(scope="module")
 def data():
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
 
     full = FullModel(None)
     plant = Plant(full, ReferenceMotion(full), seed=0)

@@ -9,13 +9,13 @@ import pytest
 
 pytest.importorskip("numba")
 
-from flexobs_core import fast_kernels as fk  # noqa: E402
-from flexobs_core.full_model import FullModel  # noqa: E402
-from flexobs_core.integrators import Newmark  # noqa: E402
-from flexobs_core.kinematics import Kinematics, KinematicsError  # noqa: E402
-from flexobs_core.mechanism import load_mechanism, mechanism_from_dict  # noqa: E402
-from flexobs_core.simulate import simulate_open_loop  # noqa: E402
-from flexobs_core.trajectory import ReferenceMotion  # noqa: E402
+from flexobs_core.kernels import fast_kernels as fk  # noqa: E402
+from flexobs_core.model.full_model import FullModel  # noqa: E402
+from flexobs_core.model.kinematics import Kinematics, KinematicsError  # noqa: E402
+from flexobs_core.model.mechanism import load_mechanism, mechanism_from_dict  # noqa: E402
+from flexobs_core.simulation.integrators import Newmark  # noqa: E402
+from flexobs_core.simulation.simulate import simulate_open_loop  # noqa: E402
+from flexobs_core.simulation.trajectory import ReferenceMotion  # noqa: E402
 
 TOL = 1e-10
 

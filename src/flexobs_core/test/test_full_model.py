@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from flexobs_core import beam
-from flexobs_core.full_model import FullModel
-from flexobs_core.integrators import Newmark
-from flexobs_core.mechanism import MechanismError, load_mechanism, mechanism_from_dict
-from flexobs_core.simulate import simulate_open_loop
-from flexobs_core.trajectory import ReferenceMotion
+from flexobs_core.model import beam
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.model.mechanism import MechanismError, load_mechanism, mechanism_from_dict
+from flexobs_core.simulation.integrators import Newmark
+from flexobs_core.simulation.simulate import simulate_open_loop
+from flexobs_core.simulation.trajectory import ReferenceMotion
 
 E, RHO, D = 69e9, 2700.0, 0.01
 A, I = beam.circular_section(D)

@@ -19,9 +19,14 @@ import pytest
 from scipy.linalg import eigh
 from scipy.optimize import brentq, curve_fit
 
-from flexobs_core.full_model import FullModel
-from flexobs_core.mechanism import DATA_DIR, MechanismError, load_mechanism, mechanism_from_dict
-from flexobs_core.simulate import simulate_prescribed, spin_up
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.model.mechanism import (
+    DATA_DIR,
+    MechanismError,
+    load_mechanism,
+    mechanism_from_dict,
+)
+from flexobs_core.simulation.simulate import simulate_prescribed, spin_up
 
 SPIN = str(DATA_DIR / "spin_up_beam.yaml")
 #: the benchmark's beam (issue #21): L [m], E [Pa], I [m^4], rho [kg/m^3], A [m^2]
@@ -164,7 +169,7 @@ def model_tip(full, omega_s, t_end=20.0, h=5e-3, sample_dt=0.05):
 
 def test_geometric_matrix_closed_form():
     """beam.geometric_matrix = the textbook N/(30L)[36 3L -36 3L; ...] (unit N)."""
-    from flexobs_core import beam
+    from flexobs_core.model import beam
     L = 0.37
     ref = np.array([[36, 3 * L, -36, 3 * L], [3 * L, 4 * L**2, -3 * L, -L**2],
                     [-36, -3 * L, 36, -3 * L], [3 * L, -L**2, -3 * L, 4 * L**2]]) / (30 * L)
@@ -289,8 +294,8 @@ def test_rate_check():
     frequency.  The spin-up file's joint motion (0 -> 2 rad -> 0 in 20 s, quintic: peak rate
     1.875 x 2 rad / 10 s = 0.375 rad/s) over w1 = 1.862 rad/s = 0.20: warned with geometric
     stiffness off (> 0.1), not with it on; the six-bar (w/w1 ~ 0.01) never."""
-    from flexobs_core.synth import RATE_WARN_NO_GS, format_rate_check, rate_check
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.simulation.trajectory import ReferenceMotion
+    from flexobs_core.studies.synth import RATE_WARN_NO_GS, format_rate_check, rate_check
     on = FullModel(SPIN)
     ref = ReferenceMotion(on)
     rc = rate_check(on, ref)
@@ -310,8 +315,8 @@ def test_six_bar_barely_changes():
     identical (K_G = 0 at rest), axial forces along the semicircle <= the issue's 2.4 N bound
     (measured 1.07 N), the open-loop truth's tip elastic displacement (3 s semicircle) within
     0.5 % of its peak (measured 1.3e-4 of the 0.19 mm peak; (w/w1)^2 = 7e-4)."""
-    from flexobs_core.simulate import simulate_open_loop
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.simulation.simulate import simulate_open_loop
+    from flexobs_core.simulation.trajectory import ReferenceMotion
     on, off = FullModel(), FullModel(geometric_stiffness=False)
     for clamped in (False, True):
         np.testing.assert_array_equal(on.modes(clamped=clamped)[0], off.modes(clamped=clamped)[0])

@@ -1,4 +1,4 @@
-"""Tests of flexobs_core.kalman (EKF core, paper eqs. 10-15, multirate sec. 4.2)."""
+"""Tests of flexobs_core.estimation.kalman (EKF core, paper eqs. 10-15, multirate sec. 4.2)."""
 
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from flexobs_core.kalman import (
+from flexobs_core.estimation.kalman import (
     REJECTED_GATED,
     REJECTED_NONFINITE,
     ExtendedKalmanFilter,
@@ -386,7 +386,7 @@ def test_covariance_promise_repairs_an_indefinite_P_and_counts_it():
     """A committed P that fails Cholesky is repaired (correlation floor) and counted;
     the small variances survive the repair (a floor on P's own eigenvalues would lift
     them to ~1e-10 * 1e6)."""
-    from flexobs_core.kalman import CORR_EIG_FLOOR, is_cholesky_pd, repair_covariance
+    from flexobs_core.estimation.kalman import CORR_EIG_FLOOR, is_cholesky_pd, repair_covariance
 
     ekf = ExtendedKalmanFilter(3, 1)
     d = np.array([1e-12, 1.0, 1e6])

@@ -13,12 +13,17 @@ import numpy as np
 import pytest
 import yaml
 
-from flexobs_core import cli
-from flexobs_core.full_model import FullModel
-from flexobs_core.mechanism import DATA_DIR, MechanismError, load_mechanism, mechanism_from_dict
-from flexobs_core.plant import Plant
-from flexobs_core.sensors import DEFAULT_ANGLE_SIGMA, TABLE3_SIGMA, noise_sigma
-from flexobs_core.trajectory import MotionError, ReferenceMotion, rigid_tip
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.model.mechanism import (
+    DATA_DIR,
+    MechanismError,
+    load_mechanism,
+    mechanism_from_dict,
+)
+from flexobs_core.simulation.plant import Plant
+from flexobs_core.simulation.sensors import DEFAULT_ANGLE_SIGMA, TABLE3_SIGMA, noise_sigma
+from flexobs_core.simulation.trajectory import MotionError, ReferenceMotion, rigid_tip
+from flexobs_core.studies import cli
 
 EXAMPLES = ("single_link", "four_bar", "two_link_arm")
 
@@ -173,7 +178,7 @@ def test_defaults_file_without_motion_or_noise(capsys, tmp_path):
 # ------------------------------------------------------------------ plant without a motion
 def test_plant_external_mode_needs_no_motion(monkeypatch):
     """External mode builds no reference motion: it starts at rest at q* (or q0)."""
-    import flexobs_core.plant as plant_mod
+    import flexobs_core.simulation.plant as plant_mod
 
     def refuse(*a, **k):
         raise AssertionError("a reference motion was built in external mode")
@@ -232,7 +237,7 @@ def test_unfollowable_motion_is_one_line(capsys, tmp_path):
 
 
 def test_motion_file_replaces_the_file_motion(tmp_path):
-    from flexobs_core.mechanism import load_motion
+    from flexobs_core.model.mechanism import load_motion
     mech = load_mechanism(DATA_DIR / "four_bar.yaml")
     mf = tmp_path / "m.yaml"
     mf.write_text("{type: periodic, duration: 2.0, amplitude: [0.3], frequency_hz: [1.0]}\n")

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from flexobs_core.mechanism import load_mechanism
-from flexobs_core.sensors import noise_sigma
-from flexobs_core.study import make_observer, run_study
+from flexobs_core.model.mechanism import load_mechanism
+from flexobs_core.simulation.sensors import noise_sigma
+from flexobs_core.studies.study import make_observer, run_study
 
 DATA = Path(__file__).resolve().parents[1] / "flexobs_core" / "data"
 

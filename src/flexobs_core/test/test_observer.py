@@ -2,13 +2,13 @@
 import numpy as np
 import pytest
 
-from flexobs_core.full_model import FullModel
-from flexobs_core.kalman import numerical_jacobian
-from flexobs_core.observer import Observer, ObserverConfig
-from flexobs_core.reduction import ReducedModel
-from flexobs_core.sensors import TABLE3_SIGMA
-from flexobs_core.study import observability_rank, run_study, workspace_configurations
-from flexobs_core.trajectory import ReferenceMotion
+from flexobs_core.estimation.kalman import numerical_jacobian
+from flexobs_core.estimation.observer import Observer, ObserverConfig
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.reduction.reduced_model import ReducedModel
+from flexobs_core.simulation.sensors import TABLE3_SIGMA
+from flexobs_core.simulation.trajectory import ReferenceMotion
+from flexobs_core.studies.study import observability_rank, run_study, workspace_configurations
 
 
 @pytest.fixture(scope="module")

@@ -12,10 +12,10 @@ import pytest
 
 pytest.importorskip("numba")
 
-from flexobs_core.full_model import FullModel  # noqa: E402
-from flexobs_core.kalman import REJECTED_GATED, REJECTED_NONFINITE  # noqa: E402
-from flexobs_core.observer import Observer, ObserverConfig  # noqa: E402
-from flexobs_core.study import make_observer, run_study  # noqa: E402
+from flexobs_core.estimation.kalman import REJECTED_GATED, REJECTED_NONFINITE  # noqa: E402
+from flexobs_core.estimation.observer import Observer, ObserverConfig  # noqa: E402
+from flexobs_core.model.full_model import FullModel  # noqa: E402
+from flexobs_core.studies.study import make_observer, run_study  # noqa: E402
 
 
 def rel(a, b):
@@ -118,7 +118,7 @@ def test_measurement_jacobian_q_columns_against_richardson(pair):
 def test_curvatures_from_the_link_angles_equal_the_curvature_matrix(pair):
     """rk.curvature_at_angles(theta(q), p) == C_kappa~(q) p: the curvatures depend on q only
     through the link angles (what the kernel's D columns difference)."""
-    from flexobs_core import reduction_kernels as rk
+    from flexobs_core.kernels import reduction_kernels as rk
     py, _ = pair
     m = py.model
     rng = np.random.default_rng(4)
@@ -197,7 +197,7 @@ def test_tip_covariance_is_J_P_Jt_with_a_finite_difference_J(pair):
 
 
 def test_estimator_backend_parameter():
-    from flexobs_core.estimation import ConfigError, EstimatorCore
+    from flexobs_core.estimation.estimator import ConfigError, EstimatorCore
     assert EstimatorCore({"backend": "python"}).obs.backend == "python"
     with pytest.raises(ConfigError, match="'backend'"):
         EstimatorCore({"backend": "cuda"})
@@ -228,7 +228,7 @@ def test_read_only_inputs_reuse_the_compiled_kernels():
     """Inputs that are views of message bytes are read-only arrays: numba would compile another
     specialisation for them on the first live sample (~70 ms of latency). The wrappers pass
     writable copies, so only the warm-up's specialisations exist."""
-    from flexobs_core import observer_kernels as ok
+    from flexobs_core.kernels import observer_kernels as ok
     o = make_observer("reduced")
     q0 = np.asarray(o.full.mech.q_star, float)
     o.reset(0.0, q0)
@@ -249,7 +249,7 @@ def test_read_only_inputs_reuse_the_compiled_kernels():
 def test_nonfinite_prediction_diverges_on_both_paths(pair):
     """A non-finite covariance makes the prediction non-finite: the kernel reports it and the
     EKF's own check raises FilterDivergedError, nothing committed, as on the numpy path."""
-    from flexobs_core.kalman import FilterDivergedError
+    from flexobs_core.estimation.kalman import FilterDivergedError
     for o in _twins(pair):
         o.ekf._P = o.ekf._P.copy()
         o.ekf._P[4, 4] = np.inf
@@ -265,7 +265,7 @@ def test_nonfinite_configuration_is_refused_and_leaves_the_warm_start(pair):
     """A NaN configuration (a state written past the EKF's checks) makes estimate() raise, and
     the loop-closure warm start shared by the kernels is left as it was: the next finite state
     estimates as before."""
-    from flexobs_core.reduction import ReductionError
+    from flexobs_core.reduction.reduced_model import ReductionError
     _, nb = _twins(pair)
     e0 = nb.estimate()
     st0 = nb._nb[0].copy()

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from flexobs_core.full_model import FullModel
-from flexobs_core.plant import Plant
-from flexobs_core.sensors import TABLE3_SIGMA
-from flexobs_core.simulate import simulate_open_loop
-from flexobs_core.trajectory import ReferenceMotion
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.simulation.plant import Plant
+from flexobs_core.simulation.sensors import TABLE3_SIGMA
+from flexobs_core.simulation.simulate import simulate_open_loop
+from flexobs_core.simulation.trajectory import ReferenceMotion
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,7 @@ def test_measure_torques_reads_the_latched_command_with_the_samples_noise(model_
 def _six_bar_dict():
     import yaml
 
-    from flexobs_core.mechanism import DEFAULT_MECHANISM
+    from flexobs_core.model.mechanism import DEFAULT_MECHANISM
     return yaml.safe_load(DEFAULT_MECHANISM.read_text())
 
 
@@ -113,7 +113,7 @@ def _six_bar_dict():
 def test_bad_torque_limit_is_a_one_line_error_naming_file_and_actuator(tmp_path, bad):
     import yaml
 
-    from flexobs_core.mechanism import MechanismError, load_mechanism
+    from flexobs_core.model.mechanism import MechanismError, load_mechanism
     d = _six_bar_dict()
     d["actuators"][2]["torque_limit"] = bad
     f = tmp_path / "m.yaml"
@@ -125,7 +125,7 @@ def test_bad_torque_limit_is_a_one_line_error_naming_file_and_actuator(tmp_path,
 
 
 def test_torque_limits_from_the_mechanism_else_the_torque_channel_full_scale(model_ref):
-    from flexobs_core.mechanism import mechanism_from_dict
+    from flexobs_core.model.mechanism import mechanism_from_dict
     fm, ref = model_ref
     assert [a.torque_limit for a in fm.mech.actuators] == [20.0, 20.0, 2.0]   # six_bar.yaml
     np.testing.assert_array_equal(Plant(fm, ref, noise=False).torque_limits, [20.0, 20.0, 2.0])
@@ -177,7 +177,7 @@ def test_nonfinite_commands_are_never_applied(model_ref):
 
 
 def test_reference_torques_are_saturated_too(model_ref):
-    from flexobs_core.mechanism import mechanism_from_dict
+    from flexobs_core.model.mechanism import mechanism_from_dict
     fm, ref = model_ref
     d = _six_bar_dict()
     d["actuators"][0]["torque_limit"] = 0.1   # the 1 s semicircle needs up to 4.3 N m on T1

@@ -8,10 +8,10 @@ import sys
 import numpy as np
 import pytest
 
-from flexobs_core.profile_study import run_profile_study, simulate_profile
-from flexobs_core.study import make_observer, run_study
+from flexobs_core.studies.profile_study import run_profile_study, simulate_profile
+from flexobs_core.studies.study import make_observer, run_study
 
-pytest.importorskip("flexobs_core.reduction")
+pytest.importorskip("flexobs_core.reduction.reduced_model")
 
 
 def test_aligned_profile_study_is_run_study():
@@ -106,7 +106,7 @@ def test_dropout_profile_estimates_through_both_gaps():
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "flexobs_core.cli", "study", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "flexobs_core.studies.cli", "study", *args], capture_output=True,
                           text=True, timeout=600)
 
 

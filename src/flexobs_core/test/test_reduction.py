@@ -7,19 +7,19 @@ import numpy as np
 import pytest
 import yaml
 
-from flexobs_core import imr
-from flexobs_core import reduction_kernels as rk
-from flexobs_core.full_model import FullModel
-from flexobs_core.indices import PartitionError, make_partition
-from flexobs_core.mechanism import DEFAULT_MECHANISM, mechanism_from_dict
-from flexobs_core.reduction import (
+from flexobs_core.kernels import reduction_kernels as rk
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.model.indices import PartitionError, make_partition
+from flexobs_core.model.mechanism import DEFAULT_MECHANISM, mechanism_from_dict
+from flexobs_core.reduction import imr
+from flexobs_core.reduction.reduced_model import (
     ReducedModel,
     ReductionError,
     accuracy_report,
     integrate_reduced,
     path_configurations,
 )
-from flexobs_core.trajectory import ReferenceMotion
+from flexobs_core.simulation.trajectory import ReferenceMotion
 
 BACKENDS = ["numpy"] + (["numba"] if rk.HAVE_NUMBA else [])
 OUT = Path(__file__).resolve().parents[3] / "log" / "test_reduction"
@@ -303,7 +303,7 @@ def test_bad_reduction_inputs_are_rejected(full):
 
 # ------------------------------------------------------------------ time response
 def _time_response(full, ref, t_end, png=None):
-    from flexobs_core.simulate import simulate_open_loop
+    from flexobs_core.simulation.simulate import simulate_open_loop
     run = simulate_open_loop(full, ref, t_end=t_end)
     red = ReducedModel(full)
     assert 2 * np.pi * red.max_frequency_hz() * 1e-4 < 2.78      # RK4 at 0.1 ms is stable
@@ -342,7 +342,7 @@ def test_time_response_tip_elastic_matches_full_model_short(full, ref):
 def test_vibration_after_a_band_limited_torque_pulse(full, ref):
     """A 20 ms raised-cosine torque pulse on top of the motion excites the modes of the band:
     the interior modes are needed (Guyan alone is clearly worse)."""
-    from flexobs_core.simulate import simulate_open_loop
+    from flexobs_core.simulation.simulate import simulate_open_loop
 
     def torque(t):
         tau = ref.torque(t)
@@ -369,7 +369,7 @@ def test_time_response_tip_elastic_matches_full_model_whole_semicircle(full, ref
 
 # ------------------------------------------------------------------ CLI
 def test_cli_reduce_json(capsys, tmp_path):
-    from flexobs_core.cli import main
+    from flexobs_core.studies.cli import main
     rc = main(["reduce", "--json", "--path-points", "20", "--out", str(tmp_path)])
     assert rc == 0
     rep = json.loads(capsys.readouterr().out)
@@ -379,7 +379,7 @@ def test_cli_reduce_json(capsys, tmp_path):
 
 
 def test_cli_reduce_bad_q_star_is_a_one_line_error(capsys):
-    from flexobs_core.cli import main
+    from flexobs_core.studies.cli import main
     rc = main(["reduce", "--q-star", "1.0", "2.0"])
     assert rc == 2
     err = capsys.readouterr().err

@@ -3,7 +3,7 @@ import json
 
 import numpy as np
 
-from flexobs_core.sensitivity import eq21_run, run_campaign
+from flexobs_core.studies.sensitivity import eq21_run, run_campaign
 
 
 def test_eq21_per_run_statistics():

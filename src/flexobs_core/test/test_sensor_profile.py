@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flexobs_core.sensor_profile import (
+from flexobs_core.simulation.sensor_profile import (
     STREAMS,
     SensorProfileError,
     load_sensor_profile,
@@ -137,14 +137,14 @@ def test_unknown_profile_and_bad_file(tmp_path):
 # ---------------------------------------------------------------------- the plant sampled
 @pytest.fixture(scope="module")
 def six_bar():
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.trajectory import ReferenceMotion
     return ReferenceMotion(FullModel())
 
 
 def test_aligned_profiled_plant_is_the_plant_bit_for_bit(six_bar):
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant, ProfiledPlant
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant, ProfiledPlant
     a = Plant(FullModel(), six_bar, seed=4)
     b = ProfiledPlant(Plant(FullModel(), six_bar, seed=4), "aligned")
     for _ in range(20):
@@ -160,8 +160,8 @@ def test_drivers_profiled_plant_streams_and_truth(six_bar):
     """Each stream reads at its own instants, others NaN; the truth on the grid is the plain
     plant's (to round-off: the loop-closure warm starts see other configurations); the noise
     per stream has the plant's sigma."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant, ProfiledPlant
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant, ProfiledPlant
     a = Plant(FullModel(), six_bar, noise=False)
     b = ProfiledPlant(Plant(FullModel(), six_bar, seed=2), "drivers")
     got = []
@@ -186,8 +186,8 @@ def test_dense_output_error_against_integrating_to_the_instant(six_bar):
     Measured here: angles 1.1e-12 rad, curvatures 1.2e-10 1/m, joint rates 6e-8 rad/s.  Bounds
     with a >= 10x margin (any BLAS): 1e-10 rad, 1e-8 1/m, 1e-6 rad/s; the first two >= 5e3
     times below Table 3's smallest sigma (3.1e-3 rad, 5e-5 1/m)."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant, hermite_state
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant, hermite_state
     fm = FullModel()
     p = Plant(fm, six_bar, noise=False)
     for _ in range(200):
@@ -216,8 +216,8 @@ def test_dense_output_error_against_integrating_to_the_instant(six_bar):
 
 
 def test_profile_sigma_override_and_unknown_channel(six_bar):
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant, ProfiledPlant
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant, ProfiledPlant
     d = load_sensor_profile("drivers").to_dict()
     d["joints"]["sigma"] = {"q1": 0.05}
     pp = ProfiledPlant(Plant(FullModel(), six_bar), profile_from_dict(d))

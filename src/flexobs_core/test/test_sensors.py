@@ -1,11 +1,11 @@
-"""Tests of flexobs_core.sensors (Gaussian noise + 24-bit ADC, paper sec. 4.2, Table 3)."""
+"""Tests of flexobs_core.simulation.sensors (Gaussian noise + 24-bit ADC, paper sec. 4.2, Table 3)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from flexobs_core.sensors import (
+from flexobs_core.simulation.sensors import (
     DEFAULT_GAIN_V_PER_UNIT,
     SENSOR_NAMES,
     TABLE3_SIGMA,

@@ -1,11 +1,11 @@
-"""Deformed-shape reconstruction (flexobs_core.shape) against independent truth (issue 18)."""
+"""Deformed-shape reconstruction (flexobs_core.model.shape) against independent truth (issue 18)."""
 import numpy as np
 import pytest
 
-from flexobs_core import beam
-from flexobs_core.full_model import FullModel
-from flexobs_core.mechanism import mechanism_from_dict
-from flexobs_core.shape import MechanismShape, ShapeError, covariance_ellipse, load_shape
+from flexobs_core.model import beam
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.model.mechanism import mechanism_from_dict
+from flexobs_core.model.shape import MechanismShape, ShapeError, covariance_ellipse, load_shape
 
 E, RHO, D = 69e9, 2700.0, 0.01
 AREA, INERTIA = beam.circular_section(D)
@@ -94,7 +94,7 @@ def test_nodes_are_the_full_models_nodal_positions(six_bar):
 def test_links_meet_at_their_joints(name):
     """Loop closure + shared joint translations: every link through a joint reaches it,
     deformed and magnified (the centre lines are drawn from each link's own nodes)."""
-    from flexobs_core.mechanism import DATA_DIR
+    from flexobs_core.model.mechanism import DATA_DIR
     six_bar = load_shape(str(DATA_DIR / f"{name}.yaml"), reduced=False)
     x = _six_bar_state(six_bar, np.random.default_rng(5))
     mech = six_bar.mech

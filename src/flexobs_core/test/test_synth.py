@@ -1,4 +1,4 @@
-"""Issue #16: ``./flexobs synth MECH.yaml`` (flexobs_core.synth), observer synthesis in one command.
+"""Issue #16: ``./flexobs synth MECH.yaml`` (flexobs_core.studies.synth), observer synthesis in one command.
 
 Short consistency runs (0.6 s of the motion at its own speed: 300 samples) on the shipped
 four-bar and single link: the issue's criteria hold, the JSON keys, the parameter files load,
@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flexobs_core import cli, synth
-from flexobs_core.estimation import EstimatorConfig, make_core_observer
-from flexobs_core.mechanism import DATA_DIR, load_mechanism
+from flexobs_core.estimation.estimator import EstimatorConfig, make_core_observer
+from flexobs_core.model.mechanism import DATA_DIR, load_mechanism
+from flexobs_core.studies import cli, synth
 
 KEYS = {"modes_hz", "reduction", "observability_rank", "state_dim", "predictor", "predictor_cost_ms",
         "consistency", "criteria", "failed", "ok"}

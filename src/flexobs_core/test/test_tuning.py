@@ -1,4 +1,4 @@
-"""flexobs_core.tuning: the innovation-likelihood criterion, the search, the recordings.
+"""flexobs_core.studies.tuning: the innovation-likelihood criterion, the search, the recordings.
 
 Recordings are the plant's (full model + Newmark + sensors): the truth of the noise is known
 (the plant draws sigma x noise_scale), so the tuned sigma scales are checked against it."""
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from flexobs_core import tuning as T
-from flexobs_core.estimation import EstimatorConfig, EstimatorCore
+from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore
+from flexobs_core.studies import tuning as T
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +169,7 @@ def test_estimator_params_and_mechanism(tuner_x2):
     sig = {s["name"]: s["sigma"] for s in m["sensors"]}
     assert sig["gamma1"] == pytest.approx(2 * 5e-5) and sig["q1"] == pytest.approx(0.0031)
     assert {a["name"]: a["sigma"] for a in m["actuators"]}["T2"] == pytest.approx(0.2)
-    from flexobs_core.mechanism import mechanism_from_dict
+    from flexobs_core.model.mechanism import mechanism_from_dict
     mechanism_from_dict(m)   # still a valid mechanism
 
 
@@ -195,7 +195,7 @@ def test_tune_all_five_x_half():
 def test_other_mechanisms(name):
     """Any mechanism file: its own channels (single link: 1 angle + 1 curvature, m = 2; four-bar:
     1 + 2), noise x 2 drawn by the plant, the R scales found at 2 (within 15 %: 600 samples)."""
-    from flexobs_core.mechanism import DATA_DIR
+    from flexobs_core.model.mechanism import DATA_DIR
     m = str(DATA_DIR / f"{name}.yaml")
     rec = T.simulate_recording(mechanism=m, noise_scale=2.0, seed=5, settle=0.0)
     tu = T.Tuner(rec.parts[:3 * 600], {"mechanism": m})

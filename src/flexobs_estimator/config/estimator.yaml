@@ -1,7 +1,7 @@
 # flexobs estimator node parameters (estimator_node --ros-args --params-file estimator.yaml).
 # Every parameter is read-only (set at start) and validated: a bad value stops the node
-# with an error naming it. Filter parameters are those of flexobs_core.estimation.EstimatorConfig
-# (same names); Q, R and P0 as in flexobs_core.observer. `/**` applies to any node name.
+# with an error naming it. Filter parameters are those of flexobs_core.estimation.estimator.EstimatorConfig
+# (same names); Q, R and P0 as in flexobs_core.estimation.observer. `/**` applies to any node name.
 /**:
   ros__parameters:
     # observer: 'reduced' (modified Craig-Bampton, the paper's) or 'full' (full-order baseline,
@@ -140,7 +140,7 @@
     # same names
     joint_states_efforts: ""
 
-# Counters (flexobs_core.estimation.COUNTERS): the same names and values in every
+# Counters (flexobs_core.estimation.estimator.COUNTERS): the same names and values in every
 # /flexobs/estimator_status (EstimatorStatus fields), /diagnostics (keys) and
 # `./flexobs reestimate --json` ("status"); all count since start or the last ~/reset.
 #   parts_received       measurement parts received (every kind, decodable or not)
@@ -162,7 +162,7 @@
 #   rejected_nan         updates the EKF rejected as non-finite (NaN parts are dropped first)
 #   rejected_singular    updates rejected for a singular innovation covariance
 #   cov_repaired         covariances that failed the Cholesky check and were repaired on their
-#                        correlation matrix (flexobs_core.kalman's covariance promise; 0 expected)
+#                        correlation matrix (flexobs_core.estimation.kalman's covariance promise; 0 expected)
 #   initializations      filter (re-)initialisations, the first included; every one restores
 #                        the observer and model (warm starts, caches) to their start-up state
 #   stale_resets         re-initialisations after a gap > max_gap

@@ -6,7 +6,7 @@
 Reads /flexobs/state (required; its covariance gives the tip's 2-sigma ellipse, that of the
 drawn point: MechanismShape.tip_covariance, /flexobs/tip_pose's at scale 1) and, when the bag
 has it, /flexobs/truth (the plant's truth, full coordinates): only these topics are decoded. Shapes are
-flexobs_core.shape's (the markers' too): rigid ERLS + ``scale`` x the elastic displacements,
+flexobs_core.model.shape's (the markers' too): rigid ERLS + ``scale`` x the elastic displacements,
 beam shape functions between the nodes. Left: the mechanism (estimate blue, truth orange
 dashed, the estimate's ERLS grey). Right: the tip's elastic displacement, estimate vs truth,
 and the tip position error |estimate - truth| (true size), with the frame's time as a cursor.
@@ -209,7 +209,7 @@ class Renderer:
                 ln.set_data(tsh.links[li][:, 0], tsh.links[li][:, 1])
             self.tip_true.set_data([tsh.tip[0]], [tsh.tip[1]])
         if self.has_cov and st.cov[i].size:
-            from flexobs_core.shape import covariance_ellipse
+            from flexobs_core.model.shape import covariance_ellipse
             # of the drawn point: rigid part true size, elastic part x scale
             cov = self.shape.tip_covariance(st.p[i], st.cov[i], sc, where=f"{STATE} sample {i}")
             e = covariance_ellipse(sh.tip, cov, k=2.0)
@@ -262,8 +262,8 @@ def run(a) -> int:
     if not out.parent.is_dir():
         print(f"{PROG}: error: output directory {out.parent} does not exist", file=sys.stderr)
         return 2
-    from flexobs_core.mechanism import MechanismError
-    from flexobs_core.shape import ShapeError, load_shape
+    from flexobs_core.model.mechanism import MechanismError
+    from flexobs_core.model.shape import ShapeError, load_shape
     try:
         data = read_bag(a.bag)
         shape = load_shape(a.mechanism)

@@ -4,7 +4,7 @@ The bag's three measurement topics (the estimator node's inputs: /flexobs/joint_
 /flexobs/curvatures, /flexobs/measured_torques, or /flexobs/applied_torques with
 ``torque_input: applied``) are read in log-time order and parsed by the node's own CDR parser
 (cdr.StampedArrays, the fields the node reads) into measurement parts; no truth topic is read.
-flexobs_core.tuning then runs the estimator core (the node's fusion path, as
+flexobs_core.studies.tuning then runs the estimator core (the node's fusion path, as
 ``./flexobs reestimate``) over them for every parameter set of a bounded Nelder-Mead search
 on the innovations' likelihood (docs/tuning.md) and writes, in ``--out``:
 
@@ -79,7 +79,7 @@ def bag_parts(bag: str | Path, params: dict) -> tuple[list, dict]:
 
 def split_params(params: dict) -> tuple[dict, dict]:
     """(EstimatorConfig fields, the node's other parameters) of a parameter mapping."""
-    from flexobs_core.estimation import EstimatorConfig
+    from flexobs_core.estimation.estimator import EstimatorConfig
     names = {f.name for f in fields(EstimatorConfig)}
     return ({k: v for k, v in params.items() if k in names},
             {k: v for k, v in params.items() if k not in names})
@@ -91,8 +91,8 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     ``out``; returns the report (also ``out/tune.json``)."""
     import yaml
 
-    from flexobs_core import tuning
-    from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
+    from flexobs_core.estimation.estimator import ConfigError, EstimatorConfig, EstimatorCore
+    from flexobs_core.studies import tuning
 
     t_wall = time.perf_counter()
     core_params, _node = split_params(params)
@@ -169,7 +169,7 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flexobs_core.tuning import PARAMS
+    from flexobs_core.studies.tuning import PARAMS
     p = _Parser(prog=PROG, description=(
         "Choose the estimator's noise parameters (q_model, q_model_rigid, the angle and curvature "
         "sigma scales, the torque sigma scale) from a bag of measurements alone (no truth): "
@@ -196,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from flexobs_core.tuning import PARAMS
+        from flexobs_core.studies.tuning import PARAMS
 
         from .bag_reestimate import load_params
         names = [s.strip() for s in args.tune.split(",") if s.strip()]

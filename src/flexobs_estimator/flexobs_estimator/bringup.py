@@ -197,7 +197,7 @@ def kernels_stale() -> list[str]:
     """The numba kernel modules whose compiled cache is missing or older than their source
     (then the nodes compile them at start: ``./flexobs setup`` does it ahead, issue #13)."""
     from .precompile import KERNEL_MODULES
-    spec = importlib.util.find_spec("flexobs_core")
+    spec = importlib.util.find_spec("flexobs_core.kernels")
     if spec is None or not spec.origin:
         return []
     root = Path(spec.origin).resolve().parent
@@ -357,13 +357,13 @@ def main(argv=None) -> int:
             ap.error(f"file not found: {f}")
     if a.mechanism:
         try:   # a bad file is one line here, not a node's traceback
-            from flexobs_core.mechanism import load_mechanism
+            from flexobs_core.model.mechanism import load_mechanism
             load_mechanism(a.mechanism)
         except (OSError, ValueError) as e:
             ap.error(f"--mechanism {a.mechanism}: {e}")
     if a.sensor_profile:
         try:   # a bad profile is one line here, not a node's error
-            from flexobs_core.sensor_profile import load_sensor_profile
+            from flexobs_core.simulation.sensor_profile import load_sensor_profile
             prof = load_sensor_profile(a.sensor_profile)
         except (OSError, ValueError) as e:
             ap.error(f"--sensor-profile: {e}")

@@ -1,6 +1,6 @@
 """Estimator node: the plant's measurement streams in, the flexible state out.
 
-A thin ROS wrapper of :class:`flexobs_core.estimation.EstimatorCore` (robot_localization
+A thin ROS wrapper of :class:`flexobs_core.estimation.estimator.EstimatorCore` (robot_localization
 style: all numerics and all stream bookkeeping live in the ROS-free core; this file only
 converts messages).  Per filtered sample it publishes, stamped with the measurement stamp:
 
@@ -11,14 +11,14 @@ converts messages).  Per filtered sample it publishes, stamped with the measurem
 and at ``diagnostics_period``: /diagnostics (diagnostic_msgs/DiagnosticArray).
 Service ~/reset (std_srvs/Trigger): the filter re-initialises on the next complete sample
 (not created with ``read_only: true``: a monitoring instance nobody may reset).
-Counters: flexobs_core.estimation.COUNTERS, the same names and values in EstimatorStatus and
+Counters: flexobs_core.estimation.estimator.COUNTERS, the same names and values in EstimatorStatus and
 /diagnostics.
 Inputs (best effort, keep last ``sensor_qos_depth``): /flexobs/joint_angles (JointState,
 position), /flexobs/curvatures (CurvatureArray), /flexobs/measured_torques (JointState, effort;
 or /flexobs/applied_torques with ``torque_input: applied``); with ``measurement_inputs:
 joint_states`` (or ``both``) ros2_control's ``joint_states_topic`` instead of (beside) the angle
 and torque topics (:mod:`.joint_states_input`).  Each message is fused at its own stamp, any
-rate, any subset (flexobs_core.estimation: asynchronous multirate fusion, issue #17).  Outputs
+rate, any subset (flexobs_core.estimation.estimator: asynchronous multirate fusion, issue #17).  Outputs
 per update, or with ``publish_rate`` > 0 at that rate, predicted to the node clock's time.
 """
 from __future__ import annotations
@@ -40,7 +40,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from flexobs_core.estimation import COUNTERS, ConfigError, EstimatorConfig, EstimatorCore
+from flexobs_core.estimation.estimator import COUNTERS, ConfigError, EstimatorConfig, EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
 from flexobs_ros.realtime import go_realtime
@@ -110,7 +110,7 @@ CORE_PARAMS = (
          "held; 0 = no bound", 0.0, 1e9),
     Spec("max_rejections", int(_D.max_rejections), "consecutive rejected samples (gates) after "
          "which the filter re-initialises from the measurement", 1, 100000),
-    # asynchronous multirate fusion (issue #17; flexobs_core.estimation, module docstring)
+    # asynchronous multirate fusion (issue #17; flexobs_core.estimation.estimator, module docstring)
     Spec("fusion_window", float(_D.fusion_window), "[s] of stamp time a part waits for the parts "
          "of the same stamp from streams that usually share its stamps; beyond it a part is fused "
          "late (lag_window)", 0.0, 10.0),

@@ -4,7 +4,7 @@ Publishes ``visualization_msgs/MarkerArray`` on /flexobs/markers (frame ``frame_
 at most ``marker_rate`` times a second, each marker stamped with its state's measurement stamp:
 
   ns estimate/links      LINE_STRIP per link (id = link index): the estimated deformed centre
-                         line, flexobs_core.shape (reduced p -> H(q, q*) -> nodal displacements,
+                         line, flexobs_core.model.shape (reduced p -> H(q, q*) -> nodal displacements,
                          beam shape functions between the nodes), elastic part x deformation_scale
   ns estimate/erls       LINE_STRIP per link: the estimate's rigid ERLS (show_erls)
   ns estimate/joints     SPHERE_LIST: the joints;  ns estimate/tip  SPHERE: the tip
@@ -146,7 +146,7 @@ class MarkerBuilder:
 
     def covariance(self, tip_xy: np.ndarray, p, cov_flat, header) -> list[Marker]:
         """The ellipse of the drawn tip from the state's covariance (none when it is empty)."""
-        from flexobs_core.shape import covariance_ellipse
+        from flexobs_core.model.shape import covariance_ellipse
         if not len(cov_flat):
             return []
         cov = self.shape.tip_covariance(p, cov_flat, self.scale, where="/flexobs/state")
@@ -179,8 +179,8 @@ class MarkerNode(Node):
         if self.rate == 0:
             self.get_logger().info("markers off (marker_rate 0): nothing subscribed or published")
             return
-        from flexobs_core.mechanism import MechanismError
-        from flexobs_core.shape import load_shape
+        from flexobs_core.model.mechanism import MechanismError
+        from flexobs_core.model.shape import load_shape
         try:
             self.shape = load_shape(p["mechanism"], reduced=True,
                                     samples_per_element=p["samples_per_element"])
@@ -223,7 +223,7 @@ class MarkerNode(Node):
             self.published += 1
 
     def build(self, state, truth) -> list[Marker]:
-        from flexobs_core.shape import ShapeError
+        from flexobs_core.model.shape import ShapeError
         b, out = self.builder, []
         if state is not None:
             try:

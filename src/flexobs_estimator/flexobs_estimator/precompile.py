@@ -8,8 +8,8 @@ reference-motion cache, :mod:`flexobs_core.cache`) happens in ``./flexobs setup`
 
 - ``plant``: :func:`flexobs_plant.sim_worker.build_plant` on the shipped ``plant.yaml`` and its
   warm-up, in reference and in external input mode (the closed loop's calls);
-- ``estimator``: :class:`flexobs_core.estimation.EstimatorCore` on the shipped ``estimator.yaml``
-  and its :meth:`~flexobs_core.estimation.EstimatorCore.warm_up` (the node's own).
+- ``estimator``: :class:`flexobs_core.estimation.estimator.EstimatorCore` on the shipped ``estimator.yaml``
+  and its :meth:`~flexobs_core.estimation.estimator.EstimatorCore.warm_up` (the node's own).
 
 ``python -m flexobs_estimator.precompile`` runs the parts as parallel processes (one per core at
 most) and prints one line per part with its time; ``--part NAME`` runs one part in this process;
@@ -57,7 +57,7 @@ def warm_plant() -> None:
 
 
 def warm_estimator() -> None:
-    from flexobs_core.estimation import EstimatorConfig, EstimatorCore
+    from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore
 
     from .estimator_node import CORE_PARAMS
     cfg = {s.name: s.default for s in CORE_PARAMS}
@@ -74,8 +74,8 @@ WARM = {"plant": warm_plant, "estimator": warm_estimator}
 
 def clear_kernel_caches() -> int:
     """Remove the numba cache files (``.nbi``/``.nbc``) of :data:`KERNEL_MODULES`; their count."""
-    import flexobs_core
-    pyc = Path(flexobs_core.__file__).resolve().parent / "__pycache__"
+    from flexobs_core import kernels
+    pyc = Path(kernels.__file__).resolve().parent / "__pycache__"
     n = 0
     for mod in KERNEL_MODULES:
         for f in pyc.glob(f"{mod}.*.nb[ic]"):
@@ -92,7 +92,7 @@ def kernel_cache_stats() -> dict:
     import numba
     hits = misses = 0
     for mod in KERNEL_MODULES:
-        m = importlib.import_module(f"flexobs_core.{mod}")
+        m = importlib.import_module(f"flexobs_core.kernels.{mod}")
         for v in vars(m).values():
             if isinstance(v, numba.core.registry.CPUDispatcher):
                 hits += sum(v.stats.cache_hits.values())

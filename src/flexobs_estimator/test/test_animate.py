@@ -61,7 +61,7 @@ def test_sample_bag_animates_to_a_playable_gif(gif, capsys):
 def test_drawn_tip_covariance_is_the_estimators_tip_pose_at_scale_one():
     """MechanismShape.tip_covariance from /flexobs/state's covariance, scale 1, against the
     live estimator's own J P J^T on /flexobs/tip_pose (observer_kernels.tip) of the same stamp."""
-    from flexobs_core.shape import load_shape
+    from flexobs_core.model.shape import load_shape
     shape = load_shape(None)
     states, tips = {}, {}
     with BagReader(BAG) as r:

@@ -13,7 +13,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from flexobs_core.observer import parse_sensor_sigma
+from flexobs_core.estimation.observer import parse_sensor_sigma
 from flexobs_estimator.estimator_node import EstimatorNode
 from flexobs_estimator.joint_states_input import JointStatesInput, parse_name_map
 from flexobs_msgs.msg import CurvatureArray, FlexState

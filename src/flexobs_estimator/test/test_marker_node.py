@@ -39,7 +39,7 @@ def make(ctx, **params):
 
 @pytest.fixture(scope="module")
 def shape():
-    from flexobs_core.shape import load_shape
+    from flexobs_core.model.shape import load_shape
     return load_shape(None)
 
 
@@ -240,8 +240,8 @@ def test_shipped_yaml_documents_every_parameter():
 @pytest.mark.parametrize("name", ["four_bar", "two_link_arm", "single_link"])
 def test_any_packaged_mechanism(ctx, name):
     """The node draws whatever mechanism its `mechanism` parameter names (as the estimator)."""
-    from flexobs_core.mechanism import DATA_DIR
-    from flexobs_core.shape import load_shape
+    from flexobs_core.model.mechanism import DATA_DIR
+    from flexobs_core.model.shape import load_shape
     f = str(DATA_DIR / f"{name}.yaml")
     shape = load_shape(f)
     red, full = shape.reduced, shape.full

@@ -24,7 +24,7 @@ TOPIC_TYPES = {"/flexobs/state": "flexobs_msgs/msg/FlexState", "/flexobs/truth":
 @pytest.fixture(scope="module")
 def namespaces():
     """Every namespace the marker node publishes for a state with covariance and a truth."""
-    from flexobs_core.shape import load_shape
+    from flexobs_core.model.shape import load_shape
     shape = load_shape(None)
     p = {s.name: s.default for s in PARAMS}
     b = MarkerBuilder(shape, p)

@@ -1,6 +1,6 @@
 """Plant node: the simulated flexible mechanism, in real time, on ROS 2 topics.
 
-A thin adapter of :class:`flexobs_core.plant.Plant` (full-order model, Newmark at
+A thin adapter of :class:`flexobs_core.simulation.plant.Plant` (full-order model, Newmark at
 ``integration_step``, Table-3 noise, ADC), which runs in a child process
 (:mod:`flexobs_plant.sim_worker`: the integrator takes most of a core).  A dedicated thread of
 the node paces publication to the wall clock on the monotonic clock: sample k, computed
@@ -25,7 +25,7 @@ Topics (frames and QoS: docs/ros.md):
                              OK / WARN (new saturations or rejections) / ERROR (simulation
                              failed) / STALE (clock not started), every counter as a value
 
-Actuator limits and failures (:mod:`flexobs_core.plant`): the core plant clips every torque to
+Actuator limits and failures (:mod:`flexobs_core.simulation.plant`): the core plant clips every torque to
 the mechanism's ``torque_limit`` per actuator and counts it; the node logs saturation (at most
 once a second) and shows the counts in /diagnostics.  If the simulation still fails (the
 mechanism leaves its model: loop closure, divergence), the worker does not die: the plant holds
@@ -34,7 +34,7 @@ its last good state and the node logs the time and cause once and reports ERROR 
 rate and stamps (subscribers keep a consistent time axis; the state no longer moves, the
 sensors keep their noise); ``on_failure: exit`` stops instead: exit code 2, the same message.
 
-Sensor profiles (``sensor_profile``, issue #17; :mod:`flexobs_core.sensor_profile`): the
+Sensor profiles (``sensor_profile``, issue #17; :mod:`flexobs_core.simulation.sensor_profile`): the
 default ``aligned`` at ``publish_rate`` is the plant above (every topic of a sample one stamp).
 Any other profile (e.g. ``drivers``: joints 1 kHz, strain 500 Hz +0.3 ms, torques 1 kHz) has
 each stream published at its own instants with its own stamps (start + the instant + the
@@ -180,7 +180,7 @@ class PlantNode(Node):
                                  f"an integer multiple of integration_step ({p['integration_step']:g} s)")
         if p["pacing"] == "lockstep" and p["input_mode"] != "external":
             raise ParameterError("pacing", "'lockstep' needs input_mode 'external'")
-        from flexobs_core.sensor_profile import (
+        from flexobs_core.simulation.sensor_profile import (
             SensorProfileError,
             check_channels,
             load_sensor_profile,
@@ -200,8 +200,8 @@ class PlantNode(Node):
         # the worker builds the plant (seconds: imports, model, reference motion) while this
         # node loads the mechanism and sets itself up; its header is awaited at the end
         self._spawn_worker()
-        from flexobs_core.mechanism import load_mechanism
-        from flexobs_core.plant import sensor_layout
+        from flexobs_core.model.mechanism import load_mechanism
+        from flexobs_core.simulation.plant import sensor_layout
         try:  # validate the mechanism here (fast); the worker builds the plant itself
             mech = load_mechanism(p["mechanism"] or None)
         except (OSError, ValueError) as e:

@@ -27,7 +27,7 @@ Protocol over the child's stdin/stdout (binary, native float64):
 The child exits when its stdin closes (the node went away).
 
 Sensor profiles (issue #17, ``sensor_profile`` in the config: a name or file, empty = none): the
-plant is a :class:`flexobs_core.plant.ProfiledPlant` and one frame is one *instant* of any
+plant is a :class:`flexobs_core.simulation.plant.ProfiledPlant` and one frame is one *instant* of any
 stream (reference input only), its header lists two more fields: ``streams`` (3 values: 1 if
 joints / curvatures / torques sample at this instant, else 0) and ``stamps`` (3 values: each
 stream's stamp in ns of run time, the instant + its clock offset; NaN readings for the streams
@@ -48,9 +48,9 @@ FIELDS = ("t", "angles", "curvatures", "torques", "applied_torques", "x", "v", "
 
 
 def build_plant(cfg: dict):
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
     truth = FullModel(cfg["mechanism"] or None, payload_factor=cfg["payload_factor"])
     nominal = FullModel(cfg["mechanism"] or None)
     motion = nominal.mech.motion
@@ -81,7 +81,7 @@ def pack(s, plant) -> bytes:
 
 def pack_profiled(ps, plant) -> bytes:
     """A ProfiledSample's frame: ``pack`` + t_ns, streams mask, stamps (see the module docstring)."""
-    from flexobs_core.sensor_profile import STREAMS
+    from flexobs_core.simulation.sensor_profile import STREAMS
     mask = [1.0 if st in ps.streams else 0.0 for st in STREAMS]
     stamps = [float(ps.stamps.get(st, np.nan)) for st in STREAMS]
     return pack(ps.sample, plant) + np.array([ps.t_ns, *mask, *stamps], float).tobytes()
@@ -157,7 +157,7 @@ def main(argv=None) -> int:
               flush=True)
     profiled = None
     if cfg.get("sensor_profile"):
-        from flexobs_core.plant import ProfiledPlant
+        from flexobs_core.simulation.plant import ProfiledPlant
         # the truth message carries no curvatures: computed at the strain instants only
         profiled = profiled_frames(ProfiledPlant(plant, cfg["sensor_profile"], seed=cfg["seed"],
                                                  true_curvatures=False))

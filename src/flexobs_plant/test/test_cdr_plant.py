@@ -198,8 +198,8 @@ def test_every_message_equals_rosbags_serialize_cdr(store, frame_id, mech_name):
 
 def test_six_bar_names_and_sizes(store):
     """The names and sizes of the packaged six-bar, as the node takes them from the mechanism."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import sensor_layout
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import sensor_layout
     mech = FullModel(None).mech
     angles, curv_names = sensor_layout(mech)
     cfg = make_cfg(angle_names=[n for n, _ in angles], curv_names=curv_names,

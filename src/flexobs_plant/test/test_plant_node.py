@@ -339,7 +339,7 @@ def test_bad_sensor_profile_rejected_naming_it(pctx, params, match):
 def test_jitter_profile_stamps_are_the_profile_schedule(pctx):
     """Off-grid instants (random delays 0.1-0.5 ms): every stamp is the schedule's
     (measurement_schedule of the same profile: seeded, so exactly known), the truth at their union."""
-    from flexobs_core.sensor_profile import load_sensor_profile, measurement_schedule
+    from flexobs_core.simulation.sensor_profile import load_sensor_profile, measurement_schedule
     node = make(pctx, duration=0.1, sensor_profile="jitter", wait_for_subscribers=1, wait_timeout=WAIT_S)
     st, _ = _run_collect(pctx, node)
     sched = measurement_schedule(load_sensor_profile("jitter"), 0.1)

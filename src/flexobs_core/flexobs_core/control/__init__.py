@@ -1,0 +1,1 @@
+"""Control on the estimate: the example tracking controller and the offline closed loop."""

@@ -20,8 +20,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from flexobs_core.estimation.observer import ObserverConfig  # noqa: E402
-from flexobs_core.studies.study import make_observer, run_study  # noqa: E402
+from flexobs_core.estimation.observer import ObserverConfig, make_observer  # noqa: E402
+from flexobs_core.studies.study import run_study  # noqa: E402
 
 
 def stats(ms):

@@ -149,7 +149,7 @@ def test_modal_damper_acts_on_its_mode_only():
     from scipy.linalg import eigh
 
     from flexobs_core.control.tracking import ModalDamper
-    from flexobs_core.studies.study import make_observer
+    from flexobs_core.estimation.observer import make_observer
     red = make_observer("reduced").model
     q = np.array(red.full.mech.q_star)
     M, _, K, F = red.matrices(q, np.zeros(3))
@@ -248,7 +248,7 @@ def test_pd_motion_scale_ramps_to_one_after_the_motion(model, ref):
 
 def test_modal_weights_zero_keeps_a_motor_out():
     from flexobs_core.control.tracking import ModalDamper
-    from flexobs_core.studies.study import make_observer
+    from flexobs_core.estimation.observer import make_observer
     red = make_observer("reduced").model
     q = ReferenceMotion(FullModel(), duration=1.0).q(0.3)
     p = np.r_[q, np.zeros(red.r - 3)]

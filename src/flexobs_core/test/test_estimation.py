@@ -282,10 +282,10 @@ def test_unknown_config_key_rejected():
 
 def test_real_observer_reproduces_the_offline_study_loop():
     """Plant -> parts -> core gives bit-for-bit the estimates of run_study's loop (same seed)."""
+    from flexobs_core.estimation.observer import make_observer
     from flexobs_core.model.full_model import FullModel
     from flexobs_core.simulation.plant import Plant
     from flexobs_core.simulation.trajectory import ReferenceMotion
-    from flexobs_core.studies.study import make_observer
 
     n = 30
     ref = ReferenceMotion(FullModel(None))

@@ -253,7 +253,7 @@ def test_torque_noise_of_a_split_hold_adds_up(base_obs):
     that G assumes (Phi = [[I, d I], [0, I]]), gives over any split of an interval exactly its
     value over the whole interval; its velocity block over a whole hold equals the synchronous
     G Sigma_T G^T; numpy and the compiled kernel agree on a prediction with a partial hold."""
-    from flexobs_core.studies.study import make_observer
+    from flexobs_core.estimation.observer import make_observer
     o = copy.deepcopy(base_obs)
     q0 = np.asarray(o.full.mech.q_star, float)
     o.reset(0.0, q0)
@@ -324,7 +324,7 @@ def test_a_sustained_jump_back_resets_once(run, base_obs):
 def test_subset_update_numba_equals_numpy(base_obs):
     """Observer.update with a subset of the rows: the compiled kernel and the numpy reference
     agree (relative 1e-7: the loop-closure tolerance of the numpy path, ~3e-7 in its q columns)."""
-    from flexobs_core.studies.study import make_observer
+    from flexobs_core.estimation.observer import make_observer
     nb = copy.deepcopy(base_obs)
     py = make_observer("reduced", None, EstimatorConfig(backend="python").observer_config())
     q0 = np.asarray(nb.full.mech.q_star, float)

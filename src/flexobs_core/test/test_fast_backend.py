@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("numba")
 
-from flexobs_core.kernels import fast_kernels as fk  # noqa: E402
+from flexobs_core.kernels.jit import resolve_backend  # noqa: E402
 from flexobs_core.model.full_model import FullModel  # noqa: E402
 from flexobs_core.model.kinematics import Kinematics, KinematicsError  # noqa: E402
 from flexobs_core.model.mechanism import load_mechanism, mechanism_from_dict  # noqa: E402
@@ -182,7 +182,7 @@ def test_backend_selection(monkeypatch):
     assert FullModel(mech, backend="numba").backend == "numba"   # explicit wins
     with pytest.raises(ValueError):
         FullModel(mech, backend="fortran")
-    assert fk.resolve_backend("auto") == "numpy"
+    assert resolve_backend("auto") == "numpy"
 
 
 def test_refresh_after_changing_the_nodal_matrices():

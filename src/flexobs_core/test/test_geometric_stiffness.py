@@ -294,8 +294,8 @@ def test_rate_check():
     frequency.  The spin-up file's joint motion (0 -> 2 rad -> 0 in 20 s, quintic: peak rate
     1.875 x 2 rad / 10 s = 0.375 rad/s) over w1 = 1.862 rad/s = 0.20: warned with geometric
     stiffness off (> 0.1), not with it on; the six-bar (w/w1 ~ 0.01) never."""
+    from flexobs_core.model.validity import RATE_WARN_NO_GS, format_rate_check, rate_check
     from flexobs_core.simulation.trajectory import ReferenceMotion
-    from flexobs_core.studies.synth import RATE_WARN_NO_GS, format_rate_check, rate_check
     on = FullModel(SPIN)
     ref = ReferenceMotion(on)
     rc = rate_check(on, ref)

@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from flexobs_core.estimation.observer import make_observer
 from flexobs_core.model.mechanism import load_mechanism
 from flexobs_core.simulation.sensors import noise_sigma
-from flexobs_core.studies.study import make_observer, run_study
+from flexobs_core.studies.study import run_study
 
 DATA = Path(__file__).resolve().parents[1] / "flexobs_core" / "data"
 

@@ -13,9 +13,13 @@ import pytest
 pytest.importorskip("numba")
 
 from flexobs_core.estimation.kalman import REJECTED_GATED, REJECTED_NONFINITE  # noqa: E402
-from flexobs_core.estimation.observer import Observer, ObserverConfig  # noqa: E402
+from flexobs_core.estimation.observer import (  # noqa: E402
+    Observer,
+    ObserverConfig,
+    make_observer,  # noqa: E402
+)
 from flexobs_core.model.full_model import FullModel  # noqa: E402
-from flexobs_core.studies.study import make_observer, run_study  # noqa: E402
+from flexobs_core.studies.study import run_study
 
 
 def rel(a, b):
@@ -116,9 +120,9 @@ def test_measurement_jacobian_q_columns_against_richardson(pair):
 
 
 def test_curvatures_from_the_link_angles_equal_the_curvature_matrix(pair):
-    """rk.curvature_at_angles(theta(q), p) == C_kappa~(q) p: the curvatures depend on q only
+    """rm.curvature_at_angles(theta(q), p) == C_kappa~(q) p: the curvatures depend on q only
     through the link angles (what the kernel's D columns difference)."""
-    from flexobs_core.kernels import reduction_kernels as rk
+    from flexobs_core.kernels import reduced_matrices as rm
     py, _ = pair
     m = py.model
     rng = np.random.default_rng(4)
@@ -127,7 +131,7 @@ def test_curvatures_from_the_link_angles_equal_the_curvature_matrix(pair):
         q = np.asarray(m.full.mech.q_star, float) + s * np.array([0.3, -0.2, 0.4])
         p = np.r_[q, 1e-3 * rng.standard_normal(m.r - m.n_q)]
         th = m.full.kin.state(q).z[2::3]
-        rk.curvature_at_angles(th, p, *m._nb_args[1:], out)
+        rm.curvature_at_angles(th, p, *m._nb_args[1:], out)
         want = m.curvature_matrix(q) @ p
         np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-13 * np.abs(want).max())
 

@@ -8,8 +8,9 @@ import sys
 import numpy as np
 import pytest
 
+from flexobs_core.estimation.observer import make_observer
 from flexobs_core.studies.profile_study import run_profile_study, simulate_profile
-from flexobs_core.studies.study import make_observer, run_study
+from flexobs_core.studies.study import run_study
 
 pytest.importorskip("flexobs_core.reduction.reduced_model")
 

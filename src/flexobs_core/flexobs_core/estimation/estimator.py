@@ -244,8 +244,8 @@ def make_core_observer(cfg: EstimatorConfig) -> Observer:
     """The observer named by ``cfg.filter`` on the nominal model of ``cfg.mechanism``.
 
     Raises :class:`ConfigError` naming the parameter at fault."""
+    from flexobs_core.estimation.observer import make_observer
     from flexobs_core.model.mechanism import load_mechanism
-    from flexobs_core.studies.study import make_observer
     try:
         mech = load_mechanism(cfg.mechanism or None)
     except Exception as e:  # noqa: BLE001 - any load/validation error is the file's fault

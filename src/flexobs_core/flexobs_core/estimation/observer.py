@@ -562,3 +562,15 @@ class Observer:
         J[0, tp[0]] += 1.0
         J[1, tp[1]] += 1.0
         return st.z[k:k + 2] + ts * np.array([c, s]) + z[tp], J @ P @ J.T
+
+
+def make_observer(kind: str = "reduced", mechanism=None, config: ObserverConfig | None = None,
+                  reduced_kwargs: dict | None = None) -> Observer:
+    """The observer on the *nominal* model: 'reduced' (modified CB, eq. 9) or 'full' (60 states)."""
+    nominal = FullModel(mechanism)
+    if kind == "full":
+        return Observer(nominal, config)
+    if kind != "reduced":
+        raise ValueError(f"filter must be 'reduced' or 'full', got {kind!r}")
+    from flexobs_core.reduction.reduced_model import ReducedModel
+    return Observer(ReducedModel(nominal, **(reduced_kwargs or {})), config)

@@ -26,16 +26,17 @@ import math
 
 import numpy as np
 
+from flexobs_core.kernels import reduced_matrices as rm
 from flexobs_core.kernels import reduction_kernels as rk
+from flexobs_core.kernels.jit import njit
+from flexobs_core.kernels.jit import njit_internal as njit_in
+from flexobs_core.kernels.reduced_matrices import evaluate
 from flexobs_core.kernels.reduction_kernels import (
     D_NACT,
     D_NQ,
     D_NS,
-    evaluate,
     lu_factor,
     lu_solve,
-    njit,
-    njit_in,
 )
 
 HAVE_NUMBA = rk.HAVE_NUMBA
@@ -139,7 +140,7 @@ def _frozen(q, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims):
     if status != OK:
         return status, X
     C = np.empty((r, r))
-    rk.combine(Cb, qd, C)
+    rm.combine(Cb, qd, C)
     X[:, :r] = K
     X[:, r:2 * r] = C
     X[:, 2 * r:2 * r + nact] = F
@@ -205,7 +206,7 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
             hc = FD_Q * max(1.0, abs(z[c]))
             pp = p.copy()
             pp[c] += hc
-            status = rk.accel(pp, pd, tau, st, ff, fo, fi, io, dims, a1)
+            status = rm.accel(pp, pd, tau, st, ff, fo, fi, io, dims, a1)
             if status != OK:
                 return status
             for i in range(r):
@@ -265,7 +266,7 @@ def _curvature(q, r, nq, ns, st, ff, fo, fi, io, dims, CK, th, Zth):
     status = rk._state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
     if status != OK:
         return status
-    rk.curvature_rows(Y, bG, bP, ff, fo, fi, io, dims, CK)
+    rm.curvature_rows(Y, bG, bP, ff, fo, fi, io, dims, CK)
     for l in range(L):
         for k in range(nq):
             Zth[l, k] = Z[3 * l + 2, k]
@@ -348,8 +349,8 @@ def _update_curvature_rows(x, p, q, ymeas, na, refresh_d, Dq, st, ff, fo, fi, io
             for l in range(L):
                 thp[l] = th[l] + FD_D * Zth[l, c]
                 thm[l] = th[l] - FD_D * Zth[l, c]
-            rk.curvature_at_angles(thp, p, ff, fo, fi, io, dims, kp)
-            rk.curvature_at_angles(thm, p, ff, fo, fi, io, dims, km)
+            rm.curvature_at_angles(thp, p, ff, fo, fi, io, dims, kp)
+            rm.curvature_at_angles(thm, p, ff, fo, fi, io, dims, km)
             for i in range(ns):
                 Dq[i, c] = (kp[i] - km[i]) / (2.0 * FD_D)
     for i in range(ns):

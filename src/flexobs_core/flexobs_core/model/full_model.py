@@ -48,6 +48,8 @@ import numpy as np
 from scipy import linalg as sla
 
 from flexobs_core.kernels import fast_kernels as fk
+from flexobs_core.kernels import model_kernels as mk
+from flexobs_core.kernels import newmark_kernels as nk
 from flexobs_core.model import beam
 from flexobs_core.model.kinematics import Kinematics, KinematicsError, KinState
 from flexobs_core.model.mechanism import Mechanism, load_mechanism
@@ -335,13 +337,13 @@ class FullModel:
 
     def _matrices_numba(self, q, qd):
         st = self.kin.state(q)            # cached for a repeated q (numba closure kernel)
-        return fk.model_matrices(st.z, st.Z, st.Phi_z, self._vec(qd, self.n_q, "q_dot"),
+        return mk.model_matrices(st.z, st.Z, st.Phi_z, self._vec(qd, self.n_q, "q_dot"),
                                  *self._pack)
 
     def _accel_numba(self, x, xd, tau):
         x = self._vec(x, self.n, "x")
         st = self.kin.state(x[: self.n_q])
-        a, info = fk.model_accel(st.z, st.Z, st.Phi_z, x, self._vec(xd, self.n, "x_dot"),
+        a, info = mk.model_accel(st.z, st.Z, st.Phi_z, x, self._vec(xd, self.n, "x_dot"),
                                  self._vec(tau, self.A_act.shape[1], "tau"), *self._pack)
         if info != 0:
             raise np.linalg.LinAlgError("Singular matrix (M_bar)")
@@ -358,7 +360,7 @@ class FullModel:
             raise ValueError(f"x, v, a must have shape ({n},)")
         tau = self._vec(tau, self.A_act.shape[1], "tau")
         kin = self.kin
-        x, v, a, done, status, res, qf, info = fk.newmark_steps(
+        x, v, a, done, status, res, qf, info = nk.newmark_steps(
             x, v, a, tau, h, beta, gamma, iters, n_steps, kin._warm, kin._warm_piv, 1e-12, 30,
             *self._pack)
         err = None

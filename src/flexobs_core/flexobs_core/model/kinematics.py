@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flexobs_core.kernels import fast_kernels as fk
+from flexobs_core.kernels.jit import resolve_backend
 from flexobs_core.model.mechanism import Mechanism
 
 #: most continuation substeps of one closure solve (``Kinematics.solve``)
@@ -48,7 +49,7 @@ class Kinematics:
 
     def __init__(self, mech: Mechanism, backend: str | None = None):
         self.mech = mech
-        self.backend = fk.resolve_backend(backend)
+        self.backend = resolve_backend(backend)
         L = len(mech.links)
         self.n_links = L
         self.n_z = 3 * L

@@ -56,6 +56,8 @@ from pathlib import Path
 import numpy as np
 from scipy import linalg as sla
 
+from flexobs_core.kernels import jit
+from flexobs_core.kernels import reduced_matrices as rm
 from flexobs_core.kernels import reduction_kernels as rk
 from flexobs_core.model import beam
 from flexobs_core.model.full_model import FullModel
@@ -64,7 +66,7 @@ from flexobs_core.model.mechanism import Mechanism
 from flexobs_core.reduction import imr
 
 METHODS = ("modified", "constant", "guyan")
-BACKENDS = ("numpy", "numba")
+BACKENDS = jit.BACKENDS
 RK4_LIMIT = 2.785  # omega h stability limit of classic RK4 on the imaginary axis
 #: the EKF's RK4 predictor aims at omega_max h <= RK4_TARGET: 28 % below RK4_LIMIT, room for the
 #: highest reduced mode to rise along the motion (the six-bar's: 324 Hz at q*, at most 1.05x
@@ -123,17 +125,11 @@ class ReductionError(ValueError):
 
 
 def resolve_backend(backend: str | None = None) -> str:
-    """"numpy" or "numba": None/"auto" = $FLEXOBS_BACKEND if set, else numba when importable."""
-    import os
-    if backend is None or backend == "auto":
-        backend = os.environ.get("FLEXOBS_BACKEND", "auto").strip().lower() or "auto"
-        if backend == "auto":
-            return "numba" if rk.HAVE_NUMBA else "numpy"
-    if backend not in BACKENDS:
-        raise ReductionError(f"backend must be one of {BACKENDS} or 'auto', got {backend!r}")
-    if backend == "numba" and not rk.HAVE_NUMBA:
-        raise ReductionError("backend 'numba' needs the numba package")
-    return backend
+    """:func:`flexobs_core.kernels.jit.resolve_backend`, its errors as :class:`ReductionError`."""
+    try:
+        return jit.resolve_backend(backend)
+    except (ValueError, ImportError) as e:
+        raise ReductionError(str(e)) from None
 
 
 # --------------------------------------------------------------------------- closure
@@ -646,7 +642,7 @@ class ReducedModel:
         K = np.empty((r, r))
         F = np.empty((r, nact))
         CK = np.empty((ns, r))
-        st = rk.evaluate(q, flags, *self._nb_args, M, Cb, K, F, CK)
+        st = rm.evaluate(q, flags, *self._nb_args, M, Cb, K, F, CK)
         if st != rk.OK:
             raise ReductionError(f"loop closure did not converge at q={q}")
         return M, Cb, K, F, CK
@@ -665,7 +661,7 @@ class ReducedModel:
             cache.move_to_end(key)
         M, Cb, K, F = hit
         C = np.empty((self.r, self.r))
-        rk.combine(Cb, qd, C)
+        rm.combine(Cb, qd, C)
         return M.copy(), C, K.copy(), F.copy()
 
     # ------------------------------------------------------------------ fast core
@@ -826,7 +822,7 @@ class ReducedModel:
         """p_ddot = M~^{-1} (F~ tau - C~ p_dot - K~ p)."""
         if self.backend == "numba" and self.method != "constant":
             out = np.empty(self.r)
-            st = rk.accel(np.asarray(p, float), np.asarray(pd, float), np.asarray(tau, float),
+            st = rm.accel(np.asarray(p, float), np.asarray(pd, float), np.asarray(tau, float),
                           *self._nb_args, out)
             if st != rk.OK:
                 raise ReductionError(f"loop closure did not converge at q={p[: self.n_q]}")
@@ -844,7 +840,7 @@ class ReducedModel:
                 z = np.asarray(z, float)
             if type(tau) is not np.ndarray or tau.dtype != np.float64:
                 tau = np.asarray(tau, float)
-            if rk.accel(z[:r], z[r:], tau, *self._nb_args, out[r:]) != rk.OK:
+            if rm.accel(z[:r], z[r:], tau, *self._nb_args, out[r:]) != rk.OK:
                 raise ReductionError(f"loop closure did not converge at q={z[: self.n_q]}")
             return out
         return np.concatenate([z[r:], self.accel(z[:r], z[r:], tau)])
@@ -1037,7 +1033,7 @@ def integrate_reduced(model: ReducedModel, torque, t_end: float, q0: np.ndarray,
         taus = np.array([np.asarray(torque((k + 0.5) * h), float) for k in range(n_steps)])
         taus = taus.reshape(n_steps, -1)
         out = np.zeros((n_s, 2 * model.r))
-        got = rk.rk4_run(y, taus, float(h), ratio, *model._nb_args, out)
+        got = rm.rk4_run(y, taus, float(h), ratio, *model._nb_args, out)
         if got != n_s or not np.all(np.isfinite(out)):
             raise FloatingPointError("reduced model integration failed (diverged or closure)")
         return np.arange(n_s) * sample_dt, out[:, : model.r], out[:, model.r:]

@@ -28,7 +28,7 @@ from flexobs_core.model.full_model import FullModel
 from flexobs_core.simulation.plant import Plant, ProfiledPlant
 from flexobs_core.simulation.sensor_profile import KIND, load_sensor_profile
 from flexobs_core.simulation.trajectory import ReferenceMotion
-from flexobs_core.studies.study import StudyResult, metrics
+from flexobs_core.studies.results import StudyResult, metrics
 
 #: stamp of run time 0 [ns] (1.7e9 s: a plausible ROS time)
 T0_NS = 1_700_000_000 * 10**9
@@ -88,7 +88,7 @@ def _fft_peaks_uniform(res: StudyResult) -> dict:
     """study.metrics' FFT peaks of the tip elastic displacement, on the estimates resampled
     (linearly) to a uniform grid at their median interval (estimates of a multirate profile
     come at irregular stamps; fft_peak assumes a uniform grid)."""
-    from flexobs_core.studies.study import fft_peak
+    from flexobs_core.studies.results import fft_peak
     dt = float(np.median(np.diff(res.t)))
     tu = np.arange(res.t[0], res.t[-1], dt)
     out = {}

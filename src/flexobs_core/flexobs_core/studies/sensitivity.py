@@ -49,8 +49,9 @@ def run_one(factor: float, run: int, seed0: int = 0, mechanism=None, duration: f
     """One seeded run of the study at one payload factor (worker function).  ``mechanism``:
     None (the six-bar), a file path, or a ``campaigns.mechanism_ref`` (the file as data, for
     workers on other machines)."""
+    from flexobs_core.estimation.observer import make_observer
     from flexobs_core.studies.campaigns import resolve_mechanism
-    from flexobs_core.studies.study import make_observer, run_study
+    from flexobs_core.studies.study import run_study
     mkey, mechanism = resolve_mechanism(mechanism)
     key = (mkey, filter_kind)
     if key not in _OBS:

@@ -11,37 +11,14 @@ the observer's step timing.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from flexobs_core.estimation.observer import Observer, ObserverConfig
+from flexobs_core.estimation.observer import Observer, make_observer
 from flexobs_core.model.full_model import FullModel
 from flexobs_core.simulation.plant import Plant
 from flexobs_core.simulation.trajectory import ReferenceMotion
-
-
-@dataclass
-class StudyResult:
-    t: np.ndarray
-    truth: dict            # q, q_dot, tip_elastic, tip_elastic_velocity, tip, curvatures
-    est: dict              # same keys, estimated
-    meas: dict             # angles, curvatures, torques (measured)
-    nis: np.ndarray
-    step_ms: np.ndarray
-    metrics: dict = field(default_factory=dict)
-
-
-def make_observer(kind: str = "reduced", mechanism=None, config: ObserverConfig | None = None,
-                  reduced_kwargs: dict | None = None) -> Observer:
-    """The observer on the *nominal* model: 'reduced' (modified CB, eq. 9) or 'full' (60 states)."""
-    nominal = FullModel(mechanism)
-    if kind == "full":
-        return Observer(nominal, config)
-    if kind != "reduced":
-        raise ValueError(f"filter must be 'reduced' or 'full', got {kind!r}")
-    from flexobs_core.reduction.reduced_model import ReducedModel
-    return Observer(ReducedModel(nominal, **(reduced_kwargs or {})), config)
+from flexobs_core.studies.results import StudyResult, metrics
 
 
 def run_study(observer: Observer, payload_factor: float = 1.0, seed: int = 0, duration: float | None = None,
@@ -95,51 +72,6 @@ def run_study(observer: Observer, payload_factor: float = 1.0, seed: int = 0, du
     res.metrics["payload_factor"] = payload_factor
     res.metrics["seed"] = seed
     return res
-
-
-def _rms(a, axis=0):
-    return np.sqrt(np.mean(np.asarray(a) ** 2, axis=axis))
-
-
-def fft_peak(t, sig, fmin=1.0, fmax=180.0):
-    """Frequency [Hz] of the largest FFT peak of sig in [fmin, fmax] (mean removed)."""
-    dt = t[1] - t[0]
-    x = sig - np.mean(sig)
-    F = np.abs(np.fft.rfft(x * np.hanning(len(x))))
-    f = np.fft.rfftfreq(len(x), dt)
-    m = (f >= fmin) & (f <= fmax)
-    return float(f[m][np.argmax(F[m])])
-
-
-def metrics(res: StudyResult, observer: Observer) -> dict:
-    tr, es = res.truth, res.est
-    err = {k: es[k] - tr[k] for k in tr}
-    qn = observer.full.mech.q_names
-    rms = {}
-    for i, n in enumerate(qn):
-        rms[f"{n}"] = float(_rms(err["q"][:, i]))
-        rms[f"{n}_dot"] = float(_rms(err["q_dot"][:, i]))
-    for i, a in enumerate("xy"):
-        rms[f"tip_{a}"] = float(_rms(err["tip_elastic"][:, i]))
-        rms[f"tip_{a}_dot"] = float(_rms(err["tip_elastic_velocity"][:, i]))
-    rms["tip_position"] = float(_rms(np.linalg.norm(err["tip"], axis=1)))
-    sig = {f"tip_{a}": float(_rms(tr["tip_elastic"][:, i])) for i, a in enumerate("xy")}
-    sig.update({f"tip_{a}_dot": float(_rms(tr["tip_elastic_velocity"][:, i])) for i, a in enumerate("xy")})
-    peaks = {f"tip_{a}": {"truth_hz": fft_peak(res.t, tr["tip_elastic"][:, i]),
-                          "estimate_hz": fft_peak(res.t, es["tip_elastic"][:, i])} for i, a in enumerate("xy")}
-    nis = res.nis[np.isfinite(res.nis)]
-    sm = res.step_ms
-    return {
-        "filter": observer.filter_type, "predictor": observer.predictor,
-        "predictor_detail": observer.predictor_detail, "state_dim": observer.nz,
-        "rms_error": rms, "rms_true_tip_elastic": sig,
-        "sigma": {k: observer.sigma[k] for k in observer.torque_names + observer.y_names},
-        "nis_mean": float(np.mean(nis)) if nis.size else float("nan"), "measurement_dim": observer.ny,
-        "fft_peaks": peaks,
-        "ekf_step_ms": {"median": float(np.median(sm)), "p99": float(np.percentile(sm, 99))},
-        "diverged": bool(observer.ekf.diverged or not np.all(np.isfinite(res.est["q"]))),
-        "rejected": {"nan": observer.ekf.n_rejected_nan, "gated": observer.ekf.n_rejected_gated},
-    }
 
 
 def observability_rank(observer: Observer, configurations, tol: float = 1e-9) -> list[int]:
@@ -211,7 +143,7 @@ def cmd_study(args) -> int:
     m["observability_rank_min"] = int(min(ranks))
     m["observability_configurations"] = len(ranks)
     m["state_dim"] = obs.nz
-    from flexobs_core.studies.synth import (  # issue #21: link rate vs first clamped mode
+    from flexobs_core.model.validity import (  # issue #21: link rate vs first clamped mode
         format_rate_check,
         rate_check,
     )

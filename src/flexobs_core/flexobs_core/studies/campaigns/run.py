@@ -53,9 +53,9 @@ def run_point(params: dict, mech_ref, seed: int) -> dict:
     """One run of a campaign (worker function): the study at ``params`` (all parameters,
     defaults filled: ``CampaignSpec.resolved``) with noise seed ``seed``.  A pure function
     of its arguments: the observer is built once per process and deep-copied for each run."""
-    from flexobs_core.estimation.observer import ObserverConfig
+    from flexobs_core.estimation.observer import ObserverConfig, make_observer
     from flexobs_core.studies.sensitivity import _errors, eq21_run
-    from flexobs_core.studies.study import make_observer, run_study
+    from flexobs_core.studies.study import run_study
     mkey, mech = resolve_mechanism(mech_ref)
     cfg = {k: params[k] for k in ("q_model", "q_model_rigid", "sigma_scale_R") if params[k] is not None}
     if params["torque_input"] == "applied":

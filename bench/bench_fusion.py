@@ -22,7 +22,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore, make_core_observer  # noqa: E402
+from flexobs_core.estimation.config import EstimatorConfig, make_core_observer  # noqa: E402
+from flexobs_core.estimation.estimator import EstimatorCore  # noqa: E402
 from flexobs_core.simulation.sensor_profile import shipped_profiles  # noqa: E402
 from flexobs_core.studies.profile_study import run_profile_study, simulate_profile  # noqa: E402
 

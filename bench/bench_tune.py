@@ -36,6 +36,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from flexobs_core.studies import tuning as T  # noqa: E402
+from flexobs_core.studies import tuning_report as TR  # noqa: E402
 
 CASES = {"nominal": (1.0, 1.0), "noise_x0.5": (0.5, 1.0), "noise_x2": (2.0, 1.0),
          "payload_1.1": (1.0, 1.1)}
@@ -118,7 +119,7 @@ def run_case(name, budget, passes, seed):
     if name == "nominal":
         acc["shipped_within_factor_3"] = {k: bool(1 / 3 <= r <= 3)
                                           for k, r in acc["value_ratio_to_expected"].items()}
-    rep = T.report(search, BURN_IN)
+    rep = TR.report(search, BURN_IN)
     for k in ("history",):
         rep.pop(k)
     for k in ("start", "best"):

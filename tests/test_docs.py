@@ -1,7 +1,7 @@
 """The documentation cannot drift: generated parameter page, shipped YAML, links, README size.
 
 - docs/parameters.md is exactly what tools/gen_param_docs.py generates from the nodes' Spec
-  tables and flexobs_core.estimation.estimator.EstimatorConfig (a new parameter fails here until the
+  tables and flexobs_core.estimation.config.EstimatorConfig (a new parameter fails here until the
   page is regenerated; the message says the command).
 - every Spec parameter is a key of its node's shipped YAML, with a comment above it, and every
   key is a Spec parameter.

@@ -11,7 +11,7 @@
     motion_duration: 1.0
     # radius of the semicircle of the tip [m] [range 0.001 .. 1]
     motion_radius: 0.15
-    # --- target 'planned' (the default; flexobs_core.control.tracking.PlannedMotion) ---
+    # --- target 'planned' (the default; flexobs_core.control.targets.PlannedMotion) ---
     # bandwidth of the PD on the deviation of the estimate from the planned estimate, gains from
     # the model: K = W M_qq W, D = 2 zeta W M_qq (W = 2 pi bandwidth diag(pd_scale)) [Hz]; 0 = off
     pd_bandwidth_hz: 1.0

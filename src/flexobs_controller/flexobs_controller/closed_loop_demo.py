@@ -290,7 +290,7 @@ def run_offline(a) -> dict:
     import yaml
 
     from flexobs_core.control.tracking import ControllerGains, TrackingController, closed_loop_run
-    from flexobs_core.estimation.estimator import EstimatorConfig, make_core_observer
+    from flexobs_core.estimation.config import EstimatorConfig, make_core_observer
     from flexobs_core.model.full_model import FullModel
     from flexobs_core.simulation.trajectory import ReferenceMotion
 

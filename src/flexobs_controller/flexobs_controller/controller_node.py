@@ -132,7 +132,7 @@ def _specs():
         Spec("feedforward", bool(g.feedforward), "add the feedforward torques: target 'planned' the "
              "learned ones of the plan, else the rigid computed torques of the semicircle"),
         Spec("target", g.target, "'planned' (learned feedforward on the model + PD on the deviation "
-             "from the planned estimate, flexobs_core.control.tracking.PlannedMotion), 'rigid' (inverse kinematics "
+             "from the planned estimate, flexobs_core.control.targets.PlannedMotion), 'rigid' (inverse kinematics "
              "of the path) or 'nominal' (the model's flexible response to the rigid feedforward)",
              choices=("planned", "rigid", "nominal")),
         Spec("nominal_h", float(g.nominal_h), "integration step of the nominal response [s]",
@@ -266,11 +266,7 @@ class ControllerNode(Node):
         """The estimator's observer, from its parameter file (same reduced model, same tuning)."""
         from dataclasses import fields
 
-        from flexobs_core.estimation.estimator import (
-            ConfigError,
-            EstimatorConfig,
-            make_core_observer,
-        )
+        from flexobs_core.estimation.config import ConfigError, EstimatorConfig, make_core_observer
         values: dict = {}
         if path:
             import yaml

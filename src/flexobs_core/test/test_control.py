@@ -10,13 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flexobs_core.control.tracking import (
-    ControllerGains,
-    NominalTarget,
-    TrackingController,
-    _LowPass,
-    tracking_metrics,
-)
+from flexobs_core.control.targets import NominalTarget, _LowPass
+from flexobs_core.control.tracking import ControllerGains, TrackingController, tracking_metrics
 from flexobs_core.model.full_model import FullModel
 from flexobs_core.simulation.trajectory import ReferenceMotion, rigid_tip
 
@@ -148,7 +143,7 @@ def test_nominal_target_follows_the_flexible_response_and_corrects_its_tip(model
 def test_modal_damper_acts_on_its_mode_only():
     from scipy.linalg import eigh
 
-    from flexobs_core.control.tracking import ModalDamper
+    from flexobs_core.control.targets import ModalDamper
     from flexobs_core.estimation.observer import make_observer
     red = make_observer("reduced").model
     q = np.array(red.full.mech.q_star)
@@ -185,7 +180,7 @@ def acceptance_runs():
     """Issue 9 acceptance, offline: the 1 s semicircle, seeds 0-2, one sample of ROS latency,
     the closed loop's estimator fed the applied torques (the commands)."""
     from flexobs_core.control.tracking import closed_loop_run
-    from flexobs_core.estimation.estimator import EstimatorConfig, make_core_observer
+    from flexobs_core.estimation.config import EstimatorConfig, make_core_observer
     model = FullModel()
     ref = ReferenceMotion(model, duration=1.0)
     cfg = EstimatorConfig(torque_input="applied")
@@ -247,7 +242,7 @@ def test_pd_motion_scale_ramps_to_one_after_the_motion(model, ref):
 
 
 def test_modal_weights_zero_keeps_a_motor_out():
-    from flexobs_core.control.tracking import ModalDamper
+    from flexobs_core.control.targets import ModalDamper
     from flexobs_core.estimation.observer import make_observer
     red = make_observer("reduced").model
     q = ReferenceMotion(FullModel(), duration=1.0).q(0.3)

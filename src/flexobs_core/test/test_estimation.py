@@ -11,7 +11,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore
+from flexobs_core.estimation.config import EstimatorConfig
+from flexobs_core.estimation.estimator import EstimatorCore
 from flexobs_core.estimation.kalman import FilterDivergedError
 
 DT = 2_000_000  # ns

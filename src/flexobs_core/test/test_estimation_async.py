@@ -25,7 +25,8 @@ import pytest
 
 pytest.importorskip("flexobs_core.reduction.reduced_model")
 
-from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore, make_core_observer  # noqa: E402
+from flexobs_core.estimation.config import EstimatorConfig, make_core_observer  # noqa: E402
+from flexobs_core.estimation.estimator import EstimatorCore
 
 GRID = 100_000                  # ns: the plant's 0.1 ms step
 T0 = 1_700_000_000_000_000_000

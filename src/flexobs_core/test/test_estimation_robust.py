@@ -15,12 +15,8 @@ import pytest
 
 pytest.importorskip("flexobs_core.reduction.reduced_model")
 
-from flexobs_core.estimation.estimator import (
-    COUNTERS,
-    EstimatorConfig,
-    EstimatorCore,
-    make_core_observer,
-)
+from flexobs_core.estimation.config import COUNTERS, EstimatorConfig, make_core_observer
+from flexobs_core.estimation.estimator import EstimatorCore
 
 DT = 2_000_000
 T0 = 1_700_000_000_000_000_000

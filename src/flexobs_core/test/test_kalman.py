@@ -6,17 +6,19 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
+from flexobs_core.estimation.discretisation import (
+    numerical_jacobian,
+    rk4_step_transition,
+    rk4_transition_matrix,
+)
 from flexobs_core.estimation.kalman import (
     REJECTED_GATED,
     REJECTED_NONFINITE,
     ExtendedKalmanFilter,
     FilterDivergedError,
-    LinearKalmanFilter,
     chi2_gate,
-    numerical_jacobian,
-    rk4_step_transition,
-    rk4_transition_matrix,
 )
+from flexobs_core.estimation.linear_kalman import LinearKalmanFilter
 
 # ---------------------------------------------------------------------------
 # models
@@ -386,7 +388,7 @@ def test_covariance_promise_repairs_an_indefinite_P_and_counts_it():
     """A committed P that fails Cholesky is repaired (correlation floor) and counted;
     the small variances survive the repair (a floor on P's own eigenvalues would lift
     them to ~1e-10 * 1e6)."""
-    from flexobs_core.estimation.kalman import CORR_EIG_FLOOR, is_cholesky_pd, repair_covariance
+    from flexobs_core.estimation.covariance import CORR_EIG_FLOOR, is_cholesky_pd, repair_covariance
 
     ekf = ExtendedKalmanFilter(3, 1)
     d = np.array([1e-12, 1.0, 1e6])

@@ -237,7 +237,7 @@ def test_unfollowable_motion_is_one_line(capsys, tmp_path):
 
 
 def test_motion_file_replaces_the_file_motion(tmp_path):
-    from flexobs_core.model.mechanism import load_motion
+    from flexobs_core.model.motion import load_motion
     mech = load_mechanism(DATA_DIR / "four_bar.yaml")
     mf = tmp_path / "m.yaml"
     mf.write_text("{type: periodic, duration: 2.0, amplitude: [0.3], frequency_hz: [1.0]}\n")

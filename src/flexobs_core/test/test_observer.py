@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from flexobs_core.estimation.kalman import numerical_jacobian
+from flexobs_core.estimation.discretisation import numerical_jacobian
 from flexobs_core.estimation.observer import Observer, ObserverConfig
 from flexobs_core.model.full_model import FullModel
 from flexobs_core.reduction.reduced_model import ReducedModel

@@ -201,7 +201,8 @@ def test_tip_covariance_is_J_P_Jt_with_a_finite_difference_J(pair):
 
 
 def test_estimator_backend_parameter():
-    from flexobs_core.estimation.estimator import ConfigError, EstimatorCore
+    from flexobs_core.estimation.config import ConfigError
+    from flexobs_core.estimation.estimator import EstimatorCore
     assert EstimatorCore({"backend": "python"}).obs.backend == "python"
     with pytest.raises(ConfigError, match="'backend'"):
         EstimatorCore({"backend": "cuda"})

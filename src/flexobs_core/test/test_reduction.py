@@ -12,13 +12,8 @@ from flexobs_core.model.full_model import FullModel
 from flexobs_core.model.indices import PartitionError, make_partition
 from flexobs_core.model.mechanism import DEFAULT_MECHANISM, mechanism_from_dict
 from flexobs_core.reduction import imr
-from flexobs_core.reduction.reduced_model import (
-    ReducedModel,
-    ReductionError,
-    accuracy_report,
-    integrate_reduced,
-    path_configurations,
-)
+from flexobs_core.reduction.reduced_model import ReducedModel, ReductionError, integrate_reduced
+from flexobs_core.reduction.report import accuracy_report, path_configurations
 from flexobs_core.simulation.trajectory import ReferenceMotion
 
 BACKENDS = ["numpy"] + (["numba"] if rk.HAVE_NUMBA else [])

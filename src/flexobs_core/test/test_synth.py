@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flexobs_core.estimation.estimator import EstimatorConfig, make_core_observer
+from flexobs_core.estimation.config import EstimatorConfig, make_core_observer
 from flexobs_core.model.mechanism import DATA_DIR, load_mechanism
 from flexobs_core.studies import cli, synth
 

@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore
+from flexobs_core.estimation.config import EstimatorConfig
+from flexobs_core.estimation.estimator import EstimatorCore
 from flexobs_core.studies import tuning as T
+from flexobs_core.studies import tuning_report as TR
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +105,7 @@ def test_tune_recovers_the_noise_scale(rec_x2, tuner_x2):
     assert s.history[0] is s.start or s.history[0].values == s.start.values
     # untouched parameters stay at their start
     assert v["q_model"] == s.start.values["q_model"]
-    rep = T.report(s, 0.1)
+    rep = TR.report(s, 0.1)
     assert rep["evaluations"] == len(s.history) and rep["best"]["criterion"] == s.best.criterion
     assert len(rep["best"]["autocorrelation"]) == 51 and rep["best"]["autocorrelation"][0] == pytest.approx(1.0)
 
@@ -114,7 +116,7 @@ def test_tuning_reduces_truth_error_and_writes_pngs(rec_x2, tuner_x2, tmp_path):
     e1 = T.truth_errors(s.best, rec_x2, skip=0.1)
     # R too small by 4x makes the filter chase the noise: the tuned one is closer to the truth
     assert e1["joint_rms"] < e0["joint_rms"]
-    files = T.plot_report(s, tmp_path)
+    files = TR.plot_report(s, tmp_path)
     assert [f.name for f in files] == ["tune_criterion.png", "tune_nis.png", "tune_autocorrelation.png"]
     for f in files:
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 10_000
@@ -124,16 +126,16 @@ def test_autocorrelation():
     rng = np.random.default_rng(0)
     n = 4000
     w = rng.standard_normal((n, 3))
-    rho = T.autocorrelation(w, 10)
+    rho = TR.autocorrelation(w, 10)
     assert rho[0] == pytest.approx(1.0)
     assert np.all(np.abs(rho[1:]) < 4 / math.sqrt(n))       # white: |rho| ~ 1/sqrt(n)
     a = np.zeros((n, 3))                                     # AR(1), phi = 0.6
     for k in range(1, n):
         a[k] = 0.6 * a[k - 1] + w[k]
-    rho = T.autocorrelation(a, 3)
+    rho = TR.autocorrelation(a, 3)
     np.testing.assert_allclose(rho[1:], [0.6, 0.36, 0.216], atol=0.05)
     w[5] = np.nan                                            # rows with NaN are dropped
-    assert np.isfinite(T.autocorrelation(w, 3)).all()
+    assert np.isfinite(TR.autocorrelation(w, 3)).all()
 
 
 def test_bad_input_is_named(tuner_x2):

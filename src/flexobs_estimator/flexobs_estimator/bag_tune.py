@@ -79,7 +79,7 @@ def bag_parts(bag: str | Path, params: dict) -> tuple[list, dict]:
 
 def split_params(params: dict) -> tuple[dict, dict]:
     """(EstimatorConfig fields, the node's other parameters) of a parameter mapping."""
-    from flexobs_core.estimation.estimator import EstimatorConfig
+    from flexobs_core.estimation.config import EstimatorConfig
     names = {f.name for f in fields(EstimatorConfig)}
     return ({k: v for k, v in params.items() if k in names},
             {k: v for k, v in params.items() if k not in names})
@@ -91,8 +91,9 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     ``out``; returns the report (also ``out/tune.json``)."""
     import yaml
 
-    from flexobs_core.estimation.estimator import ConfigError, EstimatorConfig, EstimatorCore
-    from flexobs_core.studies import tuning
+    from flexobs_core.estimation.config import ConfigError, EstimatorConfig
+    from flexobs_core.estimation.estimator import EstimatorCore
+    from flexobs_core.studies import tuning, tuning_report
 
     t_wall = time.perf_counter()
     core_params, _node = split_params(params)
@@ -133,7 +134,7 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     back_core, _ = split_params(load_params(str(est_file)))
     core = EstimatorCore(EstimatorConfig.from_dict(back_core))
     check = tuner.evaluate(best, core=core)
-    rep = tuning.report(search, burn_in)
+    rep = tuning_report.report(search, burn_in)
     rel = abs(check.criterion - search.best.criterion) / max(1.0, abs(search.best.criterion))
     rep.update({
         "bag": str(bag), "parts": counts, "files": {"params": str(est_file),
@@ -143,7 +144,7 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
         "verified": {"criterion": check.criterion, "relative_difference": rel, "ok": bool(rel < 1e-6),
                      "nis_mean": check.nis_mean},
     })
-    rep["files"]["png"] = [str(p) for p in tuning.plot_report(search, out)]
+    rep["files"]["png"] = [str(p) for p in tuning_report.plot_report(search, out)]
     rep["wall_s"] = time.perf_counter() - t_wall
     (out / "tune.json").write_text(json.dumps(rep, indent=2, default=_jsonable))
     return rep

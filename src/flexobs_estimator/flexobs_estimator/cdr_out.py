@@ -33,7 +33,7 @@ import struct
 
 import numpy as np
 
-from flexobs_core.estimation.estimator import COUNTERS
+from flexobs_core.estimation.config import COUNTERS
 
 # the generic template machinery lives in flexobs_ros (shared with the plant's encoder)
 from flexobs_ros.cdr_layout import Layout, Template, TemplateEncoder

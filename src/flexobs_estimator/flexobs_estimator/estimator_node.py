@@ -11,7 +11,7 @@ converts messages).  Per filtered sample it publishes, stamped with the measurem
 and at ``diagnostics_period``: /diagnostics (diagnostic_msgs/DiagnosticArray).
 Service ~/reset (std_srvs/Trigger): the filter re-initialises on the next complete sample
 (not created with ``read_only: true``: a monitoring instance nobody may reset).
-Counters: flexobs_core.estimation.estimator.COUNTERS, the same names and values in EstimatorStatus and
+Counters: flexobs_core.estimation.config.COUNTERS, the same names and values in EstimatorStatus and
 /diagnostics.
 Inputs (best effort, keep last ``sensor_qos_depth``): /flexobs/joint_angles (JointState,
 position), /flexobs/curvatures (CurvatureArray), /flexobs/measured_torques (JointState, effort;
@@ -40,7 +40,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from flexobs_core.estimation.estimator import COUNTERS, ConfigError, EstimatorConfig, EstimatorCore
+from flexobs_core.estimation.config import COUNTERS, ConfigError, EstimatorConfig
+from flexobs_core.estimation.estimator import EstimatorCore
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError, Spec, declare_all
 from flexobs_ros.realtime import go_realtime

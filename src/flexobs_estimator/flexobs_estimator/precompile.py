@@ -58,7 +58,8 @@ def warm_plant() -> None:
 
 
 def warm_estimator() -> None:
-    from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore
+    from flexobs_core.estimation.config import EstimatorConfig
+    from flexobs_core.estimation.estimator import EstimatorCore
 
     from .estimator_node import CORE_PARAMS
     cfg = {s.name: s.default for s in CORE_PARAMS}

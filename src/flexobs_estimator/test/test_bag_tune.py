@@ -55,7 +55,7 @@ def test_tune_writes_a_working_configuration(tuned):
     assert params["sigma_scale_R"] == 1.0
     for k in ("gate", "frame_id", "q_model", "q_model_rigid", "max_gap", "sensor_qos_depth"):
         assert params[k] == shipped[k], k            # untouched: as the start (shipped) file
-    from flexobs_core.estimation.estimator import EstimatorConfig
+    from flexobs_core.estimation.config import EstimatorConfig
     core, node = bag_tune.split_params(params)
     EstimatorConfig.from_dict(core).validate()
     mech = yaml.safe_load((out / "mechanism.yaml").read_text())

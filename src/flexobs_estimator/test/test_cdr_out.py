@@ -13,7 +13,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
-from flexobs_core.estimation.estimator import COUNTERS
+from flexobs_core.estimation.config import COUNTERS
 from flexobs_estimator.bag_common import rclpy_to_rosbags, typestore
 from flexobs_estimator.cdr_out import STATUS_COUNTERS, OutputEncoder
 from flexobs_msgs.msg import EstimatorStatus, FlexState
@@ -174,7 +174,7 @@ def test_no_covariance_wall_clock_off_and_shape_changes():
 
 
 def test_status_carries_every_core_counter_by_name_in_message_order():
-    """EstimatorStatus has one uint64 field per counter of flexobs_core.estimation.estimator.COUNTERS
+    """EstimatorStatus has one uint64 field per counter of flexobs_core.estimation.config.COUNTERS
     (the one counter list), in the order the encoder writes them."""
     fields = [n for n, t in EstimatorStatus.get_fields_and_field_types().items() if t == "uint64"]
     assert fields == list(STATUS_COUNTERS) and sorted(fields) == sorted(COUNTERS)

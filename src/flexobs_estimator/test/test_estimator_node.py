@@ -21,7 +21,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from flexobs_core.estimation.estimator import COUNTERS
+from flexobs_core.estimation.config import COUNTERS
 from flexobs_estimator.estimator_node import PARAMS, EstimatorNode
 from flexobs_msgs.msg import CurvatureArray, EstimatorStatus, FlexState
 from flexobs_ros.params import ParameterError

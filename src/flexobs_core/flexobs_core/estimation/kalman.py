@@ -43,6 +43,9 @@ and of ``n_substeps``.  Two alternatives are selectable:
   as is, whatever ``dt`` (the FilterPy / paper eq. 12 convention, where ``Q``
   belongs to the discrete-time model of eq. 10).
 
+Argument checks and the covariance repair are in :mod:`.covariance`, the RK4 discretisation
+and the numerical Jacobian in :mod:`.discretisation`.
+
 Robustness
 ----------
 Bad input never poisons ``x`` or ``P``: every new value is computed into a
@@ -54,26 +57,8 @@ and sets ``diverged`` (further calls raise until :meth:`reset`).
 
 The covariance promise
 ----------------------
-Every ``P`` the filter commits (after a prediction or a correction, on the
-numpy path and on a compiled kernel's) is
-
-* exactly symmetric (``P == P.T`` bit for bit), with a positive diagonal, and
-* positive definite in floating point: its Cholesky factorisation (LAPACK
-  ``dpotrf``) succeeds.
-
-Cholesky's backward error is componentwise relative to ``sqrt(P_ii P_jj)``
-(Demmel 1989), so this is a property of the *correlation* matrix
-``C = D^-1 P D^-1`` (``D = diag(sqrt(P_ii))``), and it holds however far apart
-the variances are (the six-bar's span ~10 orders of magnitude).  The smallest
-eigenvalue of ``P`` itself is *not* a usable test: ``eigvalsh`` computes it
-with an absolute error of order ``n eps max|P|``, so a covariance with
-variances 1e-15 and 1e6 can show a "negative" eigenvalue of -3e-10 on one
-CPU and +1e-14 on another.  A ``P`` that fails the check (round-off in the
-Joseph form can do it once ``C`` itself is nearly singular) is repaired before
-it is committed: ``C``'s eigenvalues are floored at :data:`CORR_EIG_FLOOR`
-and ``P`` is rebuilt on its own variances (:func:`repair_covariance`); each
-repair is counted in ``n_cov_repaired``.  A negative variance can therefore
-never leave the filter (cf. robot_localization issue #388).
+Every ``P`` the filter commits is exactly symmetric, with a positive diagonal, and positive
+definite in floating point (Cholesky succeeds); see :mod:`.covariance`.
 """
 
 from __future__ import annotations
@@ -86,6 +71,23 @@ from typing import Any
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs
 
+from flexobs_core.estimation.covariance import (
+    _as_matrix,
+    _as_vector,
+    _finite,
+    _fmt_shape,
+    _validate_cov,
+    is_cholesky_pd,
+    repair_covariance,
+)
+from flexobs_core.estimation.discretisation import (
+    _check_nonneg_dt,
+    _check_substeps,
+    numerical_jacobian,
+    rk4_integrate,
+    rk4_step_transition,
+)
+
 __all__ = [
     "ACCEPTED",
     "REJECTED_GATED",
@@ -93,15 +95,8 @@ __all__ = [
     "REJECTED_SINGULAR",
     "ExtendedKalmanFilter",
     "FilterDivergedError",
-    "LinearKalmanFilter",
     "UpdateResult",
     "chi2_gate",
-    "is_cholesky_pd",
-    "numerical_jacobian",
-    "repair_covariance",
-    "rk4_integrate",
-    "rk4_step_transition",
-    "rk4_transition_matrix",
 ]
 
 ACCEPTED = "accepted"
@@ -110,15 +105,6 @@ REJECTED_GATED = "gated"
 REJECTED_SINGULAR = "singular_innovation_covariance"
 
 _Q_MODES = ("continuous", "substep", "discrete")
-
-#: relative tolerance for "symmetric" in covariance validation
-SYM_RTOL = 1e-9
-#: relative tolerance for "positive semi-definite":
-#: smallest eigenvalue >= -PSD_RTOL * largest |eigenvalue|
-PSD_RTOL = 1e-12
-#: eigenvalue floor of the correlation matrix D^-1 P D^-1 in :func:`repair_covariance`
-#: (a correlation of at most 1 - 5e-11 between any two state combinations)
-CORR_EIG_FLOOR = 1e-10
 
 
 class FilterDivergedError(RuntimeError):
@@ -166,245 +152,6 @@ def chi2_gate(dim: int, prob: float = 0.999) -> float:
     from scipy.stats import chi2  # local import: scipy.stats is slow to import
 
     return float(chi2.ppf(prob, int(dim)))
-
-
-def _finite(a: np.ndarray) -> bool:
-    return bool(np.isfinite(a).all())
-
-
-def _fmt_shape(shape: tuple) -> str:
-    inner = ", ".join(str(s) for s in shape)
-    return "(" + inner + ("," if len(shape) == 1 else "") + ")"
-
-
-def _as_vector(v: Any, n: int, name: str) -> np.ndarray:
-    """Float vector of shape (n,); also accepts a column (n, 1)."""
-    a = np.asarray(v, dtype=float)
-    if a.shape != (n,):
-        if a.shape == (n, 1):
-            a = a.reshape(n)
-        else:
-            raise ValueError(
-                f"{name} must have shape ({n},), got {_fmt_shape(a.shape)}"
-            )
-    return a
-
-
-def _as_matrix(m: Any, shape: tuple[int, int], name: str) -> np.ndarray:
-    a = np.asarray(m, dtype=float)
-    if a.shape != shape:
-        raise ValueError(
-            f"{name} must have shape {_fmt_shape(shape)}, got {_fmt_shape(a.shape)}"
-        )
-    return a
-
-
-def _validate_cov(m: Any, n: int, name: str, *, psd_ok: bool) -> np.ndarray:
-    """Validate a covariance: shape (n, n), finite, symmetric, PD (or PSD).
-
-    Returns a symmetrised float copy.
-    """
-    a = np.array(_as_matrix(m, (n, n), name), dtype=float, copy=True)
-    if not _finite(a):
-        raise ValueError(f"{name} must be finite (contains NaN or inf)")
-    scale = float(np.max(np.abs(a))) if a.size else 0.0
-    asym = float(np.max(np.abs(a - a.T))) if a.size else 0.0
-    if asym > SYM_RTOL * max(scale, np.finfo(float).tiny):
-        raise ValueError(
-            f"{name} must be symmetric: max |{name} - {name}^T| = {asym:.3g} "
-            f"(max |{name}| = {scale:.3g})"
-        )
-    a = 0.5 * (a + a.T)
-    if psd_ok:
-        if scale == 0.0:
-            return a
-        w = np.linalg.eigvalsh(a)
-        if w[0] < -PSD_RTOL * max(abs(w[-1]), abs(w[0])):
-            raise ValueError(
-                f"{name} must be positive semi-definite: smallest eigenvalue "
-                f"{w[0]:.3g} < 0"
-            )
-    else:
-        _, info = dpotrf(a, lower=1, clean=0)
-        if info != 0:
-            w0 = float(np.linalg.eigvalsh(a)[0])
-            raise ValueError(
-                f"{name} must be symmetric positive definite: Cholesky failed "
-                f"(smallest eigenvalue {w0:.3g})"
-            )
-    return a
-
-
-def is_cholesky_pd(P: np.ndarray) -> bool:
-    """The covariance promise's test: ``dpotrf(P)`` succeeds (P PD in floating point)."""
-    _, info = dpotrf(P, lower=1, clean=0, overwrite_a=0)
-    return info == 0
-
-
-def repair_covariance(P: np.ndarray, floor: float = CORR_EIG_FLOOR) -> np.ndarray:
-    """Nearest-in-spirit PD covariance of a symmetric ``P`` that failed Cholesky.
-
-    Works on the correlation matrix ``C = D^-1 P D^-1`` (``D = diag(sqrt(P_ii))``) so
-    that small variances are not swamped by large ones: ``C = V diag(w) V^T`` with
-    ``w <- max(w, floor)``, then ``P' = D C' D``, symmetrised exactly.  A non-positive
-    variance (impossible, but round-off) is replaced by the smallest positive one (or
-    1 if there is none) and decorrelated.  ``P'`` passes :func:`is_cholesky_pd`;
-    every variance of ``P'`` is >= that of ``P`` up to round-off (a floor only adds).
-    """
-    P = 0.5 * (P + P.T)
-    d2 = np.diagonal(P).copy()
-    bad = ~(d2 > 0.0)
-    if bad.all():
-        d2[:] = 1.0
-    elif bad.any():
-        d2[bad] = d2[~bad].min()
-    d = np.sqrt(d2)
-    C = P / np.outer(d, d)
-    C[bad, :] = 0.0
-    C[:, bad] = 0.0
-    np.fill_diagonal(C, 1.0)
-    w, V = np.linalg.eigh(0.5 * (C + C.T))
-    w = np.maximum(w, floor)
-    for k in range(8):  # the floor holds to round-off; grow it until Cholesky agrees
-        Cr = (V * w) @ V.T
-        Pr = Cr * np.outer(d, d)
-        Pr = 0.5 * (Pr + Pr.T)
-        if is_cholesky_pd(Pr):
-            return Pr
-        w = np.maximum(w, floor * 10.0 ** (k + 1))
-    raise FloatingPointError("repair_covariance: no PD covariance found (P too far from PSD)")
-
-
-def numerical_jacobian(
-    f: Callable[[np.ndarray, Any], Any],
-    x: Any,
-    u: Any = None,
-    eps: float | None = None,
-) -> np.ndarray:
-    """Central-difference Jacobian ``J[i, j] = d f_i / d x_j`` of ``f(x, u)``.
-
-    Per-component step ``h_j = eps * max(|x_j|, 1)`` (default
-    ``eps = machine_eps^(1/3) ~ 6e-6``, the optimum for central differences);
-    the step actually used is the representable difference
-    ``(x_j + h_j) - (x_j - h_j)``.  Truncation error O(h^2 f'''), round-off
-    O(machine_eps |f| / h).  Costs ``2 * dim_x`` evaluations of ``f``.
-    Used for eq. 12 when no analytic Jacobian is given.
-    """
-    x = np.asarray(x, dtype=float)
-    if x.ndim != 1:
-        raise ValueError(f"x must be 1-D, got shape {_fmt_shape(x.shape)}")
-    if eps is None:
-        eps = np.finfo(float).eps ** (1.0 / 3.0)
-    if not (eps > 0.0 and math.isfinite(eps)):
-        raise ValueError(f"eps must be a finite positive float, got {eps!r}")
-    n = x.size
-    xp = x.copy()
-    J = None
-    for j in range(n):
-        xj = x[j]
-        hj = eps * max(abs(xj), 1.0)
-        xp[j] = xj + hj
-        fp = np.array(f(xp, u), dtype=float, copy=True)
-        xplus = xp[j]
-        xp[j] = xj - hj
-        fm = np.asarray(f(xp, u), dtype=float)
-        xminus = xp[j]
-        xp[j] = xj
-        if J is None:
-            if fp.ndim != 1 or fm.shape != fp.shape:
-                raise ValueError(
-                    f"f(x, u) must return a 1-D array, got shape {_fmt_shape(fp.shape)}"
-                )
-            J = np.empty((fp.size, n))
-        J[:, j] = (fp - fm) / (xplus - xminus)
-    if J is None:  # dim_x == 0
-        J = np.empty((np.asarray(f(x, u)).size, 0))
-    return J
-
-
-def rk4_step_transition(A: np.ndarray, h: float) -> np.ndarray:
-    """One RK4 step transition of the linear system ``xdot = A x``.
-
-    ``Phi_h = I + hA + (hA)^2/2 + (hA)^3/6 + (hA)^4/24`` (Horner form): this
-    is exactly what one classic RK4 step of size ``h`` does to ``x``.
-    """
-    A = np.asarray(A, dtype=float)
-    n = A.shape[0]
-    hA = h * A
-    T = hA * 0.25
-    _add_identity(T, n)
-    T = (hA * (1.0 / 3.0)) @ T
-    _add_identity(T, n)
-    T = (hA * 0.5) @ T
-    _add_identity(T, n)
-    T = hA @ T
-    _add_identity(T, n)
-    return T
-
-
-def _add_identity(T: np.ndarray, n: int) -> None:
-    T.ravel()[:: n + 1] += 1.0  # T is a fresh C-contiguous array: ravel is a view
-
-
-def rk4_transition_matrix(A: np.ndarray, h: float, n_substeps: int) -> np.ndarray:
-    """Transition over ``n_substeps`` RK4 steps of size ``h``: ``(Phi_h)^n``."""
-    return np.linalg.matrix_power(rk4_step_transition(A, h), int(n_substeps))
-
-
-def rk4_integrate(
-    f: Callable[[np.ndarray, Any], Any],
-    x: Any,
-    u: Any,
-    h: float,
-    n_substeps: int,
-) -> np.ndarray:
-    """Classic RK4, ``n_substeps`` steps of size ``h``, ``u`` held constant (ZOH).
-
-    Returns a new array; raises ``ValueError`` if ``f`` returns a wrong shape.
-    """
-    x = np.array(x, dtype=float, copy=True)
-    shape = x.shape
-    hh = 0.5 * h
-    h6 = h / 6.0
-    for _ in range(n_substeps):
-        k1 = _fcall(f, x, u, shape)
-        k2 = _fcall(f, x + hh * k1, u, shape)
-        k3 = _fcall(f, x + hh * k2, u, shape)
-        k4 = _fcall(f, x + h * k3, u, shape)
-        s = k2 + k3  # new array: never modify what f returned (it may be cached)
-        s *= 2.0
-        s += k1
-        s += k4
-        s *= h6
-        x += s
-    return x
-
-
-def _fcall(f, x, u, shape):
-    k = f(x, u)
-    if type(k) is not np.ndarray or k.dtype != np.float64:
-        k = np.asarray(k, dtype=float)
-    if k.shape != shape:
-        raise ValueError(
-            f"f(x, u) must return shape {_fmt_shape(shape)}, got {_fmt_shape(k.shape)}"
-        )
-    return k
-
-
-def _check_nonneg_dt(dt: Any) -> float:
-    try:
-        dtf = float(dt)
-    except (TypeError, ValueError):
-        raise ValueError(f"dt must be a finite float >= 0, got {dt!r}") from None
-    if not (math.isfinite(dtf) and dtf >= 0.0):
-        raise ValueError(f"dt must be a finite float >= 0, got {dt!r}")
-    return dtf
-
-
-def _check_substeps(n: Any) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n_substeps must be an integer >= 1, got {n!r}")
-    return int(n)
 
 
 # ----------------------------------------------------------------------------
@@ -840,56 +587,3 @@ class ExtendedKalmanFilter:
 # ----------------------------------------------------------------------------
 # Textbook linear Kalman filter (independent implementation, for cross-checks)
 # ----------------------------------------------------------------------------
-
-
-class LinearKalmanFilter:
-    """Textbook discrete linear Kalman filter, written independently of the EKF.
-
-    ``predict``: ``x = F x + B u``, ``P = F P F^T + Q`` (``Q`` discrete).
-    ``update``: ``K = P H^T (H P H^T + R)^-1`` (``numpy.linalg.solve``),
-    ``x = x + K (z - H x)`` and ``P = (I - K H) P`` (``form="standard"``) or
-    the Joseph form (``form="joseph"``).  No validation, no symmetrisation:
-    it is the reference, not a production filter.
-    """
-
-    def __init__(self, dim_x: int, dim_z: int, dim_u: int = 0) -> None:
-        self.dim_x, self.dim_z, self.dim_u = dim_x, dim_z, dim_u
-        self.x = np.zeros(dim_x)
-        self.P = np.eye(dim_x)
-        self.Q = np.eye(dim_x)
-        self.R = np.eye(dim_z)
-        self.F = np.eye(dim_x)
-        self.H = np.zeros((dim_z, dim_x))
-        self.B = np.zeros((dim_x, dim_u))
-        self.y = np.zeros(dim_z)
-        self.S = np.zeros((dim_z, dim_z))
-        self.K = np.zeros((dim_x, dim_z))
-
-    def predict(self, u=None, F=None, Q=None, B=None) -> None:
-        F = self.F if F is None else F
-        Q = self.Q if Q is None else Q
-        B = self.B if B is None else B
-        x = np.dot(F, self.x)
-        if u is not None:
-            x = x + np.dot(B, u)
-        self.x = x
-        self.P = np.dot(np.dot(F, self.P), np.transpose(F)) + Q
-
-    def update(self, z, H=None, R=None, form: str = "standard") -> None:
-        H = self.H if H is None else H
-        R = self.R if R is None else R
-        PHt = np.dot(self.P, np.transpose(H))
-        S = np.dot(H, PHt) + R
-        K = np.transpose(np.linalg.solve(np.transpose(S), np.transpose(PHt)))
-        y = np.asarray(z, dtype=float) - np.dot(H, self.x)
-        self.x = self.x + np.dot(K, y)
-        I_KH = np.eye(self.dim_x) - np.dot(K, H)
-        if form == "standard":
-            self.P = np.dot(I_KH, self.P)
-        elif form == "joseph":
-            self.P = np.dot(np.dot(I_KH, self.P), np.transpose(I_KH)) + np.dot(
-                np.dot(K, R), np.transpose(K)
-            )
-        else:
-            raise ValueError(f"form must be 'standard' or 'joseph', got {form!r}")
-        self.y, self.S, self.K = y, S, K

@@ -20,14 +20,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
+
+from flexobs_core.model.motion import parse_motion
+from flexobs_core.model.schema import (
+    MechanismError,
+    _check_keys,
+    _positive,
+    _read_yaml,
+    _req,
+)
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 DEFAULT_MECHANISM = DATA_DIR / "six_bar.yaml"
-
-
-class MechanismError(ValueError):
-    """A mechanism file is malformed; the message says what and where."""
 
 
 _TOP_KEYS = {"name", "description", "material", "points", "links", "joints", "coordinates",
@@ -47,11 +51,6 @@ _GAIN_KINDS = {"torque", "angle", "curvature"}
 #: (V per SI unit: torques +-20 N m, angles +-6.67 rad, curvatures +-0.1 1/m full scale)
 DEFAULT_ADC = {"bits": 24, "range_v": 10.0, "gains": {"torque": 0.5, "angle": 1.5, "curvature": 100.0}}
 _REDUCTION_KEYS = {"band_hz", "nco_min", "eps_max", "n_interior"}
-#: keys of each motion type (SCHEMA.md "Motion"); every type takes ``duration`` [s]
-MOTION_TYPES = {"task": {"path", "radius", "delta", "hold"},
-                "joint": {"waypoints"},
-                "periodic": {"amplitude", "frequency_hz"}}
-TASK_PATHS = ("semicircle", "line")
 
 
 @dataclass
@@ -203,31 +202,6 @@ class Mechanism:
                 "n_rigid": self.n_q, "n_elastic": self.n_u, "n_dof": self.n_dof}
 
 
-# ---------------------------------------------------------------------- loading
-def _req(d: dict, key: str, where: str):
-    if key not in d:
-        raise MechanismError(f"{where}: missing key '{key}'")
-    return d[key]
-
-
-def _check_keys(d, allowed: set[str], where: str) -> None:
-    if not isinstance(d, dict):
-        raise MechanismError(f"{where}: expected a mapping, got {type(d).__name__}")
-    unknown = set(d) - allowed
-    if unknown:
-        raise MechanismError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
-
-
-def _positive(x, where: str) -> float:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        raise MechanismError(f"{where}: expected a number, got {x!r}") from None
-    if not np.isfinite(v) or v <= 0:
-        raise MechanismError(f"{where}: must be a positive finite number, got {x!r}")
-    return v
-
-
 def load_mechanism(path: str | Path | None = None, refine: int = 1) -> Mechanism:
     """Load and validate a mechanism YAML file (default: the paper's six-bar).
 
@@ -235,16 +209,6 @@ def load_mechanism(path: str | Path | None = None, refine: int = 1) -> Mechanism
     """
     path = Path(path) if path is not None else DEFAULT_MECHANISM
     return mechanism_from_dict(_read_yaml(path, "mechanism"), source=str(path), refine=refine)
-
-
-def _read_yaml(path: Path, what: str):
-    """The parsed YAML of ``path``; MechanismError naming the file when absent or malformed."""
-    if not path.is_file():
-        raise MechanismError(f"{what} file not found: {path}")
-    try:
-        return yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise MechanismError(f"{path}: not valid YAML: {exc}") from None
 
 
 def mechanism_from_dict(data: dict, source: str = "<dict>", refine: int = 1) -> Mechanism:
@@ -508,82 +472,6 @@ def _parse_reduction(d, where: str) -> dict:
             raise MechanismError(f"{where}: n_interior must be an integer >= 0, got {v!r}")
         out["n_interior"] = v
     return out
-
-
-def _vector(v, n: int, where: str, positive: bool = False) -> list[float]:
-    try:
-        a = np.asarray(v, float)
-    except (TypeError, ValueError):
-        raise MechanismError(f"{where}: expected {n} numbers, got {v!r}") from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)) or (positive and np.any(a <= 0)):
-        kind = "positive finite" if positive else "finite"
-        raise MechanismError(f"{where}: expected {n} {kind} numbers (one per coordinate), got {v!r}")
-    return a.tolist()
-
-
-def parse_motion(d, q_names: list[str], where: str) -> dict:
-    """Validate a motion spec (SCHEMA.md "Motion") against the coordinates ``q_names``;
-    returns a plain dict (type, duration and the type's keys, held coordinates as indices)."""
-    if not isinstance(d, dict):
-        raise MechanismError(f"{where}: expected a mapping, got {type(d).__name__}")
-    typ = d.get("type")
-    if typ not in MOTION_TYPES:
-        raise MechanismError(f"{where}: type must be one of {sorted(MOTION_TYPES)}, got {typ!r}")
-    _check_keys(d, MOTION_TYPES[typ] | {"type", "duration"}, f"{where} (type {typ})")
-    out = {"type": typ, "duration": _positive(_req(d, "duration", where), f"{where}: duration")}
-    n = len(q_names)
-    if typ == "task":
-        path = d.get("path", "semicircle")
-        if path not in TASK_PATHS:
-            raise MechanismError(f"{where}: path must be one of {list(TASK_PATHS)}, got {path!r}")
-        hold = d.get("hold", [])
-        if isinstance(hold, str) or not isinstance(hold, list):
-            raise MechanismError(f"{where}: hold must be a list of coordinate names, got {hold!r}")
-        for h in hold:
-            if h not in q_names:
-                raise MechanismError(f"{where}: hold: '{h}' is not an ERLS coordinate ({q_names})")
-        if len(set(hold)) != len(hold):
-            raise MechanismError(f"{where}: hold: a coordinate is listed twice: {hold}")
-        if n - len(hold) != 2:
-            raise MechanismError(f"{where}: a tip (x, y) path needs exactly 2 free coordinates: "
-                                 f"{n} coordinates - {len(hold)} held = {n - len(hold)}; hold "
-                                 f"{n - 2} of {q_names}" if n >= 2 else
-                                 f"{where}: a tip (x, y) path needs >= 2 coordinates, the mechanism "
-                                 f"has {n}: use a 'joint' or 'periodic' motion")
-        out.update(path=path, hold=[q_names.index(h) for h in hold])
-        if path == "semicircle":
-            out["radius"] = _positive(_req(d, "radius", where), f"{where}: radius")
-            if "delta" in d:
-                raise MechanismError(f"{where}: 'delta' belongs to path 'line', not 'semicircle'")
-        else:
-            out["delta"] = _vector(_req(d, "delta", where), 2, f"{where}: delta")
-            if not np.hypot(*out["delta"]) > 0:
-                raise MechanismError(f"{where}: delta must not be zero")
-            if "radius" in d:
-                raise MechanismError(f"{where}: 'radius' belongs to path 'semicircle', not 'line'")
-    elif typ == "joint":
-        wp = _req(d, "waypoints", where)
-        if not isinstance(wp, list) or len(wp) < 2:
-            raise MechanismError(f"{where}: waypoints must be a list of >= 2 configurations")
-        out["waypoints"] = [_vector(w, n, f"{where}: waypoints[{i}]") for i, w in enumerate(wp)]
-    else:
-        out["amplitude"] = _vector(_req(d, "amplitude", where), n, f"{where}: amplitude")
-        out["frequency_hz"] = _vector(_req(d, "frequency_hz", where), n, f"{where}: frequency_hz",
-                                      positive=True)
-        periods = np.asarray(out["frequency_hz"]) * out["duration"]
-        if np.any(np.abs(periods - np.round(periods)) > 1e-9 * np.maximum(1.0, periods)):
-            raise MechanismError(f"{where}: duration x frequency_hz must be whole numbers of periods "
-                                 f"(rest at q* at both ends), got {periods.tolist()}")
-    return out
-
-
-def load_motion(path: str | Path, mech: Mechanism) -> dict:
-    """A motion file (``--motion FILE``): a YAML mapping, the spec itself or ``{motion: spec}``."""
-    path = Path(path)
-    data = _read_yaml(path, "motion")
-    if isinstance(data, dict) and set(data) == {"motion"}:
-        data = data["motion"]
-    return parse_motion(data, mech.q_names, f"{path}: motion")
 
 
 def _number(mech: Mechanism) -> None:

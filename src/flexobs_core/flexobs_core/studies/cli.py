@@ -46,7 +46,8 @@ def _load(args, **kw):
 def make_reference(args, model):
     """The reference motion of a tool: ``--motion FILE`` (else the mechanism's ``motion:``, else
     the default excursion), ``--duration`` if given; UserError naming the file and item."""
-    from flexobs_core.model.mechanism import MechanismError, load_motion
+    from flexobs_core.model.mechanism import MechanismError
+    from flexobs_core.model.motion import load_motion
     from flexobs_core.simulation.trajectory import MotionError, ReferenceMotion
     try:
         spec = load_motion(args.motion, model.mech) if getattr(args, "motion", None) else None
@@ -149,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
-    for name, mod in (("reduce", "reduction.reduced_model"), ("study", "studies.study"),
+    for name, mod in (("reduce", "reduction.report"), ("study", "studies.study"),
                       ("sensitivity", "studies.sensitivity"), ("campaign", "studies.campaigns.run"),
                       ("synth", "studies.synth")):
         try:

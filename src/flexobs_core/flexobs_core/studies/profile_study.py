@@ -108,7 +108,8 @@ def run_profile_study(observer, profile="aligned", payload_factor: float = 1.0, 
     (``t``: the estimates' stamps in run time [s]; ``meas``: each stream's last reading at each
     estimate, zero-order held) whose metrics are ``study.metrics`` + the profile, the
     per-stream rates and counts and the core's fusion counters."""
-    from flexobs_core.estimation.estimator import EstimatorConfig, EstimatorCore
+    from flexobs_core.estimation.config import EstimatorConfig
+    from flexobs_core.estimation.estimator import EstimatorCore
     profile = load_sensor_profile(profile)
     if config is None:
         config = EstimatorConfig(filter=observer.filter_type, sample_dt=observer.cfg.dt)

@@ -103,10 +103,11 @@ def plant_params(mech) -> dict:
 def synthesize(mech, ref, run_s: float | None = None, seed: int = 0, path_points: int = 25) -> dict:
     """The synthesis report of ``mech`` along ``ref`` (module docstring); keys as ``--json``.
     ``run_s``: length of the consistency run [s] (default: the motion + SETTLE_S, capped)."""
-    from flexobs_core.estimation.estimator import EstimatorConfig
+    from flexobs_core.estimation.config import EstimatorConfig
     from flexobs_core.estimation.observer import Observer
     from flexobs_core.model.full_model import FullModel
-    from flexobs_core.reduction.reduced_model import ReducedModel, accuracy_report
+    from flexobs_core.reduction.reduced_model import ReducedModel
+    from flexobs_core.reduction.report import accuracy_report
     from flexobs_core.studies.study import observability_rank, run_study
 
     full = FullModel(mech)

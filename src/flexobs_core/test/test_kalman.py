@@ -48,7 +48,7 @@ def random_spd(rng, n, scale=1.0, floor=1e-3):
 
 
 def rk4_reference(f, x, u, h, n):
-    """Independent textbook RK4 (kept separate from kalman.rk4_integrate)."""
+    """Independent textbook RK4 (kept separate from discretisation.rk4_integrate)."""
     x = np.array(x, dtype=float)
     for _ in range(n):
         a = f(x, u)

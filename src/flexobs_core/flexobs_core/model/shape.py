@@ -188,7 +188,7 @@ def covariance_ellipse(center, cov, k: float = 2.0, n: int = 48) -> np.ndarray |
 def load_shape(mechanism: str | None = None, reduced: bool = True,
                samples_per_element: int = DEFAULT_SAMPLES) -> MechanismShape:
     """MechanismShape of a mechanism file ("" / None: the packaged six-bar), with the reduced
-    model the estimator builds for it (study.make_observer's: ReducedModel(FullModel(mech)))."""
+    model the estimator builds for it (estimation.observer.make_observer's: ReducedModel(FullModel(mech)))."""
     from flexobs_core.model.mechanism import load_mechanism
     full = FullModel(load_mechanism(mechanism or None))
     red = None

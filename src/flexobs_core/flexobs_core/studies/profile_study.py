@@ -85,7 +85,7 @@ def _truth_at(truth: dict, instants: np.ndarray, t_ns: int, observer):
 
 
 def _fft_peaks_uniform(res: StudyResult) -> dict:
-    """study.metrics' FFT peaks of the tip elastic displacement, on the estimates resampled
+    """results.metrics' FFT peaks of the tip elastic displacement, on the estimates resampled
     (linearly) to a uniform grid at their median interval (estimates of a multirate profile
     come at irregular stamps; fft_peak assumes a uniform grid)."""
     from flexobs_core.studies.results import fft_peak
@@ -106,7 +106,7 @@ def run_profile_study(observer, profile="aligned", payload_factor: float = 1.0, 
     against truth at their stamps.  ``config``: an EstimatorConfig (or dict) for the core
     (default: the estimator node's defaults at the observer's filter).  Returns a StudyResult
     (``t``: the estimates' stamps in run time [s]; ``meas``: each stream's last reading at each
-    estimate, zero-order held) whose metrics are ``study.metrics`` + the profile, the
+    estimate, zero-order held) whose metrics are ``results.metrics`` + the profile, the
     per-stream rates and counts and the core's fusion counters."""
     from flexobs_core.estimation.config import EstimatorConfig
     from flexobs_core.estimation.estimator import EstimatorCore

@@ -5,7 +5,7 @@ defaults) it chains the existing tools and reports one verdict:
 
 1. the full model's free modes at q* (``FullModel.modes``, what ``modes`` prints);
 2. the modified Craig-Bampton reduction and its accuracy along the motion
-   (``reduction.accuracy_report``, the ``reduce`` report: r, Table 2, min NCO / max eps_f);
+   (``reduction.report.accuracy_report``, the ``reduce`` report: r, Table 2, min NCO / max eps_f);
 3. the EKF predictor for the reduced model's highest mode along the path
    (``reduction.rk4_plan``, in the report), written into the estimator settings;
 4. the observability rank at rest at the report's path configurations

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from flexobs_core.studies.tuning import BOUNDS, Search
+from flexobs_core.studies.tuning_criteria import CRITERION_TEXT
 
 
 def autocorrelation(white: np.ndarray, max_lag: int = 50) -> np.ndarray:
@@ -30,8 +31,7 @@ def report(search: Search, burn_in: float, max_lag: int = 50) -> dict:
     """The report numbers: start and best evaluation, the search's trace and cost, NIS
     statistics against chi-square(m), innovation whiteness before/after."""
     from scipy.stats import chi2
-    out = {"criterion": "J = mean_k(log det S_k + nu_k' S_k^-1 nu_k) over the updates after burn_in "
-                        "(-2 log-likelihood of the innovations per update, without m log 2 pi)",
+    out = {"criterion": CRITERION_TEXT[search.criterion], "criterion_name": search.criterion,
            "search": "Nelder-Mead in log10 space, bounded", "tuned": list(search.tuned),
            "bounds": {p: list(BOUNDS[p]) for p in search.tuned}, "budget": search.budget,
            "evaluations": len(search.history), "converged": search.converged,

@@ -35,7 +35,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from flexobs_core import tuning as T  # noqa: E402
+from flexobs_core.studies import tuning as T  # noqa: E402
+from flexobs_core.studies import tuning_criteria as TC  # noqa: E402
+from flexobs_core.studies import tuning_report as TR  # noqa: E402
 
 CASES = {"nominal": (1.0, 1.0), "noise_x0.5": (0.5, 1.0), "noise_x2": (2.0, 1.0),
          "payload_1.1": (1.0, 1.1)}
@@ -120,7 +122,7 @@ def run_case(name, budget, passes, seed):
     if name == "nominal":
         acc["shipped_within_factor_3"] = {k: bool(1 / 3 <= r <= 3)
                                           for k, r in acc["value_ratio_to_expected"].items()}
-    rep = T.report(search, BURN_IN)
+    rep = TR.report(search, BURN_IN)
     for k in ("history",):
         rep.pop(k)
     for k in ("start", "best"):
@@ -142,7 +144,7 @@ def _spearman(a, b):
 
 
 def screen_case(name, res, passes, horizon):
-    """Every criterion (tuning.CRITERIA, the multi-step one ``horizon`` samples ahead) at every
+    """Every criterion (tuning_criteria.CRITERIA, the multi-step one ``horizon`` samples ahead) at every
     point of the truth sweep on this case's recording, and at the tuned set: which point each
     criterion would choose among them (its truth errors against the sweep's best), and its rank
     correlation with the truth errors; the sweep's best sets rescaled to NIS = m (same gain)."""
@@ -159,7 +161,7 @@ def screen_case(name, res, passes, horizon):
     out = {"horizon": horizon, "points": len(pts), "best_tip": sweep["best_tip"],
            "best_joint": sweep["best_joint"], "tuned": tuned, "criteria": {}}
     cand = pts + [tuned]
-    for c in T.CRITERIA:
+    for c in TC.CRITERIA:
         vals = [p["criteria"].get(c, math.nan) for p in cand]
         i = int(np.nanargmin(vals))
         e = cand[i]["errors"]
@@ -243,7 +245,7 @@ def main():
                          "(screen_case)")
     ap.add_argument("--horizon", type=int, default=5,
                     help="samples ahead of the multi-step prediction error (with --screen)")
-    ap.add_argument("--retune", metavar="CRITERION", choices=T.CRITERIA,
+    ap.add_argument("--retune", metavar="CRITERION", choices=TC.CRITERIA,
                     help="only add to --out's results: tune again with this criterion from the "
                          "likelihood's tuned set (retune_case)")
     a = ap.parse_args()

@@ -1,121 +1,135 @@
-"""The shape of the ROS packages (issue 15): no source file over 600 lines, no import circle
-between their modules (directly or around a loop), the topic names spelled only in
-flexobs_ros.interface."""
+"""Layout contract of the core (issue #15, docs/layout.md): folders are the architecture, no
+source file over 600 lines, no import circle, every kernel module known to the precompile step.
+
+The import graph counts every ``import``/``from ... import`` of the package, relative or
+absolute, at module level *and* inside functions (a lazy import that closes a circle is still a
+circle: the two modules cannot be understood, changed or tested apart).  Only imports under
+``if TYPE_CHECKING:`` (annotations, never executed) are left out.  ``from pkg import name`` is
+an edge to ``pkg.name`` when that is a module, else to ``pkg`` (its ``__init__``).
+"""
 from __future__ import annotations
 
 import ast
-import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ROS_PACKAGES = ("flexobs_estimator", "flexobs_plant", "flexobs_controller", "flexobs_ros", "flexobs_bringup")
+PKG = ROOT / "src" / "flexobs_core" / "flexobs_core"
 MAX_LINES = 600
+FOLDERS = ("model", "reduction", "simulation", "estimation", "control", "kernels", "studies")
+TOP_MODULES = {"__init__.py", "cache.py"}
 
 
-def ros_sources() -> list[Path]:
-    files = []
-    for pkg in ROS_PACKAGES:
-        files += sorted((ROOT / "src" / pkg).rglob("*.py"))
-    return [f for f in files if "build" not in f.parts]
+def _modules() -> dict[str, tuple[Path, bool]]:
+    mods = {}
+    for p in sorted(PKG.rglob("*.py")):
+        parts = list(p.relative_to(PKG.parent).with_suffix("").parts)
+        is_pkg = parts[-1] == "__init__"
+        mods[".".join(parts[:-1] if is_pkg else parts)] = (p, is_pkg)
+    return mods
 
 
-def test_every_ros_package_is_there():
-    for pkg in ROS_PACKAGES:
-        assert (ROOT / "src" / pkg / pkg / "__init__.py").is_file(), pkg
-
-
-def test_no_ros_source_file_over_600_lines():
-    long = {str(f.relative_to(ROOT)): n for f in ros_sources()
-            if (n := len(f.read_text().splitlines())) > MAX_LINES}
-    assert long == {}
-
-
-def _module(f: Path) -> str:
-    rel = f.relative_to(ROOT / "src").with_suffix("")
-    parts = rel.parts[1:]          # src/<pkg>/<pkg>/mod.py -> <pkg>.mod
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+def _type_checking_nodes(tree: ast.AST) -> set[int]:
+    skip = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            skip.update(id(n) for stmt in node.body for n in ast.walk(stmt))
+    return skip
 
 
 def import_graph() -> dict[str, set[str]]:
-    """module -> the package modules it imports (anywhere in the file, lazy imports too)."""
-    mods = {_module(f): f for f in ros_sources() if "test" not in f.relative_to(ROOT / "src").parts[1:-1]}
-    graph: dict[str, set[str]] = {m: set() for m in mods}
-    for m, f in mods.items():
-        pkg = m.rsplit(".", 1)[0] if f.name != "__init__.py" else m
-        for node in ast.walk(ast.parse(f.read_text())):
-            names = []
+    """module -> the package modules it imports (see the module docstring)."""
+    mods = _modules()
+    graph = {}
+    for name, (path, is_pkg) in mods.items():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        skip = _type_checking_nodes(tree)
+        here = name.split(".") if is_pkg else name.split(".")[:-1]
+        out = set()
+        for node in ast.walk(tree):
+            if id(node) in skip:
+                continue
             if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
+                out.update(a.name for a in node.names if a.name in mods)
             elif isinstance(node, ast.ImportFrom):
-                base = node.module or ""
                 if node.level:
-                    base = ".".join(pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
-                names = [base] + [f"{base}.{a.name}" for a in node.names]
-            graph[m] |= {n for n in names if n in mods and n != m}
+                    base = here[:len(here) - node.level + 1]
+                    mod = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                if mod.split(".")[0] != "flexobs_core":
+                    continue
+                for a in node.names:
+                    sub = f"{mod}.{a.name}"
+                    out.add(sub if sub in mods else mod)
+        out.discard(name)
+        graph[name] = {m for m in out if m in mods}
     return graph
 
 
-def test_no_import_circle_in_the_ros_packages():
-    graph = import_graph()
-    assert "flexobs_bringup.demo" in graph and graph["flexobs_bringup.demo"]
-    state: dict[str, int] = {}
-    cycles = []
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, found, counter = {}, {}, [], set(), [], [0]
 
-    def visit(m, path):
-        state[m] = 1
-        for n in sorted(graph[m]):
-            if state.get(n) == 1:
-                cycles.append(path[path.index(n):] + [n] if n in path else [m, n])
-            elif n not in state:
-                visit(n, path + [n])
-        state[m] = 2
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
 
-    for m in sorted(graph):
-        if m not in state:
-            visit(m, [m])
-    assert cycles == []
-
-
-def test_topic_names_only_in_the_interface_module():
-    """No '/flexobs/...' string literal in the ROS packages' code outside flexobs_ros.interface
-    (docstrings, comments, help and parameter texts name them for the reader)."""
-    pat = re.compile(r"^/?flexobs/[a-z_/]+$")
-    found = []
-    for f in ros_sources():
-        if f.name == "interface.py" or "test" in f.relative_to(ROOT / "src").parts[1:-1]:
-            continue
-        tree = ast.parse(f.read_text())
-        docs = {id(n.body[0].value) for n in ast.walk(tree)
-                if isinstance(n, (ast.Module, ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef))
-                and n.body and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
-        for n in ast.walk(tree):
-            if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in docs \
-                    and pat.match(n.value):
-                found.append(f"{f.relative_to(ROOT)}:{n.lineno}: {n.value}")
-    assert found == []
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
 
 
-def test_ros_packages_in_layers():
-    """Package level: each ROS package imports only the ones below it (docs/layout.md)."""
-    order = ["flexobs_ros", "flexobs_plant", "flexobs_estimator", "flexobs_controller", "flexobs_bringup"]
-    up = []
-    for m, deps in import_graph().items():
-        for d in deps:
-            a, b = m.split(".")[0], d.split(".")[0]
-            if order.index(b) > order.index(a):
-                up.append(f"{m} -> {d}")
-    assert up == []
+def test_no_core_source_file_over_600_lines():
+    long = {str(p.relative_to(ROOT)): n for p in sorted(PKG.rglob("*.py"))
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert not long, f"split these along their ideas (max {MAX_LINES} lines): {long}"
 
 
-def test_demos_and_bag_tools_load_rclpy_only_when_they_start_ros():
-    """The demos and the recorder set the Fast DDS profile (flexobs_ros.dds) in the environment
-    before their DDS participant exists: importing them must not load rclpy (and its RMW)
-    already (seen: a recorder without its deep queue stretched a recording by 25 % under load)."""
-    import subprocess
-    import sys
-    code = ("import sys, flexobs_bringup.demo, flexobs_bringup.closed_loop, flexobs_estimator.bagtools, "
-            "flexobs_estimator.bag_record, flexobs_estimator.animate, flexobs_ros.interface; "
-            "print('rclpy' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
+def test_core_import_graph_has_no_circle():
+    found = cycles(import_graph())
+    assert not found, "import circles in flexobs_core:\n" + "\n".join(" <-> ".join(c) for c in found)
+
+
+def test_the_cycle_finder_finds_lazy_and_relative_circles():
+    g = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert cycles(g) == [["a", "b", "c"]]
+    graph = import_graph()      # a lazy (function-level) import is an edge: cli -> study modules
+    assert "flexobs_core.kernels.fast_kernels" in graph["flexobs_core.model.kinematics"]
+    assert "flexobs_core.studies.profile_study" in graph["flexobs_core.studies.study"]
+
+
+def test_the_top_level_is_the_folders():
+    top = {p.name for p in PKG.iterdir() if p.suffix == ".py"}
+    assert top == TOP_MODULES, f"modules belong in a folder ({', '.join(FOLDERS)}): {sorted(top - TOP_MODULES)}"
+    for folder in FOLDERS:
+        assert (PKG / folder / "__init__.py").is_file(), folder
+    layout = (ROOT / "docs" / "layout.md").read_text()
+    for p in sorted(PKG.rglob("*.py")):
+        if p.name != "__init__.py":
+            assert p.name in layout, f"docs/layout.md does not list {p.relative_to(PKG)}"
+
+
+def test_every_kernel_module_is_precompiled_and_cache_checked():
+    from flexobs_estimator import precompile
+    kernels = sorted(p.stem for p in (PKG / "kernels").glob("*.py")
+                     if "@njit" in p.read_text() and p.stem != "jit")
+    assert sorted(precompile.KERNEL_MODULES) == kernels

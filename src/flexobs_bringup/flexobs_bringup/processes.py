@@ -125,7 +125,7 @@ def kernels_stale() -> list[str]:
     """The numba kernel modules whose compiled cache is missing or older than their source
     (then the nodes compile them at start: ``./flexobs setup`` does it ahead, issue #13)."""
     from flexobs_estimator.precompile import KERNEL_MODULES
-    spec = importlib.util.find_spec("flexobs_core")
+    spec = importlib.util.find_spec("flexobs_core.kernels")
     if spec is None or not spec.origin:
         return []
     root = Path(spec.origin).resolve().parent

@@ -1,4 +1,4 @@
-"""Tests of flexobs_core.estimation.EstimatorCore: stamp grouping, counting, determinism.
+"""Tests of flexobs_core.estimation.estimator.EstimatorCore: stamp grouping, counting, determinism.
 
 Grouping logic runs on a recording stub observer (fast, exact call log); one test feeds the
 real plant to the real observer through the core and checks it reproduces ``run_study``.
@@ -11,8 +11,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flexobs_core.estimation import EstimatorConfig, EstimatorCore
-from flexobs_core.kalman import FilterDivergedError
+from flexobs_core.estimation.config import EstimatorConfig
+from flexobs_core.estimation.estimator import EstimatorCore
+from flexobs_core.estimation.kalman import FilterDivergedError
 
 DT = 2_000_000  # ns
 T0 = 1_700_000_000_000_000_000  # an epoch-like stamp: filter time must stay exact
@@ -282,10 +283,10 @@ def test_unknown_config_key_rejected():
 
 def test_real_observer_reproduces_the_offline_study_loop():
     """Plant -> parts -> core gives bit-for-bit the estimates of run_study's loop (same seed)."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant
-    from flexobs_core.study import make_observer
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.estimation.observer import make_observer
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
 
     n = 30
     ref = ReferenceMotion(FullModel(None))
@@ -327,12 +328,12 @@ def test_predict_ahead_is_bit_exact_including_gaps(kind):
     """core.add + predict_ahead after every sample == Observer.step: bit-for-bit while no
     sample is lost; after a lost sample (the prediction made ahead undone) to the model's
     solver tolerance (its loop-closure warm starts differ); through a re-initialising gap."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
 
     if kind == "reduced":
-        pytest.importorskip("flexobs_core.reduction")
+        pytest.importorskip("flexobs_core.reduction.reduced_model")
     ref = ReferenceMotion(FullModel(None))
     cfg = EstimatorConfig(filter=kind, torque_filter_hz=0.0)
     a, b = EstimatorCore(cfg), EstimatorCore(cfg)
@@ -398,9 +399,9 @@ def test_nis_window_running_sum_equals_the_window_mean():
 def test_outputs_carry_the_innovation_covariance_of_the_rows_updated():
     """innovation_cov is the EKF's S of the last accepted update (nis = nu' S^-1 nu), ny x ny
     with NaN in the rows/columns a partial update did not carry; all NaN before any update."""
-    from flexobs_core.full_model import FullModel
-    from flexobs_core.plant import Plant
-    from flexobs_core.trajectory import ReferenceMotion
+    from flexobs_core.model.full_model import FullModel
+    from flexobs_core.simulation.plant import Plant
+    from flexobs_core.simulation.trajectory import ReferenceMotion
 
     core = EstimatorCore(EstimatorConfig(filter="reduced"))
     plant = Plant(FullModel(None), ReferenceMotion(FullModel(None)), seed=0)

@@ -1,4 +1,4 @@
-"""Tests of flexobs_core.kalman (EKF core, paper eqs. 10-15, multirate sec. 4.2)."""
+"""Tests of flexobs_core.estimation.kalman (EKF core, paper eqs. 10-15, multirate sec. 4.2)."""
 
 import math
 
@@ -6,17 +6,19 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from flexobs_core.kalman import (
-    REJECTED_GATED,
-    REJECTED_NONFINITE,
-    ExtendedKalmanFilter,
-    FilterDivergedError,
-    LinearKalmanFilter,
-    chi2_gate,
+from flexobs_core.estimation.discretisation import (
     numerical_jacobian,
     rk4_step_transition,
     rk4_transition_matrix,
 )
+from flexobs_core.estimation.kalman import (
+    REJECTED_GATED,
+    REJECTED_NONFINITE,
+    ExtendedKalmanFilter,
+    FilterDivergedError,
+    chi2_gate,
+)
+from flexobs_core.estimation.linear_kalman import LinearKalmanFilter
 
 # ---------------------------------------------------------------------------
 # models
@@ -46,7 +48,7 @@ def random_spd(rng, n, scale=1.0, floor=1e-3):
 
 
 def rk4_reference(f, x, u, h, n):
-    """Independent textbook RK4 (kept separate from kalman.rk4_integrate)."""
+    """Independent textbook RK4 (kept separate from discretisation.rk4_integrate)."""
     x = np.array(x, dtype=float)
     for _ in range(n):
         a = f(x, u)
@@ -386,7 +388,7 @@ def test_covariance_promise_repairs_an_indefinite_P_and_counts_it():
     """A committed P that fails Cholesky is repaired (correlation floor) and counted;
     the small variances survive the repair (a floor on P's own eigenvalues would lift
     them to ~1e-10 * 1e6)."""
-    from flexobs_core.kalman import CORR_EIG_FLOOR, is_cholesky_pd, repair_covariance
+    from flexobs_core.estimation.covariance import CORR_EIG_FLOOR, is_cholesky_pd, repair_covariance
 
     ekf = ExtendedKalmanFilter(3, 1)
     d = np.array([1e-12, 1.0, 1e6])

@@ -1,4 +1,4 @@
-"""flexobs_core.tuning: the criteria besides the likelihood (prediction error, whiteness,
+"""flexobs_core.studies.tuning: the criteria besides the likelihood (prediction error, whiteness,
 multi-step prediction error), the gain-only search with its consistency scale, and the
 innovation covariance read from the core's outputs (``innovation_cov``)."""
 import math
@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from flexobs_core import tuning as T
+from flexobs_core.studies import tuning as T
+from flexobs_core.studies import tuning_criteria as TC
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +21,7 @@ def rec_short():
 def test_every_criterion_computed_and_the_chosen_one_is_J(rec_short):
     tu = T.Tuner(rec_short.parts, {}, burn_in=0.1, criterion="pem", horizon=5)
     ev = tu.evaluate({}, keep=True)
-    assert set(ev.criteria) == set(T.CRITERIA)
+    assert set(ev.criteria) == set(TC.CRITERIA)
     assert all(math.isfinite(v) for v in ev.criteria.values())
     assert ev.criterion == ev.criteria["pem"]
     # pem = log det of the innovations' sample covariance, whitened innovations nu = L w

@@ -4,7 +4,7 @@ The bag's three measurement topics (the estimator node's inputs: /flexobs/joint_
 /flexobs/curvatures, /flexobs/measured_torques, or /flexobs/applied_torques with
 ``torque_input: applied``) are read in log-time order and parsed by the node's own CDR parser
 (cdr.StampedArrays, the fields the node reads) into measurement parts; no truth topic is read.
-flexobs_core.tuning then runs the estimator core (the node's fusion path, as
+flexobs_core.studies.tuning then runs the estimator core (the node's fusion path, as
 ``./flexobs reestimate``) over them for every parameter set of a bounded Nelder-Mead search
 on the innovations' likelihood (docs/tuning.md) and writes, in ``--out``:
 
@@ -79,7 +79,7 @@ def bag_parts(bag: str | Path, params: dict) -> tuple[list, dict]:
 
 def split_params(params: dict) -> tuple[dict, dict]:
     """(EstimatorConfig fields, the node's other parameters) of a parameter mapping."""
-    from flexobs_core.estimation import EstimatorConfig
+    from flexobs_core.estimation.config import EstimatorConfig
     names = {f.name for f in fields(EstimatorConfig)}
     return ({k: v for k, v in params.items() if k in names},
             {k: v for k, v in params.items() if k not in names})
@@ -92,8 +92,9 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     ``out``; returns the report (also ``out/tune.json``)."""
     import yaml
 
-    from flexobs_core import tuning
-    from flexobs_core.estimation import ConfigError, EstimatorConfig, EstimatorCore
+    from flexobs_core.estimation.config import ConfigError, EstimatorConfig
+    from flexobs_core.estimation.estimator import EstimatorCore
+    from flexobs_core.studies import tuning, tuning_report
 
     t_wall = time.perf_counter()
     core_params, _node = split_params(params)
@@ -135,7 +136,7 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
     back_core, _ = split_params(load_params(str(est_file)))
     core = EstimatorCore(EstimatorConfig.from_dict(back_core))
     check = tuner.evaluate(best, core=core)
-    rep = tuning.report(search, burn_in)
+    rep = tuning_report.report(search, burn_in)
     rel = abs(check.criterion - search.best.criterion) / max(1.0, abs(search.best.criterion))
     rep.update({
         "bag": str(bag), "parts": counts, "files": {"params": str(est_file),
@@ -145,7 +146,7 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
         "verified": {"criterion": check.criterion, "relative_difference": rel, "ok": bool(rel < 1e-6),
                      "nis_mean": check.nis_mean},
     })
-    rep["files"]["png"] = [str(p) for p in tuning.plot_report(search, out)]
+    rep["files"]["png"] = [str(p) for p in tuning_report.plot_report(search, out)]
     rep["wall_s"] = time.perf_counter() - t_wall
     (out / "tune.json").write_text(json.dumps(rep, indent=2, default=_jsonable))
     return rep
@@ -171,7 +172,8 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flexobs_core.tuning import CRITERIA, PARAMS
+    from flexobs_core.studies.tuning import PARAMS
+    from flexobs_core.studies.tuning_criteria import CRITERIA
     p = _Parser(prog=PROG, description=(
         "Choose the estimator's noise parameters (q_model, q_model_rigid, the angle and curvature "
         "sigma scales, the torque sigma scale) from a bag of measurements alone (no truth): "
@@ -203,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from flexobs_core.tuning import PARAMS
+        from flexobs_core.studies.tuning import PARAMS
 
         from .bag_reestimate import load_params
         names = [s.strip() for s in args.tune.split(",") if s.strip()]

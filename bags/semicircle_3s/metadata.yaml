@@ -2,8 +2,8 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    flexobs.recorder: '{"bag": "/tmp/tmp.RK1207iwM0/semicircle_3s", "duration_s":
-      11.641086284, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
+    flexobs.recorder: '{"bag": "/tmp/tmp.35ah1Yh09G/semicircle_3s", "duration_s":
+      12.135860245, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"},
       "/flexobs/curvatures": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
       "flexobs_msgs/msg/CurvatureArray"}, "/flexobs/estimator_status": {"lost": 0,
@@ -18,20 +18,20 @@ rosbag2_bagfile_information:
       "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"}, "/flexobs/truth/tip_pose":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "geometry_msgs/msg/PoseStamped"}}}'
   duration:
-    nanoseconds: 3001263663
+    nanoseconds: 3837977343
   files:
   - duration:
-      nanoseconds: 3001263663
+      nanoseconds: 3837977343
     message_count: 15010
     path: semicircle_3s.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797478969437625636
+      nanoseconds_since_epoch: 1797492530929102579
   message_count: 15010
   relative_file_paths:
   - semicircle_3s.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797478969437625636
+    nanoseconds_since_epoch: 1797492530929102579
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1501
@@ -82,29 +82,6 @@ rosbag2_bagfile_information:
         RIHS01_e98d9c029deea02119d6cc2b34b258f4a9e1af7acd2c9cfa06968c26e5675a7c
   - message_count: 1501
     topic_metadata:
-      name: /flexobs/estimator_status
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: volatile
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: flexobs_msgs/msg/EstimatorStatus
-      type_description_hash: 
-        RIHS01_0cdf2212907f30d996b53ca6bd405c9752fcb8a23ce9858b1f078f6c07424987
-  - message_count: 1501
-    topic_metadata:
       name: /flexobs/joint_angles
       offered_qos_profiles:
       - avoid_ros_namespace_conventions: false
@@ -128,29 +105,6 @@ rosbag2_bagfile_information:
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
   - message_count: 1501
     topic_metadata:
-      name: /flexobs/joint_states
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: volatile
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: sensor_msgs/msg/JointState
-      type_description_hash: 
-        RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 1501
-    topic_metadata:
       name: /flexobs/measured_torques
       offered_qos_profiles:
       - avoid_ros_namespace_conventions: false
@@ -168,6 +122,98 @@ rosbag2_bagfile_information:
           nsec: 854775807
           sec: 9223372036
         reliability: best_effort
+      serialization_format: cdr
+      type: sensor_msgs/msg/JointState
+      type_description_hash: 
+        RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
+  - message_count: 1501
+    topic_metadata:
+      name: /flexobs/truth
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: volatile
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: flexobs_msgs/msg/FlexState
+      type_description_hash: 
+        RIHS01_da498196592c8804f924563054650f867159e05c4e122f487d2859e4f8d86172
+  - message_count: 1501
+    topic_metadata:
+      name: /flexobs/truth/tip_pose
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: volatile
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: geometry_msgs/msg/PoseStamped
+      type_description_hash: 
+        RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8
+  - message_count: 1501
+    topic_metadata:
+      name: /flexobs/estimator_status
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: volatile
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: flexobs_msgs/msg/EstimatorStatus
+      type_description_hash: 
+        RIHS01_37755fd5643f90bd01504b5f266061d4471fc394429d81e7fb51f0476c0f8be4
+  - message_count: 1501
+    topic_metadata:
+      name: /flexobs/joint_states
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: volatile
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
       serialization_format: cdr
       type: sensor_msgs/msg/JointState
       type_description_hash: 
@@ -218,50 +264,4 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/PoseWithCovarianceStamped
       type_description_hash: 
         RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e
-  - message_count: 1501
-    topic_metadata:
-      name: /flexobs/truth
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: volatile
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: flexobs_msgs/msg/FlexState
-      type_description_hash: 
-        RIHS01_da498196592c8804f924563054650f867159e05c4e122f487d2859e4f8d86172
-  - message_count: 1501
-    topic_metadata:
-      name: /flexobs/truth/tip_pose
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: volatile
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: geometry_msgs/msg/PoseStamped
-      type_description_hash: 
-        RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8
   version: 9

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexobs_core.model.full_model import FullModel
 from flexobs_core.estimation.kalman import FilterDivergedError
-from flexobs_core.model.mechanism import DATA_DIR
 from flexobs_core.estimation.observer import Observer, ObserverConfig
+from flexobs_core.model.full_model import FullModel
+from flexobs_core.model.mechanism import DATA_DIR
 from flexobs_core.reduction.reduced_geometric import simulate_prescribed_reduced
 from flexobs_core.reduction.reduced_model import ReducedModel
 from flexobs_core.simulation.simulate import simulate_prescribed, spin_up

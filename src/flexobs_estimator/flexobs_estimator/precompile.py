@@ -33,7 +33,7 @@ from pathlib import Path
 
 PARTS = ("plant", "estimator")
 KERNEL_MODULES = ("fast_kernels", "model_kernels", "newmark_kernels", "reduction_kernels", "reduced_matrices",
-                  "observer_kernels")
+                  "observer_kernels", "reduced_geometric_kernels")
 
 
 def _shipped_params(pkg: str, name: str) -> dict:

@@ -253,7 +253,11 @@ class Observer:
         are linear in q_dot), so column q_dot_k is exact:
         -M~^-1 [(C~(q_dot + e_k) - C~(q_dot)) p_dot + C~ e_k] (the K p, F tau terms do not
         depend on q_dot).  The q columns use forward differences (step 1e-7: their curvature
-        is on the rigid-motion scale)."""
+        is on the rigid-motion scale).
+
+        With geometric stiffness (issue #21) K~ = K~_0(q) + K~_G(q, q_dot) is quadratic in
+        q_dot (N_e is): the q_dot columns also get -M~^-1 d(K~_G p)/d q_dot_k, exact by the
+        central difference (K~(q_dot + e_k) - K~(q_dot - e_k)) / 2 of a quadratic."""
         r, nq = self.r, self.n_q
         A = self._linear(z, tau)[0] if A_lin is None else A_lin.copy()
         if f0 is None:
@@ -264,8 +268,10 @@ class Observer:
         for k in range(nq):
             e = np.zeros(nq)
             e[k] = 1.0
-            Ck = self.model.matrices(q, qd + e)[1] - C
-            rhs[:, k] = Ck @ pd
+            mp = self.model.matrices(q, qd + e)
+            rhs[:, k] = (mp[1] - C) @ pd
+            if getattr(self.model, "geometric_stiffness", False):
+                rhs[:, k] += 0.5 * (mp[2] - self.model.matrices(q, qd - e)[2]) @ z[:r]
         A[r:, r:r + nq] -= np.linalg.solve(M, rhs)
         if self._refresh_due("_Aq_t"):
             Aq = np.empty((self.nz, nq))

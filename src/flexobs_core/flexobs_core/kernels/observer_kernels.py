@@ -26,6 +26,7 @@ import math
 
 import numpy as np
 
+from flexobs_core.kernels import reduced_geometric_kernels as rgk
 from flexobs_core.kernels import reduced_matrices as rm
 from flexobs_core.kernels import reduction_kernels as rk
 from flexobs_core.kernels.jit import njit
@@ -126,9 +127,11 @@ def _chol_solve(L, B):
 
 
 @njit_in
-def _frozen(q, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims):
-    """Matrices at (q, q_dot) and X = M~^-1 [K~ | C~ | F~ | Cb_1 p_dot .. Cb_nq p_dot]:
-    the last n_q columns are d(C~ p_dot)/d q_dot_k (C~ is linear in q_dot)."""
+def _frozen(q, qd, p, pd, nq, r, nact, st, ff, fo, fi, io, dims):
+    """Matrices at (q, q_dot) and X = M~^-1 [K~ | C~ | F~ | Cb_1 p_dot + dG_1 .. ]: the last
+    n_q columns are d(C~ p_dot + K~ p)/d q_dot_k (C~ is linear in q_dot; K~ = K~_0(q) +
+    K~_G(q, q_dot) with the geometric stiffness, dG_k = d(K~_G p)/d q_dot_k exact:
+    reduced_geometric_kernels.geometric)."""
     M = np.empty((r, r))
     Cb = np.empty((nq + 1, r, r))
     K = np.empty((r, r))
@@ -139,13 +142,19 @@ def _frozen(q, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims):
     X = np.empty((r, 2 * r + nact + nq))
     if status != OK:
         return status, X
+    KG = np.empty((r, r))
+    DG = np.empty((r, nq))
+    status = rgk.geometric(q, qd, p, st, ff, fo, fi, io, dims, KG, DG)     # issue #21
+    if status != OK:
+        return status, X
+    K += KG
     C = np.empty((r, r))
     rm.combine(Cb, qd, C)
     X[:, :r] = K
     X[:, r:2 * r] = C
     X[:, 2 * r:2 * r + nact] = F
     for k in range(nq):
-        X[:, 2 * r + nact + k] = np.dot(Cb[1 + k], pd)
+        X[:, 2 * r + nact + k] = np.dot(Cb[1 + k], pd) + DG[:, k]
     piv = np.empty(r, np.int64)
     lu_factor(M, piv)
     lu_solve(M, piv, X)
@@ -167,7 +176,7 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
     q = z[:nq].copy()
     qd = z[r:r + nq].copy()
     pd = z[r:].copy()
-    status, X = _frozen(q, qd, pd, nq, r, nact, st, ff, fo, fi, io, dims)
+    status, X = _frozen(q, qd, z[:r].copy(), pd, nq, r, nact, st, ff, fo, fi, io, dims)
     if status != OK:
         return status
     MF = X[:, 2 * r:2 * r + nact].copy()

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from flexobs_core.kernels import reduced_geometric_kernels as rgk
 from flexobs_core.kernels.jit import njit
 from flexobs_core.kernels.jit import njit_internal as njit_in
 from flexobs_core.kernels.reduction_kernels import (
@@ -276,6 +277,8 @@ def accel(p, pd, tau, st, ff, fo, fi, io, dims, out):
             s += Z[i, j] * pd[j]
         za[i, 0] = s
     zc = convective(z, LU, piv, za, za, ff, fo, fi, io, dims)
+    # geometric stiffness (issue #21, reduced_geometric_kernels): the axial forces N_e
+    gN = rgk.axial_accel(th, Y, za[:, 0].copy(), zc[:, 0].copy(), pd[:nq].copy(), ff, fo, fi, io, dims)
     nboff = fi[io[I_NBOFF]:io[I_NBOFF + 1]]
     off = fi[io[I_OFF]:io[I_OFF + 1]].reshape((L + 1, 5))
     kmax = 0
@@ -326,6 +329,7 @@ def accel(p, pd, tau, st, ff, fo, fi, io, dims, out):
         u3[1] += -thd * y0 - sth * zx + cth * zy
         u3[2] += zc[3 * l + 2, 0]
         _forces(MWK, u3, Ah, tau, MJ, thd * y0, thd * y1, thd * y2, w)
+        rgk.link_force(l, gN, c, p, ff, fo, fi, io, w)      # - K~_G p (issue #21)
         for j in range(r):
             s = 0.0
             for a in range(kp):

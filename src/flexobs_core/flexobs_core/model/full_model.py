@@ -32,8 +32,9 @@ zeroth order in u, so the model stays linear in u.  Left out: the axial forces o
 transversally, not axially; a coupler's base acceleration does load it: omitted, documented).
 ``geometric_stiffness: false`` in the file (or the argument) switches it off; at rest (q_dot
 = 0, e.g. ``modes``) K_G = 0 exactly.  Both backends.  The reduced model (``reduction``, the
-EKF's) projects the linear model without it (``matrices(..., geometric=False)``): the plant
-has it, the observer not (for the six-bar a relative change of 1e-6, docs/geometric_stiffness.md).
+EKF's) has it as an option, off by default (``reduction.reduced_geometric``; ``ReducedModel(...,
+geometric_stiffness=True)``): the plant has it, the observer by default not (for the six-bar
+a relative change of 1e-6; why not by default: docs/geometric_stiffness.md).
 
 Backends (``FullModel(..., backend=...)``): ``"numpy"`` is the reference implementation
 below; ``"numba"`` evaluates ``matrices``/``accel`` (and the kinematics) with the kernels of

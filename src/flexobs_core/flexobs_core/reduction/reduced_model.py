@@ -39,6 +39,10 @@ C~ = C_0(q) + sum_j q_dot_j C_j(q): the numba path caches (LRU, ``cache_size`` e
 q-dependent M~, K~, F~, C_j per q, so calls that change only q_dot (the EKF's finite
 differences) cost a few microseconds.  Returned arrays are fresh copies.
 
+Geometric stiffness (issue #21, ``reduction.reduced_geometric``): with
+``geometric_stiffness=True`` K~ = H^T K_bar H includes K~_G(q, q_dot) of the full model's eq. G5
+(off by default: docs/geometric_stiffness.md); the cached q-dependent K~ is then completed per call.
+
 Sizes and stability (six-bar, defaults): automatic IMR selection keeps 2 interior modes
 (r = 10; the paper's r = 13 is ``n_interior=5``); the reduced model's highest natural
 frequency is 324 Hz (r = 10) / 1652 Hz (r = 13) at q*, far below the 4.4 kHz RK4 limit at
@@ -59,6 +63,7 @@ from flexobs_core.model.full_model import FullModel
 from flexobs_core.model.indices import Partition, make_partition
 from flexobs_core.reduction import ReductionError, imr
 from flexobs_core.reduction.closure import LinkClosure
+from flexobs_core.reduction.reduced_geometric import ReducedGeometric
 from flexobs_core.reduction.superelements import SuperelementBasis, _rot_pairs
 
 METHODS = ("modified", "constant", "guyan")
@@ -137,7 +142,8 @@ class ReducedModel(SuperelementBasis):
 
     def __init__(self, full: FullModel, q_star=None, masters=None, n_interior=None,
                  band_hz: float | None = None, nco_min: float | None = None, eps_max: float | None = None,
-                 method: str = "modified", backend: str | None = None, cache_size: int = 8):
+                 method: str = "modified", backend: str | None = None, cache_size: int = 8,
+                 geometric_stiffness: bool | None = None):
         if method not in METHODS:
             raise ReductionError(f"method must be one of {METHODS}, got {method!r}")
         st = reduction_settings(full, band_hz, nco_min, eps_max, n_interior)
@@ -219,6 +225,12 @@ class ReducedModel(SuperelementBasis):
                                  "tip_p undefined")
         self.tip_p = np.array([self.n_q + pos[int(k)] for k in tip_u], int)
         self._setup_fast()
+        # geometric stiffness K~_G(q, q_dot) = H^T K_bar_G H (issue #21, reduced_geometric):
+        # opt-in (geometric_stiffness=True, and the full model's on): an EKF on the spin-up beam
+        # with it diverges (docs/geometric_stiffness.md); the model itself is right
+        self._geo = ReducedGeometric(self, bool(geometric_stiffness) and full.geometric_stiffness)
+        #: the reduced model has the geometric stiffness of eq. G5 (reduced_geometric)
+        self.geometric_stiffness = self._geo.on
         if self.backend == "numba":
             self._setup_numba()
         if method == "constant":
@@ -404,8 +416,9 @@ class ReducedModel(SuperelementBasis):
     def matrices_reference(self, q: np.ndarray, qd: np.ndarray):
         """H^T (M_bar, C_bar, K_bar) H, H^T F_bar from the full matrices (slow; for checks)."""
         H = self.H(q)
-        # the linear ERLS model: the reduction has no geometric stiffening (issue #21)
-        M, C, K, F = self.full.matrices(np.asarray(q, float), np.asarray(qd, float), geometric=False)
+        # K_bar with the geometric stiffness when the reduced model has it (issue #21)
+        M, C, K, F = self.full.matrices(np.asarray(q, float), np.asarray(qd, float),
+                                        geometric=self.geometric_stiffness)
         return H.T @ M @ H, H.T @ C @ H, H.T @ K @ H, H.T @ F
 
     def matrices(self, q: np.ndarray, qd: np.ndarray):
@@ -415,9 +428,11 @@ class ReducedModel(SuperelementBasis):
         if self.method == "constant":
             return self.matrices_reference(q, qd)
         if self.backend == "numba":
-            return self._nb_matrices(q, qd)
+            M, C, K, F = self._nb_matrices(q, qd)
+            return M, C, K + self._geo.numba_matrix(self, q, qd), F
         core = self._core(q)
-        return core["M"].copy(), self._Ct_fast(core, qd), core["K"].copy(), core["F"].copy()
+        return (core["M"].copy(), self._Ct_fast(core, qd), core["K"] + self._geo.matrix(self, core, qd),
+                core["F"].copy())
 
     def accel(self, p: np.ndarray, pd: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """p_ddot = M~^{-1} (F~ tau - C~ p_dot - K~ p)."""

@@ -85,6 +85,7 @@ class SuperelementBasis:
                         i_u.append(k)
                         i_comp.append(c)
         b_rows, b_link, b_g, b_comp = map(np.array, (b_rows, b_link, b_g, b_comp))
+        self._b_rows = b_rows
         i_rows, i_link, i_u, i_comp = map(np.array, (i_rows, i_link, i_u, i_comp))
         nb, ni = len(b_rows), len(i_rows)
         self.n_b = nb
@@ -259,6 +260,8 @@ class SuperelementBasis:
         fi[rk.I_NBOFF] = self._nb_off
         fi[rk.I_TBR], fi[rk.I_TBC], fi[rk.I_TBL], fi[rk.I_TBK] = tr, tc, tl, tk
         fi[rk.I_JP], fi[rk.I_BLINK], fi[rk.I_OFF] = jp, self._b_link, np.array(off)
+        ff += self._geo.float_fields()     # geometric stiffness (reduced_geometric_kernels)
+        fi += self._geo.int_fields()
         self._ff, self._fo = rk.pack(ff, np.float64)
         self._fi, self._io = rk.pack(fi, np.int64)
         dims = np.zeros(rk.N_DIMS, np.int64)

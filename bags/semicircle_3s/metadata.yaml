@@ -2,8 +2,8 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    flexobs.recorder: '{"bag": "/tmp/tmp.35ah1Yh09G/semicircle_3s", "duration_s":
-      12.135860245, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
+    flexobs.recorder: '{"bag": "/tmp/tmp.BLBy7CFj0K/semicircle_3s", "duration_s":
+      11.926504425, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"},
       "/flexobs/curvatures": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
       "flexobs_msgs/msg/CurvatureArray"}, "/flexobs/estimator_status": {"lost": 0,
@@ -18,20 +18,20 @@ rosbag2_bagfile_information:
       "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"}, "/flexobs/truth/tip_pose":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "geometry_msgs/msg/PoseStamped"}}}'
   duration:
-    nanoseconds: 3837977343
+    nanoseconds: 3516711111
   files:
   - duration:
-      nanoseconds: 3837977343
+      nanoseconds: 3516711111
     message_count: 15010
     path: semicircle_3s.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797492530929102579
+      nanoseconds_since_epoch: 1797495387733242036
   message_count: 15010
   relative_file_paths:
   - semicircle_3s.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797492530929102579
+    nanoseconds_since_epoch: 1797495387733242036
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1501

@@ -39,13 +39,10 @@ from flexobs_estimator.paths import shipped_config
 from flexobs_ros import interface as ifc
 
 # the live demos' process tools and real-time set-up (nice, DDS queues)
-from . import processes
+from .options import add_run_options, prepare_run
 from .processes import (
     Proc,
-    announce_domain,
-    choose_domain,
     dds_profile,
-    raise_priority,
     tracebacks,
     waiting_line,
 )
@@ -386,20 +383,12 @@ def main(argv=None) -> int:
                     help="duration of the semicircle [s] (default: the controller file's motion_duration)")
     ap.add_argument("--settle", type=float, default=1.0, help="seconds after the motion (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="sensor noise seed of the plant (default 0)")
-    ap.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     ap.add_argument("--png", type=Path, help="figure (default <log dir>/closed_loop.png)")
-    ap.add_argument("--plant-params", type=Path, help="plant parameter file (default: shipped)")
-    ap.add_argument("--estimator-params", type=Path, help="estimator parameter file (default: shipped)")
     ap.add_argument("--controller-params", type=Path, help="controller parameter file (default: shipped)")
-    ap.add_argument("--log-dir", type=Path, help="node logs (default log/demo/closed-loop-<time>)")
-    ap.add_argument("--startup-timeout", type=float, default=180.0,
-                    help="seconds to wait for the nodes before the plant starts anyway (default 180)")
-    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor "
-                    "(default: $ROS_DOMAIN_ID if set, else a random private one in 100..232)")
-    ap.add_argument("--nice", type=int, default=-10,
-                    help="CPU priority (nice) of the nodes and the monitor (default -10, as the demo)")
-    ap.add_argument("--realtime-priority", type=int, default=40,
-                    help="SCHED_FIFO priority of the plant, estimator and controller threads (their "
+    add_run_options(ap, log_default="log/demo/closed-loop-<time>",
+                    startup_help="seconds to wait for the nodes before the plant starts anyway (default 180)",
+                    nice_help="CPU priority (nice) of the nodes and the monitor (default -10, as the demo)",
+                    realtime_help="SCHED_FIFO priority of the plant, estimator and controller threads (their "
                     "realtime_priority; the plant's worker one above in closed loop; default 40, as "
                     "./flexobs demo; 0 = normal scheduler)")
     ap.add_argument("--closed-only", action="store_true", help="skip the open-loop run")
@@ -446,27 +435,7 @@ def main(argv=None) -> int:
         ap.error("--run-in must be in [0, 10] s")
     if a.payload_factor is not None and not (math.isfinite(a.payload_factor) and 0 <= a.payload_factor <= 100):
         ap.error("--payload-factor must be in [0, 100]")
-    if a.log_dir is None:
-        base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
-        a.log_dir = base / "demo" / time.strftime("closed-loop-%Y%m%d-%H%M%S")
-    a.log_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        domain, how = choose_domain(a.domain_id)
-    except ValueError as e:
-        ap.error(str(e))
-    if not 0 <= a.realtime_priority <= 98:
-        ap.error("--realtime-priority must be in 0..98")
-    if not (-20 <= a.nice <= 19):
-        ap.error("--nice must be in -20..19")
-    env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
-    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        env.setdefault(v, "1")   # small matrices: BLAS threads only compete for the 2 cores
-    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"] = str(domain)
-    announce_domain("flexobs demo --closed-loop", domain, how)
-    processes.NICE["value"] = a.nice
-    if a.nice and not raise_priority(a.nice):
-        print(f"flexobs demo --closed-loop: warning: cannot set nice {a.nice}: normal priority",
-              file=sys.stderr)
+    env = prepare_run(ap, a, "flexobs demo --closed-loop", "closed-loop-%Y%m%d-%H%M%S")
     profile = dds_profile(a.log_dir)
     if profile:
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile

@@ -48,13 +48,11 @@ from flexobs_estimator.paths import shipped_config
 
 from . import processes
 from .monitor import DIGEST_S, JOINT_ANGLES, STATE, Monitor, stamp_ns
+from .options import add_run_options, check_run_options, prepare_run
 from .processes import (
     Proc,
-    announce_domain,
-    choose_domain,
     dds_profile,
     group_cpu_s,
-    raise_priority,
     self_cpu_s,
     tracebacks,
     waiting_line,
@@ -128,33 +126,24 @@ def main(argv=None) -> int:
                     help="the plant's sensor profile (aligned, drivers, jitter, dropouts, slow_strain, or a "
                     "YAML file: docs/sensor_profiles.md); default: the plant parameter file's, aligned")
     ap.add_argument("--record", metavar="DIR", help="also record the topics to a bag in DIR")
-    ap.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     ap.add_argument("--filter", choices=("reduced", "full"), help="override the estimator's filter")
-    ap.add_argument("--plant-params", type=Path, help="plant parameter file (default: shipped)")
-    ap.add_argument("--estimator-params", type=Path, help="estimator parameter file (default: shipped)")
-    ap.add_argument("--log-dir", type=Path, help="node logs (default log/demo/<time> or a temp dir)")
-    ap.add_argument("--startup-timeout", type=float, default=180.0,
-                    help="seconds to wait for the first estimate (default 180)")
-    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the nodes and the monitor "
-                    "(default: $ROS_DOMAIN_ID if set, else a random private one in 100..232)")
-    ap.add_argument("--nice", type=int, default=-10,
-                    help="CPU priority (nice) of the nodes and the monitor, as a real-time setup "
+    add_run_options(ap, log_default="log/demo/<time> or a temp dir",
+                    startup_help="seconds to wait for the first estimate (default 180)",
+                    nice_help="CPU priority (nice) of the nodes and the monitor, as a real-time setup "
                     "would give them on a shared machine (default -10; 0 = unchanged; needs "
-                    "CAP_SYS_NICE, else ignored with a warning)")
+                    "CAP_SYS_NICE, else ignored with a warning)",
+                    realtime_help="SCHED_FIFO priority of the plant's and the estimator's threads, the "
+                    "nodes' realtime_priority parameter (default 40, as a real-time setup; 0 = "
+                    "normal scheduler; needs CAP_SYS_NICE, else the nodes warn and run normally)")
     ap.add_argument("--extra-subscribers", type=int, default=0,
                     help="subscribers started outside the demo (e.g. a recorder) that the plant "
                     "also waits for on each measurement topic before its clock starts")
-    ap.add_argument("--realtime-priority", type=int, default=40,
-                    help="SCHED_FIFO priority of the plant's and the estimator's threads, the "
-                    "nodes' realtime_priority parameter (default 40, as a real-time setup; 0 = "
-                    "normal scheduler; needs CAP_SYS_NICE, else the nodes warn and run normally)")
     ap.add_argument("--markers", action="store_true",
                     help="also start the marker node (flexobs_estimator.marker_node): the deformed "
                     "mechanism on /flexobs/markers for RViz / Foxglove, config/markers.yaml, then the "
                     "estimator's parameter file and --mechanism (the estimator's mechanism and frame_id)")
     a = ap.parse_args(argv)
-    if not 0 <= a.realtime_priority <= 98:
-        ap.error("--realtime-priority must be in 0..98")
+    check_run_options(ap, a)
     if a.extra_subscribers < 0:
         ap.error("--extra-subscribers must be >= 0")
     if not (a.duration > 0 and math.isfinite(a.duration)):
@@ -183,25 +172,7 @@ def main(argv=None) -> int:
         except (OSError, ValueError) as e:
             ap.error(f"--sensor-profile: {e}")
         a.sensor_profile = str(Path(prof.source).resolve())   # a path, whatever the plant's cwd
-    if a.log_dir is None:
-        base = Path(os.environ.get("ROS_LOG_DIR", "log/ros")).parent
-        a.log_dir = base / "demo" / time.strftime("%Y%m%d-%H%M%S")
-    a.log_dir.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
-    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        env.setdefault(v, "1")   # small matrices: BLAS threads only compete for the 2 cores
-    try:
-        domain, how = choose_domain(a.domain_id)
-    except ValueError as e:
-        ap.error(str(e))
-    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"] = str(domain)
-    announce_domain("flexobs demo", domain, how)
-    if not (-20 <= a.nice <= 19):
-        ap.error("--nice must be in -20..19")
-    processes.NICE["value"] = a.nice   # children: their autogroup's nice (and this process's, inherited)
-    if a.nice and not raise_priority(a.nice):
-        print(f"flexobs demo: warning: cannot set nice {a.nice} (no permission): running at "
-              "normal priority", file=sys.stderr)
+    env = prepare_run(ap, a, "flexobs demo")
     stop = {"sig": None}
 
     def on_signal(sig, _frame):

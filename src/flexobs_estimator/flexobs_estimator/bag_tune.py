@@ -36,7 +36,8 @@ from .bag_common import OneLineParser as _Parser
 from .bag_common import nonneg_float as _nonneg
 
 PROG = "flexobs tune"
-_FIELDS = {"angles": (3, 0), "curvatures": (1, 0), "torques": (3, 2)}   # (arrays, which one)
+#: the float64[] field each measurement kind is read from (as the estimator node reads them)
+_FIELDS = {"angles": "position", "curvatures": "curvature", "torques": "effort"}
 
 
 class TuneError(Exception):
@@ -47,9 +48,13 @@ def bag_parts(bag: str | Path, params: dict) -> tuple[list, dict]:
     """The bag's measurement parts (kind, stamp_ns, names, values) in log-time order, as the
     estimator node receives them, and counts per kind (undecodable messages are counted and
     skipped, as the node does)."""
+    from sensor_msgs.msg import JointState
+
+    from flexobs_msgs.msg import CurvatureArray
+
     from .bag_common import BagError, BagReader
     from .bag_reestimate import fast_mcap_source, input_topics
-    from .cdr import CdrError, StampedArrays
+    from .cdr import CdrError, stamped_arrays
 
     topics = input_topics(params)
     kinds = dict(zip(topics, ("angles", "curvatures", "torques"), strict=True))
@@ -62,15 +67,17 @@ def bag_parts(bag: str | Path, params: dict) -> tuple[list, dict]:
                 have = reader.topics[topic].msgtype
                 if have != typename:
                     raise TuneError(f"bag {bag}: {topic} has type {have}, expected {typename}")
-            parsers = {t: StampedArrays(_FIELDS[k][0]) for t, k in kinds.items()}
+            parsers = {t: stamped_arrays(CurvatureArray if k == "curvatures" else JointState, _FIELDS[k])
+                       for t, k in kinds.items()}
             for conn, _ts, raw in reader.messages(topics):
                 kind = kinds[conn.topic]
                 try:
-                    stamp, names, arrays = parsers[conn.topic].parse(bytes(raw))
+                    parser, which = parsers[conn.topic]
+                    stamp, names, arrays = parser.parse(bytes(raw))
                 except CdrError:
                     counts["undecodable"] += 1
                     continue
-                parts.append((kind, stamp, list(names), arrays[_FIELDS[kind][1]].copy()))
+                parts.append((kind, stamp, list(names), arrays[which].copy()))
                 counts[kind] += 1
     except BagError as exc:
         raise TuneError(str(exc)) from None

@@ -11,6 +11,10 @@ aligned to its size relative to the end of that header.
 - ``flexobs_msgs/CurvatureArray``: Header, string[] names, float64[] curvature.
 
 Anything that does not parse raises :class:`CdrError` (the node counts it and goes on).
+
+Which messages this parser can read, and where a field's array is, comes from the message
+definitions (:func:`stamped_arrays`, through ``flexobs_ros.cdr_layout.fields``): a definition
+of another shape is refused when the parser is made, not misread at run time.
 """
 from __future__ import annotations
 
@@ -18,12 +22,30 @@ import struct
 
 import numpy as np
 
+from flexobs_ros.cdr_layout import fields
+
 _U32 = struct.Struct("<I")
 _I32U32 = struct.Struct("<iI")
 
 
 class CdrError(ValueError):
     pass
+
+
+def stamped_arrays(msg_class, field: str) -> tuple[StampedArrays, int]:
+    """The parser of ``msg_class`` and the index of its float64[] ``field`` among the arrays
+    :meth:`StampedArrays.parse` returns, from the message's definition: it must be a
+    std_msgs/Header, one string[] and then only float64[] fields (JointState:
+    position/velocity/effort; CurvatureArray: curvature).  Raises ValueError otherwise."""
+    defn = list(fields(msg_class).items())
+    shape_ok = (len(defn) >= 3 and defn[0][1] == "std_msgs/Header" and defn[1][1] == "sequence<string>"
+                and all(t == "sequence<double>" for _, t in defn[2:]))
+    if not shape_ok:
+        raise ValueError(f"{msg_class.__name__} is not Header, string[], float64[]...: {defn}")
+    arrays = [n for n, _ in defn[2:]]
+    if field not in arrays:
+        raise ValueError(f"{msg_class.__name__} has no float64[] field {field!r} (it has {arrays})")
+    return StampedArrays(len(arrays)), arrays.index(field)
 
 
 class StampedArrays:

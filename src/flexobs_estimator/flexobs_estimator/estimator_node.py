@@ -45,7 +45,7 @@ from flexobs_ros.lifecycle import destroy_on_failure
 from flexobs_ros.node_main import run_node
 from flexobs_ros.params import ParameterError, Spec, declare_all
 
-from .cdr import CdrError, StampedArrays
+from .cdr import CdrError, stamped_arrays
 from .cdr_out import OutputEncoder
 from .joint_states_input import JointStatesInput
 from .pump import SubscriptionPump
@@ -222,18 +222,18 @@ class EstimatorNode(Node):
         self._inputs_open = True
         # taken raw and read by cdr.py (cheaper than building rclpy messages)
         mode = self.p["measurement_inputs"]
-        streams = [("curvatures", CurvatureArray, ifc.CURVATURES, StampedArrays(1), 0)]
+        streams = [("curvatures", CurvatureArray, ifc.CURVATURES, *stamped_arrays(CurvatureArray, "curvature"))]
         if mode != "joint_states":
-            streams.append(("angles", JointState, ifc.JOINT_ANGLES, StampedArrays(3), 0))
+            streams.append(("angles", JointState, ifc.JOINT_ANGLES, *stamped_arrays(JointState, "position")))
         if mode != "joint_states" or not self.p["joint_states_effort"]:
             streams.append(("torques", JointState, ifc.TORQUE_TOPICS[self.p["torque_input"]],
-                            StampedArrays(3), 2))
+                            *stamped_arrays(JointState, "effort")))
         for kind, mtype, topic, parser, field in streams:
             self.pump.create_subscription(mtype, topic, self._raw_callback(kind, parser, field),
                                           self._sensor_qos, raw=True)
         if self.joint_states is not None:
             self.pump.create_subscription(JointState, self.p["joint_states_topic"],
-                                          self._joint_states_callback(StampedArrays(3)),
+                                          self._joint_states_callback(JointState),
                                           self._sensor_qos, raw=True)
 
     def start(self) -> None:
@@ -272,10 +272,14 @@ class EstimatorNode(Node):
             self._on(kind, stamp, names, arrays[field])
         return cb
 
-    def _joint_states_callback(self, parser):
+    def _joint_states_callback(self, msg_class):
+        parser, i_pos = stamped_arrays(msg_class, "position")
+        i_eff = stamped_arrays(msg_class, "effort")[1]
+
         def cb(data: bytes) -> None:
             try:
-                stamp, names, (pos, _vel, eff) = parser.parse(data)
+                stamp, names, arrays = parser.parse(data)
+                pos, eff = arrays[i_pos], arrays[i_eff]
             except CdrError as exc:
                 self._undecodable("angles", exc)
                 return

@@ -8,7 +8,7 @@ import pytest
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
-from flexobs_estimator.cdr import CdrError, StampedArrays
+from flexobs_estimator.cdr import CdrError, StampedArrays, stamped_arrays
 from flexobs_msgs.msg import CurvatureArray
 
 
@@ -76,3 +76,29 @@ def test_kept_layout_same_results_and_checks():
         with pytest.raises(CdrError):
             p.parse(bad)
         np.testing.assert_array_equal(p.parse(good)[2][0], StampedArrays(3).parse(good)[2][0])
+
+
+@pytest.mark.parametrize("msg_class, field, want", [(JointState, "position", (3, 0)),
+                                                     (JointState, "effort", (3, 2)),
+                                                     (CurvatureArray, "curvature", (1, 0))])
+def test_parser_and_field_from_the_definition(msg_class, field, want):
+    """The parser's array count and the field's index come from the message definition, and
+    read the field a message object carries."""
+    parser, which = stamped_arrays(msg_class, field)
+    assert (parser.n_arrays, which) == want
+    m = msg_class()
+    names = ["a", "b"]
+    setattr(m, "name" if msg_class is JointState else "names", names)
+    for f in ("position", "velocity", "effort", "curvature"):
+        if hasattr(m, f):
+            setattr(m, f, [float(len(f)), -1.5] if f == field else [])
+    got = parser.parse(serialize_message(m))[2][which]
+    np.testing.assert_array_equal(got, [float(len(field)), -1.5])
+
+
+def test_a_definition_of_another_shape_is_refused():
+    from geometry_msgs.msg import PoseStamped
+    with pytest.raises(ValueError, match="not Header, string"):
+        stamped_arrays(PoseStamped, "pose")
+    with pytest.raises(ValueError, match="no float64"):
+        stamped_arrays(JointState, "name")

@@ -87,9 +87,11 @@ def split_params(params: dict) -> tuple[dict, dict]:
 
 def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
              tune_params=None, burn_in: float = 0.1, progress=None,
-             criterion: str = "likelihood", horizon: int = 5) -> dict:
+             criterion: str = "likelihood", horizon: int = 5, lags: int = 10,
+             iterations: int = 4) -> dict:
     """Tune over ``bag`` starting from ``params`` (the node's parameters), write the files in
-    ``out``; returns the report (also ``out/tune.json``)."""
+    ``out``; returns the report (also ``out/tune.json``).  ``criterion`` "als": autocovariance
+    least squares (tuning_als.tune_als: ``lags``, at most ``iterations`` fits) instead of a search."""
     import yaml
 
     from flexobs_core.estimation.config import ConfigError, EstimatorConfig
@@ -105,9 +107,15 @@ def tune_bag(bag: str | Path, params: dict, out: str | Path, budget: int = 150,
         raise TuneError(f"estimator parameters: {exc}") from None
     parts, counts = bag_parts(bag, params)
     try:
-        tuner = tuning.Tuner(parts, cfg, burn_in=burn_in, criterion=criterion,
+        als = criterion == "als"
+        tuner = tuning.Tuner(parts, cfg, burn_in=burn_in, criterion="likelihood" if als else criterion,
                              horizon=horizon if criterion.startswith("pem_ahead") else 0)
-        search = tuning.tune(tuner, tune_params or tuning.PARAMS, budget=budget, progress=progress)
+        if als:
+            from flexobs_core.studies.tuning_als import tune_als
+            search = tune_als(tuner, tune_params or tuning.PARAMS, iterations=min(iterations, max(1, (budget - 1) // 2)),
+                              lags=lags, progress=progress)
+        else:
+            search = tuning.tune(tuner, tune_params or tuning.PARAMS, budget=budget, progress=progress)
     except tuning.TuningError as exc:
         raise TuneError(f"bag {bag}: {exc}") from None
     out = Path(out)
@@ -161,14 +169,20 @@ def _jsonable(v):
     return str(v)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1: {text!r}")
-    return v
+def _int_min(lo: int):
+    """argparse type: an integer >= lo."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}: {text!r}")
+        return v
+    return parse
+
+
+_positive_int, _nonneg_int = _int_min(1), _int_min(0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,9 +206,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"parameters to tune (default all: {','.join(PARAMS)})")
     p.add_argument("--burn-in", type=_nonneg, default=0.1, metavar="S",
                    help="seconds after the filter's start left out of the criterion (default 0.1)")
-    p.add_argument("--criterion", choices=CRITERIA, default="likelihood",
+    p.add_argument("--criterion", choices=CRITERIA + ("als",), default="likelihood",
                    help="the criterion minimised (default likelihood; the others, of the gain alone, "
-                        "end with Q and R scaled to NIS = m; docs/tuning.md)")
+                        "end with Q and R scaled to NIS = m; als: autocovariance least squares, no "
+                        "search; docs/tuning.md)")
+    p.add_argument("--lags", type=_nonneg_int, default=10, metavar="N",
+                   help="with --criterion als: innovation autocovariance lags 0..N (default 10)")
+    p.add_argument("--iterations", type=_positive_int, default=4, metavar="N",
+                   help="with --criterion als: at most N fits, each re-running the filter with the "
+                        "last estimate (default 4; each costs 2 passes of the --budget)")
     p.add_argument("--horizon", type=_positive_int, default=5, metavar="N",
                    help="samples ahead of the pem_ahead criteria (default 5)")
     p.add_argument("--json", action="store_true", help="print the report (tune.json) on stdout")
@@ -226,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{PROG}: [{i}/{args.budget}] J={ev.criterion:.5g} NIS={ev.nis_mean:.3g} {vals}"
                       + (f" ({ev.infeasible})" if ev.infeasible else ""), file=sys.stderr)
         rep = tune_bag(args.bag, params, args.out, args.budget, names, args.burn_in, progress,
-                       args.criterion, args.horizon)
+                       args.criterion, args.horizon, args.lags, args.iterations)
     except TuneError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

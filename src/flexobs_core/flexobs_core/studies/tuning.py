@@ -132,7 +132,8 @@ class Search:
     seconds: float = 0.0
     setup_seconds: float = 0.0
     converged: bool = False
-    criterion: str = "likelihood"     # the one minimised (CRITERIA)
+    criterion: str = "likelihood"     # the one minimised (CRITERIA), or "als" (tuning_als)
+    als: dict | None = None           # the ALS fits (tuning_als.tune_als)
 
     def params(self, cfg: EstimatorConfig) -> dict:
         """Estimator parameters of the best set (see :func:`estimator_params`)."""
@@ -177,12 +178,17 @@ class Tuner:
         self._st_base = float(cfg.applied_torque_sigma_scale) if applied else 1.0
         self.n_evals = 0
 
-    def observer(self, values: dict):
-        """A fresh observer on a copy of the nominal model with these PARAMS values."""
+    def observer(self, values: dict, cls=None, backend: str | None = None):
+        """A fresh observer on a copy of the nominal model with these PARAMS values; ``cls``:
+        an Observer subclass (tuning_als.LoggingObserver), ``backend``: instead of the
+        configuration's."""
         cfg = replace(self.cfg, q_model=float(values["q_model"]),
                       q_model_rigid=float(values["q_model_rigid"]), sigma_scale_R=1.0)
         from flexobs_core.estimation.observer import Observer
-        o = Observer(copy.deepcopy(self._model), cfg.observer_config())
+        oc = cfg.observer_config()
+        if backend is not None:
+            oc = replace(oc, backend=backend)
+        o = (cls or Observer)(copy.deepcopy(self._model), oc)
         # R0 was built with the configuration's sigma_scale_R; the scales here are absolute
         s0 = float(self.cfg.sigma_scale_R)
         s = np.r_[np.full(self.n_angles, values["sigma_scale_angles"]),

@@ -86,6 +86,9 @@ CRITERION_TEXT = {
     "pem_ahead": "J = log det of the sample covariance of the multi-step prediction errors "
                  "y(t+h) - g(z(t+h|t)) (the level then set by NIS = m)",
     "pem_ahead_trace": "J = mean of r' W r of the multi-step prediction errors (the level then set by NIS = m)",
+    "als": "autocovariance least squares: Q and R parts fitted to the whitened innovation products "
+           "nu_k+j nu_k' (lags 0..N) through the filter's time-varying linearisation, iterated "
+           "(tuning_als); J of the iterates = the likelihood's",
 }
 
 

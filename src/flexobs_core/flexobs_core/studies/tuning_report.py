@@ -32,7 +32,8 @@ def report(search: Search, burn_in: float, max_lag: int = 50) -> dict:
     statistics against chi-square(m), innovation whiteness before/after."""
     from scipy.stats import chi2
     out = {"criterion": CRITERION_TEXT[search.criterion], "criterion_name": search.criterion,
-           "search": "Nelder-Mead in log10 space, bounded", "tuned": list(search.tuned),
+           "search": "Nelder-Mead in log10 space, bounded" if search.als is None else
+           "autocovariance least squares, iterated (no search)", "tuned": list(search.tuned),
            "bounds": {p: list(BOUNDS[p]) for p in search.tuned}, "budget": search.budget,
            "evaluations": len(search.history), "converged": search.converged,
            "search_seconds": search.seconds, "setup_seconds": search.setup_seconds,
@@ -40,6 +41,8 @@ def report(search: Search, burn_in: float, max_lag: int = 50) -> dict:
            "burn_in_s": burn_in, "start": search.start.summary(), "best": search.best.summary(),
            "history": [{"values": e.values, "criterion": e.criterion, "nis_mean": e.nis_mean,
                         "infeasible": e.infeasible} for e in search.history]}
+    if search.als is not None:
+        out["als"] = search.als
     for name, ev in (("start", search.start), ("best", search.best)):
         nis = ev.nis[np.isfinite(ev.nis)] if ev.nis is not None else np.array([])
         m = ev.meas_dim
@@ -84,7 +87,8 @@ def plot_report(search: Search, out_dir: str | Path, max_lag: int = 50) -> list[
     ax.axhline(1.0 / n, color="tab:blue", lw=0.8, ls="--", label="1/N (half a log-likelihood unit)")
     ax.set_xlabel("evaluation")
     ax.set_ylabel("J - J_best")
-    ax.set_title(f"criterion: J {search.start.criterion:.4f} -> {jb:.4f} "
+    ax.set_title(f"{'ALS iterates, likelihood' if search.als is not None else 'criterion'}: "
+                 f"J {search.start.criterion:.4f} -> {jb:.4f} "
                  f"({len(J)} evaluations, {search.seconds:.0f} s)", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()

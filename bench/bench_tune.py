@@ -19,6 +19,11 @@ seed 1; the estimator's shipped parameters as the start):
 
 Usage: python bench/bench_tune.py [--cases a,b] [--budget N] [--passes P] [--jobs J]
 Writes bench/results/tune.json (the figures quoted in docs/tuning.md).
+
+``--als SEEDS`` (bench/results/tune_als.json): the acceptance on a yardstick averaged over
+recordings: per case, one recording per seed; ``tuning_als.tune_als`` on each (its own
+recording, as a user would); the truth sweep above minimising the *mean over the recordings*
+of the errors (each point run on every recording); ratios of the seed-mean errors.
 """
 import os
 
@@ -229,6 +234,124 @@ def holdout_case(name, res, seeds):
     return name, {"seeds": list(seeds), "sets": out}
 
 
+def _mean_errors(tuner_recs, values):
+    """Seed-mean truth errors (and NIS/m) of one parameter set over the case's recordings."""
+    tip, joint, nis = [], [], []
+    for tuner, rec in tuner_recs:
+        ev = tuner.evaluate(values, keep=True)
+        if not math.isfinite(ev.criterion):
+            return None
+        e = T.truth_errors(ev, rec, skip=BURN_IN)
+        tip.append(e["tip_elastic_rms"])
+        joint.append(e["joint_rms"])
+        nis.append(ev.nis_mean / ev.meas_dim)
+    return {"tip_elastic_rms": float(np.mean(tip)), "joint_rms": float(np.mean(joint)),
+            "nis_over_m": float(np.mean(nis)), "per_seed_tip": tip, "per_seed_joint": joint}
+
+
+def mean_sweep(tuner_recs, start, passes):
+    """truth_sweep's coordinate descent on the seed-mean errors (every point on every recording)."""
+    cache, evals = {}, []
+
+    def err(values):
+        key = tuple(round(math.log10(values[p]), 6) for p in T.PARAMS)
+        if key not in cache:
+            cache[key] = _mean_errors(tuner_recs, values)
+            evals.append({"values": dict(values), "errors": cache[key]})
+        return cache[key]
+
+    e0 = err(start)
+    norm = (e0["tip_elastic_rms"], e0["joint_rms"])
+
+    def score(e):
+        return math.inf if e is None else e["tip_elastic_rms"] / norm[0] + e["joint_rms"] / norm[1]
+
+    best, best_s = dict(start), score(e0)
+    for _ in range(passes):
+        for p in T.PARAMS:
+            centre = math.log10(best[p])
+            for off in GRID[p]:
+                v = dict(best)
+                lo, hi = T.BOUNDS[p]
+                v[p] = float(min(max(10 ** (centre + off), lo), hi))
+                e = err(v)
+                if score(e) < best_s:
+                    best_s, best = score(e), v
+    feas = [x for x in evals if x["errors"] is not None]
+    return {"evaluations": len(evals), "passes_over_recordings": len(evals) * len(tuner_recs),
+            "best_combined": {"values": best, "errors": err(best)},
+            "best_tip": min(feas, key=lambda x: x["errors"]["tip_elastic_rms"]),
+            "best_joint": min(feas, key=lambda x: x["errors"]["joint_rms"])}
+
+
+def als_case(name, seeds, passes, lags, iterations, ml_files):
+    """ALS on each seed's recording, against the seed-mean truth sweep (see the docstring)."""
+    from flexobs_core.studies import tuning_als as TA
+    noise, payload = CASES[name]
+    t0 = time.perf_counter()
+    tuner_recs, als = [], []
+    for sd in seeds:
+        rec = T.simulate_recording(noise_scale=noise, payload_factor=payload, seed=sd)
+        tuner = T.Tuner(rec.parts, {}, burn_in=BURN_IN)
+        tuner_recs.append((tuner, rec))
+        s = TA.tune_als(tuner, lags=lags, iterations=iterations)
+        e = T.truth_errors(s.best, rec, skip=BURN_IN)
+        e0 = T.truth_errors(s.start, rec, skip=BURN_IN)
+        rep = TR.report(s, BURN_IN)
+        als.append({"seed": sd, "tuned": s.best.values, "errors": e, "start_errors": e0,
+                    "nis_over_m": s.best.nis_mean / s.best.meas_dim,
+                    "start_nis_over_m": s.start.nis_mean / s.start.meas_dim,
+                    "converged": s.converged, "fits": s.als["fits"], "seconds": s.seconds,
+                    "passes": s.als["passes"],
+                    "autocorrelation_outside_band": [rep["start"]["autocorrelation_outside_band"],
+                                                     rep["best"]["autocorrelation_outside_band"]],
+                    "autocorrelation_lag1": [rep["start"]["autocorrelation_lag1"],
+                                             rep["best"]["autocorrelation_lag1"]]})
+    t_als = time.perf_counter() - t0
+    # the likelihood's tuned sets of the earlier runs (same recordings: same seeds), where there are
+    ml = {}
+    for sd, path in ml_files.items():
+        if sd in seeds and Path(path).exists():
+            c = json.loads(Path(path).read_text())["cases"].get(name)
+            if c:
+                tuner, rec = tuner_recs[seeds.index(sd)]
+                ev = tuner.evaluate(c["tuned"], keep=True)
+                ml[sd] = {"tuned": c["tuned"], "errors": T.truth_errors(ev, rec, skip=BURN_IN)}
+    t1 = time.perf_counter()
+    sweep = mean_sweep(tuner_recs, SHIPPED, passes)
+    t_sweep = time.perf_counter() - t1
+    mean = {k: float(np.mean([a["errors"][k] for a in als])) for k in ("tip_elastic_rms", "joint_rms")}
+    start = {k: float(np.mean([a["start_errors"][k] for a in als])) for k in ("tip_elastic_rms", "joint_rms")}
+    ref_tip = sweep["best_tip"]["errors"]["tip_elastic_rms"]
+    ref_joint = sweep["best_joint"]["errors"]["joint_rms"]
+    nis = float(np.mean([a["nis_over_m"] for a in als]))
+    acc = {"tip_ratio_to_sweep_best": mean["tip_elastic_rms"] / ref_tip,
+           "joint_ratio_to_sweep_best": mean["joint_rms"] / ref_joint,
+           "start_tip_ratio": start["tip_elastic_rms"] / ref_tip, "start_joint_ratio": start["joint_rms"] / ref_joint,
+           "nis_over_m": nis, "nis_over_m_per_seed": [a["nis_over_m"] for a in als]}
+    acc["tip_within_10pct"] = bool(acc["tip_ratio_to_sweep_best"] <= 1.10)
+    acc["joint_within_10pct"] = bool(acc["joint_ratio_to_sweep_best"] <= 1.10)
+    acc["nis_in_band"] = bool(all(0.8 <= x <= 1.25 for x in acc["nis_over_m_per_seed"]))
+    if ml:
+        acc["likelihood_seeds"] = sorted(ml)
+        for k in ("tip_elastic_rms", "joint_rms"):
+            # on the seeds it has, against the sweep's best set's errors on those same seeds
+            idx = [seeds.index(sd) for sd in sorted(ml)]
+            key = "best_tip" if k == "tip_elastic_rms" else "best_joint"
+            per = sweep[key]["errors"]["per_seed_tip" if k == "tip_elastic_rms" else "per_seed_joint"]
+            acc[f"likelihood_{k}_ratio"] = float(np.mean([ml[sd]["errors"][k] for sd in sorted(ml)])
+                                                 / np.mean([per[i] for i in idx]))
+            acc[f"als_{k}_ratio_same_seeds"] = float(np.mean([als[i]["errors"][k] for i in idx])
+                                                     / np.mean([per[i] for i in idx]))
+    if name == "nominal":
+        acc["shipped_within_factor_3"] = {k: [bool(1 / 3 <= a["tuned"][k] / SHIPPED[k] <= 3) for a in als]
+                                          for k in T.PARAMS}
+    return name, {"noise_scale": noise, "payload_factor": payload, "seeds": list(seeds),
+                  "als": als, "likelihood": ml, "als_mean_errors": mean, "start_mean_errors": start,
+                  "sweep": sweep, "acceptance": acc,
+                  "seconds": {"als": t_als, "sweep": t_sweep}}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
@@ -248,7 +371,36 @@ def main():
     ap.add_argument("--retune", metavar="CRITERION", choices=TC.CRITERIA,
                     help="only add to --out's results: tune again with this criterion from the "
                          "likelihood's tuned set (retune_case)")
+    ap.add_argument("--als", metavar="SEEDS", help="comma list of seeds: ALS against the seed-mean "
+                    "truth sweep (als_case), written to --out (default results/tune_als.json)")
+    ap.add_argument("--lags", type=int, default=10, help="ALS lags (with --als)")
+    ap.add_argument("--iterations", type=int, default=4, help="ALS fits at most (with --als)")
     a = ap.parse_args()
+    if a.als:
+        seeds = [int(x) for x in a.als.split(",") if x]
+        dest = a.out if a.out.name != "tune.json" else a.out.with_name("tune_als.json")
+        res_dir = Path(__file__).resolve().parent / "results"
+        ml_files = {1: res_dir / "tune.json", 2: res_dir / "tune_seed2.json"}
+        names = [c for c in a.cases.split(",") if c in CASES]
+        out = json.loads(dest.read_text())["cases"] if dest.exists() else {}
+        t0 = time.perf_counter()
+        with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+            for name, res in pool.map(als_case, names, [seeds] * len(names), [a.passes] * len(names),
+                                      [a.lags] * len(names), [a.iterations] * len(names),
+                                      [ml_files] * len(names)):
+                out[name] = res
+                acc = res["acceptance"]
+                print(f"{name}: ALS tip x{acc['tip_ratio_to_sweep_best']:.3f} joint "
+                      f"x{acc['joint_ratio_to_sweep_best']:.3f} NIS/m {acc['nis_over_m']:.3f} "
+                      f"(start x{acc['start_tip_ratio']:.3f} / x{acc['start_joint_ratio']:.3f}); "
+                      + "; ".join(" ".join(f"{k}={v:.3g}" for k, v in x["tuned"].items()) for x in res["als"]),
+                      flush=True)
+                dest.write_text(json.dumps({"what": "ALS (tuning_als) against the truth sweep of the seed-mean "
+                                            "errors (bench_tune.als_case)", "seeds": seeds,
+                                            "passes": a.passes, "lags": a.lags, "iterations": a.iterations,
+                                            "wall_s": time.perf_counter() - t0, "cases": out},
+                                           indent=2, default=float))
+        return
     if a.retune:
         doc = json.loads(a.out.read_text())
         cases = doc["cases"]

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 import time
+
 import numpy as np
 
 from flexobs_core.estimation.observer import Observer

@@ -162,6 +162,7 @@ def normal_equations(log, unknown, fixed: dict, r_parts: dict, lags: int = LAGS,
         n += res.size
 
     eye = np.eye(nz)
+    r_cache: dict = {}
     for ev in log[i0 + 1:]:
         if ev[0] == "p":
             Phi, parts = ev[3], ev[4]
@@ -180,13 +181,18 @@ def normal_equations(log, unknown, fixed: dict, r_parts: dict, lags: int = LAGS,
             continue
         if ny is None:
             ny = next(iter(r_parts.values())).shape[0]
-        R_b = np.zeros((nb,) + (len(rows),) * 2)
-        for b, name in enumerate(unknown):
-            if name in r_parts:
-                R_b[b] = r_parts[name][np.ix_(rows, rows)]
-        for name, Ru in r_parts.items():
-            if name not in unknown:
-                R_b[-1] += fixed[name] * Ru[np.ix_(rows, rows)]
+        key = rows.tobytes()
+        if key not in r_cache:          # R's basis on these rows (the same rows every update, mostly)
+            R_b = np.zeros((nb,) + (len(rows),) * 2)
+            ix = np.ix_(rows, rows)
+            for b, name in enumerate(unknown):
+                if name in r_parts:
+                    R_b[b] = r_parts[name][ix]
+            for name, Ru in r_parts.items():
+                if name not in unknown:
+                    R_b[-1] += fixed[name] * Ru[ix]
+            r_cache[key] = (R_b, np.triu_indices(len(rows)))
+        R_b, iu = r_cache[key]
         try:
             L = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
@@ -199,7 +205,6 @@ def normal_equations(log, unknown, fixed: dict, r_parts: dict, lags: int = LAGS,
             if Ys is not None and len(ages):
                 M = LD @ Ys                                   # (L, nb, m, ny)
                 add(np.moveaxis(M, 1, 0), w[None, :, None] * Ws[:, None, :])
-            iu = np.triu_indices(len(rows))
             M0 = LD @ Pi @ LD.T + Li @ R_b @ Li.T
             add(M0[:, iu[0], iu[1]], np.outer(w, w)[iu])
             n_lag0 += 1

@@ -85,6 +85,23 @@ def test_gain_only_criterion_ends_consistent_and_verified(tmp_path, capsys):
     assert set(rep["best"]["criteria"]) >= {"likelihood", "pem", "whiteness"}
 
 
+@pytest.mark.slow
+def test_als_writes_a_verified_configuration(tmp_path, capsys):
+    """--criterion als (one fit, the two sensor scales): the report carries the fit, the written
+    files re-estimate the bag to the best's J; the sample bag is nominal (Table 3 noise): the
+    scales found within 10 % of 1 (measured: see docs/tuning.md)."""
+    rc = bag_tune.main([str(BAG), "--out", str(tmp_path / "o"), "--tune",
+                        "sigma_scale_angles,sigma_scale_curvatures", "--criterion", "als",
+                        "--iterations", "1", "--lags", "5", "--json", "--quiet"])
+    assert rc == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["criterion_name"] == "als" and rep["als"]["iterations"] == 1 and rep["als"]["lags"] == 5
+    assert rep["verified"]["ok"], rep["verified"]
+    for k in ("sigma_scale_angles", "sigma_scale_curvatures"):
+        assert rep["best"]["values"][k] == pytest.approx(1.0, rel=0.10)
+    assert 0.8 <= rep["best"]["nis_ratio"] <= 1.25
+
+
 @pytest.mark.parametrize("argv, msg", [
     (["/nonexistent/bag"], "no bag at /nonexistent/bag"),
     ([str(BAG), "--tune", "q_model,bogus"], "--tune: unknown parameter(s) bogus"),
@@ -93,6 +110,8 @@ def test_gain_only_criterion_ends_consistent_and_verified(tmp_path, capsys):
     ([str(BAG), "--params", "/nonexistent.yaml"], "no parameter file /nonexistent.yaml"),
     ([str(BAG), "--burn-in", "-1"], "argument --burn-in: must be a finite number >= 0"),
     ([str(BAG), "--criterion", "ml"], "argument --criterion: invalid choice"),
+    ([str(BAG), "--lags", "-1"], "argument --lags: must be >= 0"),
+    ([str(BAG), "--iterations", "0"], "argument --iterations: must be >= 1"),
 ])
 def test_errors_are_one_line_exit_2(argv, msg, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:

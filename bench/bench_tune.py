@@ -55,6 +55,22 @@ GRID = {"q_model": np.arange(-2.0, 2.01, 0.5), "q_model_rigid": np.arange(-2.0, 
 BURN_IN = 0.1
 
 
+def descend(score, start, passes):
+    """Coordinate descent of ``score(values)`` on the log grid GRID around the current best."""
+    best, best_s = dict(start), score(start)
+    for _ in range(passes):
+        for p in T.PARAMS:
+            centre = math.log10(best[p])
+            for off in GRID[p]:
+                v = dict(best)
+                lo, hi = T.BOUNDS[p]
+                v[p] = float(min(max(10 ** (centre + off), lo), hi))
+                sv = score(v)
+                if sv < best_s:
+                    best_s, best = sv, v
+    return best
+
+
 def truth_sweep(tuner, rec, start, passes):
     """Coordinate descent on the truth errors (see the module docstring)."""
     evals = []
@@ -78,19 +94,11 @@ def truth_sweep(tuner, rec, start, passes):
     def score(e):
         return math.inf if e is None else e["tip_elastic_rms"] / norm[0] + e["joint_rms"] / norm[1]
 
-    best = dict(start)
-    best_s = score(e0)
-    for _ in range(passes):
-        for p in T.PARAMS:
-            centre = math.log10(best[p])
-            for off in GRID[p]:
-                v = dict(best)
-                lo, hi = T.BOUNDS[p]
-                v[p] = float(min(max(10 ** (centre + off), lo), hi))
-                e, ev = err(v)
-                if math.isfinite(ev.criterion) and score(e) < best_s:
-                    best_s, best_p = score(e), v
-                    best = best_p
+    def score_of(values):
+        e, ev = err(values)
+        return score(e) if math.isfinite(ev.criterion) else math.inf
+
+    best = descend(score_of, start, passes)
     feas = [x for x in evals if x["feasible"]]
     tip = min(feas, key=lambda x: x["errors"]["tip_elastic_rms"])
     joint = min(feas, key=lambda x: x["errors"]["joint_rms"])
@@ -266,17 +274,7 @@ def mean_sweep(tuner_recs, start, passes):
     def score(e):
         return math.inf if e is None else e["tip_elastic_rms"] / norm[0] + e["joint_rms"] / norm[1]
 
-    best, best_s = dict(start), score(e0)
-    for _ in range(passes):
-        for p in T.PARAMS:
-            centre = math.log10(best[p])
-            for off in GRID[p]:
-                v = dict(best)
-                lo, hi = T.BOUNDS[p]
-                v[p] = float(min(max(10 ** (centre + off), lo), hi))
-                e = err(v)
-                if score(e) < best_s:
-                    best_s, best = score(e), v
+    best = descend(lambda v: score(err(v)), start, passes)
     feas = [x for x in evals if x["errors"] is not None]
     return {"evaluations": len(evals), "passes_over_recordings": len(evals) * len(tuner_recs),
             "best_combined": {"values": best, "errors": err(best)},

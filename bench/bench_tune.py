@@ -23,7 +23,9 @@ Writes bench/results/tune.json (the figures quoted in docs/tuning.md).
 ``--als SEEDS`` (bench/results/tune_als.json): the acceptance on a yardstick averaged over
 recordings: per case, one recording per seed; ``tuning_als.tune_als`` on each (its own
 recording, as a user would); the truth sweep above minimising the *mean over the recordings*
-of the errors (each point run on every recording); ratios of the seed-mean errors.
+of the errors (each point run on every recording), or with ``--passes 0`` the best sets of the
+earlier per-recording sweeps (tune.json, tune_seed2.json) run on every recording; ratios of
+the seed-mean errors.
 """
 import os
 
@@ -282,6 +284,25 @@ def mean_sweep(tuner_recs, start, passes):
             "best_joint": min(feas, key=lambda x: x["errors"]["joint_rms"])}
 
 
+def earlier_sweeps(tuner_recs, name, ml_files):
+    """The reference without a new sweep: the best sets of the earlier per-recording truth sweeps
+    (``ml_files``: best tip, best joint, best combined of each, chosen in-sample on their own
+    recording) run on every recording here; the best seed-mean tip and joint error among them."""
+    cands = []
+    for sd, path in ml_files.items():
+        c = json.loads(Path(path).read_text())["cases"].get(name) if Path(path).exists() else None
+        for key in ("best_tip", "best_joint", "best_combined"):
+            if c:
+                cands.append({"from": f"seed {sd} {key}", "values": c["sweep"][key]["values"]})
+    for x in cands:
+        x["errors"] = _mean_errors(tuner_recs, x["values"])
+    feas = [x for x in cands if x["errors"] is not None]
+    return {"evaluations": len(cands), "passes_over_recordings": len(cands) * len(tuner_recs),
+            "candidates": cands,
+            "best_tip": min(feas, key=lambda x: x["errors"]["tip_elastic_rms"]),
+            "best_joint": min(feas, key=lambda x: x["errors"]["joint_rms"])}
+
+
 def als_case(name, seeds, passes, lags, iterations, ml_files):
     """ALS on each seed's recording, against the seed-mean truth sweep (see the docstring)."""
     from flexobs_core.studies import tuning_als as TA
@@ -316,7 +337,8 @@ def als_case(name, seeds, passes, lags, iterations, ml_files):
                 ev = tuner.evaluate(c["tuned"], keep=True)
                 ml[sd] = {"tuned": c["tuned"], "errors": T.truth_errors(ev, rec, skip=BURN_IN)}
     t1 = time.perf_counter()
-    sweep = mean_sweep(tuner_recs, SHIPPED, passes)
+    sweep = mean_sweep(tuner_recs, SHIPPED, passes) if passes > 0 else \
+        earlier_sweeps(tuner_recs, name, ml_files)
     t_sweep = time.perf_counter() - t1
     mean = {k: float(np.mean([a["errors"][k] for a in als])) for k in ("tip_elastic_rms", "joint_rms")}
     start = {k: float(np.mean([a["start_errors"][k] for a in als])) for k in ("tip_elastic_rms", "joint_rms")}
@@ -370,7 +392,8 @@ def main():
                     help="only add to --out's results: tune again with this criterion from the "
                          "likelihood's tuned set (retune_case)")
     ap.add_argument("--als", metavar="SEEDS", help="comma list of seeds: ALS against the seed-mean "
-                    "truth sweep (als_case), written to --out (default results/tune_als.json)")
+                    "truth sweep (als_case; --passes 0: the earlier sweeps' best sets instead of a "
+                    "new sweep), written to --out (default results/tune_als.json)")
     ap.add_argument("--lags", type=int, default=10, help="ALS lags (with --als)")
     ap.add_argument("--iterations", type=int, default=4, help="ALS fits at most (with --als)")
     a = ap.parse_args()

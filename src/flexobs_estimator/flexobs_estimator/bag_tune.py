@@ -6,7 +6,8 @@ The bag's three measurement topics (the estimator node's inputs: /flexobs/joint_
 (cdr.StampedArrays, the fields the node reads) into measurement parts; no truth topic is read.
 flexobs_core.studies.tuning then runs the estimator core (the node's fusion path, as
 ``./flexobs reestimate``) over them for every parameter set of a bounded Nelder-Mead search
-on the innovations' likelihood (docs/tuning.md) and writes, in ``--out``:
+on the innovations' likelihood (docs/tuning.md), or, with ``--criterion als``, fits the noise
+parameters to the innovations' autocovariances (tuning_als, no search), and writes, in ``--out``:
 
 * ``estimator.yaml``   the parameter file (ROS 2 params, ``/**: ros__parameters``): the input
   parameters with the tuned q_model, q_model_rigid (and applied_torque_sigma_scale with
@@ -193,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sigma scales, the torque sigma scale) from a bag of measurements alone (no truth): "
         "maximum likelihood of the innovation sequence, J = mean(log det S + nu' S^-1 nu), "
         "by a bounded Nelder-Mead search in log space over re-estimations of the bag "
-        "(docs/tuning.md). Writes OUT/estimator.yaml (+ OUT/mechanism.yaml with the tuned "
+        "(docs/tuning.md); or --criterion als: autocovariance least squares. Writes OUT/estimator.yaml (+ OUT/mechanism.yaml with the tuned "
         "sigmas), OUT/tune.json and three PNGs."),
         epilog="Set FLEXOBS_DEBUG=1 to see tracebacks of unexpected errors.")
     p.add_argument("bag", metavar="BAG", help="rosbag2 bag directory with the measurement topics")

@@ -178,3 +178,23 @@ def test_errors_are_named(tuner_x2):
         A.tune_als(tuner_x2, iterations=0)
     with pytest.raises(A.ALSError, match="no reset"):
         A.normal_equations([("p", 0, 1, np.eye(2), {})], ["q_model"], {}, {})
+
+
+def test_logged_q_parts_are_the_observers(tuner_x2):
+    """One prediction of the logging observer: its Q_d = q_model Q_e + q_model_rigid Q_r +
+    torque_scale^2 Q_T (the record's unit parts) to rounding, with Q_T the observer's own
+    torque_noise(dt, M~^-1 F~) at the interval's start state divided by the scale^2 (computed
+    here from the observer's methods, not from the record)."""
+    v = {**tuner_x2.start, "q_model": 3e-6, "q_model_rigid": 5e-5, "torque_sigma_scale": 0.7}
+    o = tuner_x2.observer(v, cls=A.LoggingObserver, backend="python")
+    o.als_tau2 = 0.49
+    o.reset(0.0, tuner_x2.parts[0][3])
+    tau = np.asarray(next(p[3] for p in tuner_x2.parts if p[0] == "torques"), float)
+    MF = o._linear(o.ekf.x, tau)[1]
+    QT = o.torque_noise(2e-3, MF)
+    o.predict(2e-3, tau)
+    kind, t0, t1, Phi, parts = o.als_log[-1]
+    assert (kind, t0, t1) == ("p", 0.0, 2e-3) and Phi.shape == (o.nz, o.nz)
+    assert np.allclose(parts["torque_sigma_scale"] * 0.49, QT, rtol=1e-9, atol=1e-12 * np.abs(QT).max())
+    Q = 3e-6 * parts["q_model"] + 5e-5 * parts["q_model_rigid"] + 0.49 * parts["torque_sigma_scale"]
+    assert np.allclose(Q, o.ekf.Q, rtol=1e-12, atol=1e-15 * np.abs(o.ekf.Q).max())

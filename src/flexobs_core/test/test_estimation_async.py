@@ -330,26 +330,6 @@ def test_a_sustained_jump_back_resets_once(run, base_obs):
     assert st["time_jump_resets"] == 1 and st["initializations"] == 2 and len(outs) > 80
 
 
-def test_subset_update_numba_equals_numpy(base_obs):
-    """Observer.update with a subset of the rows: the compiled kernel and the numpy reference
-    agree (relative 1e-7: the loop-closure tolerance of the numpy path, ~3e-7 in its q columns)."""
-    from flexobs_core.estimation.observer import make_observer
-    nb = copy.deepcopy(base_obs)
-    py = make_observer("reduced", None, EstimatorConfig(backend="python").observer_config())
-    q0 = np.asarray(nb.full.mech.q_star, float)
-    for o in (nb, py):
-        o.reset(0.0, q0)
-        o.time_update(1.3e-3, np.array([0.5, -0.2, 0.05]))
-    y = nb.g(nb.ekf.x) + np.array([2e-3, -1e-3, 3e-3, 1e-3, -2e-3, 5e-4])
-    for rows in ([0, 1, 2], [3, 4, 5], [1, 4]):
-        a, b = copy.deepcopy(nb), copy.deepcopy(py)
-        ra, rb = a.update(y, rows), b.update(y, rows)
-        assert ra.accepted and rb.accepted
-        assert ra.nis == pytest.approx(rb.nis, rel=1e-6)
-        dx_a, dx_b = a.ekf.x - nb.ekf.x, b.ekf.x - py.ekf.x
-        np.testing.assert_allclose(dx_a, dx_b, rtol=1e-5, atol=1e-7 * np.max(np.abs(dx_b)))
-
-
 def test_predict_to_leaves_the_filter_as_it_was(run, base_obs):
     """predict_to (a node publishing at a fixed rate): the estimate extrapolated with the held
     torques; the filter state afterwards exactly as before, the next outputs as without it

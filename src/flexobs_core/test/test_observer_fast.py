@@ -1,9 +1,9 @@
-"""The numba EKF interval (observer_kernels.py) against the numpy reference Observer.
+"""The numba EKF interval (observer_kernels.py) and the Observer's backend choice: the
+behaviour both paths share (rejections, divergence, read-only inputs, warm starts), and the
+Jacobians against independent truth (Richardson extrapolation, finite differences).
 
-Same equations, two implementations: a prediction, a correction and a whole noisy run must
-agree.  The loop closure is solved to 1e-12 from different warm starts by the two paths and
-the A q-columns are forward differences with a 1e-7 step, so agreement is ~1e-9 relative,
-not bit-for-bit; the bound is 1e-7 (estimates along a run) and 1e-6 (A's difference columns).
+The numerical agreement of the two backends (a prediction, a correction, a noisy run) is in
+the one agreement suite, test_backend_agreement.py.
 """
 import copy
 
@@ -20,11 +20,6 @@ from flexobs_core.estimation.observer import (  # noqa: E402
 )
 from flexobs_core.model.full_model import FullModel  # noqa: E402
 from flexobs_core.studies.study import run_study
-
-
-def rel(a, b):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(a)), 1e-300))
 
 
 @pytest.fixture(scope="module")
@@ -48,50 +43,6 @@ def _twins(pair, **cfg):
         o._Aq = o._Dq = o._Aq_t = o._Dq_t = None
     nb.ekf._x, nb.ekf._P = py.ekf._x.copy(), py.ekf._P.copy()
     return py, nb
-
-
-def test_prediction_matches_the_numpy_path(pair):
-    py, nb = _twins(pair)
-    tau = np.array([0.8, -0.3, 0.2])
-    py.predict(2e-3, tau)
-    nb.predict(2e-3, tau)
-    assert rel(py.ekf.x, nb.ekf.x) < 1e-9
-    assert rel(py.ekf.P, nb.ekf.P) < 1e-7
-    assert rel(py.ekf.F, nb.ekf.F) < 1e-7
-    assert rel(py.ekf.Q, nb.ekf.Q) < 1e-9
-    np.testing.assert_allclose(py._Aq, nb._Aq, rtol=0, atol=1e-6 * np.abs(py._Aq).max())
-
-
-def test_cached_q_columns_and_torque_filter_match(pair):
-    """Second interval inside the refresh period reuses the cached columns on both paths;
-    the torque low-pass scales Q_d the same way."""
-    py, nb = _twins(pair, torque_filter_hz=50.0, jacobian_refresh=5)
-    tau = np.array([0.5, 0.1, -0.2])
-    for _ in range(3):
-        for o in (py, nb):
-            o.predict(2e-3, tau)
-            o.t += 2e-3
-    assert py._Aq_t == nb._Aq_t
-    assert rel(py.ekf.P, nb.ekf.P) < 1e-7
-    assert rel(py.ekf.Q, nb.ekf.Q) < 1e-9
-
-
-def test_correction_matches_the_numpy_path(pair):
-    py, nb = _twins(pair)
-    y = py.g(py.ekf.x) + np.array([1e-4, -2e-4, 3e-4, 1e-3, -1e-3, 5e-4])
-    n0 = nb.ekf.n_update
-    x0 = py.ekf.x.copy()
-    r_py, r_nb = py.update(y), nb.update(y)
-    assert r_py.accepted and r_nb.accepted
-    assert abs(r_py.nis - r_nb.nis) < 1e-8 * r_py.nis
-    # the corrections K y agree as K does (measured 1.9e-8 of the correction, K 3.8e-8, on
-    # both OpenBLAS kernels): relative to |x| itself the difference depends on how large the
-    # correction happens to be (1.7e-10 of |x| here), which is no property of the backends
-    assert np.abs(py.ekf.x - nb.ekf.x).max() < 1e-7 * np.abs(py.ekf.x - x0).max()
-    assert rel(py.ekf.P, nb.ekf.P) < 1e-8
-    assert rel(py.ekf.K, nb.ekf.K) < 1e-7
-    assert rel(py.ekf.S, nb.ekf.S) < 1e-8
-    assert nb.ekf.n_update == n0 + 1
 
 
 def test_measurement_jacobian_q_columns_against_richardson(pair):
@@ -144,8 +95,7 @@ def test_gate_and_nonfinite_rejections_are_the_same(pair):
     x0 = nb.ekf.x.copy()
     n_gated, n_nan = nb.ekf.n_rejected_gated, nb.ekf.n_rejected_nan
     r_py, r_nb = py.update(y), nb.update(y)
-    assert (r_py.reason, r_nb.reason) == (REJECTED_GATED, REJECTED_GATED)
-    assert abs(r_py.nis - r_nb.nis) < 1e-8 * r_py.nis
+    assert (r_py.reason, r_nb.reason) == (REJECTED_GATED, REJECTED_GATED)   # NIS: agreement suite
     np.testing.assert_array_equal(nb.ekf.x, x0)
     assert nb.ekf.n_rejected_gated == n_gated + 1 and not nb.ekf.K.any()
     y[2] = np.nan
@@ -153,18 +103,6 @@ def test_gate_and_nonfinite_rejections_are_the_same(pair):
     assert nb.ekf.n_rejected_nan == n_nan + 1
     with pytest.raises(ValueError, match="z"):
         nb.update(np.zeros(4))
-
-
-def test_noisy_run_matches_along_the_motion():
-    """1 s of the semicircle, noise on: the two backends give the same estimates throughout."""
-    runs = {}
-    for b in ("python", "numba"):
-        o = make_observer("reduced", config=ObserverConfig(backend=b))
-        runs[b] = run_study(o, duration=1.0, settle=0.0, seed=1)
-    for k in ("q", "q_dot", "tip_elastic", "tip_elastic_velocity"):
-        a, b = np.asarray(runs["python"].est[k]), np.asarray(runs["numba"].est[k])
-        assert rel(a, b) < 1e-7, k
-    np.testing.assert_allclose(runs["python"].nis, runs["numba"].nis, rtol=1e-6)
 
 
 def test_backend_choice():
@@ -212,19 +150,14 @@ def test_estimator_backend_parameter():
 
 def test_torque_sigma_scale_scales_sigma_T_on_both_paths(pair):
     """ObserverConfig.torque_sigma_scale (the applied-torque input): Sigma_T scaled by its
-    square in __init__, which both backends read; the predictions still agree."""
+    square in __init__, which both backends read (their predictions agree:
+    test_backend_agreement.py)."""
     py0, nb0 = pair
     for scale in (0.05, 0.0):
         py = Observer(py0.model, ObserverConfig(backend="python", torque_sigma_scale=scale))
         nb = Observer(py0.model, ObserverConfig(backend="numba", torque_sigma_scale=scale))
         np.testing.assert_allclose(py.Sigma_T, scale**2 * py0.Sigma_T)
         np.testing.assert_array_equal(nb.Sigma_T, py.Sigma_T)
-        for o in (py, nb):
-            o.reset(py0.t, py0.ekf.x[:3])
-            o.ekf._x, o.ekf._P = py0.ekf.x.copy(), py0.ekf.P.copy()
-            o.predict(2e-3, np.array([0.8, -0.3, 0.2]))
-        assert rel(py.ekf.Q, nb.ekf.Q) < 1e-9
-        assert rel(py.ekf.P, nb.ekf.P) < 1e-7
     with pytest.raises(ValueError, match="torque_sigma_scale"):
         Observer(py0.model, ObserverConfig(torque_sigma_scale=-1.0))
 

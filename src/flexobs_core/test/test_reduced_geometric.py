@@ -72,12 +72,6 @@ def test_reduced_stiffness_is_the_projected_full_one(mech, backend):
     assert rel(a, np.linalg.solve(M, F @ tau - C @ pd - K @ p)) < 1e-9
 
 
-def test_numba_equals_numpy(spin_models):
-    _, nb, py = spin_models
-    q, qd = np.array([0.4]), np.array([3.0])
-    assert rel(nb.matrices(q, qd)[2], py.matrices(q, qd)[2]) < 1e-12
-
-
 def _ekf_pair(red):
     """(python, numba) observers on ``red`` in a spinning, deflected state."""
     py = Observer(red, ObserverConfig(backend="python"))
@@ -125,29 +119,6 @@ def test_ekf_jacobian_against_finite_differences(spin_models):
     dKG = 0.5 * (red.matrices(q, qd + 1)[2] - red.matrices(q, qd - 1)[2]) @ p
     term = np.abs(np.linalg.solve(M, dKG)).max() / scale[r]
     assert term > 1e-4, term
-
-
-def test_ekf_prediction_numba_equals_numpy(spin_models):
-    """One 2 ms prediction of the numba kernel (observer_kernels._frozen +
-    reduced_geometric_kernels) equals the numpy Observer's with K~_G: the q columns (forward
-    differences, step 1e-7, of two different vector forms: their 1e-11 relative agreement on
-    this stiff beam is 1e-4 of a column) to 1e-3, then with the same q columns the state,
-    transition and covariance to 1e-9 / 1e-9 / 1e-8."""
-    _, red, _ = spin_models
-    py, nb, z = _ekf_pair(red)
-    P0 = py.ekf._P.copy()
-    tau = np.array([0.3])
-    py.predict(2e-3, tau)
-    nb.predict(2e-3, tau)
-    np.testing.assert_allclose(nb._Aq, py._Aq, rtol=0, atol=1e-3 * np.abs(py._Aq).max())
-    assert rel(nb.ekf.x, py.ekf.x) < 1e-9
-    nb._Aq = py._Aq.copy()
-    for o in (py, nb):
-        o.ekf._x, o.ekf._P = z.copy(), P0.copy()
-        o.predict(2e-3, tau)                  # the same filter time: the cached q columns
-    assert rel(nb.ekf.x, py.ekf.x) < 1e-9
-    assert rel(nb.ekf.F, py.ekf.F) < 1e-9
-    assert rel(nb.ekf.P, py.ekf.P) < 1e-8
 
 
 def _first_mode_p0(red, amp=0.01):

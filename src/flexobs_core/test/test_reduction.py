@@ -122,18 +122,6 @@ def test_fast_matrices_equal_projection_of_full_model(full, backend, method):
         np.testing.assert_allclose(rm.rhs(0.0, z, tau)[: rm.r], pd)
 
 
-def test_numba_and_numpy_backends_agree(full):
-    if not rk.HAVE_NUMBA:
-        pytest.skip("numba not installed")
-    a = ReducedModel(full, n_interior=5, backend="numpy")
-    b = ReducedModel(full, n_interior=5, backend="numba")
-    rng = np.random.default_rng(3)
-    for _ in range(3):
-        q, qd = _rng_state(full, rng)
-        for x, y in zip(a.matrices(q, qd), b.matrices(q, qd), strict=True):
-            np.testing.assert_allclose(x, y, atol=1e-11 * np.abs(x).max())
-
-
 def test_constant_H_is_H_at_q_star(full):
     rc = ReducedModel(full, n_interior=5, method="constant")
     rm = ReducedModel(full, n_interior=5)

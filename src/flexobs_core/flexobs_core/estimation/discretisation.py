@@ -1,7 +1,19 @@
 """Discretisation of the EKF's continuous model (paper eq. 10, eqs. 11-12's A): the numerical
 Jacobian, classic RK4 of ``xdot = f(x, u)`` over ``n_substeps`` substeps, and RK4's transition
 matrix (the degree-4 Taylor polynomial of ``A h``, raised to the substep count) with which the
-covariance is propagated.  No physics: the functions take functions."""
+covariance is propagated.  No physics: the functions take functions (or matrices).
+
+The one numpy RK4 of the tree; two computations, not copies of one:
+
+- :func:`rk4_integrate`: RK4 steps of a *nonlinear* f (the generic EKF, the reduced model's
+  open-loop response ``reduction.reduced_model.integrate_reduced``); compiled twin for eq. 9:
+  ``kernels/reduced_matrices.py:rk4_run``.
+- :func:`rk4_step_transition`, :func:`rk4_transition_matrix`, :func:`rk4_affine`: what RK4
+  does to a *linear* (frozen-coefficient) system: the transition polynomial, its power over the
+  substeps (the covariance's Phi), and the state of the affine system x' = A x + b (the
+  Observer's frozen eq. 9); compiled twins: ``kernels/observer_kernels.py``
+  (``rk4_step_transition``, ``rk4_transition_matrix``, ``rk4_affine``).
+For a linear f the two agree to round-off (test_kalman.py)."""
 from __future__ import annotations
 
 import math
@@ -87,6 +99,24 @@ def _add_identity(T: np.ndarray, n: int) -> None:
 def rk4_transition_matrix(A: np.ndarray, h: float, n_substeps: int) -> np.ndarray:
     """Transition over ``n_substeps`` RK4 steps of size ``h``: ``(Phi_h)^n``."""
     return np.linalg.matrix_power(rk4_step_transition(A, h), int(n_substeps))
+
+
+def rk4_affine(A: np.ndarray, b: np.ndarray, x: np.ndarray, h: float, n_substeps: int) -> np.ndarray:
+    """``n_substeps`` RK4 steps of size ``h`` of the affine system ``x' = A x + b`` (A, b
+    constant: eq. 9 with its matrices frozen at the interval start, paper eq. 10): the one-step
+    transition of the linear system on ``[x; 1]`` applied ``n_substeps`` times (n mat-vec
+    products, cheaper than forming its power).  Returns a new array."""
+    n = x.shape[0]
+    Aa = np.zeros((n + 1, n + 1))
+    Aa[:n, :n] = A
+    Aa[:n, n] = b
+    T = rk4_step_transition(Aa, h)
+    xa = np.empty(n + 1)
+    xa[:n] = x
+    xa[n] = 1.0
+    for _ in range(int(n_substeps)):
+        xa = T @ xa
+    return xa[:n]
 
 
 def rk4_integrate(

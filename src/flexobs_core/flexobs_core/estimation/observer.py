@@ -18,7 +18,8 @@ every ``jacobian_refresh`` intervals (see Observer.jacobian).
 Backends: ``"numba"`` runs the rk4 interval of a numba ReducedModel as two compiled kernels
 (observer_kernels.py: the same equations, ~3x cheaper per interval: bench/bench_ekf.py); ``"python"`` is the numpy reference
 (and the only path of the full-order baseline and of ``"ll"``); ``"auto"`` picks numba when
-it can.  Both agree to the loop-closure tolerance (test_observer_fast.py).
+it can.  The choice binds the implementations once (``_BACKENDS``: predict, update, tip).
+Both agree to the loop-closure tolerance (test_backend_agreement.py).
 
 Noise: R = diag(sigma^2) of the outputs, the sigma of the mechanism file (the six-bar's: Table 3;
 ``sensors.noise_sigma``, the same numbers the plant draws).  Q is built per interval from the
@@ -38,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from flexobs_core.estimation.discretisation import rk4_affine, rk4_transition_matrix
 from flexobs_core.estimation.kalman import REJECTED_SINGULAR, ExtendedKalmanFilter, UpdateResult
 from flexobs_core.kernels import observer_kernels as ok
 from flexobs_core.model.full_model import FullModel
@@ -92,12 +94,6 @@ def parse_sensor_sigma(text: str, channels) -> dict[str, float]:
             raise ValueError(f"sensor_sigma entry {item!r}: sigma must be finite and > 0")
         out[name] = v
     return out
-
-
-def _rk4_poly(Ah: np.ndarray) -> np.ndarray:
-    """RK4 transition of a linear system over one step: I + Ah + Ah^2/2 + Ah^3/6 + Ah^4/24."""
-    Id = np.eye(Ah.shape[0])
-    return Id + Ah @ (Id + Ah / 2 @ (Id + Ah / 3 @ (Id + Ah / 4)))
 
 
 class _FullAsReduced:
@@ -189,7 +185,10 @@ class Observer:
         if self._tip_idx.shape != (2,):
             raise ValueError(f"the model's tip must be 2 coordinates (x, y), got {self._tip_idx}")
         self.backend = self._choose_backend(cfg.backend)
-        if self.backend == "numba":
+        # the backend's predict / update / tip, bound once (plain functions, not bound methods:
+        # snapshot()'s deep copy of __dict__ must not reach back to this object)
+        self._predict_fn, self._update_fn, self._tip_fn = _BACKENDS[self.backend]
+        if self.backend == "numba":      # the kernels' arguments
             self._nb = model._nb_args
             self._qm = np.r_[np.full(self.n_q, cfg.q_model_rigid), np.full(self.r - self.n_q, cfg.q_model)]
             self._n_curv = len(self.curv_names)
@@ -342,10 +341,11 @@ class Observer:
         return n, dt / n
 
     def predict(self, dt: float, tau, hold: float = 0.0) -> None:
-        """Prediction over dt with the torques tau held (eqs. 11-12); ``hold``: see
+        """Prediction over dt with the torques tau held (eqs. 10-12); ``hold``: see
         :meth:`torque_noise`."""
-        if self.backend == "numba":
-            return self._predict_numba(dt, tau, hold)
+        self._predict_fn(self, dt, tau, hold)
+
+    def _predict_python(self, dt: float, tau, hold: float = 0.0) -> None:
         z = self.ekf.x
         A_lin, MF = self._linear(z, tau)
         f0 = A_lin @ z
@@ -354,12 +354,11 @@ class Observer:
         nz, r = self.nz, self.r
         if self.predictor == "rk4":
             n, h = self.substeps(dt)
-            # frozen affine system z' = A_lin z + b as a linear one on [z; 1]
-            Aa = np.zeros((nz + 1, nz + 1))
-            Aa[:nz, :nz] = A_lin
-            Aa[r:nz, nz] = MF @ tau
-            z_new = (np.linalg.matrix_power(_rk4_poly(Aa * h), n) @ np.r_[z, 1.0])[:nz]
-            Phi = np.linalg.matrix_power(_rk4_poly(A * h), n)
+            # eq. 10 on the frozen affine system z' = A_lin z + [0; M~^-1 F~ tau]
+            b = np.zeros(nz)
+            b[r:] = MF @ tau
+            z_new = rk4_affine(A_lin, b, z, h, n)
+            Phi = rk4_transition_matrix(A, h, n)
         else:
             fz = f0
             Aa = np.zeros((nz + 1, nz + 1))
@@ -437,16 +436,23 @@ class Observer:
         ``rows``: increasing indices into y of the entries a message carries (a sensor's own
         message: angles only, curvatures only, any subset); y still has all ``ny`` entries,
         the others are not read.  None = all rows (a full sample)."""
-        ekf = self.ekf
         y = np.array(y, dtype=float)   # writable: one numba specialisation (see predict)
         if rows is None:
             rows = self._all_rows
         else:
             rows = np.asarray(rows, dtype=np.int64)
-        if self.backend != "numba" or y.shape != (self.ny,):
-            if rows is self._all_rows:
-                return ekf.update(y, self.g, self.g_jac)   # its checks: ValueError
-            return ekf.update(y[rows], self.g, self.g_jac, rows=rows)
+        return self._update_fn(self, y, rows)
+
+    def _update_python(self, y, rows) -> UpdateResult:
+        if rows is self._all_rows:
+            return self.ekf.update(y, self.g, self.g_jac)   # its checks: ValueError
+        return self.ekf.update(y[rows], self.g, self.g_jac, rows=rows)
+
+    def _update_numba(self, y, rows) -> UpdateResult:
+        """update() as observer_kernels.update (a malformed y: the numpy path's checks)."""
+        if y.shape != (self.ny,):
+            return self._update_python(y, rows)
+        ekf = self.ekf
         if ekf.diverged:
             ekf._check_alive()
         nz, m = self.nz, len(rows)
@@ -544,17 +550,18 @@ class Observer:
         z, P = self.ekf._x, self.ekf._P
         r, nq = self.r, self.n_q
         tp = self._tip_idx
-        if self.backend == "numba":
-            pos, cov = np.empty(2), np.empty((2, 2))
-            if ok.tip(z, P, self._tip_k, self._tip_s, tp, *self._nb, pos, cov) != ok.OK:
-                raise ReductionError(f"loop closure did not converge near q={z[:nq]}")
-        else:
-            pos, cov = self._tip_numpy(z, P)
+        pos, cov = self._tip_fn(self, z, P)
         q = z[:nq].copy()
         return {"t": self.t, "p": z[:r].copy(), "p_dot": z[r:].copy(), "q": q, "q_dot": z[r:r + nq].copy(),
                 "tip_elastic": z[tp], "tip_elastic_velocity": z[r + tp],
                 "tip_position": pos, "tip_position_cov": cov,
                 "tip_yaw": float(q[-1]), "P": P.copy(), "tip_cov": P[tp[:, None], tp]}
+
+    def _tip_numba(self, z, P):
+        pos, cov = np.empty(2), np.empty((2, 2))
+        if ok.tip(z, P, self._tip_k, self._tip_s, self._tip_idx, *self._nb, pos, cov) != ok.OK:
+            raise ReductionError(f"loop closure did not converge near q={z[:self.n_q]}")
+        return pos, cov
 
     def _tip_numpy(self, z, P):
         full, nq, tp = self.full, self.n_q, self._tip_idx
@@ -568,6 +575,11 @@ class Observer:
         J[0, tp[0]] += 1.0
         J[1, tp[1]] += 1.0
         return st.z[k:k + 2] + ts * np.array([c, s]) + z[tp], J @ P @ J.T
+
+
+#: each backend's (predict, update, tip): functions of an Observer, bound by its constructor
+_BACKENDS = {"python": (Observer._predict_python, Observer._update_python, Observer._tip_numpy),
+             "numba": (Observer._predict_numba, Observer._update_numba, Observer._tip_numba)}
 
 
 def make_observer(kind: str = "reduced", mechanism=None, config: ObserverConfig | None = None,

@@ -5,9 +5,10 @@ The same mathematics as the numpy path of :class:`flexobs_core.estimation.observ
 compiled calls per measurement interval (and one per estimate) instead of ~150 small numpy
 calls:
 
-- :func:`predict` (eqs. 11-12): frozen matrices of eq. 7 at the interval start from one
-  :func:`reduction_kernels.evaluate` call (M~, K~, F~ and the exact linear form of C~ in
-  q_dot), the frozen affine system and its RK4 transition over ``n`` substeps, the Jacobian
+- :func:`predict` (eqs. 10-12): frozen matrices of eq. 7 at the interval start from one
+  :func:`reduced_matrices.evaluate` call (M~, K~, F~ and the exact linear form of C~ in
+  q_dot), the frozen affine system and its RK4 transition over ``n`` substeps (eq. 10:
+  :func:`rk4_affine`, :func:`rk4_transition_matrix`, twins of ``estimation/discretisation``), the Jacobian
   A (exact p, p_dot and q_dot columns; q columns by forward differences of the vector form
   ``reduction_kernels.accel`` from the frozen-matrix accelerations when asked, else the
   caller's cached ones), Q_d = s G Sigma_T G^T + diag(q_m) terms, P <- Phi P Phi^T + Q_d;
@@ -18,7 +19,7 @@ calls:
 
 The bookkeeping (counters, divergence: a NONFINITE result is handed to the EKF's own
 checks, which raise) stays in :class:`flexobs_core.estimation.kalman.ExtendedKalmanFilter`; the refresh schedule of the q columns stays
-in the Observer.  The two backends agree to the loop-closure tolerance (test_observer_fast.py).
+in the Observer.  The two backends agree to the loop-closure tolerance (test_backend_agreement.py).
 """
 from __future__ import annotations
 
@@ -49,9 +50,13 @@ FD_Q = 1e-7                     # relative forward step of the A q-columns (as O
 FD_D = 1e-6                     # central step of the D q-columns (as Observer.g_jac)
 
 
-@njit_in
-def _rk4_poly(A, h):
-    """I + Ah + (Ah)^2/2 + (Ah)^3/6 + (Ah)^4/24 (Horner, as observer._rk4_poly), Ah = A h."""
+# ---------------------------------------------------------------------- eq. 10 (RK4)
+# twins of estimation/discretisation.py (the numpy reference): what RK4 does to a linear system
+
+@njit
+def rk4_step_transition(A, h):
+    """I + Ah + (Ah)^2/2 + (Ah)^3/6 + (Ah)^4/24 (Horner), Ah = A h: one RK4 step of x' = A x
+    (twin of ``discretisation.rk4_step_transition``)."""
     n = A.shape[0]
     Ah = A * h
     T = Ah / 4.0
@@ -85,6 +90,31 @@ def _mpow(A, n):
     return result
 
 
+@njit
+def rk4_transition_matrix(A, h, n):
+    """(rk4_step_transition(A, h))^n: n RK4 steps of x' = A x (twin of
+    ``discretisation.rk4_transition_matrix``)."""
+    return _mpow(rk4_step_transition(A, h), n)
+
+
+@njit
+def rk4_affine(A, b, x, h, n):
+    """n RK4 steps of x' = A x + b (A, b constant): the step transition of the linear system
+    on [x; 1], applied n times (twin of ``discretisation.rk4_affine``)."""
+    nz = x.shape[0]
+    Aa = np.zeros((nz + 1, nz + 1))
+    Aa[:nz, :nz] = A
+    Aa[:nz, nz] = b
+    xa = np.empty(nz + 1)
+    xa[:nz] = x
+    xa[nz] = 1.0
+    Ta = rk4_step_transition(Aa, h)
+    for _ in range(n):              # n mat-vec products: cheaper than forming Ta^n
+        xa = np.dot(Ta, xa)
+    return xa[:nz].copy()
+
+
+# ---------------------------------------------------------------------- small algebra
 @njit_in
 def _chol(A, L):
     """Lower Cholesky factor of a symmetric A into L; False if A is not positive definite."""
@@ -189,17 +219,10 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
             A[r + i, r + j] = -X[i, r + j]
     f0 = np.dot(A, z)
     f0[r:] += Mtau
-    # state: the frozen affine system on [z; 1], n RK4 substeps
-    Aa = np.zeros((nz + 1, nz + 1))
-    Aa[:nz, :nz] = A
-    Aa[r:nz, nz] = Mtau
-    za = np.empty(nz + 1)
-    za[:nz] = z
-    za[nz] = 1.0
-    Ta = _rk4_poly(Aa, h)
-    for _ in range(n_sub):          # n mat-vec products: cheaper than forming Ta^n
-        za = np.dot(Ta, za)
-    z_new[:] = za[:nz]
+    # state: the frozen affine system z' = A z + [0; M~^-1 F~ tau], n RK4 substeps
+    b = np.zeros(nz)
+    b[r:] = Mtau
+    z_new[:] = rk4_affine(A, b, z, h, n_sub)
     # Jacobian A = df/dz: exact q_dot columns, q columns by forward differences (or cached)
     for k in range(nq):
         for i in range(r):
@@ -222,7 +245,7 @@ def predict(z, P, tau, par, n_sub, refresh_q, Aq, Sigma_T, qm, st, ff, fo, fi, i
                 Aq[i, c] = 0.0
                 Aq[r + i, c] = (a1[i] - a0[i]) / hc
     A[:, :nq] = Aq
-    Phi[:, :] = _mpow(_rk4_poly(A, h), n_sub)
+    Phi[:, :] = rk4_transition_matrix(A, h, n_sub)
     # Q_d = s G Sigma_T G^T + model-error terms, G = [dt^2/2; dt] M~^-1 F~ (one held torque
     # sample over the interval); hold > 0: its white-noise equivalent (Observer.torque_noise)
     hold = par[3]
@@ -264,17 +287,11 @@ def _finite_status(x, P):
 @njit_in
 def _curvature(q, r, nq, ns, st, ff, fo, fi, io, dims, CK, th, Zth):
     """C_kappa~(q) into CK, the link angles theta(q) into th and d theta / dq into Zth."""
-    L, nz, nb, nmu, ne = dims[rk.D_L], dims[rk.D_NZ], dims[rk.D_NB], dims[rk.D_NMU], dims[rk.D_NE]
-    z = np.empty(nz)
-    Z = np.empty((nz, nq))
-    LU = np.empty((nz, nz))
-    piv = np.empty(nz, np.int64)
-    Y = np.empty((3 * L, nq))
-    bG = np.empty((nb, nmu))
-    bP = np.empty((nb, ne))
-    status = rk._state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
+    L = dims[rk.D_L]
+    status, z, Z, LU, piv, th_q, Y, bG, bP = rm.reduced_state(q, st, ff, fo, fi, io, dims)
     if status != OK:
         return status
+    th[:] = th_q
     rm.curvature_rows(Y, bG, bP, ff, fo, fi, io, dims, CK)
     for l in range(L):
         for k in range(nq):

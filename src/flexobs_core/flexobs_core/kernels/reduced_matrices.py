@@ -4,7 +4,7 @@ parts, K~, F~ and the curvature rows from the per-link superelement blocks), ``a
 
 Layout constants, small dense algebra, the loop closure and the boundary rotation are in
 ``reduction_kernels``; the numpy reference is ``reduction/reduced_model.py`` (agreement:
-test_reduction.py).
+test_backend_agreement.py).
 """
 from __future__ import annotations
 
@@ -52,6 +52,25 @@ from flexobs_core.kernels.reduction_kernels import (
 
 
 # ---------------------------------------------------------------------- matrices
+@njit_in
+def reduced_state(q, st, ff, fo, fi, io, dims):
+    """The configuration-dependent state at q in fresh work arrays: (status, z, Z, LU, piv,
+    theta, Y, bG, bP) of ``reduction_kernels._state`` (the loop closure, the rigid rows Y and
+    the boundary rotation); status OK or the loop-closure failure."""
+    L, nq, nmu, ne = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE]
+    nb, nz = dims[D_NB], dims[D_NZ]
+    z = np.empty(nz)
+    Z = np.empty((nz, nq))
+    LU = np.empty((nz, nz))
+    piv = np.empty(nz, np.int64)
+    th = np.empty(L)
+    Y = np.empty((3 * L, nq))
+    bG = np.empty((nb, nmu))
+    bP = np.empty((nb, ne))
+    status = _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
+    return status, z, Z, LU, piv, th, Y, bG, bP
+
+
 @njit
 def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
     """Reduced matrices at q into M, K, F, the curvature rows CK, and (WANT_C) the damping /
@@ -62,19 +81,11 @@ def evaluate(q, flags, st, ff, fo, fi, io, dims, M, Cb, K, F, CK):
     c^T W_l c + c^T (M_G dY_dot/dq_dot_j + M_J (d theta_dot_l/d q_dot_j) Y_l) on the q
     columns (K_l, W_l, Ck_l have their rigid columns zeroed: they act on c_el)."""
     L, nq, nmu, ne = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE]
-    nb, nz, nact = dims[D_NB], dims[D_NZ], dims[D_NACT]
+    nz, nact = dims[D_NZ], dims[D_NACT]
     r = nq + nmu + ne
     alpha = ff[fo[F_AB]]
     beta = ff[fo[F_AB] + 1]
-    z = np.empty(nz)
-    Z = np.empty((nz, nq))
-    LU = np.empty((nz, nz))
-    piv = np.empty(nz, np.int64)
-    th = np.empty(L)
-    Y = np.empty((3 * L, nq))
-    bG = np.empty((nb, nmu))
-    bP = np.empty((nb, ne))
-    status = _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
+    status, z, Z, LU, piv, th, Y, bG, bP = reduced_state(q, st, ff, fo, fi, io, dims)
     if status != OK:
         return status
     want_c = (flags & WANT_C) != 0
@@ -253,20 +264,11 @@ def _forces(MWK, u3, Ah, tau, MJ, s0, s1, s2, w):
 def accel(p, pd, tau, st, ff, fo, fi, io, dims, out):
     """p_ddot of eq. 9 into out: M~ p_ddot = F~ tau - C~ p_dot - K~ p (vector forms)."""
     L, nq, nmu, ne = dims[D_L], dims[D_NQ], dims[D_NMU], dims[D_NE]
-    nb, nz, nact = dims[D_NB], dims[D_NZ], dims[D_NACT]
+    nz, nact = dims[D_NZ], dims[D_NACT]
     r = nq + nmu + ne
     alpha = ff[fo[F_AB]]
     beta = ff[fo[F_AB] + 1]
-    q = p[:nq].copy()
-    z = np.empty(nz)
-    Z = np.empty((nz, nq))
-    LU = np.empty((nz, nz))
-    piv = np.empty(nz, np.int64)
-    th = np.empty(L)
-    Y = np.empty((3 * L, nq))
-    bG = np.empty((nb, nmu))
-    bP = np.empty((nb, ne))
-    status = _state(q, st, ff, fo, fi, io, dims, z, Z, LU, piv, th, Y, bG, bP)
+    status, z, Z, LU, piv, th, Y, bG, bP = reduced_state(p[:nq].copy(), st, ff, fo, fi, io, dims)
     if status != OK:
         return status
     # convective: T S_dot q_dot needs z_qq[zd, zd]
@@ -343,7 +345,7 @@ def accel(p, pd, tau, st, ff, fo, fi, io, dims, out):
 
 @njit
 def rk4_run(y0, taus, h, sample_every, st, ff, fo, fi, io, dims, out):
-    """RK4 of eq. 9, tau held per step (taus: n_steps x n_act); every sample_every steps the
+    """RK4 of eq. 9 (twin of ``discretisation.rk4_integrate`` on ``ReducedModel.rhs``), tau held per step (taus: n_steps x n_act); every sample_every steps the
     state is stored in out (row 0 = y0).  Returns the number of rows written (< 0: failure)."""
     r = y0.shape[0] // 2
     y = y0.copy()
@@ -370,7 +372,7 @@ def rk4_run(y0, taus, h, sample_every, st, ff, fo, fi, io, dims, out):
             kk = k1 if stage == 0 else (k2 if stage == 1 else (k3 if stage == 2 else k4))
             kk[:r] = yt[r:]
             kk[r:] = a
-        y += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        y += h / 6.0 * (2.0 * (k2 + k3) + k1 + k4)   # discretisation.rk4_integrate's order
         if (n + 1) % sample_every == 0 and isamp + 1 < out.shape[0]:
             isamp += 1
             out[isamp] = y

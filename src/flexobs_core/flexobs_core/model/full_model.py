@@ -147,11 +147,14 @@ class FullModel:
         self.refresh()
 
     def refresh(self) -> None:
-        """Re-read M_loc, K_loc, W_loc, D_loc, P, A_act into the numba backend's structures."""
+        """Re-read M_loc, K_loc, W_loc, D_loc, P, A_act into the numba backend's structures,
+        and bind the backend's implementations of eq. 2 (``matrices``, ``accel``) once."""
         if self.backend != "numba":
             self._pack = None
             self.fast_newmark_step = None
+            self._matrices_impl, self._accel_impl = self._matrices_numpy, self._accel_numpy
             return
+        self._matrices_impl, self._accel_impl = self._matrices_numba, self._accel_numba
         mats = [np.ascontiguousarray(m, float) for m in (self.Mloc, self.Kloc, self.Wloc, self.Dloc)]
         mask = np.zeros(mats[0].shape, bool)
         for m in mats:
@@ -283,11 +286,9 @@ class FullModel:
         """M_bar(q), C_bar(q, q_dot), K_bar(q, q_dot), F_bar(q) (n x n_act) of eq. 2; K_bar
         with the geometric stiffness of eq. G5 when it is on (it depends on q_dot then).
         ``geometric=False``: without it (the linear ERLS model the reduction projects)."""
-        if self._pack is not None:
-            out = self._matrices_numba(q, qd)
-            if not geometric and self.ge_nodes.shape[0]:
-                out[2][self.n_q:, self.n_q:] -= self.geometric_stiffness_matrix(q, qd)
-            return out
+        return self._matrices_impl(q, qd, geometric)
+
+    def _matrices_numpy(self, q, qd, geometric):
         st = self.kin.state(q)
         z = st.z
         X = np.hstack([st.S, self.P])
@@ -307,8 +308,9 @@ class FullModel:
 
     def accel(self, x: np.ndarray, xd: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """x_ddot from eq. 2: M_bar x_ddot = F_bar tau - C_bar x_dot - K_bar x."""
-        if self._pack is not None:
-            return self._accel_numba(x, xd, tau)
+        return self._accel_impl(x, xd, tau)
+
+    def _accel_numpy(self, x, xd, tau):
         q, qd, u, ud = x[: self.n_q], xd[: self.n_q], x[self.n_q:], xd[self.n_q:]
         st = self.kin.state(q)
         z = st.z
@@ -336,10 +338,13 @@ class FullModel:
             raise ValueError(f"{what} must have shape ({n},), got {a.shape}")
         return a
 
-    def _matrices_numba(self, q, qd):
+    def _matrices_numba(self, q, qd, geometric=True):
         st = self.kin.state(q)            # cached for a repeated q (numba closure kernel)
-        return mk.model_matrices(st.z, st.Z, st.Phi_z, self._vec(qd, self.n_q, "q_dot"),
-                                 *self._pack)
+        out = mk.model_matrices(st.z, st.Z, st.Phi_z, self._vec(qd, self.n_q, "q_dot"),
+                                *self._pack)
+        if not geometric and self.ge_nodes.shape[0]:
+            out[2][self.n_q:, self.n_q:] -= self.geometric_stiffness_matrix(q, qd)
+        return out
 
     def _accel_numba(self, x, xd, tau):
         x = self._vec(x, self.n, "x")

@@ -33,11 +33,19 @@ The Guyan matrix is exact: B(q) comes from the condensed boundary stiffness
 K_g(q) = sum_l Tb_l^T S_l Tb_l (size: boundary dofs, 11 for the six-bar) and
 M~ = c^T (Basis^T M_loc Basis) c etc. with precomputed K x K products.
 
-Backends: ``"numpy"`` (the reference, above) and ``"numba"`` (default when installed,
-``reduction_kernels``; same results to round-off).  C~ is exactly linear in q_dot,
-C~ = C_0(q) + sum_j q_dot_j C_j(q): the numba path caches (LRU, ``cache_size`` entries) the
-q-dependent M~, K~, F~, C_j per q, so calls that change only q_dot (the EKF's finite
-differences) cost a few microseconds.  Returned arrays are fresh copies.
+Eq. 7 has one numpy implementation and one compiled twin, plus its definition:
+
+- ``matrices_reference``: the *definition* H^T M_bar H ... from the full model's matrices
+  (slow: for the tests, which check both fast paths against it, and the ``"constant"``
+  method's matrices, whose H is constant);
+- backend ``"numpy"``: ``_core`` / ``_Ct_fast`` (the superelement basis above), the reference;
+- backend ``"numba"`` (default when installed): ``kernels/reduced_matrices.evaluate`` /
+  ``combine`` / ``accel``, the same products compiled (agreement: test_backend_agreement.py).
+The backend chosen at construction binds the implementations once (``_bind_backend``: the
+matrices, accelerations, curvature rows and the RK4 run); no method branches on it.
+C~ is exactly linear in q_dot, C~ = C_0(q) + sum_j q_dot_j C_j(q): the numba path caches
+(LRU, ``cache_size`` entries) the q-dependent M~, K~, F~, C_j per q, so calls that change only
+q_dot (the EKF's finite differences) cost a few microseconds.  Returned arrays are fresh copies.
 
 Geometric stiffness (issue #21, ``reduction.reduced_geometric``): with
 ``geometric_stiffness=True`` K~ = H^T K_bar H includes K~_G(q, q_dot) of the full model's eq. G5
@@ -119,6 +127,11 @@ def describe_plan(plan: dict) -> str:
     """One line of a predictor plan: 'rk4, 20 x 0.1 ms substeps (omega h 0.20 <= 2.785)'."""
     return (f"{plan['method']}, {plan['substeps']} x {1e3 * plan['h_s']:.4g} ms substeps per "
             f"{1e3 * plan['dt_s']:.4g} ms (omega_max h {plan['omega_h']:.2f}, limit {plan['limit']:.3f})")
+
+
+def _f64(a) -> np.ndarray:
+    """a as a float64 ndarray (itself when it is one: the kernels' hot calls)."""
+    return a if type(a) is np.ndarray and a.dtype == np.float64 else np.asarray(a, float)
 
 
 def resolve_backend(backend: str | None = None) -> str:
@@ -231,10 +244,24 @@ class ReducedModel(SuperelementBasis):
         self._geo = ReducedGeometric(self, bool(geometric_stiffness) and full.geometric_stiffness)
         #: the reduced model has the geometric stiffness of eq. G5 (reduced_geometric)
         self.geometric_stiffness = self._geo.on
-        if self.backend == "numba":
-            self._setup_numba()
         if method == "constant":
             self._H_const = self._H_modified(self.q_star)
+        self._bind_backend()
+
+    def _bind_backend(self) -> None:
+        """Bind the implementation of the chosen backend and method, once: ``_matrices``
+        (eq. 7), ``_accel``, ``_rhs`` (eq. 9), ``_curvature`` (C_kappa~), ``_rk4`` (RK4 run)."""
+        if self.backend == "numba":
+            self._setup_numba()      # the packed arrays (also read by the Observer's kernels)
+        generic = (self._accel_solve, self._rhs_generic, self._rk4_numpy)
+        if self.method == "constant":    # H = H(q*): eq. 7 is its definition
+            impl = (self.matrices_reference, self._curvature_constant, *generic)
+        elif self.backend == "numba":
+            impl = (self._matrices_numba, self._curvature_numba, self._accel_numba,
+                    self._rhs_numba, self._rk4_numba)
+        else:
+            impl = (self._matrices_numpy, self._curvature_numpy, *generic)
+        self._matrices, self._curvature, self._accel, self._rhs, self._rk4 = impl
 
     # ------------------------------------------------------------------ q* helpers
     def _H_star(self, sel) -> np.ndarray:
@@ -261,7 +288,8 @@ class ReducedModel(SuperelementBasis):
         return M, Cb, K, F, CK
 
     def _nb_matrices(self, q, qd):
-        """numba path of matrices(): the q-dependent part cached (LRU), C~ linear in q_dot."""
+        """The numba evaluation of eq. 7 without K~_G: the q-dependent part cached (LRU), C~
+        linear in q_dot."""
         key = q.tobytes()
         cache = self._nb_cache
         hit = cache.get(key)
@@ -414,7 +442,9 @@ class ReducedModel(SuperelementBasis):
 
     # ------------------------------------------------------------------ eq. 7 and 9
     def matrices_reference(self, q: np.ndarray, qd: np.ndarray):
-        """H^T (M_bar, C_bar, K_bar) H, H^T F_bar from the full matrices (slow; for checks)."""
+        """Eq. 7 by its definition: H^T (M_bar, C_bar, K_bar) H, H^T F_bar from the full model's
+        matrices (slow).  The tests check both backends' fast matrices against it; the
+        ``"constant"`` method (H = H(q*)) uses it as its matrices."""
         H = self.H(q)
         # K_bar with the geometric stiffness when the reduced model has it (issue #21)
         M, C, K, F = self.full.matrices(np.asarray(q, float), np.asarray(qd, float),
@@ -423,52 +453,59 @@ class ReducedModel(SuperelementBasis):
 
     def matrices(self, q: np.ndarray, qd: np.ndarray):
         """(M~, C~, K~, F~) of eq. 7 at (q, q_dot): r x r, r x r, r x r, r x n_act."""
-        q = np.asarray(q, float)
-        qd = np.asarray(qd, float)
-        if self.method == "constant":
-            return self.matrices_reference(q, qd)
-        if self.backend == "numba":
-            M, C, K, F = self._nb_matrices(q, qd)
-            return M, C, K + self._geo.numba_matrix(self, q, qd), F
+        return self._matrices(np.asarray(q, float), np.asarray(qd, float))
+
+    def _matrices_numpy(self, q, qd):
         core = self._core(q)
         return (core["M"].copy(), self._Ct_fast(core, qd), core["K"] + self._geo.matrix(self, core, qd),
                 core["F"].copy())
 
+    def _matrices_numba(self, q, qd):
+        M, C, K, F = self._nb_matrices(q, qd)
+        return M, C, K + self._geo.numba_matrix(self, q, qd), F
+
     def accel(self, p: np.ndarray, pd: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """p_ddot = M~^{-1} (F~ tau - C~ p_dot - K~ p)."""
-        if self.backend == "numba" and self.method != "constant":
-            out = np.empty(self.r)
-            st = rm.accel(np.asarray(p, float), np.asarray(pd, float), np.asarray(tau, float),
-                          *self._nb_args, out)
-            if st != rk.OK:
-                raise ReductionError(f"loop closure did not converge at q={p[: self.n_q]}")
-            return out
+        return self._accel(p, pd, tau)
+
+    def _accel_solve(self, p, pd, tau):
         M, C, K, F = self.matrices(p[: self.n_q], pd[: self.n_q])
         return np.linalg.solve(M, F @ tau - C @ pd - K @ p)
 
+    def _accel_numba(self, p, pd, tau, out=None):
+        out = np.empty(self.r) if out is None else out
+        if rm.accel(_f64(p), _f64(pd), _f64(tau), *self._nb_args, out) != rk.OK:
+            raise ReductionError(f"loop closure did not converge at q={p[: self.n_q]}")
+        return out
+
     def rhs(self, t: float, z: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """Eq. 9: z = [p; p_dot] (2r) -> z_dot."""
+        """Eq. 9: z = [p; p_dot] (2r) -> z_dot (time-invariant: ``t`` is not read)."""
+        return self._rhs(z, tau)
+
+    def _rhs_generic(self, z, tau):
         r = self.r
-        if self.backend == "numba" and self.method != "constant":
-            out = np.empty(2 * r)
-            out[:r] = z[r:]
-            if type(z) is not np.ndarray or z.dtype != np.float64:
-                z = np.asarray(z, float)
-            if type(tau) is not np.ndarray or tau.dtype != np.float64:
-                tau = np.asarray(tau, float)
-            if rm.accel(z[:r], z[r:], tau, *self._nb_args, out[r:]) != rk.OK:
-                raise ReductionError(f"loop closure did not converge at q={z[: self.n_q]}")
-            return out
         return np.concatenate([z[r:], self.accel(z[:r], z[r:], tau)])
+
+    def _rhs_numba(self, z, tau):
+        r = self.r
+        z = _f64(z)
+        out = np.empty(2 * r)
+        out[:r] = z[r:]
+        self._accel_numba(z[:r], z[r:], tau, out[r:])
+        return out
 
     # ------------------------------------------------------------------ outputs, modes
     def curvature_matrix(self, q: np.ndarray) -> np.ndarray:
         """C_kappa~(q) (n_sens x r): kappa = full.curvature_matrix(q) H_u(q) p."""
-        q = np.asarray(q, float)
-        if self.method == "constant":
-            return self.full.curvature_matrix(q) @ self._H_const[self.n_q:]
-        if self.backend == "numba":
-            return self._nb_eval(q, rk.WANT_CK, self._curv_loc.shape[0])[4]
+        return self._curvature(np.asarray(q, float))
+
+    def _curvature_constant(self, q):
+        return self.full.curvature_matrix(q) @ self._H_const[self.n_q:]
+
+    def _curvature_numba(self, q):
+        return self._nb_eval(q, rk.WANT_CK, self._curv_loc.shape[0])[4]
+
+    def _curvature_numpy(self, q):
         return self.Ckhat @ self._core(q)["c_el"]
 
     def tip_elastic(self, p: np.ndarray) -> np.ndarray:
@@ -495,36 +532,41 @@ class ReducedModel(SuperelementBasis):
                 "p_names": self.p_names, "selection_met": bool(self.selection_met)}
 
 
+    # ------------------------------------------------------------------ time response
+    def _rk4_numpy(self, y, taus, h, ratio, n_s):
+        """RK4 of eq. 9 (discretisation.rk4_integrate, one step per held torque), every
+        ``ratio`` steps a sample: (n_s x 2r)."""
+        from flexobs_core.estimation.discretisation import rk4_integrate
+        out = np.empty((n_s, 2 * self.r))
+        out[0] = y
+        for k in range(1, n_s):
+            for tau in taus[(k - 1) * ratio:k * ratio]:
+                y = rk4_integrate(self._rhs, y, tau, h, 1)
+            if not np.all(np.isfinite(y)):
+                raise FloatingPointError(f"reduced model diverged at t={k * ratio * h:.4f}")
+            out[k] = y
+        return out
+
+    def _rk4_numba(self, y, taus, h, ratio, n_s):
+        """The same run by the compiled twin (kernels/reduced_matrices.rk4_run)."""
+        out = np.zeros((n_s, 2 * self.r))
+        got = rm.rk4_run(y, taus, float(h), ratio, *self._nb_args, out)
+        if got != n_s or not np.all(np.isfinite(out)):
+            raise FloatingPointError("reduced model integration failed (diverged or closure)")
+        return out
+
+
 # --------------------------------------------------------------------------- time response
 def integrate_reduced(model: ReducedModel, torque, t_end: float, q0: np.ndarray, h: float = 1e-4,
                       sample_dt: float = 2e-3):
     """RK4 of eq. 9 from rest at q0 under torque(t) (held over each step; sampled at the
     step midpoint like simulate_open_loop). Returns t, P (n_s x r), Pd."""
-    from flexobs_core.simulation.integrators import rk4_step
     ratio = int(round(sample_dt / h))
     n_s = int(round(t_end / sample_dt)) + 1
     y = np.zeros(2 * model.r)
     y[: model.n_q] = q0
-    if model.backend == "numba" and model.method != "constant":
-        n_steps = (n_s - 1) * ratio
-        taus = np.array([np.asarray(torque((k + 0.5) * h), float) for k in range(n_steps)])
-        taus = taus.reshape(n_steps, -1)
-        out = np.zeros((n_s, 2 * model.r))
-        got = rm.rk4_run(y, taus, float(h), ratio, *model._nb_args, out)
-        if got != n_s or not np.all(np.isfinite(out)):
-            raise FloatingPointError("reduced model integration failed (diverged or closure)")
-        return np.arange(n_s) * sample_dt, out[:, : model.r], out[:, model.r:]
-    T, Ps, Pd = [], [], []
-    t = 0.0
-    for k in range(n_s):
-        T.append(t)
-        Ps.append(y[: model.r].copy())
-        Pd.append(y[model.r:].copy())
-        if k == n_s - 1:
-            break
-        for _ in range(ratio):
-            y = rk4_step(model.rhs, t, y, h, torque(t + 0.5 * h))
-            t += h
-        if not np.all(np.isfinite(y)):
-            raise FloatingPointError(f"reduced model diverged at t={t:.4f}")
-    return np.array(T), np.array(Ps), np.array(Pd)
+    n_steps = (n_s - 1) * ratio
+    taus = np.array([np.asarray(torque((k + 0.5) * h), float) for k in range(n_steps)])
+    taus = taus.reshape(n_steps, -1)
+    out = model._rk4(y, taus, float(h), ratio, n_s)
+    return np.arange(n_s) * sample_dt, out[:, : model.r], out[:, model.r:]

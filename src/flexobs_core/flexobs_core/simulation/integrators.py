@@ -1,7 +1,6 @@
-"""Time integrators.
+"""The truth's time integrator (the RK4 of the observer model, sec. 4.2, is
+``estimation/discretisation.py``: the tree's one RK4).
 
-- ``rk4_step``: classic fourth-order Runge-Kutta (the paper's discretisation of the
-  observer model, sec. 4.2).  Explicit: stable only for omega_max h <= 2.78.
 - ``Newmark``: the truth integrator.  The full model's highest elastic frequencies are
   tens of kHz, so RK4 at 0.1 ms would blow up; the trapezoidal Newmark rule
   (beta = 1/4, gamma = 1/2) is unconditionally stable and conserves energy for linear
@@ -25,15 +24,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.linalg.lapack import dgesv as _dgesv
-
-
-def rk4_step(f, t: float, y: np.ndarray, h: float, u) -> np.ndarray:
-    """One RK4 step of y' = f(t, y, u) with u held constant over the step."""
-    k1 = f(t, y, u)
-    k2 = f(t + h / 2, y + h / 2 * k1, u)
-    k3 = f(t + h / 2, y + h / 2 * k2, u)
-    k4 = f(t + h, y + h * k3, u)
-    return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 class Newmark:

@@ -1,0 +1,403 @@
+"""The one agreement suite of the two backends (py-pde style): every compiled twin against its
+numpy reference.
+
+``CASES`` is a registry: a case is a function ``case(backend) -> {name: array}`` computing some
+quantities with ``backend`` ("numpy" or "numba"), registered with ``@case(tol)``; the one test,
+parametrised over the cases, computes each case with both backends and asserts, per returned
+array, the relative difference max |a - b| / max |a| < tol.  A case builds its own inputs
+(seeded), so both backends see exactly the same ones.
+
+To add a case: write ``@case(tol)\ndef name(backend): ... return {...}`` below (one section per
+folder of the numpy reference), with the reason of its tolerance in the docstring.
+
+Tolerances: the loop closure is solved to max |Phi| < 1e-12 by both backends, which reach it by
+different round-off (and, on a warm start, possibly a different number of chord or Newton
+iterations), so a few 1e-12 relative is the floor of everything derived from z.  The EKF's
+q columns of A are forward differences with a 1e-7 step of two different vector forms of
+eq. 9 (~1e-9 relative), and the numpy Observer differences the curvatures in q with a 1e-6
+step through loop-closure solves (~3e-7 in D's q columns): the observer cases are bounded at
+1e-9 ... 1e-6 accordingly (each case says which).  An expensive computation shared by several
+cases (a prediction, a noisy run) is cached per backend (``functools.lru_cache``): its arrays
+are not modified by the cases.
+"""
+import copy
+import functools
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from flexobs_core.estimation import discretisation  # noqa: E402
+from flexobs_core.estimation.config import EstimatorConfig, make_core_observer  # noqa: E402
+from flexobs_core.estimation.observer import Observer, ObserverConfig, make_observer  # noqa: E402
+from flexobs_core.kernels import observer_kernels as ok  # noqa: E402
+from flexobs_core.model.full_model import FullModel  # noqa: E402
+from flexobs_core.model.mechanism import DATA_DIR  # noqa: E402
+from flexobs_core.reduction.reduced_model import ReducedModel, integrate_reduced  # noqa: E402
+from flexobs_core.simulation.trajectory import ReferenceMotion  # noqa: E402
+from flexobs_core.studies.study import run_study  # noqa: E402
+
+BACKENDS = ("numpy", "numba")
+CASES: dict = {}
+
+
+def case(tol: float):
+    """Register ``f(backend) -> {name: array}`` as an agreement case with relative bound tol."""
+    def register(f):
+        CASES[f.__name__] = (f, tol)
+        return f
+    return register
+
+
+def rel(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    scale = np.max(np.abs(a)) if a.size else 0.0
+    return float(np.max(np.abs(a - b)) / (scale if scale > 0 else 1.0)) if a.size else 0.0
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_backends_agree(name):
+    f, tol = CASES[name]
+    a, b = f("numpy"), f("numba")
+    assert a.keys() == b.keys() and a
+    worst = {k: rel(a[k], b[k]) for k in a}
+    assert max(worst.values()) < tol, worst
+
+
+def test_every_case_is_a_real_comparison():
+    """A case must compute something that depends on the inputs (not constants)."""
+    assert len(CASES) >= 6
+    for name, (f, _) in CASES.items():
+        out = f("numpy")
+        assert all(np.all(np.isfinite(v)) for v in out.values()), name
+        assert any(np.max(np.abs(v)) > 0 for v in out.values()), name
+
+
+# ============================================================ shared inputs
+SPIN = str(DATA_DIR / "spin_up_beam.yaml")
+OBSERVER_BACKEND = {"numpy": "python", "numba": "numba"}    # the Observer's names of the two
+
+
+@functools.lru_cache(maxsize=None)
+def six_bar_full():
+    """The six-bar's full model (default backend: the reduced models' own input)."""
+    return FullModel()
+
+
+@functools.lru_cache(maxsize=None)
+def spin_beam_full():
+    return FullModel(SPIN)
+
+
+@functools.lru_cache(maxsize=None)
+def spin_beam_reduced():
+    """The spin-up beam's reduced model with K~_G (issue #21), shared by both observers."""
+    return ReducedModel(spin_beam_full(), backend="numba", geometric_stiffness=True)
+
+
+@functools.lru_cache(maxsize=None)
+def mid_motion_observers():
+    """{backend: Observer} on one reduced model (the six-bar's), the numpy one run 0.4 s into
+    the semicircle (a realistic x, P mid-motion)."""
+    py = make_observer("reduced", config=ObserverConfig(backend="python"))
+    run_study(py, duration=0.4, settle=0.0, seed=3)
+    nb = Observer(py.model, ObserverConfig(backend="numba"))
+    assert (py.backend, nb.backend) == ("python", "numba")
+    return {"numpy": py, "numba": nb}
+
+
+def observer_twin(backend, **cfg):
+    """A copy of the mid-motion observer of ``backend`` in the numpy one's filter state (with
+    optional config changes), its Jacobian memos cleared."""
+    obs = mid_motion_observers()
+    py0 = obs["numpy"]
+    o = copy.deepcopy(obs[backend])
+    for k, v in cfg.items():
+        setattr(o.cfg, k, v)
+    o.t = py0.t
+    o._Aq = o._Dq = o._Aq_t = o._Dq_t = None
+    o.ekf._x, o.ekf._P = py0.ekf._x.copy(), py0.ekf._P.copy()
+    return o
+
+
+def pick(d: dict, *keys) -> dict:
+    return {k: d[k] for k in keys}
+
+
+# ============================================================ estimation/discretisation (eq. 10)
+def _linear_system():
+    """A damped oscillator-like 21 x 21 system (the six-bar EKF's augmented size 2r + 1) with
+    omega h ~ 0.3, a forcing b and a state x."""
+    rng = np.random.default_rng(21)
+    n = 21
+    A = rng.standard_normal((n, n)) * 300.0 - 50.0 * np.eye(n)
+    return A, rng.standard_normal(n), rng.standard_normal(n)
+
+
+@case(1e-12)
+def rk4_of_a_linear_system(backend):
+    """discretisation.rk4_step_transition, rk4_transition_matrix (20 substeps), rk4_affine
+    against observer_kernels' twins: the same arithmetic in another order (round-off ~1e-15
+    relative per product; bound 1e-12 for other BLAS kernels)."""
+    A, b, x = _linear_system()
+    h, n = 1e-4, 20
+    mod = discretisation if backend == "numpy" else ok
+    return {"step": mod.rk4_step_transition(A, h), "power": mod.rk4_transition_matrix(A, h, n),
+            "affine": mod.rk4_affine(A, b, x, h, n)}
+
+
+@case(1e-9)
+def reduced_rk4_run(backend):
+    """integrate_reduced (RK4 of eq. 9, 0.1 ms steps) over 50 ms of the semicircle's computed
+    torques: discretisation.rk4_integrate on ReducedModel.rhs vs reduced_matrices.rk4_run.
+    Each step's accelerations agree to the closure's ~1e-12; 500 steps of a trajectory:
+    bound 1e-9 (as the full model's trajectories)."""
+    full = six_bar_full()
+    ref = ReferenceMotion(full, dt_grid=2e-2)
+    red = ReducedModel(full, backend=backend)
+    t, P, Pd = integrate_reduced(red, ref.torque, 0.05, ref.q(0.0), h=1e-4, sample_dt=2e-3)
+    return {"p": P, "p_dot": Pd, "p_elastic": P[:, red.n_q:]}
+
+
+# ============================================================ reduction/reduced_model (eq. 7)
+@case(1e-11)
+def reduced_matrices_random_states(backend):
+    """M~, C~, K~, F~ (n_interior = 5) at 3 random states around q* (test_reduction's draws):
+    the superelement products of ReducedModel._core/_Ct_fast vs reduced_matrices.evaluate /
+    combine, both from the loop closure (1e-12): bound 1e-11 relative to each matrix."""
+    full = six_bar_full()
+    red = ReducedModel(full, n_interior=5, backend=backend)
+    rng = np.random.default_rng(3)
+    out = {}
+    for i in range(3):
+        q, qd = full.mech.q_star + 0.3 * rng.standard_normal(full.n_q), rng.standard_normal(full.n_q)
+        for name, m in zip("MCKF", red.matrices(q, qd), strict=True):
+            out[f"{name}{i}"] = m
+    return out
+
+
+@case(1e-12)
+def reduced_geometric_stiffness(backend):
+    """K~ with K~_G (issue #21) of the spin-up beam at q = 0.4, q_dot = 3: ReducedGeometric.matrix
+    vs reduced_geometric_kernels.geometric (a single link: no loop, the closure is exact)."""
+    red = ReducedModel(spin_beam_full(), backend=backend, geometric_stiffness=True)
+    return {"K": red.matrices(np.array([0.4]), np.array([3.0]))[2]}
+
+
+# ============================================================ estimation/observer (eqs. 10-15)
+@functools.lru_cache(maxsize=None)
+def _prediction(backend):
+    o = observer_twin(backend)
+    o.predict(2e-3, np.array([0.8, -0.3, 0.2]))
+    return {"x": o.ekf.x, "P": o.ekf.P, "F": o.ekf.F, "Q": o.ekf.Q, "Aq": o._Aq}
+
+
+@case(1e-9)
+def observer_prediction_state(backend):
+    """One 2 ms prediction mid-motion (Observer.predict vs observer_kernels.predict): the state
+    and Q_d (exact columns of A: the closure's round-off)."""
+    return pick(_prediction(backend), "x", "Q")
+
+
+@case(1e-7)
+def observer_prediction_covariance(backend):
+    """The same prediction's P and transition F (through A's forward-difference q columns)."""
+    return pick(_prediction(backend), "P", "F")
+
+
+@case(1e-6)
+def observer_prediction_q_columns(backend):
+    """The same prediction's q columns of A: forward differences (step 1e-7) of two vector
+    forms of eq. 9 whose ~1e-12 agreement becomes ~1e-5 of a difference: bound 1e-6 of max."""
+    return pick(_prediction(backend), "Aq")
+
+
+@functools.lru_cache(maxsize=None)
+def _cached_columns(backend):
+    o = observer_twin(backend, torque_filter_hz=50.0, jacobian_refresh=5)
+    for _ in range(3):
+        o.predict(2e-3, np.array([0.5, 0.1, -0.2]))
+        o.t += 2e-3
+    return {"P": o.ekf.P, "Q": o.ekf.Q, "Aq_t": np.array([o._Aq_t])}
+
+
+@case(1e-7)
+def observer_cached_q_columns_covariance(backend):
+    """Three intervals inside the refresh period (the cached q columns on both paths), the
+    torque low-pass on: P."""
+    return pick(_cached_columns(backend), "P")
+
+
+@case(1e-9)
+def observer_cached_q_columns_noise(backend):
+    """The same three intervals: Q_d scaled by the torque low-pass."""
+    return pick(_cached_columns(backend), "Q")
+
+
+@case(1e-300)
+def observer_refresh_schedule(backend):
+    """The same three intervals: the q columns were last refreshed at the same filter time
+    (bitwise: tol 1e-300 admits no difference)."""
+    return pick(_cached_columns(backend), "Aq_t")
+
+
+@functools.lru_cache(maxsize=None)
+def _correction(backend):
+    py = observer_twin("numpy")
+    y = py.g(py.ekf.x) + np.array([1e-4, -2e-4, 3e-4, 1e-3, -1e-3, 5e-4])
+    o = observer_twin(backend)
+    x0 = o.ekf.x.copy()
+    r = o.update(y)
+    assert r.accepted
+    return {"nis": np.array([r.nis]), "P": o.ekf.P, "S": o.ekf.S, "K": o.ekf.K, "dx": o.ekf.x - x0}
+
+
+@case(1e-8)
+def observer_correction_covariance(backend):
+    """One full correction mid-motion (Observer.update vs observer_kernels.update): NIS, P, S."""
+    return pick(_correction(backend), "nis", "P", "S")
+
+
+@case(1e-7)
+def observer_correction_gain(backend):
+    """The same correction's gain K and the correction K y itself (measured 1.9e-8 of the
+    correction, K 3.8e-8, on both OpenBLAS kernels: through D's q columns)."""
+    return pick(_correction(backend), "K", "dx")
+
+
+@case(1e-8)
+def observer_gated_correction(backend):
+    """A correction rejected by a tiny NIS gate: the NIS both backends computed."""
+    o = observer_twin(backend)
+    o.ekf.gate_threshold = 1e-6
+    py = observer_twin("numpy")
+    r = o.update(py.g(py.ekf.x) + 1e-3)
+    assert not r.accepted
+    return {"nis": np.array([r.nis])}
+
+
+@functools.lru_cache(maxsize=None)
+def _scaled_torque_noise(backend):
+    py0 = mid_motion_observers()["numpy"]
+    out = {}
+    for scale in (0.05, 0.0):
+        o = Observer(py0.model, ObserverConfig(backend=OBSERVER_BACKEND[backend],
+                                               torque_sigma_scale=scale))
+        o.reset(py0.t, py0.ekf.x[:3])
+        o.ekf._x, o.ekf._P = py0.ekf.x.copy(), py0.ekf.P.copy()
+        o.predict(2e-3, np.array([0.8, -0.3, 0.2]))
+        out[f"Q{scale}"], out[f"P{scale}"] = o.ekf.Q, o.ekf.P
+    return out
+
+
+@case(1e-9)
+def observer_torque_sigma_scale_noise(backend):
+    """ObserverConfig.torque_sigma_scale 0.05 and 0 (the applied-torque input): Q_d."""
+    return pick(_scaled_torque_noise(backend), "Q0.05", "Q0.0")
+
+
+@case(1e-7)
+def observer_torque_sigma_scale_covariance(backend):
+    """The same predictions' P."""
+    return pick(_scaled_torque_noise(backend), "P0.05", "P0.0")
+
+
+@functools.lru_cache(maxsize=None)
+def _noisy_run(backend):
+    o = make_observer("reduced", config=ObserverConfig(backend=OBSERVER_BACKEND[backend]))
+    return run_study(o, duration=1.0, settle=0.0, seed=1)
+
+
+@case(1e-7)
+def observer_noisy_run_estimates(backend):
+    """1 s of the semicircle, noise on: q, q_dot, the tip's elastic state throughout."""
+    res = _noisy_run(backend)
+    return {k: np.asarray(res.est[k]) for k in ("q", "q_dot", "tip_elastic", "tip_elastic_velocity")}
+
+
+@case(1e-6)
+def observer_noisy_run_nis(backend):
+    """The same run's NIS, each sample relative to itself (one key a sample), and where it is
+    not finite (the same samples)."""
+    nis = np.asarray(_noisy_run(backend).nis, float)
+    out = {f"nis{i:04d}": np.array([v]) for i, v in enumerate(nis) if np.isfinite(v)}
+    out["finite"] = np.isfinite(nis).astype(float)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _subset_updates(backend):
+    """test_estimation_async's set-up: the estimator's default observer (numba) and a numpy
+    one, 1.3 ms predicted from rest, then corrections with three subsets of the rows."""
+    nb = make_core_observer(EstimatorConfig())
+    o = nb if backend == "numba" else make_observer(
+        "reduced", None, EstimatorConfig(backend="python").observer_config())
+    q0 = np.asarray(nb.full.mech.q_star, float)
+    for ob in {id(nb): nb, id(o): o}.values():
+        ob.reset(0.0, q0)
+        ob.time_update(1.3e-3, np.array([0.5, -0.2, 0.05]))
+    y = nb.g(nb.ekf.x) + np.array([2e-3, -1e-3, 3e-3, 1e-3, -2e-3, 5e-4])
+    out = {}
+    for rows in ([0, 1, 2], [3, 4, 5], [1, 4]):
+        a = copy.deepcopy(o)
+        r = a.update(y, rows)
+        assert r.accepted
+        out[f"nis{rows}"], out[f"dx{rows}"] = np.array([r.nis]), a.ekf.x - o.ekf.x
+    return out
+
+
+@case(1e-6)
+def observer_subset_update_nis(backend):
+    """Observer.update with a subset of the rows (one sensor's message): NIS."""
+    return {k: v for k, v in _subset_updates(backend).items() if k.startswith("nis")}
+
+
+@case(1e-7)
+def observer_subset_update_correction(backend):
+    """The same corrections of the state (through D's q columns: the numpy path's ~3e-7
+    relative there, damped in K y)."""
+    return {k: v for k, v in _subset_updates(backend).items() if k.startswith("dx")}
+
+
+@functools.lru_cache(maxsize=None)
+def _spin_prediction(backend):
+    """test_reduced_geometric's pair: the spin-up beam's observer spinning at 2.5 rad/s, one 2 ms
+    prediction; then again from the same state with the numpy observer's q columns."""
+    red = spin_beam_reduced()
+    o = Observer(red, ObserverConfig(backend=OBSERVER_BACKEND[backend]))
+    o.reset(0.0, red.q_star)
+    rng = np.random.default_rng(2)
+    z = np.zeros(2 * red.r)
+    z[0], z[red.r] = 0.3, 2.5
+    z[1:red.r] = 0.05 * rng.standard_normal(red.r - 1)
+    z[red.r + 1:] = 0.05 * rng.standard_normal(red.r - 1)
+    P0 = np.diag(np.full(2 * red.r, 1e-4))
+    tau = np.array([0.3])
+    o.ekf._x, o.ekf._P = z.copy(), P0.copy()
+    o.predict(2e-3, tau)
+    out = {"Aq": o._Aq.copy(), "x1": o.ekf.x}
+    o._Aq = _spin_prediction("numpy")["Aq"].copy() if backend == "numba" else o._Aq
+    o.ekf._x, o.ekf._P = z.copy(), P0.copy()
+    o.predict(2e-3, tau)                    # the same filter time: the cached q columns
+    out.update(x2=o.ekf.x, F2=o.ekf.F, P2=o.ekf.P)
+    return out
+
+
+@case(1e-3)
+def observer_geometric_q_columns(backend):
+    """With K~_G (issue #21): A's q columns on the stiff spinning beam (forward differences of
+    two vector forms whose 1e-11 agreement is 1e-4 of a column here)."""
+    return pick(_spin_prediction(backend), "Aq")
+
+
+@case(1e-9)
+def observer_geometric_prediction(backend):
+    """With K~_G: the predicted state, then (the same q columns) state and transition."""
+    return pick(_spin_prediction(backend), "x1", "x2", "F2")
+
+
+@case(1e-8)
+def observer_geometric_covariance(backend):
+    """With K~_G, the same q columns: the predicted covariance."""
+    return pick(_spin_prediction(backend), "P2")

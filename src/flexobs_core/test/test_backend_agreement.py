@@ -56,24 +56,6 @@ def rel(a, b) -> float:
     return float(np.max(np.abs(a - b)) / (scale if scale > 0 else 1.0)) if a.size else 0.0
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
-def test_backends_agree(name):
-    f, tol = CASES[name]
-    a, b = f("numpy"), f("numba")
-    assert a.keys() == b.keys() and a
-    worst = {k: rel(a[k], b[k]) for k in a}
-    assert max(worst.values()) < tol, worst
-
-
-def test_every_case_is_a_real_comparison():
-    """A case must compute something that depends on the inputs (not constants)."""
-    assert len(CASES) >= 6
-    for name, (f, _) in CASES.items():
-        out = f("numpy")
-        assert all(np.all(np.isfinite(v)) for v in out.values()), name
-        assert any(np.max(np.abs(v)) > 0 for v in out.values()), name
-
-
 # ============================================================ shared inputs
 SPIN = str(DATA_DIR / "spin_up_beam.yaml")
 OBSERVER_BACKEND = {"numpy": "python", "numba": "numba"}    # the Observer's names of the two
@@ -147,17 +129,35 @@ def rk4_of_a_linear_system(backend):
             "affine": mod.rk4_affine(A, b, x, h, n)}
 
 
-@case(1e-9)
-def reduced_rk4_run(backend):
+@functools.lru_cache(maxsize=None)
+def _reduced_rk4_run(backend):
     """integrate_reduced (RK4 of eq. 9, 0.1 ms steps) over 50 ms of the semicircle's computed
-    torques: discretisation.rk4_integrate on ReducedModel.rhs vs reduced_matrices.rk4_run.
-    Each step's accelerations agree to the closure's ~1e-12; 500 steps of a trajectory:
-    bound 1e-9 (as the full model's trajectories)."""
+    torques from rest: discretisation.rk4_integrate on ReducedModel.rhs vs
+    reduced_matrices.rk4_run."""
     full = six_bar_full()
     ref = ReferenceMotion(full, dt_grid=2e-2)
     red = ReducedModel(full, backend=backend)
-    t, P, Pd = integrate_reduced(red, ref.torque, 0.05, ref.q(0.0), h=1e-4, sample_dt=2e-3)
-    return {"p": P, "p_dot": Pd, "p_elastic": P[:, red.n_q:]}
+    _, P, Pd = integrate_reduced(red, ref.torque, 0.05, ref.q(0.0), h=1e-4, sample_dt=2e-3)
+    nq = red.n_q
+    return {"q": P[:, :nq], "q_dot": Pd[:, :nq], "u": P[:, nq:], "u_dot": Pd[:, nq:]}
+
+
+@case(1e-10)
+def reduced_rk4_run_configuration(backend):
+    """The run's q: each step's accelerations agree to the closure's ~1e-12, twice integrated
+    over 500 steps (measured 1.1e-12: bound 1e-10)."""
+    return pick(_reduced_rk4_run(backend), "q")
+
+
+@case(1e-6)
+def reduced_rk4_run_elastic_and_rates(backend):
+    """The run's elastic coordinates [u_m; eta], their rates and q_dot, each relative to its
+    own size (the motion starts from rest: all small at 50 ms): the elastic accelerations are
+    omega^2 u against the rigid motion's inertia loads, in two vector forms of eq. 9 (the numpy
+    solve of the assembled M~, C~, K~ and reduced_matrices.accel), so the closure's ~1e-12 of
+    the rigid scale is ~1e-9 of theirs a step.  Measured 1.1e-7 (u), 2e-8 (q_dot) over the 500
+    steps: bound 1e-6."""
+    return pick(_reduced_rk4_run(backend), "q_dot", "u", "u_dot")
 
 
 # ============================================================ reduction/reduced_model (eq. 7)
@@ -401,3 +401,22 @@ def observer_geometric_prediction(backend):
 def observer_geometric_covariance(backend):
     """With K~_G, the same q columns: the predicted covariance."""
     return pick(_spin_prediction(backend), "P2")
+
+
+# ============================================================ the test (after every case: CASES is full)
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_backends_agree(name):
+    f, tol = CASES[name]
+    a, b = f("numpy"), f("numba")
+    assert a.keys() == b.keys() and a
+    worst = {k: rel(a[k], b[k]) for k in a}
+    assert max(worst.values()) < tol, worst
+
+
+def test_every_case_is_a_real_comparison():
+    """A case must compute something that depends on the inputs (not constants)."""
+    assert len(CASES) >= 6
+    for name, (f, _) in CASES.items():
+        out = f("numpy")
+        assert all(np.all(np.isfinite(v)) for v in out.values()), name
+        assert any(np.max(np.abs(v)) > 0 for v in out.values()), name

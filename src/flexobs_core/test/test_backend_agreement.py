@@ -209,7 +209,8 @@ def observer_prediction_covariance(backend):
 @case(1e-6)
 def observer_prediction_q_columns(backend):
     """The same prediction's q columns of A: forward differences (step 1e-7) of two vector
-    forms of eq. 9 whose ~1e-12 agreement becomes ~1e-5 of a difference: bound 1e-6 of max."""
+    forms of eq. 9, whose ~1e-12 agreement is divided by the step (measured 1.4e-8 of the
+    largest entry; bound 1e-6 as before the move)."""
     return pick(_prediction(backend), "Aq")
 
 

@@ -8,6 +8,7 @@ from scipy.stats import multivariate_normal
 
 from flexobs_core.estimation.discretisation import (
     numerical_jacobian,
+    rk4_affine,
     rk4_step_transition,
     rk4_transition_matrix,
 )
@@ -84,6 +85,19 @@ def H_angle(x):
 # ---------------------------------------------------------------------------
 # RK4 transition (eq. 12 discretised as the integrator does)
 # ---------------------------------------------------------------------------
+
+
+def test_rk4_affine_equals_rk4_of_the_affine_system():
+    """rk4_affine (the Observer's frozen eq. 9 with its input term) against the textbook RK4
+    of x' = A x + b: the same steps, round-off apart (|x| ~ 1: bound 1e-13)."""
+    A, _ = two_mass_oscillator()
+    b = np.array([0.0, 0.0, 3.0, -1.5])
+    x0 = np.array([0.1, -0.2, 0.3, 0.05])
+    f = lambda x, u: A @ x + b  # noqa: E731
+    want = rk4_reference(f, x0, None, 1e-4, 20)
+    got = rk4_affine(A, b, x0, 1e-4, 20)
+    assert np.max(np.abs(got - want)) < 1e-13
+    assert np.max(np.abs(got - x0)) > 1e-4          # it moved
 
 
 def test_rk4_transition_equals_rk4_on_identity_columns():

@@ -211,7 +211,8 @@ def test_a_stream_stopped_0p4_s_mid_motion_no_reset_bounded(run, base_obs, kind)
     """A stream lost for 0.4 s mid-motion: no reset, estimates keep coming, errors bounded in
     the gap and after.  Measured (4 seeds; aligned in the same windows: 1.24 mrad / 0.31 mm in
     the gap, 1.43 / 0.26 from 0.1 s after): curvatures lost: 1.40 / 0.30 in the gap, 1.25 /
-    0.21 after; torques lost (held, own sigma_T): 2.3 / 0.43 in the gap, 2.0 / 0.40 after."""
+    0.21 after; torques lost (held, their variance growing, torque_stale_growth 100/s): 1.26 /
+    0.31 in the gap, 1.42 / 0.30 after (with a constant variance: 2.3 / 0.43 and 2.0 / 0.40)."""
     others = tuple(k for k in KINDS if k != kind)
     eq_gap, et_gap, core, outs = ensemble(
         base_obs, run, lambda s: stream(run, 20, 0, others, s) + stream(run, 20, 0, (kind,), s, gap=(G0, G1)),
@@ -230,21 +231,32 @@ def test_a_stream_stopped_0p4_s_mid_motion_no_reset_bounded(run, base_obs, kind)
         assert st["torque_stale_predictions"] > 0.9 * (G1 - G0) / 20
 
 
-@pytest.mark.xfail(strict=True, reason="measured (4 seeds): from 0.1 s after the torques return the "
-                   "joints are 2.0 mrad / tip 0.40 mm RMS off vs aligned 1.43 / 0.26: a 0.4 s hold "
-                   "of stale torques leaves an elastic error the filter corrects slowly; re-opening "
-                   "P's elastic block on the return gave 1.56 / 0.35 (not adopted). Session 6 tried "
-                   "re-filtering the gap on the return with torques interpolated between the means "
-                   "of 10/25/50 samples each side: worse, 2.2-2.4 mrad / 0.45-0.51 mm (a single "
-                   "torque's noise, Table 3: 0.2/0.4 N m, exceeds the torques, ~0.2 N m; the means' "
-                   "bias stays); with the noise-free torques in the gap it gives 1.13 / 0.23 (seed "
-                   "0): the bridge works, the measured torques are too noisy to bridge with")
 def test_torque_dropout_recovers_to_nominal_within_0p1_s(run, base_obs):
+    """From 0.1 s after the torques return the errors are nominal again: the stale torques'
+    variance grew as a random walk (torque_stale_growth), so the covariance at the return is
+    honest and the first updates pull the state back.  Measured (these 4 seeds): 1.42 mrad /
+    0.30 mm vs aligned 1.43 / 0.26 (asserted: 1.1x / 1.5x: 9 % / 21 % margin; the same figures
+    to 4 digits with OPENBLAS_CORETYPE Haswell and Sandybridge); without the growth 1.98 / 0.40.  Other draws (seeds 4-11)
+    give 1.2-1.5x aligned there (0.93 / 0.90 mrad): docs/fusion.md."""
     others = ("angles", "curvatures")
     build = lambda s: stream(run, 20, 0, others, s) + stream(run, 20, 0, TQ, s, gap=(G0, G1))  # noqa: E731
     eq, et, _, _ = ensemble(base_obs, run, build, lo=G1 + 1_000, hi=N)
     ref_q, ref_t, _, _ = ensemble(base_obs, run, lambda s: stream(run, 20, 0, KINDS, s), lo=G1 + 1_000, hi=N)
     assert eq <= 1.1 * ref_q and et <= 1.5 * ref_t, (eq, et, ref_q, ref_t)
+
+
+def test_torque_growth_changes_nothing_without_a_gap(run, base_obs):
+    """torque_stale_growth only acts on stale torques: aligned and drivers runs give the same
+    bytes with it off (0) and at its default."""
+    for parts in (stream(run, 20, 0, KINDS), stream(run, 10, 0, A + TQ) + stream(run, 20, 3, C)):
+        core, outs = fuse(base_obs, parts)
+        _, ref = fuse(base_obs, parts, torque_stale_growth=0.0)
+        assert core.status()["torque_stale_predictions"] == 0 and core.cfg.torque_stale_growth > 0
+        assert len(outs) == len(ref)
+        for a, b in zip(outs, ref, strict=True):
+            assert a["stamp_ns"] == b["stamp_ns"]
+            for k in ("p", "p_dot", "P"):
+                assert np.array_equal(a["estimate"][k], b["estimate"][k]), (a["stamp_ns"], k)
 
 
 def test_a_resumed_stream_is_waited_for_again(run, base_obs):

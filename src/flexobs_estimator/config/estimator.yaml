@@ -85,12 +85,16 @@
     # [s] a stream without a part for this long (stamp time) is silent: reported (diagnostics
     # WARN), not waited for [range 0.0001 .. 3600]
     sensor_timeout: 0.05
-    # [s] torques older than this are stale: the last stays held, Q per torque_stale_sigma
-    # [range 0.0001 .. 3600]
+    # [s] torques older than this are stale: the last stays held, Q per torque_stale_sigma and
+    # torque_stale_growth [range 0.0001 .. 3600]
     torque_timeout: 0.02
     # [N m] std of the unknown torque change while torques are stale, if above the channel's
     # sigma_T; 0 = its own sigma_T [range 0 .. 1e+06]
     torque_stale_sigma: 0.0
+    # [1/s] while torques are stale their variance grows as a random walk from the held torque's
+    # stamp: sigma^2 (1 + this x age), per channel (its sigma_T or torque_stale_sigma), through
+    # the input matrix into Q; 0 = constant [range 0 .. 1e+06]
+    torque_stale_growth: 100.0
     # [s] a part stamped more than this after the newest accepted stamp is rejected
     # (future_parts), not obeyed [range 0.001 .. 1e+09]
     future_tolerance: 10.0

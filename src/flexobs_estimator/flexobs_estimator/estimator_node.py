@@ -113,10 +113,14 @@ CORE_PARAMS = (
     Spec("sensor_timeout", float(_D.sensor_timeout), "[s] a stream without a part for this long "
          "(stamp time) is silent: reported (diagnostics WARN), not waited for", 1e-4, 3600.0),
     Spec("torque_timeout", float(_D.torque_timeout), "[s] torques older than this are stale: the "
-         "last stays held, Q per torque_stale_sigma", 1e-4, 3600.0),
+         "last stays held, Q per torque_stale_sigma and torque_stale_growth", 1e-4, 3600.0),
     Spec("torque_stale_sigma", float(_D.torque_stale_sigma), "[N m] std of the unknown torque "
          "change while torques are stale, if above the channel's sigma_T; 0 = its own sigma_T",
          0.0, 1e6),
+    Spec("torque_stale_growth", float(_D.torque_stale_growth), "[1/s] while torques are stale "
+         "their variance grows as a random walk from the held torque's stamp: sigma^2 (1 + this x "
+         "age), per channel (its sigma_T or torque_stale_sigma), through the input matrix into Q; "
+         "0 = constant", 0.0, 1e6),
     Spec("future_tolerance", float(_D.future_tolerance), "[s] a part stamped more than this after "
          "the newest accepted stamp is rejected (future_parts), not obeyed", 1e-3, 1e9),
     Spec("sensor_sigma", _D.sensor_sigma, "'name=sigma, ...': noise std of these channels (angle "

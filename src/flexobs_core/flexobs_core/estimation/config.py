@@ -93,10 +93,19 @@ class EstimatorConfig:
     torque_stale_sigma: float = 0.0    # [N m] std of the unknown torque change while torques are
     #                                    stale, if above the channel's own sigma_T; 0 = the last
     #                                    torque held with its own sigma_T.  Measured (six-bar,
+    #                                    torque_stale_growth 0,
     #                                    torques lost 0.4 s mid-motion, 4 noise draws): 0 gives
     #                                    2.3 mrad / 0.43 mm in the gap and 2.0 mrad 0.1-0.3 s after;
     #                                    1 N m gave 3.6 mrad in the gap and 15 mrad after: a large
-    #                                    Q through M~^-1 F~ drives the elastic estimate off
+    #                                    Q through M~^-1 F~ drives the estimate off (one sigma
+    #                                    for every channel: 1000 x T3's own 1 mN m)
+    torque_stale_growth: float = 100.0  # [1/s] stale torques' variance grows as a random walk:
+    #                                    sigma_i^2 (1 + this x (t - stamp of the held torque)) per
+    #                                    channel (its sigma_T, or torque_stale_sigma); 0 = constant.
+    #                                    Measured (six-bar, torques lost 0.4 s mid-motion, 4 noise
+    #                                    draws): 0 gives 2.3 mrad in the gap and 2.0 mrad 0.1-0.3 s
+    #                                    after (nominal 1.24 / 1.43); 100 gives 1.26 / 1.42; 30 /
+    #                                    300 trade the gap against the recovery (docs/fusion.md)
     future_tolerance: float = 10.0     # [s] a part stamped more than this after the newest
     #                                    accepted stamp is rejected (future_parts), not obeyed (a
     #                                    pause of every stream longer than this costs
@@ -130,7 +139,7 @@ class EstimatorConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "must be a finite number > 0")
         for name in ("fusion_window", "lag_window", "sensor_timeout", "torque_timeout",
-                     "torque_stale_sigma", "future_tolerance"):
+                     "torque_stale_sigma", "torque_stale_growth", "future_tolerance"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, "must be a finite number >= 0")

@@ -215,12 +215,14 @@ class StreamFusion:
         """One event: the group of parts of one stamp (saved for re-filtering first)."""
         c = self.counters
         c["events_fused"] += 1
+        partial = False
         if len(parts) == 3:
             c["samples_complete"] += 1
         else:
             missing = [k for k in KINDS if k not in parts]
             if any(self._co.get(k, False) for k in missing):
                 c["incomplete_dropped"] += 1
+                partial = True
         co = len(parts) > 1
         for k in parts:
             self._co[k] = co
@@ -233,6 +235,8 @@ class StreamFusion:
         if self._need_init or (out is not None and out["initialized"]):
             self._hist.clear()             # nothing before an initialisation can be re-filtered
             self._hist_floor = stamp
+        if out is not None:
+            out["partial"] = partial
         return out
 
     def _save(self) -> tuple:

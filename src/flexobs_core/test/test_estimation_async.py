@@ -269,6 +269,48 @@ def test_a_resumed_stream_is_waited_for_again(run, base_obs):
     assert st["refiltered_parts"] <= 1 and st["samples_complete"] >= len(range(0, G0, 20)) + after - 1, st
 
 
+def _delivered(parts, kind, late, delay_ns):
+    """Parts in arrival order: each stamp's angles, curvatures, torques in turn, the ``kind``
+    part of the samples ``late`` (indices at 500 Hz) arriving ``delay_ns`` of stamp time after;
+    each topic first in, first out (DDS): a part never overtakes an earlier one of its topic."""
+    arrival, last = [], {}
+    for n, (stamp, k, v) in enumerate(sorted(parts, key=lambda p: (p[0], KINDS.index(p[1])))):
+        t = stamp + (delay_ns if k == kind and (stamp - T0) // (20 * GRID) in late else 0)
+        last[k] = t = max(t, last.get(k, t))
+        arrival.append((t, n, (stamp, k, v)))
+    return [p for *_, p in sorted(arrival)]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_stream_delivered_late_is_waited_for_then_on_time_again(run, base_obs, kind):
+    """One stream's parts delivered after the others' (a loaded caller draining its topics in
+    turn keeps such a skew): a few of them late, then a long stretch 12 ms late (> fusion_window),
+    then on time again.  The core waits for that stream as long as it comes late, so its samples
+    are fused complete (regression: every sample of the stretch was fused without the part first,
+    then re-filtered when it came -- the replayed node of docs/fusion.md that fused 1461 of 1501
+    samples partial first, a re-filtering each, which kept it behind), and goes back to
+    fusion_window when the stream is on time (a dropout then costs no more latency than before)."""
+    parts = stream(run, 20, 0, KINDS)
+    for late, delay in ((range(100, 103), 13_000_000), (range(100, 103), 30_000_000),
+                        (range(100, 300), 13_000_000)):
+        # fused late (re-filtered): only the samples already fused when the first late part came,
+        # those older than fusion_window then (nothing had told the core to wait yet)
+        refiltered = (delay - 10_000_000) // 2_000_000 + 1
+        core = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
+        partial = []
+        for stamp, k, v in _delivered(parts, kind, late, delay):
+            partial += [(o["stamp_ns"] - T0) // (20 * GRID) for o in core.add(k, stamp, core.expected[k], v)
+                        if o["partial"]]
+        st = core.status()
+        assert 1 <= st["refiltered_parts"] <= refiltered and st["late_parts"] == 0, (late, delay, st)
+        # partial first outputs: only those re-filtered, none in the rest of a stretch nor after
+        assert len(set(partial)) <= refiltered and all(late[0] <= i < late[0] + refiltered for i in partial), \
+            (late, delay, partial)
+        assert st["samples_complete"] == len(range(0, N - 12, 20)), st
+        assert not core._wait                          # on time again: fusion_window
+    assert st["initializations"] == 1
+
+
 def test_torque_noise_of_a_split_hold_adds_up(base_obs):
     """Observer.torque_noise: the white-noise form, propagated through the double integrator
     that G assumes (Phi = [[I, d I], [0, I]]), gives over any split of an interval exactly its

@@ -64,6 +64,7 @@ class StreamFusion:
         self._newest = None           # newest accepted stamp (any kind)
         self._resume = None           # first stamp after every stream was silent (or the first)
         self._silent: set[str] = set()
+        self._wait: dict[str, int] = {}   # per kind delivered behind: how long its groups wait
         self._hist: deque = deque()   # (stamp, parts, state before) of the fused events
         self._hist_floor = -(1 << 62)  # no re-filtering at or before this stamp
         self._jump_streak, self._jump_last, self._jump_kinds = 0, 0, set()
@@ -118,6 +119,8 @@ class StreamFusion:
         if newest is not None and stamp > newest + self._future_ns:
             c["future_parts"] += 1
             return self._bad_stamp(kind, stamp)
+        if newest is not None:
+            self._delivery(kind, newest - stamp)
         last = self._last_stamp
         if last is not None and stamp <= last:
             if stamp < self._newest - self._lag_ns or not self._hist or stamp <= self._hist_floor:
@@ -170,6 +173,22 @@ class StreamFusion:
             self._time_jump()
         return []
 
+    def _delivery(self, kind: str, behind: int) -> None:
+        """A stream delivered ``behind`` ns of stamp time after the newest part: beyond
+        fusion_window, its groups wait that long (+ fusion_window, at most lag_window) for it
+        from now on; a part of it on time again ends that.  Why: a caller that fell behind
+        drains its topics in turn (the node's pump: one message of each), which keeps a skew
+        between them as it was; a stream skewed past fusion_window then had every group fused
+        without it and re-filtered when its part came (a re-filtering per sample, which kept the
+        caller behind: the replayed node of docs/fusion.md that fused 1461 of 1501 samples
+        without one part first).  Waiting costs latency only while the skew lasts."""
+        w = self._wait
+        if behind > self._window_ns:
+            if behind + self._window_ns > w.get(kind, 0):
+                w[kind] = min(behind + self._window_ns, max(self._lag_ns, self._window_ns))
+        elif w and kind in w:
+            del w[kind]
+
     def _waits_for(self, kind: str, stamp: int) -> bool:
         """A group at ``stamp`` lacking ``kind`` still waits for it: that stream shares its
         stamps with others (its last part was in a group with another kind), has not moved past
@@ -190,13 +209,15 @@ class StreamFusion:
         """Fuse the waiting groups, oldest first, while the oldest can go: complete, or every
         kind it lacks not waited for any more, or older than fusion_window (``force``: up to
         that stamp regardless)."""
-        pending, out = self._pending, []
-        horizon = self._newest - self._window_ns
+        pending, out, wait = self._pending, [], self._wait
+        newest = self._newest
+        horizon = newest - (max(self._window_ns, *wait.values()) if wait else self._window_ns)
         while pending:
             stamp = min(pending) if len(pending) > 1 else next(iter(pending))
             parts = pending[stamp]
             if len(parts) < 3 and (force is None or stamp > force) and stamp >= horizon:
-                if any(self._waits_for(k, stamp) for k in KINDS if k not in parts):
+                if any(self._waits_for(k, stamp) for k in KINDS if k not in parts
+                       and stamp >= newest - wait.get(k, self._window_ns)):
                     break
             del pending[stamp]
             o = self._fuse(stamp, parts)
@@ -226,12 +247,17 @@ class StreamFusion:
         co = len(parts) > 1
         for k in parts:
             self._co[k] = co
+        counted = None
         if history and self._lag_ns > 0 and not self._need_init:
             hist = self._hist
-            hist.append((stamp, parts, self._save()))
+            # what this event counted, taken back if a re-filtering fuses it again
+            counted = [len(parts) == 3, partial, c["partial_updates"]]
+            hist.append((stamp, parts, self._save(), counted))
             if len(hist) > self.cfg.max_history:
                 self._hist_floor = hist.popleft()[0]
         out = self._filter(stamp, parts)
+        if counted is not None:
+            counted[2] = c["partial_updates"] - counted[2]
         if self._need_init or (out is not None and out["initialized"]):
             self._hist.clear()             # nothing before an initialisation can be re-filtered
             self._hist_floor = stamp
@@ -287,14 +313,15 @@ class StreamFusion:
             seen[kind] = stamp
             self._check_silence()
         self._load(hist[i][2])
-        for _ in range(len(hist) - i):
-            hist.pop()
+        for _ in range(len(hist) - i):       # fused again below: counted once, as fused last
+            complete, partial, updates = hist.pop()[3]
+            c["events_fused"] -= 1
+            c["samples_complete"] -= complete
+            c["incomplete_dropped"] -= partial
+            c["partial_updates"] -= updates
         last = None
         for st, parts in groups:
             c["refiltered_events"] += 1
-            c["events_fused"] -= 1            # the same events again: counted once
-            if len(parts) == 3:
-                c["samples_complete"] -= 1
             out = self._fuse(st, parts)
             if out is not None:
                 last = out

@@ -57,14 +57,14 @@ ARRIVAL_COUNTERS = {"parts_received", "parts_accepted", "late_parts", "duplicate
 DROP_COUNTERS = {"incomplete_samples", "rejected_stale"}
 # what a live node counts differently when a part of a sample reached it more than fusion_window
 # after the others (a loaded machine, DDS delivering one topic late): it fused the sample
-# without that part (incomplete_dropped, partial_updates; its output at that stamp is the
-# partial one), then re-filtered when the part came (refiltered_*): the estimates after it are
-# the offline ones again, these counters are not (the EKF's updates and predictions count the
-# re-fused ones again; the running NIS mean includes the partial update's). Compared as they
-# are when no sample was superseded (see _superseded).
-REORDER_FIELDS = {"samples_complete", "partial_updates", "incomplete_dropped", "refiltered_parts",
-                  "refiltered_events", "ahead_predictions", "ahead_undone", "late_parts",
-                  "rejected_stale", "incomplete_samples", "nis_mean", "updates", "predictions"}
+# without that part (its output there says so: EstimatorStatus.partial), then re-filtered when
+# the part came (refiltered_*): the estimates after it are the offline ones again, and so are the
+# counts of samples (samples_complete, incomplete_dropped, partial_updates: re-fused events count
+# once, as fused last); these are not (the EKF's updates and predictions count the re-fused ones
+# again, the running NIS mean includes the partial update's, a prediction ahead was undone).
+# Compared as they are when no output was partial (see _superseded).
+REORDER_FIELDS = {"refiltered_parts", "refiltered_events", "ahead_predictions", "ahead_undone",
+                  "late_parts", "rejected_stale", "nis_mean", "updates", "predictions"}
 
 
 def _stamp(msg) -> int:
@@ -125,21 +125,19 @@ def _fields_equal(x, y, rtol: float, ignore=frozenset()) -> bool:
     return all(_fields_equal(fx[n], fy[n], rtol) for n in fx if n not in ignore)
 
 
-def _superseded(live: dict, complete) -> list[int]:
-    """Stamps whose live output the node computed from part of a sample (its status there
-    counted one more partial update or incomplete group than at the previous one) although the
-    bag holds the whole sample: a part came after fusion_window and was re-filtered in (seen in
-    a replay at load 8: one of 1501, the next output equal to offline again)."""
-    status = live["/flexobs/estimator_status"]
-    stamps = sorted(status)
-    complete = set(complete)
-    out = []
-    for a, b in zip(stamps, stamps[1:], strict=False):
-        ma, mb = status[a][1], status[b][1]
-        if b in complete and (mb.partial_updates > ma.partial_updates
-                              or mb.incomplete_dropped > ma.incomplete_dropped):
-            out.append(b)
-    return out
+def _superseded(bag: Path, complete) -> list[int]:
+    """Stamps whose live output the node computed from part of a sample (EstimatorStatus.partial)
+    although the bag holds the whole sample: a part came after fusion_window and was re-filtered
+    in (seen in a replay at load 8: one of 1501, the next output equal to offline again).  Every
+    status message counts (a stamp re-published by the re-filtering carries partial false: the
+    bag keeps both)."""
+    store, complete, out = bt.typestore(), set(complete), set()
+    with bc.BagReader(bag) as reader:
+        for conn, _ts, raw in reader.messages(["/flexobs/estimator_status"]):
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            if msg.partial and _stamp(msg) in complete:
+                out.add(_stamp(msg))
+    return sorted(out)
 
 
 def assert_same_outputs(live: dict, offline: dict, stamps, ignore=frozenset()):
@@ -258,11 +256,11 @@ def check_against_live(bag: Path, tmp: Path, lost: int | None = None) -> dict:
         before = [c for c in complete if c < first]
         if 1 < k0 <= len(before) + 1:
             estimated = sorted(set(estimated) | set(before[len(before) - (k0 - 1):]))
-    # outputs of partial groups the node re-filtered afterwards: not comparable (bounded, counted)
+    # outputs of partial groups the node re-filtered afterwards: not comparable (bounded, flagged)
     # (a quiet machine: 0-10 of 1501 in a replay of the sample bag; once, in a full suite run,
-    # 1461: the node fused nearly every sample without one part first -- see docs/fusion.md,
-    # open: the comparison below then covers what is left, >= 10 % of the samples)
-    superseded = set(_superseded(live, complete))
+    # 1461 before a stream delivered late was waited for: docs/fusion.md; the comparison below
+    # covers what is left, >= 10 % of the samples)
+    superseded = set(_superseded(bag, complete))
     reorder = REORDER_FIELDS if superseded else set()
     unusable = sorted(set(estimated) - set(complete))
     horizon = unusable[0] if unusable else None

@@ -304,7 +304,7 @@ def test_a_stream_delivered_late_is_waited_for_then_on_time_again(run, base_obs,
         st = core.status()
         assert 1 <= st["refiltered_parts"] <= refiltered and st["late_parts"] == 0, (late, delay, st)
         # partial first outputs: only those re-filtered, none in the rest of a stretch nor after
-        assert len(set(partial)) <= refiltered and all(late[0] <= i < late[0] + refiltered for i in partial), \
+        assert 1 <= len(set(partial)) <= refiltered and all(late[0] <= i < late[0] + refiltered for i in partial), \
             (late, delay, partial)
         assert st["samples_complete"] == len(range(0, N - 12, 20)), st
         assert not core._wait                          # on time again: fusion_window

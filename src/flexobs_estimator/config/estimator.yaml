@@ -114,6 +114,11 @@
     # after publishing a sample, predict to the next nominal stamp (the next sample then only
     # needs the correction: lower latency, same numbers)
     predict_ahead: true
+    # publish per update (publish_rate 0) only the newest estimate of each batch of messages
+    # taken at once (more than one only when the node is behind: the backlog's estimates are
+    # computed, the older ones not published; counted, /diagnostics coalesced_outputs): bounded
+    # latency when publishing is what it cannot keep up with
+    coalesce_outputs: false
     # no ~/reset service: nobody can reset this estimator (e.g. a monitoring instance)
     read_only: false
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): wakeups preempt

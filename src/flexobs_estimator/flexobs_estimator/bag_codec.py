@@ -42,6 +42,8 @@ class OfflineEstimator:
         if unknown:
             raise BagError(f"unknown estimator parameter(s): {', '.join(unknown)} "
                            f"(known: {', '.join(sorted(known))})")
+        # every estimate offline: coalescing is for a live node behind its inputs (no pump here)
+        params["coalesce_outputs"] = False
         overrides = []
         for name, value in params.items():
             try:

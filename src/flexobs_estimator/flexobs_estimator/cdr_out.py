@@ -25,7 +25,7 @@ message, and rclpy deserialises them (src/flexobs_estimator/test/test_cdr_out.py
   EstimatorStatus           Header, float64[] innovation, innovation_covariance (n x n,
                             row-major), float64 nis, nis_mean, uint64 x 31
                             (STATUS_COUNTERS), float64 step_time_ms, latency_ms, bool diverged,
-                            string filter_type
+                            partial (the output's), string filter_type
 """
 from __future__ import annotations
 
@@ -48,17 +48,17 @@ _STATUS_FIELDS = fields(EstimatorStatus)
 # EstimatorStatus's uint64 counters in message order (its definition; test_cdr_out checks they
 # are the core's COUNTERS)
 STATUS_COUNTERS = tuple(k for k, typ in _STATUS_FIELDS.items() if typ == "uint64")
-# EstimatorStatus from nis to diverged: all 8-byte fields, then the bool (no padding inside),
-# packed at once at the offset of the first
+# EstimatorStatus from nis to partial: all 8-byte fields, then the two bools (no padding
+# inside), packed at once at the offset of the first
 _STATUS_FIRST = "nis"
-_STATUS = struct.Struct(f"<2d{len(STATUS_COUNTERS)}Q2d?")
+_STATUS = struct.Struct(f"<2d{len(STATUS_COUNTERS)}Q2d??")
 
 
 def _check_status_struct() -> None:
     names = list(_STATUS_FIELDS)
-    run = [_STATUS_FIELDS[k] for k in names[names.index("nis"):names.index("diverged") + 1]]
-    if run != ["double"] * 2 + ["uint64"] * len(STATUS_COUNTERS) + ["double"] * 2 + ["boolean"]:
-        raise ImportError("EstimatorStatus.msg changed between nis and diverged: update cdr_out._STATUS")
+    run = [_STATUS_FIELDS[k] for k in names[names.index("nis"):names.index("partial") + 1]]
+    if run != ["double"] * 2 + ["uint64"] * len(STATUS_COUNTERS) + ["double"] * 2 + ["boolean"] * 2:
+        raise ImportError("EstimatorStatus.msg changed between nis and partial: update cdr_out._STATUS")
 
 
 _check_status_struct()
@@ -154,7 +154,7 @@ class OutputEncoder(TemplateEncoder):
         _STATUS.pack_into(
             t.buf, t.rest, float(s["nis"]), float(s["nis_mean"]), *[s[k] for k in STATUS_COUNTERS],
             float(out["step_ms"]) if clock else 0.0, float(latency_ms) if clock else 0.0,
-            bool(s["diverged"]))
+            bool(s["diverged"]), bool(out.get("partial", False)))
         return self._finish(t, out["stamp_ns"])
 
 

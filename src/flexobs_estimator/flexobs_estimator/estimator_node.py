@@ -135,6 +135,11 @@ NODE_PARAMS = (
     Spec("publish_covariance", True, "fill FlexState.covariance (state_dim^2 values)"),
     Spec("predict_ahead", True, "after publishing a sample, predict to the next nominal stamp "
          "(the next sample then only needs the correction: lower latency, same numbers)"),
+    Spec("coalesce_outputs", False, "publish per update (publish_rate 0) only the newest estimate "
+         "of each batch of messages taken at once (more than one only when the node is behind: "
+         "the backlog's estimates are computed, the older ones not published; counted, "
+         "/diagnostics coalesced_outputs): bounded latency when publishing is what it cannot keep "
+         "up with"),
     Spec("read_only", False, "no ~/reset service: nobody can reset this estimator (a monitor)"),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
          "scheduler): wakeups preempt other work at once (flexobs_ros.realtime)", 0, 98),
@@ -185,7 +190,10 @@ class EstimatorNode(Node):
         # the three measurement streams are served by a pump thread (pump.py: the executor's
         # per-message overhead is too large at 1500 msg/s); services and timers by the executor
         self.lock = threading.Lock()
-        self.pump = SubscriptionPump(self)
+        self._coalesce = bool(p["coalesce_outputs"]) and p["publish_rate"] <= 0
+        self._held_out = None                         # coalesce_outputs: the newest not published
+        self.n_coalesced = 0                          # outputs not published (a newer one was)
+        self.pump = SubscriptionPump(self, self._publish_held if self._coalesce else None)
         self._sensor_qos = sensor_qos
         self._inputs_open = False
         self._on_update = p["publish_rate"] <= 0     # publish per update, else on the rate timer
@@ -307,7 +315,11 @@ class EstimatorNode(Node):
         with self.lock:
             try:
                 outs = self.core.add(kind, stamp_ns, names, values)
-                if self._on_update:
+                if self._coalesce:
+                    if outs:
+                        self.n_coalesced += len(outs) - 1 + (self._held_out is not None)
+                        self._held_out = outs[-1]
+                elif self._on_update:
                     for out in outs:
                         self._publish(out)
                     if outs and self.p["predict_ahead"]:
@@ -321,6 +333,21 @@ class EstimatorNode(Node):
         if err and err != self._last_error_logged:
             self._last_error_logged = err
             self.get_logger().error(f"filter step failed: {err}")
+
+    def _publish_held(self) -> None:
+        """coalesce_outputs: after the pump drained its queues, the newest estimate of the batch."""
+        with self.lock:
+            out, self._held_out = self._held_out, None
+            if out is None:
+                return
+            try:
+                self._publish(out)
+                if self.p["predict_ahead"]:
+                    self.core.predict_ahead()
+            except Exception as e:  # noqa: BLE001 - e.g. publishing while shutting down
+                if self.context.ok():
+                    self.get_logger().error(f"output failed: {type(e).__name__}: {e}",
+                                            throttle_duration_sec=1.0)
 
     def _on_reset(self, request, response):
         with self.lock:
@@ -395,6 +422,7 @@ class EstimatorNode(Node):
                   "silent_streams": ",".join(s["silent_streams"]),
                   "joint_states_missing": str(self.joint_states.missing_joints if self.joint_states else 0),
                   "rate_ticks_skipped": str(self.n_rate_skipped),
+                  "coalesced_outputs": str(self.n_coalesced),
                   "torques_stale": str(s["torques_stale"]).lower()}
         for k in (*COUNTERS, "pending"):   # every counter, the names of EstimatorStatus
             values[k] = str(s[k])

@@ -5,7 +5,8 @@ The rclpy executor rebuilds its wait set in Python and takes one message per wak
 :class:`SubscriptionPump` serves only the subscriptions created through it: they are
 ordinary rclpy subscriptions (in the graph, remappable, with their QoS) in a callback group
 the executor never runs, and the pump waits on them with one reused rcl wait set and drains
-the ready ones, one message of each in turn, before waiting again.  Everything else of the node (services, timers,
+the ready ones, one message of each in turn, before waiting again (then ``after_drain``, if
+given: the node's coalesced outputs).  Everything else of the node (services, timers,
 parameters) stays with the executor, in another thread: callbacks of both must share state
 under a lock.
 
@@ -33,8 +34,9 @@ class _PumpGroup(CallbackGroup):
 
 
 class SubscriptionPump:
-    def __init__(self, node):
+    def __init__(self, node, after_drain=None):
         self.node = node
+        self.after_drain = after_drain   # called once every ready queue is empty again
         self.group = _PumpGroup()
         self._subs: list = []
         self._stop = threading.Event()
@@ -74,6 +76,8 @@ class SubscriptionPump:
                         x[3](got[0])
                         nxt.append(x)
                 turn = nxt
+            if self.after_drain is not None:
+                self.after_drain()
 
     def start(self) -> threading.Thread:
         self.thread = threading.Thread(target=self._run, name="subscription_pump", daemon=True)

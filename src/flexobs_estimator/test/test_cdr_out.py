@@ -52,7 +52,7 @@ def make_out(rng, info, stamp_ns, special=(), n_inn=6):
         S[0, :] = S[:, 0] = math.nan      # a row the update did not carry
         S[1, 1] = special[0] if special else S[1, 1]
     return {"stamp_ns": stamp_ns, "estimate": e, "innovation": inn, "innovation_cov": S,
-            "step_ms": float(rng.uniform(0, 3))}
+            "step_ms": float(rng.uniform(0, 3)), "partial": bool(rng.integers(0, 2))}
 
 
 def make_status(rng, big=False, filter_type="reduced"):
@@ -106,6 +106,7 @@ def reference(info, frame_id, out, s, lat, cov=True, wall_clock=True):
     m.step_time_ms = float(out["step_ms"]) if wall_clock else 0.0
     m.latency_ms = float(lat) if wall_clock else 0.0
     m.diverged = bool(s["diverged"])
+    m.partial = bool(out["partial"])
     m.filter_type = s["filter_type"]
     return {"state": st, "joints": js, "tip": tp, "status": m}
 

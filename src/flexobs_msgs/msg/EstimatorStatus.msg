@@ -67,4 +67,9 @@ uint64 clock_rejected_parts      # parts stamped farther than clock_tolerance fr
 float64 step_time_ms   # [ms] wall-clock time of the last predict+update step
 float64 latency_ms     # [ms] filter output time minus measurement stamp (wall clock)
 bool diverged          # true once the filter is judged diverged (e.g. NIS persistently out of bounds)
+# true when this estimate was computed from a sample missing a part that the streams sharing its
+# stamp usually carry (waited for up to fusion_window, then fused with the rows that came; the
+# incomplete_dropped count): should the part come later it is re-filtered in, and the estimates
+# from then on are those of the complete sample, this one is superseded
+bool partial
 string filter_type     # e.g. "ekf"

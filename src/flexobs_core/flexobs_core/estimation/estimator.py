@@ -43,8 +43,10 @@ Latency.  A live caller may call :meth:`EstimatorCore.predict_ahead` after publi
 outputs of a sample: the next sample then needs only the correction (see the method).
 
 Outputs are plain dicts (numpy arrays inside), one per filtered sample:
-``stamp_ns, t, initialized, accepted, reason, nis, innovation, innovation_cov, step_ms,
-correction_ms, estimate`` (``innovation``: nu = y - g(z_k|k-1) of the last accepted update,
+``stamp_ns, t, initialized, accepted, reason, partial, nis, innovation, innovation_cov, step_ms,
+correction_ms, estimate`` (``partial``: fused without a part that the streams sharing its stamp
+usually carry, ``incomplete_dropped``; if the part comes later the sample is re-filtered and the
+output of that re-filtering, ``refiltered`` True, supersedes it; ``innovation``: nu = y - g(z_k|k-1) of the last accepted update,
 ny entries in the observer's ``y_names`` order, NaN for the rows that update did not carry,
 zeros before the first; ``innovation_cov``: its covariance S = D P D^T + R, ny x ny, NaN in
 the rows/columns not carried, all NaN before the first update; ``step_ms``: predict + update of the sample, wall clock; ``correction_ms``: the
@@ -255,23 +257,6 @@ class EstimatorCore(StreamFusion):
             o.time_update(t, held, hold)
         finally:
             o.Sigma_T = keep
-
-    def _stale_sigma_T(self, stamp: int, hs: int | None) -> np.ndarray:
-        """Sigma_T of an interval predicted on stale torques, ending at ``stamp``: the held
-        sample's variance (torque_stale_sigma^2 where larger) growing as a random walk since
-        the held sample's stamp t_h, sigma_i^2(t) = sigma_i^2 (1 + torque_stale_growth (t - t_h)),
-        i.e. a walk of intensity s_i = growth x sigma_i^2 per channel (not one s for all: the
-        six-bar's T3, sigma 1 mN m on a light link, would take T1's walk).  Taken at the
-        interval's midpoint: exact for the white-noise form's velocity block, linear in the
-        variance (``Observer.torque_noise``).  It enters Q through M~^-1 F~ like the torque
-        noise does, so the filter leans on the angles and strains during the gap and its
-        covariance is honest when the torques return (docs/fusion.md)."""
-        g = self.cfg.torque_stale_growth
-        if g <= 0 or hs is None:
-            return self._Sigma_T_stale
-        last = self._last_stamp if self._last_stamp is not None else stamp
-        age = max(0.5 * (last + stamp) - hs, 0) * 1e-9
-        return self._Sigma_T_stale * (1.0 + g * age)
 
     def _filter(self, stamp: int, parts) -> dict | None:
         """Fuse one event (a group of parts of one stamp): a full sample as ``Observer.step``
@@ -493,7 +478,8 @@ class EstimatorCore(StreamFusion):
                 return None
         ms = 1e3 * (time.perf_counter() - t_start)
         return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": False, "accepted": False,
-                "reason": "predicted", "nis": math.nan, "innovation": self._last_innovation.copy(),
+                "reason": "predicted", "partial": False, "nis": math.nan,
+                "innovation": self._last_innovation.copy(),
                 "innovation_cov": self._last_innovation_cov.copy(),
                 "step_ms": ms, "correction_ms": ms, "estimate": est}
 

@@ -346,6 +346,23 @@ class StreamFusion:
         hs = self._held_stamp
         return self._newest is not None and (hs is None or self._newest - hs > self._torque_timeout_ns)
 
+    def _stale_sigma_T(self, stamp: int, hs: int | None) -> np.ndarray:
+        """Sigma_T of an interval predicted on stale torques, ending at ``stamp``: the held
+        sample's variance (torque_stale_sigma^2 where larger) growing as a random walk since
+        the held sample's stamp t_h, sigma_i^2(t) = sigma_i^2 (1 + torque_stale_growth (t - t_h)),
+        i.e. a walk of intensity s_i = growth x sigma_i^2 per channel (not one s for all: the
+        six-bar's T3, sigma 1 mN m on a light link, would take T1's walk).  Taken at the
+        interval's midpoint: exact for the white-noise form's velocity block, linear in the
+        variance (``Observer.torque_noise``).  It enters Q through M~^-1 F~ like the torque
+        noise does, so the filter leans on the angles and strains during the gap and its
+        covariance is honest when the torques return (docs/fusion.md)."""
+        g = self.cfg.torque_stale_growth
+        if g <= 0 or hs is None:
+            return self._Sigma_T_stale
+        last = self._last_stamp if self._last_stamp is not None else stamp
+        age = max(0.5 * (last + stamp) - hs, 0) * 1e-9
+        return self._Sigma_T_stale * (1.0 + g * age)
+
     def _time_jump(self) -> None:
         self._reset_stream()
         self.counters["time_jump_resets"] += 1

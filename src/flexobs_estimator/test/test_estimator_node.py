@@ -263,3 +263,44 @@ def test_read_only_has_no_reset_service(ctx, read_only):
         assert (node.reset_service is None) == read_only
     finally:
         node.destroy_node()
+
+
+def test_a_partial_output_is_flagged_in_the_status(ctx):
+    """A sample whose curvatures come more than fusion_window after its other parts is fused
+    without them (EstimatorStatus.partial true at its stamp), then re-filtered when they come
+    (a later status at that stamp or after: partial false); complete samples: partial false."""
+    rig = Rig(ctx)
+    try:
+        for k in range(12):
+            rig.send(k, parts="at" if k == 5 else "act")
+        rig.send(5, parts="c")                        # 12 ms of stamps late (fusion_window 10)
+        for k in range(12, 15):
+            rig.send(k)
+        rig.wait(lambda: any(s.samples_estimated >= 15 for s in rig.status), "15 estimates")
+        stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
+        flagged = sorted({(stamp(m) - T0) // DT for m in rig.status if m.partial})
+        assert flagged == [5], flagged
+        assert rig.status[-1].refiltered_parts == 1 and not rig.status[-1].partial
+    finally:
+        rig.close()
+
+
+def test_coalesce_outputs_publishes_the_newest_of_a_batch(ctx):
+    """coalesce_outputs: the estimates of messages taken in one batch (a node behind its inputs)
+    are all computed, only the newest published (counted); off (default): every one."""
+    for coalesce in (True, False):
+        node = make(ctx, coalesce_outputs=coalesce)
+        try:
+            published = []
+            node._publish = published.append
+            for k in range(5):                       # one batch: the pump drains, then calls
+                for kind, v in (("angles", Q_STAR), ("curvatures", [0.0] * 3), ("torques", [0.0] * 3)):
+                    node._on(kind, T0 + k * DT, None, v)
+            if node.pump.after_drain is not None:
+                node.pump.after_drain()
+            assert node.core.status()["samples_estimated"] == 5
+            stamps = [(o["stamp_ns"] - T0) // DT for o in published]
+            assert stamps == ([4] if coalesce else [0, 1, 2, 3, 4]), stamps
+            assert node.n_coalesced == (4 if coalesce else 0)
+        finally:
+            node.destroy_node()

@@ -19,7 +19,8 @@ or /flexobs/applied_torques with ``torque_input: applied``); with ``measurement_
 joint_states`` (or ``both``) ros2_control's ``joint_states_topic`` instead of (beside) the angle
 and torque topics (:mod:`.joint_states_input`).  Each message is fused at its own stamp, any
 rate, any subset (flexobs_core.estimation.estimator: asynchronous multirate fusion, issue #17).  Outputs
-per update, or with ``publish_rate`` > 0 at that rate, predicted to the node clock's time.
+per update, or with ``publish_rate`` > 0 at that rate, predicted to the node clock's time; with
+``coalesce_outputs`` only the newest of each batch the pump takes at once (a node behind).
 """
 from __future__ import annotations
 

@@ -175,18 +175,19 @@ class StreamFusion:
 
     def _delivery(self, kind: str, behind: int) -> None:
         """A stream delivered ``behind`` ns of stamp time after the newest part: beyond
-        fusion_window, its groups wait that long (+ fusion_window, at most lag_window) for it
-        from now on; a part of it on time again ends that.  Why: a caller that fell behind
+        fusion_window (and within lag_window: older parts are not fused anyway), its groups wait
+        that long (+ fusion_window, at most lag_window) for it from now on; a part of it on time
+        again ends that.  Why: a caller that fell behind
         drains its topics in turn (the node's pump: one message of each), which keeps a skew
         between them as it was; a stream skewed past fusion_window then had every group fused
         without it and re-filtered when its part came (a re-filtering per sample, which kept the
         caller behind: the replayed node of docs/fusion.md that fused 1461 of 1501 samples
         without one part first).  Waiting costs latency only while the skew lasts."""
         w = self._wait
-        if behind > self._window_ns:
+        if self._window_ns < behind <= self._lag_ns:
             if behind + self._window_ns > w.get(kind, 0):
-                w[kind] = min(behind + self._window_ns, max(self._lag_ns, self._window_ns))
-        elif w and kind in w:
+                w[kind] = min(behind + self._window_ns, self._lag_ns)
+        elif w and kind in w:      # on time again, or too late to be fused at all: no waiting
             del w[kind]
 
     def _waits_for(self, kind: str, stamp: int) -> bool:

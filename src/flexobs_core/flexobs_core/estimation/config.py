@@ -206,7 +206,8 @@ COUNTERS: dict[str, str] = {
                          "events re-fused by a re-filtering are not counted again",
     "incomplete_dropped": "samples fused without a part that streams sharing their stamp usually "
                           "carry (lost, damaged, or waited for longer than fusion_window): fused "
-                          "with the rows that arrived (the name is kept; before #17 they were dropped)",
+                          "with the rows that arrived (the name is kept; before #17 they were dropped); "
+                          "one whose part came later and was re-filtered in is counted no more",
     "late_parts": "parts older than lag_window, or of a kind already fused at their stamp (skipped)",
     "duplicate_parts": "a second part of one kind for a pending stamp (skipped)",
     "nonfinite_parts": "parts holding NaN/Inf (skipped: the sample stays incomplete)",

@@ -4,9 +4,10 @@ fused events out, with the history for re-filtering (the filter arithmetic is th
 
 Fusion (issue #17).  Every part is an event at its own stamp: a real robot's encoder, strain
 DAQ and motor-current drivers have their own rates and clocks, and their stamps never coincide.
-Parts of one stamp form one group; a group waits (at most ``fusion_window`` of stamp time) only
-for the streams that usually share its stamps (the simulated plant's three topics) and have not
-moved past it nor fallen silent; then it is fused: a time update (RK4 substeps of the reduced
+Parts of one stamp form one group; a group waits (at most ``fusion_window`` of stamp time, or as
+long as a stream is delivered behind, up to ``lag_window``: ``_delivery``) only for the streams
+that usually share its stamps (the simulated plant's three topics) and have not moved past it nor
+fallen silent; then it is fused (without a part those streams carry: its output is ``partial``): a time update (RK4 substeps of the reduced
 model over any interval) to its stamp, and a correction with the rows it carries (angles,
 curvatures, or both: ``Observer.update(y, rows)``).  Torques are inputs: zero-order held from
 their own stamp (a torque part alone is an input change at its stamp, ``torque_events``); their
@@ -15,15 +16,17 @@ a part of a hold (``Observer.torque_noise``).  Equal stamps on all three streams
 plant, a bag of it) give exactly the synchronous filter of the paper (``Observer.step``).
 A part older than the last fused event but within ``lag_window`` of the newest stamp is fused in
 order: back to the state saved before the first event at or after its stamp, then every event
-from there again (``refiltered_parts``; at most ``max_history`` events kept).  Older parts, and a
+from there again (``refiltered_parts``; at most ``max_history`` events kept; the events fused
+again are counted once, as fused last).  Older parts, and a
 second part of a kind already fused at a stamp, are ``late_parts`` / ``duplicate_parts``; a part
 stamped more than ``future_tolerance`` after the newest is ``future_parts``.  A stream without a
 part for ``sensor_timeout`` is silent (``stream_silences``, ``status()["silent_streams"]``): the
 others go on (the covariance grows where it informed the state); torques older than
-``torque_timeout`` are stale: the last stays held (``torque_stale_predictions``, Q per
-``torque_stale_sigma``).  A part with NaN/Inf is ``nonfinite_parts``, one with the wrong number
-of values ``bad_size_parts``, one whose names do not match the mechanism's ``bad_name_parts``
-(names are matched and reordered; empty names = the expected order).  Skipped parts never reach
+``torque_timeout`` are stale: the last stays held (``torque_stale_predictions``), its variance
+growing as a random walk in Q (``torque_stale_sigma``, ``torque_stale_growth``).  A part with
+NaN/Inf is ``nonfinite_parts``, one with the wrong number of values ``bad_size_parts``, one whose
+names do not match the mechanism's ``bad_name_parts`` (names are matched and reordered; empty
+names = the expected order).  Skipped parts never reach
 the filter and never raise.  Memory is bounded whatever arrives (``max_pending`` waiting
 stamps, ``max_history`` saved events).
 """
@@ -65,7 +68,7 @@ class StreamFusion:
         self._resume = None           # first stamp after every stream was silent (or the first)
         self._silent: set[str] = set()
         self._wait: dict[str, int] = {}   # per kind delivered behind: how long its groups wait
-        self._hist: deque = deque()   # (stamp, parts, state before) of the fused events
+        self._hist: deque = deque()   # (stamp, parts, state before, counted) of the fused events
         self._hist_floor = -(1 << 62)  # no re-filtering at or before this stamp
         self._jump_streak, self._jump_last, self._jump_kinds = 0, 0, set()
 
@@ -177,12 +180,12 @@ class StreamFusion:
         """A stream delivered ``behind`` ns of stamp time after the newest part: beyond
         fusion_window (and within lag_window: older parts are not fused anyway), its groups wait
         that long (+ fusion_window, at most lag_window) for it from now on; a part of it on time
-        again ends that.  Why: a caller that fell behind
-        drains its topics in turn (the node's pump: one message of each), which keeps a skew
-        between them as it was; a stream skewed past fusion_window then had every group fused
-        without it and re-filtered when its part came (a re-filtering per sample, which kept the
-        caller behind: the replayed node of docs/fusion.md that fused 1461 of 1501 samples
-        without one part first).  Waiting costs latency only while the skew lasts."""
+        again ends that.  Why: a caller that fell behind drains its topics in turn (the node's
+        pump: one message of each), which keeps a skew between them as it was; a stream skewed
+        past fusion_window then had every group fused without it and re-filtered when its part
+        came (a re-filtering per sample, which kept the caller behind: the replayed node of
+        docs/fusion.md that fused 1461 of 1501 samples without one part first).  Waiting costs
+        latency only while the skew lasts."""
         w = self._wait
         if self._window_ns < behind <= self._lag_ns:
             if behind + self._window_ns > w.get(kind, 0):

@@ -296,7 +296,7 @@ def test_a_stream_delivered_late_is_waited_for_then_on_time_again(run, base_obs,
         # fused late (re-filtered): only the samples already fused when the first late part came,
         # those older than fusion_window then (nothing had told the core to wait yet)
         refiltered = (delay - 10_000_000) // 2_000_000 + 1
-        core = EstimatorCore(EstimatorConfig(), observer=copy.deepcopy(base_obs))
+        core = EstimatorCore(EstimatorConfig(wait_for_late_streams=True), observer=copy.deepcopy(base_obs))
         partial = []
         for stamp, k, v in _delivered(parts, kind, late, delay):
             partial += [(o["stamp_ns"] - T0) // (20 * GRID) for o in core.add(k, stamp, core.expected[k], v)

@@ -76,6 +76,10 @@
     # [s] of stamp time a part waits for the parts of the same stamp from streams that usually
     # share its stamps; beyond it a part is fused late (lag_window) [range 0 .. 10]
     fusion_window: 0.01
+    # a stream delivered more than fusion_window behind the newest stamp is waited for that long
+    # (at most lag_window) while it stays behind: no re-filtering per sample under a sustained
+    # skew (off: see docs/fusion.md)
+    wait_for_late_streams: false
     # [s] a part older than the last fused event but within this of the newest stamp is fused in
     # order by re-filtering; older ones are late_parts; 0 = no re-filtering [range 0 .. 10]
     lag_window: 0.05

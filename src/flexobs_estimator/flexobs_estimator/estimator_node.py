@@ -106,6 +106,10 @@ CORE_PARAMS = (
     Spec("fusion_window", float(_D.fusion_window), "[s] of stamp time a part waits for the parts "
          "of the same stamp from streams that usually share its stamps; beyond it a part is fused "
          "late (lag_window)", 0.0, 10.0),
+    Spec("wait_for_late_streams", bool(_D.wait_for_late_streams), "a stream delivered more than "
+         "fusion_window behind the newest stamp is waited for that long (at most lag_window) while "
+         "it stays behind: no re-filtering per sample under a sustained skew (off: see "
+         "docs/fusion.md)"),
     Spec("lag_window", float(_D.lag_window), "[s] a part older than the last fused event but "
          "within this of the newest stamp is fused in order by re-filtering; older ones are "
          "late_parts; 0 = no re-filtering", 0.0, 10.0),

@@ -80,6 +80,12 @@ class EstimatorConfig:
     #                                    stream whose last part had a stamp of its own is not
     #                                    waited for.  5 periods at 500 Hz: beyond it a part is
     #                                    fused late (lag_window), so this bounds latency, not accuracy
+    wait_for_late_streams: bool = False  # a stream delivered more than fusion_window behind the
+    #                                    newest stamp is waited for that long (at most lag_window)
+    #                                    while it stays behind (StreamFusion._delivery): no
+    #                                    re-filtering per sample under a sustained skew.  Off: with
+    #                                    it on, the sample bag replayed into a live node fused most
+    #                                    samples incomplete (late parts, torques alone; cause open)
     lag_window: float = 0.05           # [s] a part older than the newest fused event but within
     #                                    this of the newest stamp is fused in order by re-filtering
     #                                    from the state saved before it (refiltered_parts); older:
@@ -143,6 +149,8 @@ class EstimatorConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, "must be a finite number >= 0")
+        if not isinstance(self.wait_for_late_streams, bool):
+            bad("wait_for_late_streams", "must be true or false")
         if self.torque_input not in ("measured", "applied"):
             bad("torque_input", "must be 'measured' or 'applied'")
         for name in ("gate", "torque_filter_hz", "applied_torque_sigma_scale", "max_joint_rate",

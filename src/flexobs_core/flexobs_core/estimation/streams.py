@@ -122,7 +122,7 @@ class StreamFusion:
         if newest is not None and stamp > newest + self._future_ns:
             c["future_parts"] += 1
             return self._bad_stamp(kind, stamp)
-        if newest is not None:
+        if newest is not None and self.cfg.wait_for_late_streams:
             self._delivery(kind, newest - stamp)
         last = self._last_stamp
         if last is not None and stamp <= last:

@@ -76,6 +76,10 @@
     # [s] of stamp time a part waits for the parts of the same stamp from streams that usually
     # share its stamps; beyond it a part is fused late (lag_window) [range 0 .. 10]
     fusion_window: 0.01
+    # a stream delivered more than fusion_window behind the newest stamp is waited for that long
+    # (at most lag_window) while it stays behind: no re-filtering per sample under a sustained
+    # skew (off: see docs/fusion.md)
+    wait_for_late_streams: false
     # [s] a part older than the last fused event but within this of the newest stamp is fused in
     # order by re-filtering; older ones are late_parts; 0 = no re-filtering [range 0 .. 10]
     lag_window: 0.05
@@ -85,12 +89,16 @@
     # [s] a stream without a part for this long (stamp time) is silent: reported (diagnostics
     # WARN), not waited for [range 0.0001 .. 3600]
     sensor_timeout: 0.05
-    # [s] torques older than this are stale: the last stays held, Q per torque_stale_sigma
-    # [range 0.0001 .. 3600]
+    # [s] torques older than this are stale: the last stays held, Q per torque_stale_sigma and
+    # torque_stale_growth [range 0.0001 .. 3600]
     torque_timeout: 0.02
     # [N m] std of the unknown torque change while torques are stale, if above the channel's
     # sigma_T; 0 = its own sigma_T [range 0 .. 1e+06]
     torque_stale_sigma: 0.0
+    # [1/s] while torques are stale their variance grows as a random walk from the held torque's
+    # stamp: sigma^2 (1 + this x age), per channel (its sigma_T or torque_stale_sigma), through
+    # the input matrix into Q; 0 = constant [range 0 .. 1e+06]
+    torque_stale_growth: 100.0
     # [s] a part stamped more than this after the newest accepted stamp is rejected
     # (future_parts), not obeyed [range 0.001 .. 1e+09]
     future_tolerance: 10.0
@@ -110,6 +118,11 @@
     # after publishing a sample, predict to the next nominal stamp (the next sample then only
     # needs the correction: lower latency, same numbers)
     predict_ahead: true
+    # publish per update (publish_rate 0) only the newest estimate of each batch of messages
+    # taken at once (more than one only when the node is behind: the backlog's estimates are
+    # computed, the older ones not published; counted, /diagnostics coalesced_outputs): bounded
+    # latency when publishing is what it cannot keep up with
+    coalesce_outputs: false
     # no ~/reset service: nobody can reset this estimator (e.g. a monitoring instance)
     read_only: false
     # SCHED_FIFO priority of the node's threads (1-98; 0 = normal scheduler): wakeups preempt

@@ -19,7 +19,8 @@ or /flexobs/applied_torques with ``torque_input: applied``); with ``measurement_
 joint_states`` (or ``both``) ros2_control's ``joint_states_topic`` instead of (beside) the angle
 and torque topics (:mod:`.joint_states_input`).  Each message is fused at its own stamp, any
 rate, any subset (flexobs_core.estimation.estimator: asynchronous multirate fusion, issue #17).  Outputs
-per update, or with ``publish_rate`` > 0 at that rate, predicted to the node clock's time.
+per update, or with ``publish_rate`` > 0 at that rate, predicted to the node clock's time; with
+``coalesce_outputs`` only the newest of each batch the pump takes at once (a node behind).
 """
 from __future__ import annotations
 
@@ -105,6 +106,10 @@ CORE_PARAMS = (
     Spec("fusion_window", float(_D.fusion_window), "[s] of stamp time a part waits for the parts "
          "of the same stamp from streams that usually share its stamps; beyond it a part is fused "
          "late (lag_window)", 0.0, 10.0),
+    Spec("wait_for_late_streams", bool(_D.wait_for_late_streams), "a stream delivered more than "
+         "fusion_window behind the newest stamp is waited for that long (at most lag_window) while "
+         "it stays behind: no re-filtering per sample under a sustained skew (off: see "
+         "docs/fusion.md)"),
     Spec("lag_window", float(_D.lag_window), "[s] a part older than the last fused event but "
          "within this of the newest stamp is fused in order by re-filtering; older ones are "
          "late_parts; 0 = no re-filtering", 0.0, 10.0),
@@ -113,10 +118,14 @@ CORE_PARAMS = (
     Spec("sensor_timeout", float(_D.sensor_timeout), "[s] a stream without a part for this long "
          "(stamp time) is silent: reported (diagnostics WARN), not waited for", 1e-4, 3600.0),
     Spec("torque_timeout", float(_D.torque_timeout), "[s] torques older than this are stale: the "
-         "last stays held, Q per torque_stale_sigma", 1e-4, 3600.0),
+         "last stays held, Q per torque_stale_sigma and torque_stale_growth", 1e-4, 3600.0),
     Spec("torque_stale_sigma", float(_D.torque_stale_sigma), "[N m] std of the unknown torque "
          "change while torques are stale, if above the channel's sigma_T; 0 = its own sigma_T",
          0.0, 1e6),
+    Spec("torque_stale_growth", float(_D.torque_stale_growth), "[1/s] while torques are stale "
+         "their variance grows as a random walk from the held torque's stamp: sigma^2 (1 + this x "
+         "age), per channel (its sigma_T or torque_stale_sigma), through the input matrix into Q; "
+         "0 = constant", 0.0, 1e6),
     Spec("future_tolerance", float(_D.future_tolerance), "[s] a part stamped more than this after "
          "the newest accepted stamp is rejected (future_parts), not obeyed", 1e-3, 1e9),
     Spec("sensor_sigma", _D.sensor_sigma, "'name=sigma, ...': noise std of these channels (angle "
@@ -131,6 +140,11 @@ NODE_PARAMS = (
     Spec("publish_covariance", True, "fill FlexState.covariance (state_dim^2 values)"),
     Spec("predict_ahead", True, "after publishing a sample, predict to the next nominal stamp "
          "(the next sample then only needs the correction: lower latency, same numbers)"),
+    Spec("coalesce_outputs", False, "publish per update (publish_rate 0) only the newest estimate "
+         "of each batch of messages taken at once (more than one only when the node is behind: "
+         "the backlog's estimates are computed, the older ones not published; counted, "
+         "/diagnostics coalesced_outputs): bounded latency when publishing is what it cannot keep "
+         "up with"),
     Spec("read_only", False, "no ~/reset service: nobody can reset this estimator (a monitor)"),
     Spec("realtime_priority", 0, "SCHED_FIFO priority of the node's threads (1-98; 0 = normal "
          "scheduler): wakeups preempt other work at once (flexobs_ros.realtime)", 0, 98),
@@ -181,7 +195,10 @@ class EstimatorNode(Node):
         # the three measurement streams are served by a pump thread (pump.py: the executor's
         # per-message overhead is too large at 1500 msg/s); services and timers by the executor
         self.lock = threading.Lock()
-        self.pump = SubscriptionPump(self)
+        self._coalesce = bool(p["coalesce_outputs"]) and p["publish_rate"] <= 0
+        self._held_out = None                         # coalesce_outputs: the newest not published
+        self.n_coalesced = 0                          # outputs not published (a newer one was)
+        self.pump = SubscriptionPump(self, self._publish_held if self._coalesce else None)
         self._sensor_qos = sensor_qos
         self._inputs_open = False
         self._on_update = p["publish_rate"] <= 0     # publish per update, else on the rate timer
@@ -303,7 +320,11 @@ class EstimatorNode(Node):
         with self.lock:
             try:
                 outs = self.core.add(kind, stamp_ns, names, values)
-                if self._on_update:
+                if self._coalesce:
+                    if outs:
+                        self.n_coalesced += len(outs) - 1 + (self._held_out is not None)
+                        self._held_out = outs[-1]
+                elif self._on_update:
                     for out in outs:
                         self._publish(out)
                     if outs and self.p["predict_ahead"]:
@@ -317,6 +338,21 @@ class EstimatorNode(Node):
         if err and err != self._last_error_logged:
             self._last_error_logged = err
             self.get_logger().error(f"filter step failed: {err}")
+
+    def _publish_held(self) -> None:
+        """coalesce_outputs: after the pump drained its queues, the newest estimate of the batch."""
+        with self.lock:
+            out, self._held_out = self._held_out, None
+            if out is None:
+                return
+            try:
+                self._publish(out)
+                if self.p["predict_ahead"]:
+                    self.core.predict_ahead()
+            except Exception as e:  # noqa: BLE001 - e.g. publishing while shutting down
+                if self.context.ok():
+                    self.get_logger().error(f"output failed: {type(e).__name__}: {e}",
+                                            throttle_duration_sec=1.0)
 
     def _on_reset(self, request, response):
         with self.lock:
@@ -391,6 +427,7 @@ class EstimatorNode(Node):
                   "silent_streams": ",".join(s["silent_streams"]),
                   "joint_states_missing": str(self.joint_states.missing_joints if self.joint_states else 0),
                   "rate_ticks_skipped": str(self.n_rate_skipped),
+                  "coalesced_outputs": str(self.n_coalesced),
                   "torques_stale": str(s["torques_stale"]).lower()}
         for k in (*COUNTERS, "pending"):   # every counter, the names of EstimatorStatus
             values[k] = str(s[k])

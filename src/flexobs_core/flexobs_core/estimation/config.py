@@ -80,6 +80,12 @@ class EstimatorConfig:
     #                                    stream whose last part had a stamp of its own is not
     #                                    waited for.  5 periods at 500 Hz: beyond it a part is
     #                                    fused late (lag_window), so this bounds latency, not accuracy
+    wait_for_late_streams: bool = False  # a stream delivered more than fusion_window behind the
+    #                                    newest stamp is waited for that long (at most lag_window)
+    #                                    while it stays behind (StreamFusion._delivery): no
+    #                                    re-filtering per sample under a sustained skew.  Off: with
+    #                                    it on, the sample bag replayed into a live node fused most
+    #                                    samples incomplete (late parts, torques alone; cause open)
     lag_window: float = 0.05           # [s] a part older than the newest fused event but within
     #                                    this of the newest stamp is fused in order by re-filtering
     #                                    from the state saved before it (refiltered_parts); older:
@@ -93,10 +99,19 @@ class EstimatorConfig:
     torque_stale_sigma: float = 0.0    # [N m] std of the unknown torque change while torques are
     #                                    stale, if above the channel's own sigma_T; 0 = the last
     #                                    torque held with its own sigma_T.  Measured (six-bar,
+    #                                    torque_stale_growth 0,
     #                                    torques lost 0.4 s mid-motion, 4 noise draws): 0 gives
     #                                    2.3 mrad / 0.43 mm in the gap and 2.0 mrad 0.1-0.3 s after;
     #                                    1 N m gave 3.6 mrad in the gap and 15 mrad after: a large
-    #                                    Q through M~^-1 F~ drives the elastic estimate off
+    #                                    Q through M~^-1 F~ drives the estimate off (one sigma
+    #                                    for every channel: 1000 x T3's own 1 mN m)
+    torque_stale_growth: float = 100.0  # [1/s] stale torques' variance grows as a random walk:
+    #                                    sigma_i^2 (1 + this x (t - stamp of the held torque)) per
+    #                                    channel (its sigma_T, or torque_stale_sigma); 0 = constant.
+    #                                    Measured (six-bar, torques lost 0.4 s mid-motion, 4 noise
+    #                                    draws): 0 gives 2.3 mrad in the gap and 2.0 mrad 0.1-0.3 s
+    #                                    after (nominal 1.24 / 1.43); 100 gives 1.26 / 1.42; 30 /
+    #                                    300 trade the gap against the recovery (docs/fusion.md)
     future_tolerance: float = 10.0     # [s] a part stamped more than this after the newest
     #                                    accepted stamp is rejected (future_parts), not obeyed (a
     #                                    pause of every stream longer than this costs
@@ -130,10 +145,12 @@ class EstimatorConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "must be a finite number > 0")
         for name in ("fusion_window", "lag_window", "sensor_timeout", "torque_timeout",
-                     "torque_stale_sigma", "future_tolerance"):
+                     "torque_stale_sigma", "torque_stale_growth", "future_tolerance"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, "must be a finite number >= 0")
+        if not isinstance(self.wait_for_late_streams, bool):
+            bad("wait_for_late_streams", "must be true or false")
         if self.torque_input not in ("measured", "applied"):
             bad("torque_input", "must be 'measured' or 'applied'")
         for name in ("gate", "torque_filter_hz", "applied_torque_sigma_scale", "max_joint_rate",
@@ -197,7 +214,8 @@ COUNTERS: dict[str, str] = {
                          "events re-fused by a re-filtering are not counted again",
     "incomplete_dropped": "samples fused without a part that streams sharing their stamp usually "
                           "carry (lost, damaged, or waited for longer than fusion_window): fused "
-                          "with the rows that arrived (the name is kept; before #17 they were dropped)",
+                          "with the rows that arrived (the name is kept; before #17 they were dropped); "
+                          "one whose part came later and was re-filtered in is counted no more",
     "late_parts": "parts older than lag_window, or of a kind already fused at their stamp (skipped)",
     "duplicate_parts": "a second part of one kind for a pending stamp (skipped)",
     "nonfinite_parts": "parts holding NaN/Inf (skipped: the sample stays incomplete)",

@@ -43,8 +43,10 @@ Latency.  A live caller may call :meth:`EstimatorCore.predict_ahead` after publi
 outputs of a sample: the next sample then needs only the correction (see the method).
 
 Outputs are plain dicts (numpy arrays inside), one per filtered sample:
-``stamp_ns, t, initialized, accepted, reason, nis, innovation, innovation_cov, step_ms,
-correction_ms, estimate`` (``innovation``: nu = y - g(z_k|k-1) of the last accepted update,
+``stamp_ns, t, initialized, accepted, reason, partial, nis, innovation, innovation_cov, step_ms,
+correction_ms, estimate`` (``partial``: fused without a part that the streams sharing its stamp
+usually carry, ``incomplete_dropped``; if the part comes later the sample is re-filtered and the
+output of that re-filtering, ``refiltered`` True, supersedes it; ``innovation``: nu = y - g(z_k|k-1) of the last accepted update,
 ny entries in the observer's ``y_names`` order, NaN for the rows that update did not carry,
 zeros before the first; ``innovation_cov``: its covariance S = D P D^T + R, ny x ny, NaN in
 the rows/columns not carried, all NaN before the first update; ``step_ms``: predict + update of the sample, wall clock; ``correction_ms``: the
@@ -235,7 +237,7 @@ class EstimatorCore(StreamFusion):
 
     def _predict_to(self, t: float, stamp: int) -> None:
         """Time update to filter time t with the held torques; torques older than
-        torque_timeout (or none yet) are stale: still held, with torque_stale_sigma in Q."""
+        torque_timeout (or none yet) are stale: still held, Q per :meth:`_stale_sigma_T`."""
         o = self.obs
         held = self._held if self._held is not None else np.zeros(len(self.expected["torques"]))
         hs = self._held_stamp
@@ -250,7 +252,7 @@ class EstimatorCore(StreamFusion):
             return
         self.counters["torque_stale_predictions"] += 1
         keep = o.Sigma_T
-        o.Sigma_T = self._Sigma_T_stale
+        o.Sigma_T = self._stale_sigma_T(stamp, hs)
         try:
             o.time_update(t, held, hold)
         finally:
@@ -476,7 +478,8 @@ class EstimatorCore(StreamFusion):
                 return None
         ms = 1e3 * (time.perf_counter() - t_start)
         return {"stamp_ns": stamp, "t": float(est["t"]), "initialized": False, "accepted": False,
-                "reason": "predicted", "nis": math.nan, "innovation": self._last_innovation.copy(),
+                "reason": "predicted", "partial": False, "nis": math.nan,
+                "innovation": self._last_innovation.copy(),
                 "innovation_cov": self._last_innovation_cov.copy(),
                 "step_ms": ms, "correction_ms": ms, "estimate": est}
 

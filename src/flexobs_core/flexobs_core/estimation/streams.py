@@ -4,9 +4,10 @@ fused events out, with the history for re-filtering (the filter arithmetic is th
 
 Fusion (issue #17).  Every part is an event at its own stamp: a real robot's encoder, strain
 DAQ and motor-current drivers have their own rates and clocks, and their stamps never coincide.
-Parts of one stamp form one group; a group waits (at most ``fusion_window`` of stamp time) only
-for the streams that usually share its stamps (the simulated plant's three topics) and have not
-moved past it nor fallen silent; then it is fused: a time update (RK4 substeps of the reduced
+Parts of one stamp form one group; a group waits (at most ``fusion_window`` of stamp time, or as
+long as a stream is delivered behind, up to ``lag_window``: ``_delivery``) only for the streams
+that usually share its stamps (the simulated plant's three topics) and have not moved past it nor
+fallen silent; then it is fused (without a part those streams carry: its output is ``partial``): a time update (RK4 substeps of the reduced
 model over any interval) to its stamp, and a correction with the rows it carries (angles,
 curvatures, or both: ``Observer.update(y, rows)``).  Torques are inputs: zero-order held from
 their own stamp (a torque part alone is an input change at its stamp, ``torque_events``); their
@@ -15,15 +16,17 @@ a part of a hold (``Observer.torque_noise``).  Equal stamps on all three streams
 plant, a bag of it) give exactly the synchronous filter of the paper (``Observer.step``).
 A part older than the last fused event but within ``lag_window`` of the newest stamp is fused in
 order: back to the state saved before the first event at or after its stamp, then every event
-from there again (``refiltered_parts``; at most ``max_history`` events kept).  Older parts, and a
+from there again (``refiltered_parts``; at most ``max_history`` events kept; the events fused
+again are counted once, as fused last).  Older parts, and a
 second part of a kind already fused at a stamp, are ``late_parts`` / ``duplicate_parts``; a part
 stamped more than ``future_tolerance`` after the newest is ``future_parts``.  A stream without a
 part for ``sensor_timeout`` is silent (``stream_silences``, ``status()["silent_streams"]``): the
 others go on (the covariance grows where it informed the state); torques older than
-``torque_timeout`` are stale: the last stays held (``torque_stale_predictions``, Q per
-``torque_stale_sigma``).  A part with NaN/Inf is ``nonfinite_parts``, one with the wrong number
-of values ``bad_size_parts``, one whose names do not match the mechanism's ``bad_name_parts``
-(names are matched and reordered; empty names = the expected order).  Skipped parts never reach
+``torque_timeout`` are stale: the last stays held (``torque_stale_predictions``), its variance
+growing as a random walk in Q (``torque_stale_sigma``, ``torque_stale_growth``).  A part with
+NaN/Inf is ``nonfinite_parts``, one with the wrong number of values ``bad_size_parts``, one whose
+names do not match the mechanism's ``bad_name_parts`` (names are matched and reordered; empty
+names = the expected order).  Skipped parts never reach
 the filter and never raise.  Memory is bounded whatever arrives (``max_pending`` waiting
 stamps, ``max_history`` saved events).
 """
@@ -64,7 +67,8 @@ class StreamFusion:
         self._newest = None           # newest accepted stamp (any kind)
         self._resume = None           # first stamp after every stream was silent (or the first)
         self._silent: set[str] = set()
-        self._hist: deque = deque()   # (stamp, parts, state before) of the fused events
+        self._wait: dict[str, int] = {}   # per kind delivered behind: how long its groups wait
+        self._hist: deque = deque()   # (stamp, parts, state before, counted) of the fused events
         self._hist_floor = -(1 << 62)  # no re-filtering at or before this stamp
         self._jump_streak, self._jump_last, self._jump_kinds = 0, 0, set()
 
@@ -118,6 +122,8 @@ class StreamFusion:
         if newest is not None and stamp > newest + self._future_ns:
             c["future_parts"] += 1
             return self._bad_stamp(kind, stamp)
+        if newest is not None and self.cfg.wait_for_late_streams:
+            self._delivery(kind, newest - stamp)
         last = self._last_stamp
         if last is not None and stamp <= last:
             if stamp < self._newest - self._lag_ns or not self._hist or stamp <= self._hist_floor:
@@ -170,6 +176,23 @@ class StreamFusion:
             self._time_jump()
         return []
 
+    def _delivery(self, kind: str, behind: int) -> None:
+        """A stream delivered ``behind`` ns of stamp time after the newest part: beyond
+        fusion_window (and within lag_window: older parts are not fused anyway), its groups wait
+        that long (+ fusion_window, at most lag_window) for it from now on; a part of it on time
+        again ends that.  Why: a caller that fell behind drains its topics in turn (the node's
+        pump: one message of each), which keeps a skew between them as it was; a stream skewed
+        past fusion_window then had every group fused without it and re-filtered when its part
+        came (a re-filtering per sample, which kept the caller behind: the replayed node of
+        docs/fusion.md that fused 1461 of 1501 samples without one part first).  Waiting costs
+        latency only while the skew lasts."""
+        w = self._wait
+        if self._window_ns < behind <= self._lag_ns:
+            if behind + self._window_ns > w.get(kind, 0):
+                w[kind] = min(behind + self._window_ns, self._lag_ns)
+        elif w and kind in w:      # on time again, or too late to be fused at all: no waiting
+            del w[kind]
+
     def _waits_for(self, kind: str, stamp: int) -> bool:
         """A group at ``stamp`` lacking ``kind`` still waits for it: that stream shares its
         stamps with others (its last part was in a group with another kind), has not moved past
@@ -190,13 +213,15 @@ class StreamFusion:
         """Fuse the waiting groups, oldest first, while the oldest can go: complete, or every
         kind it lacks not waited for any more, or older than fusion_window (``force``: up to
         that stamp regardless)."""
-        pending, out = self._pending, []
-        horizon = self._newest - self._window_ns
+        pending, out, wait = self._pending, [], self._wait
+        newest = self._newest
+        horizon = newest - (max(self._window_ns, *wait.values()) if wait else self._window_ns)
         while pending:
             stamp = min(pending) if len(pending) > 1 else next(iter(pending))
             parts = pending[stamp]
             if len(parts) < 3 and (force is None or stamp > force) and stamp >= horizon:
-                if any(self._waits_for(k, stamp) for k in KINDS if k not in parts):
+                if any(self._waits_for(k, stamp) for k in KINDS if k not in parts
+                       and stamp >= newest - wait.get(k, self._window_ns)):
                     break
             del pending[stamp]
             o = self._fuse(stamp, parts)
@@ -215,24 +240,33 @@ class StreamFusion:
         """One event: the group of parts of one stamp (saved for re-filtering first)."""
         c = self.counters
         c["events_fused"] += 1
+        partial = False
         if len(parts) == 3:
             c["samples_complete"] += 1
         else:
             missing = [k for k in KINDS if k not in parts]
             if any(self._co.get(k, False) for k in missing):
                 c["incomplete_dropped"] += 1
+                partial = True
         co = len(parts) > 1
         for k in parts:
             self._co[k] = co
+        counted = None
         if history and self._lag_ns > 0 and not self._need_init:
             hist = self._hist
-            hist.append((stamp, parts, self._save()))
+            # what this event counted, taken back if a re-filtering fuses it again
+            counted = [len(parts) == 3, partial, c["partial_updates"]]
+            hist.append((stamp, parts, self._save(), counted))
             if len(hist) > self.cfg.max_history:
                 self._hist_floor = hist.popleft()[0]
         out = self._filter(stamp, parts)
+        if counted is not None:
+            counted[2] = c["partial_updates"] - counted[2]
         if self._need_init or (out is not None and out["initialized"]):
             self._hist.clear()             # nothing before an initialisation can be re-filtered
             self._hist_floor = stamp
+        if out is not None:
+            out["partial"] = partial
         return out
 
     def _save(self) -> tuple:
@@ -283,14 +317,15 @@ class StreamFusion:
             seen[kind] = stamp
             self._check_silence()
         self._load(hist[i][2])
-        for _ in range(len(hist) - i):
-            hist.pop()
+        for _ in range(len(hist) - i):       # fused again below: counted once, as fused last
+            complete, partial, updates = hist.pop()[3]
+            c["events_fused"] -= 1
+            c["samples_complete"] -= complete
+            c["incomplete_dropped"] -= partial
+            c["partial_updates"] -= updates
         last = None
         for st, parts in groups:
             c["refiltered_events"] += 1
-            c["events_fused"] -= 1            # the same events again: counted once
-            if len(parts) == 3:
-                c["samples_complete"] -= 1
             out = self._fuse(st, parts)
             if out is not None:
                 last = out
@@ -314,6 +349,23 @@ class StreamFusion:
     def _torques_stale(self) -> bool:
         hs = self._held_stamp
         return self._newest is not None and (hs is None or self._newest - hs > self._torque_timeout_ns)
+
+    def _stale_sigma_T(self, stamp: int, hs: int | None) -> np.ndarray:
+        """Sigma_T of an interval predicted on stale torques, ending at ``stamp``: the held
+        sample's variance (torque_stale_sigma^2 where larger) growing as a random walk since
+        the held sample's stamp t_h, sigma_i^2(t) = sigma_i^2 (1 + torque_stale_growth (t - t_h)),
+        i.e. a walk of intensity s_i = growth x sigma_i^2 per channel (not one s for all: the
+        six-bar's T3, sigma 1 mN m on a light link, would take T1's walk).  Taken at the
+        interval's midpoint: exact for the white-noise form's velocity block, linear in the
+        variance (``Observer.torque_noise``).  It enters Q through M~^-1 F~ like the torque
+        noise does, so the filter leans on the angles and strains during the gap and its
+        covariance is honest when the torques return (docs/fusion.md)."""
+        g = self.cfg.torque_stale_growth
+        if g <= 0 or hs is None:
+            return self._Sigma_T_stale
+        last = self._last_stamp if self._last_stamp is not None else stamp
+        age = max(0.5 * (last + stamp) - hs, 0) * 1e-9
+        return self._Sigma_T_stale * (1.0 + g * age)
 
     def _time_jump(self) -> None:
         self._reset_stream()

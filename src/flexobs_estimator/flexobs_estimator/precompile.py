@@ -32,8 +32,8 @@ import time
 from pathlib import Path
 
 PARTS = ("plant", "estimator")
-KERNEL_MODULES = ("fast_kernels", "model_kernels", "newmark_kernels", "reduction_kernels", "reduced_matrices",
-                  "observer_kernels")
+KERNEL_MODULES = ("linalg", "closure_kernels", "fast_kernels", "model_kernels", "newmark_kernels",
+                  "reduction_kernels", "reduced_matrices", "observer_kernels")
 
 
 def _shipped_params(pkg: str, name: str) -> dict:

@@ -2,22 +2,17 @@
 steps of the truth (``integrators.Newmark``): the projections X_loc^T A X_loc of the link
 matrices, C_bar from S_dot, the accelerations, and n Newmark steps in one call.
 
-The kinematics they stand on (packs, LU, loop closure, S, S_dot) is ``fast_kernels``; the numpy
+The kinematics they stand on (packs, S, S_dot) is ``fast_kernels`` (the loop closure
+``closure_kernels``, the LU ``linalg``); the numpy
 reference is ``model/full_model.py`` (agreement: test_fast_backend.py).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from flexobs_core.kernels.fast_kernels import (
-    _gamma_cols,
-    _kin,
-    _link_trig,
-    _matvec,
-    lu_factor,
-    lu_solve_vec,
-)
+from flexobs_core.kernels.fast_kernels import _gamma_cols, _kin, _link_trig, _matvec
 from flexobs_core.kernels.jit import njit, njit_internal
+from flexobs_core.kernels.linalg import lu_factor, lu_solve_vec
 
 
 # ---------------------------------------------------------------------- structure and geometric stiffness
@@ -158,34 +153,24 @@ def _pl_values(cl, sl, node_link, pl_row, pl_a, pl_b, pl_d):
 
 
 @njit_internal
-def _csr_right(indptr, indices, data, S):
-    """A S (R x m) for A in CSR."""
+def _csr_times(indptr, indices, data, S, left):
+    """A S (R x m) for A in CSR, or S^T A (m x R) when ``left``: one pass over A's entries."""
     R = indptr.shape[0] - 1
     m = S.shape[1]
-    Y = np.zeros((R, m))
-    for r in range(R):
-        yr = Y[r]
-        for k in range(indptr[r], indptr[r + 1]):
-            a = data[k]
-            sc = S[indices[k]]
-            for j in range(m):
-                yr[j] += a * sc[j]
-    return Y
-
-
-@njit_internal
-def _csr_left(indptr, indices, data, S):
-    """S^T A (m x R) for A in CSR."""
-    R = indptr.shape[0] - 1
-    m = S.shape[1]
-    Y = np.zeros((m, R))
+    Y = np.zeros((m, R)) if left else np.zeros((R, m))
     for r in range(R):
         sr = S[r]
         for k in range(indptr[r], indptr[r + 1]):
             a = data[k]
             c = indices[k]
-            for i in range(m):
-                Y[i, c] += sr[i] * a
+            if left:
+                for i in range(m):
+                    Y[i, c] += sr[i] * a
+            else:
+                yr = Y[r]
+                sc = S[c]
+                for j in range(m):
+                    yr[j] += a * sc[j]
     return Y
 
 
@@ -262,7 +247,7 @@ def _triplets3(tri, plv, d1, d2, d3, o1, o2, o3):
 
 @njit_internal
 def _sdot_loc(zc, Za, zb, cl, sl, node_link, node_s):
-    """Gamma(Za[:, i], zb) at the nodes in link axes (3N x m), from zc[i] = Phi_z^{-1} c_i."""
+    """Gamma(Za[:, i], zb) at the nodes in link axes (3N x m), from zc[:, i] = Phi_z^{-1} c_i."""
     N = node_link.shape[0]
     m = Za.shape[1]
     Sd = np.empty((3 * N, m))
@@ -272,7 +257,7 @@ def _sdot_loc(zc, Za, zb, cl, sl, node_link, node_s):
         sn = node_s[nd]
         wb = zb[3 * ln + 2]
         for i in range(m):
-            zx, zy, zt = zc[i, 3 * ln], zc[i, 3 * ln + 1], zc[i, 3 * ln + 2]
+            zx, zy, zt = zc[3 * ln, i], zc[3 * ln + 1, i], zc[3 * ln + 2, i]
             w = Za[3 * ln + 2, i] * wb
             Sd[3 * nd, i] = c * zx + s * zy - sn * w
             Sd[3 * nd + 1, i] = -s * zx + c * zy + sn * zt
@@ -296,7 +281,7 @@ def _matrices(z, Z, LU, piv, qd, kin, mod, geo):
     """(M_bar, C_bar, K_bar, F_bar) of eq. 2:
         M_bar = X_l^T M X_l,  C_bar = X_l^T [M Sd_l, G P_l],  K_bar = diag(0, P_l^T (K + K_G) P_l),
         F_bar = X_l^T A   with X_l = [S_l, P_l]."""
-    tp, tl, ts, tg, const, dl, dr, node_link, node_s = kin
+    node_link, node_s = kin[7], kin[8]
     (indptr, indices, mdat, kdat, wdat, ddat, pl_ptr, pl_row, pl_a, pl_b, pl_d, tri,
      A_act) = mod
     nq = Z.shape[1]
@@ -310,17 +295,17 @@ def _matrices(z, Z, LU, piv, qd, kin, mod, geo):
     C = np.zeros((n, n))
     K = np.zeros((n, n))
     # q rows / columns
-    Ys = _csr_right(indptr, indices, mdat, Sl)     # M S_l
-    SA = _csr_left(indptr, indices, mdat, Sl)      # S_l^T M
+    Ys = _csr_times(indptr, indices, mdat, Sl, False)     # M S_l
+    SA = _csr_times(indptr, indices, mdat, Sl, True)      # S_l^T M
     _dense_tn(Sl, Ys, M, 0, 0)
     _pl_cols(pl_ptr, pl_row, plv, SA, M, 0, nq)
     _pl_t_rows(pl_ptr, pl_row, plv, Ys, M, nq, 0)
-    zc = _gamma_cols(z, Z, zd, tp, tl, ts, tg, LU, piv, cl, sl)
+    zc = _gamma_cols(z, Z, zd, kin, LU, piv)
     Sd = _sdot_loc(zc, Z, zd, cl, sl, node_link, node_s)
-    Ysd = _csr_right(indptr, indices, mdat, Sd)    # M Sd_l
+    Ysd = _csr_times(indptr, indices, mdat, Sd, False)    # M Sd_l
     _dense_tn(Sl, Ysd, C, 0, 0)
     _pl_t_rows(pl_ptr, pl_row, plv, Ysd, C, nq, 0)
-    SG = _csr_left(indptr, indices, gdat, Sl)      # S_l^T G
+    SG = _csr_times(indptr, indices, gdat, Sl, True)      # S_l^T G
     _pl_cols(pl_ptr, pl_row, plv, SG, C, 0, nq)
     # the P_l^T (.) P_l blocks of M, K, C in one pass
     _triplets3(tri, plv, mdat, kdat, gdat, M, K, C)
@@ -351,7 +336,7 @@ def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b, ge
         A_uq = P_l^T M (S_l + cg Sd_l)     A_uu = P_l^T (M + cg G + cb K) P_l
         b = X_l^T (A_act tau - M Sd_l v~_q - G P_l v~_u) - [0; P_l^T K P_l x~_u]
     """
-    tp, tl, ts, tg, const, dl, dr, node_link, node_s = kin
+    node_link, node_s = kin[7], kin[8]
     (indptr, indices, mdat, kdat, wdat, ddat, pl_ptr, pl_row, pl_a, pl_b, pl_d, tri,
      A_act) = mod
     nq = Z.shape[1]
@@ -361,7 +346,7 @@ def _newmark_system(z, Z, LU, piv, qd, tau, x_t, v_t, cg, cb, kin, mod, A, b, ge
     Sl = _s_loc(Z, cl, sl, node_link, node_s)
     plv = _pl_values(cl, sl, node_link, pl_row, pl_a, pl_b, pl_d)
     zd = _matvec(Z, qd)
-    zc = _gamma_cols(z, Z, zd, tp, tl, ts, tg, LU, piv, cl, sl)
+    zc = _gamma_cols(z, Z, zd, kin, LU, piv)
     Sd = _sdot_loc(zc, Z, zd, cl, sl, node_link, node_s)
     Sc = np.empty((R, nq))
     sv = np.empty(R)
@@ -442,7 +427,7 @@ def _csr_vec(indptr, indices, data, x, y):
 def _accel(z, Z, LU, piv, x, xd, tau, kin, mod, geo):
     """x_ddot = M_bar^{-1} (F_bar tau - C_bar x_dot - K_bar x), without forming C_bar, K_bar;
     K_bar x includes the geometric stiffness K_G(N(q, q_dot)) u (eq. G5)."""
-    tp, tl, ts, tg, const, dl, dr, node_link, node_s = kin
+    node_link, node_s = kin[7], kin[8]
     (indptr, indices, mdat, kdat, wdat, ddat, pl_ptr, pl_row, pl_a, pl_b, pl_d, tri,
      A_act) = mod
     nq = Z.shape[1]
@@ -458,7 +443,7 @@ def _accel(z, Z, LU, piv, x, xd, tau, kin, mod, geo):
     zd = _matvec(Z, xd[:nq])
     # S_dot q_dot in link axes: Gamma(q_dot, q_dot)
     zd2 = zd.reshape((nz, 1))
-    zc = _gamma_cols(z, zd2, zd, tp, tl, ts, tg, LU, piv, cl, sl)
+    zc = _gamma_cols(z, zd2, zd, kin, LU, piv)
     sdq = _sdot_loc(zc, zd2, zd, cl, sl, node_link, node_s)[:, 0].copy()
     # nodal = M sdq + 2 thr (W udb) + D udb - A tau
     nodal = np.zeros(R)
@@ -491,8 +476,8 @@ def _accel(z, Z, LU, piv, x, xd, tau, kin, mod, geo):
         rhs[nq + jj] = -s
     # M_bar
     M = np.zeros((n, n))
-    Ys = _csr_right(indptr, indices, mdat, Sl)
-    SA = _csr_left(indptr, indices, mdat, Sl)
+    Ys = _csr_times(indptr, indices, mdat, Sl, False)
+    SA = _csr_times(indptr, indices, mdat, Sl, True)
     _dense_tn(Sl, Ys, M, 0, 0)
     _pl_cols(pl_ptr, pl_row, plv, SA, M, 0, nq)
     _pl_t_rows(pl_ptr, pl_row, plv, Ys, M, nq, 0)

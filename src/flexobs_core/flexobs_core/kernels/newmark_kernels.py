@@ -6,14 +6,15 @@ import math
 
 import numpy as np
 
-from flexobs_core.kernels.fast_kernels import OK, _kin, _state, lu_factor, lu_solve_vec
+from flexobs_core.kernels.fast_kernels import OK, _kin, _state
 from flexobs_core.kernels.jit import njit, njit_internal
+from flexobs_core.kernels.linalg import lu_factor, lu_solve_vec
 from flexobs_core.kernels.model_kernels import _geo, _mod, _newmark_system
 
 
 # ---------------------------------------------------------------------- Newmark
 @njit_internal
-def _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, kin, mod, A, pivn,
+def _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, tol, max_iter, kin, mod, A, pivn,
                  nq, geo):
     n = x.shape[0]
     c1 = (0.5 - beta) * h * h
@@ -34,7 +35,7 @@ def _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, kin,
     res = 0.0
     qf = x_p[:nq].copy()
     for _ in range(iters + 1):
-        z, Phi, LU, piv, Z, S, st, res, qf = _state(x_p[:nq], W, WP, x_p, False, tol, max_iter,
+        z, Phi, LU, piv, Z, S, st, res, qf = _state(x_p[:nq], W, x_p, False, tol, max_iter,
                                                     kin)
         if st != OK:
             return x_p, v_p, a_new, st, res, qf, 0
@@ -54,7 +55,7 @@ def _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP, tol, max_iter, kin,
 
 
 @njit
-def newmark_steps(x, v, a, tau, h, beta, gamma, iters, n_steps, W, WP, tol, max_iter,
+def newmark_steps(x, v, a, tau, h, beta, gamma, iters, n_steps, W, tol, max_iter,
                   pi, pf, oi, of):
     """n_steps steps of integrators.Newmark for the full model (tau held), in one call.
 
@@ -64,7 +65,7 @@ def newmark_steps(x, v, a, tau, h, beta, gamma, iters, n_steps, W, WP, tol, max_
     v_p = v~ + gamma h a'.  Returns (x, v, a, done, status, residual, q_failed, info): the
     state after the `done` steps that succeeded; if done < n_steps the next one failed with
     status (closure) or info 1 (singular iteration matrix) / 2 (non-finite state).
-    Updates the closure warm start W, WP."""
+    Updates the closure warm start W (closure_kernels)."""
     kin = _kin(pi, pf, oi, of)
     mod = _mod(pi, pf, oi, of)
     geo = _geo(pi, pf, oi, of)
@@ -75,7 +76,7 @@ def newmark_steps(x, v, a, tau, h, beta, gamma, iters, n_steps, W, WP, tol, max_
     res = 0.0
     qf = x[:nq].copy()
     for k in range(n_steps):
-        x1, v1, a1, st, res, qf, info = _newmark_one(x, v, a, tau, h, beta, gamma, iters, W, WP,
+        x1, v1, a1, st, res, qf, info = _newmark_one(x, v, a, tau, h, beta, gamma, iters, W,
                                                      tol, max_iter, kin, mod, A, pivn, nq, geo)
         if st != OK or info != 0:
             return x, v, a, k, st, res, qf, info

@@ -30,14 +30,9 @@ from flexobs_core.kernels import reduced_matrices as rm
 from flexobs_core.kernels import reduction_kernels as rk
 from flexobs_core.kernels.jit import njit
 from flexobs_core.kernels.jit import njit_internal as njit_in
+from flexobs_core.kernels.linalg import lu_factor, lu_solve
 from flexobs_core.kernels.reduced_matrices import evaluate
-from flexobs_core.kernels.reduction_kernels import (
-    D_NACT,
-    D_NQ,
-    D_NS,
-    lu_factor,
-    lu_solve,
-)
+from flexobs_core.kernels.reduction_kernels import D_NACT, D_NQ, D_NS
 
 HAVE_NUMBA = rk.HAVE_NUMBA
 OK = rk.OK                      # 0; rk.NOT_CONVERGED (1): the loop closure failed

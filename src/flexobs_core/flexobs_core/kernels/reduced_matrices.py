@@ -14,6 +14,7 @@ import numpy as np
 
 from flexobs_core.kernels.jit import njit
 from flexobs_core.kernels.jit import njit_internal as njit_in
+from flexobs_core.kernels.linalg import spd_solve
 from flexobs_core.kernels.reduction_kernels import (
     D_L,
     D_NACT,
@@ -46,7 +47,6 @@ from flexobs_core.kernels.reduction_kernels import (
     _view,
     boundary,
     convective,
-    spd_solve,
 )
 
 

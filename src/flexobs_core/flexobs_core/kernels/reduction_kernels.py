@@ -3,9 +3,9 @@
 The same mathematics as the numpy path of ``ReducedModel`` (results agree to round-off,
 test_reduction.py), organised for small dense BLAS products:
 
-- loop closure: Newton on Phi(z, q) = 0 (the equations of kinematics.py), warm-started from
-  the last solution by z + Z dq, with sub-steps of at most 0.2 rad; one LU of Phi_z at the
-  solution serves Z = dz/dq and the convective terms;
+- loop closure (eq. 1): the one compiled closure, ``closure_kernels``, on the packed closure
+  fields (the warm start ``st`` is its W); one LU of Phi_z at the solution serves
+  Z = dz/dq and the convective terms; small dense algebra: ``linalg``;
 - the boundary rotation Tb(q) as an entry list (<= 2 nonzeros per row), the condensed
   boundary stiffness K_g = Tb^T S_b Tb and the junction Guyan solve B_J = -K_JJ^-1 K_Jm;
 - per link l the constant basis [G | N | E | Phi] (k_l = 3 + 2 nb_l + n_eta columns) with
@@ -26,17 +26,19 @@ import math
 
 import numpy as np
 
+from flexobs_core.kernels import closure_kernels as ck
 from flexobs_core.kernels.jit import HAVE_NUMBA, njit  # noqa: F401
 from flexobs_core.kernels.jit import njit_internal as njit_in
+from flexobs_core.kernels.linalg import lu_factor, lu_solve
 
 # dims
 (D_L, D_NQ, D_NMU, D_NE, D_NG, D_NJ, D_NB, D_NP, D_NZ, D_NT, D_NTB, D_NJP, D_NACT,
  D_NS) = range(14)
 N_DIMS = 14
 # float fields
-(F_TS, F_TG, F_CONST, F_J0, F_SB, F_THS, F_PJX, F_PJY, F_AB, F_MH, F_KH, F_WH, F_MJ, F_AH,
- F_CK, F_MWK, F_MG, F_MKW) = range(18)
-N_FFIELDS = 18
+(F_TS, F_TG, F_CONST, F_SB, F_THS, F_PJX, F_PJY, F_AB, F_MH, F_KH, F_WH, F_MJ, F_AH,
+ F_CK, F_MWK, F_MG, F_MKW) = range(17)
+N_FFIELDS = 17
 # int fields: OFF = per-link offsets (L+1) x 5 into MH/KH/WH, MJ/MG, AH, CK, MWK = [M | W | K]
 # (F_MKW = [M; K; W] stacked vertically, 3 kp x kp per link: at 3 x the MH offset)
 (I_TL, I_TP, I_DRV, I_REF, I_NBOFF, I_TBR, I_TBC, I_TBL, I_TBK, I_JP, I_BLINK,
@@ -44,7 +46,7 @@ N_FFIELDS = 18
 N_IFIELDS = 12
 # flags of evaluate()
 WANT_MF, WANT_K, WANT_C, WANT_CK = 1, 2, 4, 8
-OK, NOT_CONVERGED = 0, 1
+OK, NOT_CONVERGED = ck.OK, ck.NOT_CONVERGED
 
 
 def pack(fields: list[np.ndarray], dtype) -> tuple[np.ndarray, np.ndarray]:
@@ -55,231 +57,35 @@ def pack(fields: list[np.ndarray], dtype) -> tuple[np.ndarray, np.ndarray]:
     return (np.concatenate(flat) if flat else np.zeros(0, dtype)), off
 
 
-# ---------------------------------------------------------------------- small dense algebra
-@njit_in
-def lu_factor(a, piv):
-    """In-place LU with partial pivoting of a small matrix (a = P L U)."""
-    n = a.shape[0]
-    for c in range(n):
-        p = c
-        amax = abs(a[c, c])
-        for i in range(c + 1, n):
-            if abs(a[i, c]) > amax:
-                amax = abs(a[i, c])
-                p = i
-        piv[c] = p
-        if p != c:
-            for j in range(n):
-                t = a[c, j]
-                a[c, j] = a[p, j]
-                a[p, j] = t
-        d = 1.0 / a[c, c]
-        for i in range(c + 1, n):
-            a[i, c] *= d
-            f = a[i, c]
-            if f != 0.0:
-                for j in range(c + 1, n):
-                    a[i, j] -= f * a[c, j]
-
-
-@njit_in
-def lu_solve(a, piv, x):
-    """Solve in place a_LU X = x (x: n x k) with the factors of lu_factor."""
-    n, k = x.shape
-    for c in range(n):
-        p = piv[c]
-        if p != c:
-            for j in range(k):
-                t = x[c, j]
-                x[c, j] = x[p, j]
-                x[p, j] = t
-    for c in range(n):
-        for i in range(c + 1, n):
-            f = a[i, c]
-            if f != 0.0:
-                for j in range(k):
-                    x[i, j] -= f * x[c, j]
-    for c in range(n - 1, -1, -1):
-        d = 1.0 / a[c, c]
-        for j in range(k):
-            x[c, j] *= d
-        for i in range(c):
-            f = a[i, c]
-            if f != 0.0:
-                for j in range(k):
-                    x[i, j] -= f * x[c, j]
-
-
-@njit_in
-def solve(A, B):
-    """X = A^{-1} B (B: n x k) for small A (copies; see lu_factor)."""
-    a = A.copy()
-    piv = np.empty(a.shape[0], np.int64)
-    lu_factor(a, piv)
-    x = B.copy()
-    lu_solve(a, piv, x)
-    return x
-
-
-@njit_in
-def spd_solve(A, b):
-    """x = A^{-1} b for a symmetric positive definite A (Cholesky); LU if a pivot is <= 0."""
-    n = A.shape[0]
-    L = np.zeros((n, n))
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if s <= 0.0:
-            return solve(A, b.reshape((n, 1)).copy())[:, 0]
-        d = math.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-    y = b.copy()
-    for i in range(n):
-        t = y[i]
-        for k in range(i):
-            t -= L[i, k] * y[k]
-        y[i] = t / L[i, i]
-    for i in range(n - 1, -1, -1):
-        t = y[i]
-        for k in range(i + 1, n):
-            t -= L[k, i] * y[k]
-        y[i] = t / L[i, i]
-    return y
-
-
 # ---------------------------------------------------------------------- closure
 @njit_in
-def _residual(z, q, tl, tp, ts, tg, const, drv, ref, npair, nq, r):
-    for i in range(r.shape[0]):
-        r[i] = 0.0
-    for t in range(tl.shape[0]):
-        l = tl[t]
-        p = tp[t]
-        th = z[3 * l + 2]
-        r[2 * p] += tg[t] * (z[3 * l] + ts[t] * math.cos(th))
-        r[2 * p + 1] += tg[t] * (z[3 * l + 1] + ts[t] * math.sin(th))
-    for p in range(npair):
-        r[2 * p] += const[2 * p]
-        r[2 * p + 1] += const[2 * p + 1]
-    for k in range(nq):
-        v = z[3 * drv[k] + 2] - q[k]
-        if ref[k] >= 0:
-            v -= z[3 * ref[k] + 2]
-        r[2 * npair + k] = v
-    rmax = 0.0
-    for i in range(r.shape[0]):
-        if abs(r[i]) > rmax:
-            rmax = abs(r[i])
-    return rmax
-
-
-@njit_in
-def _jacobian(z, tl, tp, ts, tg, J0, J):
-    J[:, :] = J0
-    for t in range(tl.shape[0]):
-        l = tl[t]
-        p = tp[t]
-        th = z[3 * l + 2]
-        J[2 * p, 3 * l + 2] += -tg[t] * ts[t] * math.sin(th)
-        J[2 * p + 1, 3 * l + 2] += tg[t] * ts[t] * math.cos(th)
+def _cs(ff, fo, fi, io):
+    """The closure structure (closure_kernels' ``cs``) from the packed fields."""
+    return (fi[io[I_TP]:io[I_TP + 1]], fi[io[I_TL]:io[I_TL + 1]], ff[fo[F_TS]:fo[F_TS + 1]],
+            ff[fo[F_TG]:fo[F_TG + 1]], ff[fo[F_CONST]:fo[F_CONST + 1]],
+            fi[io[I_DRV]:io[I_DRV + 1]], fi[io[I_REF]:io[I_REF + 1]])
 
 
 @njit_in
 def closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv):
-    """Solve Phi(z, q) = 0 warm-started from st = [z, q, Z, valid]; fills z, Z and the LU
-    factors (LU, piv) of Phi_z at the solution."""
-    nz, nq, npair = dims[D_NZ], dims[D_NQ], dims[D_NP]
-    ts = ff[fo[F_TS]:fo[F_TS + 1]]
-    tg = ff[fo[F_TG]:fo[F_TG + 1]]
-    const = ff[fo[F_CONST]:fo[F_CONST + 1]]
-    J0 = ff[fo[F_J0]:fo[F_J0 + 1]].reshape((nz, nz))
-    tl = fi[io[I_TL]:io[I_TL + 1]]
-    tp = fi[io[I_TP]:io[I_TP + 1]]
-    drv = fi[io[I_DRV]:io[I_DRV + 1]]
-    ref = fi[io[I_REF]:io[I_REF + 1]]
-    zl = st[0:nz]
-    ql = st[nz:nz + nq]
-    Zl = st[nz + nq:nz + nq + nz * nq].reshape((nz, nq))
-    valid = st[nz + nq + nz * nq] > 0.5
-    r = np.empty(nz)
-    dmax = 0.0
-    for k in range(nq):
-        if not math.isfinite(q[k]):
-            return NOT_CONVERGED      # and the warm start stays as it was
-        dmax = max(dmax, abs(q[k] - ql[k]))
-    nsub = max(1, int(math.ceil(dmax / 0.2)))
-    q0 = ql.copy()
-    qk = np.empty(nq)
-    for sstep in range(1, nsub + 1):
-        for k in range(nq):
-            qk[k] = q0[k] + (q[k] - q0[k]) * sstep / nsub
-        for i in range(nz):
-            v = zl[i]
-            if valid:
-                for k in range(nq):
-                    v += Zl[i, k] * (qk[k] - ql[k])
-            z[i] = v
-        conv = False
-        for _ in range(30):
-            if _residual(z, qk, tl, tp, ts, tg, const, drv, ref, npair, nq, r) < 1e-12:
-                conv = True
-                break
-            _jacobian(z, tl, tp, ts, tg, J0, LU)
-            lu_factor(LU, piv)
-            rr = r.reshape((nz, 1))
-            lu_solve(LU, piv, rr)
-            for i in range(nz):
-                z[i] -= r[i]
-        if not conv:
-            if not _residual(z, qk, tl, tp, ts, tg, const, drv, ref, npair, nq, r) < 1e-9:
-                return NOT_CONVERGED  # (NaN included)
-        _jacobian(z, tl, tp, ts, tg, J0, LU)
-        lu_factor(LU, piv)
-        for i in range(nz):
-            for k in range(nq):
-                Z[i, k] = 0.0
-        for k in range(nq):
-            Z[2 * npair + k, k] = 1.0
-        lu_solve(LU, piv, Z)
-        for i in range(nz):
-            zl[i] = z[i]
-            for k in range(nq):
-                Zl[i, k] = Z[i, k]
-        for k in range(nq):
-            ql[k] = qk[k]
-        valid = True
-        st[nz + nq + nz * nq] = 1.0
+    """Solve Phi(z, q) = 0 from the warm start st (closure_kernels' W, updated in place);
+    fills z, Z = dz/dq and the LU factors (LU, piv) of Phi_z at the solution.  A failure
+    (non-finite q included) returns NOT_CONVERGED and leaves st as it was."""
+    zs, Phi, LUs, pivs, Zs, status, res, qf = ck.solve_state(q, st, z, False, 1e-12, 30,
+                                                             _cs(ff, fo, fi, io))
+    if status != ck.OK:
+        return NOT_CONVERGED
+    z[:] = zs
+    Z[:, :] = Zs
+    LU[:, :] = LUs
+    piv[:] = pivs
     return OK
 
 
 @njit_in
 def convective(z, LU, piv, za, zb, ff, fo, fi, io, dims):
-    """Phi_z^{-1} c(za, zb) for columns za, zb (n_z x k): z_qq[a, b]."""
-    nz = dims[D_NZ]
-    ts = ff[fo[F_TS]:fo[F_TS + 1]]
-    tg = ff[fo[F_TG]:fo[F_TG + 1]]
-    tl = fi[io[I_TL]:io[I_TL + 1]]
-    tp = fi[io[I_TP]:io[I_TP + 1]]
-    ncol = za.shape[1]
-    c = np.zeros((nz, ncol))
-    for t in range(tl.shape[0]):
-        l = tl[t]
-        p = tp[t]
-        th = z[3 * l + 2]
-        a = tg[t] * ts[t] * math.cos(th)
-        b = tg[t] * ts[t] * math.sin(th)
-        for j in range(ncol):
-            w = za[3 * l + 2, j] * zb[3 * l + 2, j]
-            c[2 * p, j] += a * w
-            c[2 * p + 1, j] += b * w
-    lu_solve(LU, piv, c)
-    return c
+    """Phi_z^{-1} c(za, zb) for columns za, zb (n_z x k): z_qq[a, b] (closure_kernels)."""
+    return ck.convective(z, LU, piv, za, zb, _cs(ff, fo, fi, io))
 
 
 # ---------------------------------------------------------------------- boundary

@@ -213,11 +213,12 @@ class FullModel:
                     if pos.size != 1:
                         raise RuntimeError("internal: geometric stiffness entry outside the pattern")
                     ge_k[e, 4 * i + j] = indptr[r] + pos[0]
+        ints, floats = kin.closure.kernel_fields()
         self._pack = fk.pack(
-            [kin._t_pair, kin._t_link, kin._drv_link, kin._drv_ref, kin.node_link,
-             indptr, indices, ptr, prow, *tri.T, [self.A_act.shape[1]], self.ge_nodes, ge_k],
-            [kin._t_s, kin._t_sign, kin._const, kin.node_s,
-             mdat, kdat, wdat, ddat, pa, pb, pd, self.A_act, self.ge_eal, self.ge_g])
+            ints + [kin.node_link, indptr, indices, ptr, prow, *tri.T, [self.A_act.shape[1]],
+                    self.ge_nodes, ge_k],
+            floats + [kin.node_s, mdat, kdat, wdat, ddat, pa, pb, pd, self.A_act, self.ge_eal,
+                      self.ge_g])
         self.fast_newmark_step = self._newmark_step_numba
 
     # ------------------------------------------------------------ helpers
@@ -361,7 +362,7 @@ class FullModel:
         tau = self._vec(tau, self.A_act.shape[1], "tau")
         kin = self.kin
         x, v, a, done, status, res, qf, info = nk.newmark_steps(
-            x, v, a, tau, h, beta, gamma, iters, n_steps, kin._warm, kin._warm_piv, 1e-12, 30,
+            x, v, a, tau, h, beta, gamma, iters, n_steps, kin._warm, 1e-12, 30,
             *self._pack)
         err = None
         if done < n_steps:

@@ -55,10 +55,10 @@ from scipy import linalg as sla
 from flexobs_core.kernels import jit
 from flexobs_core.kernels import reduced_matrices as rm
 from flexobs_core.kernels import reduction_kernels as rk
+from flexobs_core.model.closure import KinematicsError, LoopClosure
 from flexobs_core.model.full_model import FullModel
 from flexobs_core.model.indices import Partition, make_partition
 from flexobs_core.reduction import ReductionError, imr
-from flexobs_core.reduction.closure import LinkClosure
 from flexobs_core.reduction.superelements import SuperelementBasis, _rot_pairs
 
 METHODS = ("modified", "constant", "guyan")
@@ -158,13 +158,13 @@ class ReducedModel(SuperelementBasis):
         self.slave_u = self.part.slave_u.copy()
         self.xm, self.xs = self.part.x_master, self.part.x_slave
         self.m, self.s = self.part.m, self.part.s
-        self.closure = LinkClosure(self.mech, full.kin.z_ref)
+        self.closure = LoopClosure(self.mech)       # its own warm start (not the full model's)
         self._cache: OrderedDict = OrderedDict()      # numpy path: q -> core dict
         self._nb_cache: OrderedDict = OrderedDict()   # numba path: q -> (M, C basis, K, F)
         self._cache_size = int(cache_size)
 
         # ---- q*: full matrices, Guyan, interior modes, ranking
-        zs, _, _ = self.closure.solve(self.q_star)
+        zs, _, _ = self._close(self.q_star)
         self.theta_star = zs[2::3].copy()
         M, _, K, _ = full.matrices(self.q_star, np.zeros(self.n_q))
         self._M_star, self._K_star = M, K
@@ -224,6 +224,13 @@ class ReducedModel(SuperelementBasis):
         if method == "constant":
             self._H_const = self._H_modified(self.q_star)
 
+    def _close(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(z, Phi_z, Z) at q by the loop closure (eq. 1), its warm start kept between calls."""
+        try:
+            return self.closure.solve(q, first_order=True)
+        except KinematicsError as e:
+            raise ReductionError(str(e)) from None
+
     # ------------------------------------------------------------------ q* helpers
     def _H_star(self, sel) -> np.ndarray:
         H = np.zeros((self.n, self.m + len(sel)))
@@ -275,7 +282,7 @@ class ReducedModel(SuperelementBasis):
             return hit
         nq, L = self.n_q, self.n_links
         nmu = len(self.master_u)
-        z, Z, J = self.closure.solve(q)
+        z, J, Z = self._close(q)
         th = z[2::3]
         ct, st = np.cos(th), np.sin(th)
         # rigid: Y = blockdiag(Rot^T, 1) Z
@@ -346,7 +353,7 @@ class ReducedModel(SuperelementBasis):
     # ------------------------------------------------------------------ H and R
     def R(self, q: np.ndarray) -> np.ndarray:
         """R(q, q*) (s x s, eq. 6): owner-link rotation since q* on each slave translation pair."""
-        z, _, _ = self.closure.solve(np.asarray(q, float))
+        z, _, _ = self._close(np.asarray(q, float))
         ang = z[2::3][self.pair_owner] - self.theta_star[self.pair_owner]
         return _rot_pairs(np.eye(self.s), self.pairs, ang)
 

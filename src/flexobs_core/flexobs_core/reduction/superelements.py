@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from flexobs_core.kernels import closure_kernels as ck
 from flexobs_core.kernels import reduction_kernels as rk
 from flexobs_core.model import beam
 from flexobs_core.model.full_model import FullModel
@@ -247,7 +248,7 @@ class SuperelementBasis:
             return np.concatenate([x.ravel() for x in xs]) if xs else np.zeros(0)
 
         ff = [None] * rk.N_FFIELDS
-        ff[rk.F_TS], ff[rk.F_TG], ff[rk.F_CONST], ff[rk.F_J0] = cl.ts, cl.tg, cl.const, cl.J0
+        ff[rk.F_TS], ff[rk.F_TG], ff[rk.F_CONST] = cl.t_s, cl.t_sign, cl.const
         ff[rk.F_SB], ff[rk.F_THS], ff[rk.F_PJX], ff[rk.F_PJY] = self._Sb, self.theta_star, PJx, PJy
         ff[rk.F_AB] = np.array([full.alpha, full.beta])
         ff[rk.F_MH], ff[rk.F_KH], ff[rk.F_WH], ff[rk.F_MJ] = cat(Mh), cat(Kh), cat(Wh), cat(MJ)
@@ -255,7 +256,8 @@ class SuperelementBasis:
         ff[rk.F_MKW] = cat([np.vstack([m, k, w]) for m, k, w in zip(Mh, Kh, Wh, strict=True)])
         tr, tc, tl, tk = self._tb
         fi = [None] * rk.N_IFIELDS
-        fi[rk.I_TL], fi[rk.I_TP], fi[rk.I_DRV], fi[rk.I_REF] = cl.tl, cl.tp, cl.drv, cl.ref
+        fi[rk.I_TL], fi[rk.I_TP] = cl.t_link, cl.t_pair
+        fi[rk.I_DRV], fi[rk.I_REF] = cl.drv_link, cl.drv_ref
         fi[rk.I_NBOFF] = self._nb_off
         fi[rk.I_TBR], fi[rk.I_TBC], fi[rk.I_TBL], fi[rk.I_TBK] = tr, tc, tl, tk
         fi[rk.I_JP], fi[rk.I_BLINK], fi[rk.I_OFF] = jp, self._b_link, np.array(off)
@@ -264,12 +266,10 @@ class SuperelementBasis:
         dims = np.zeros(rk.N_DIMS, np.int64)
         dims[rk.D_L], dims[rk.D_NQ], dims[rk.D_NMU] = self.n_links, self.n_q, len(self.master_u)
         dims[rk.D_NE], dims[rk.D_NG], dims[rk.D_NJ], dims[rk.D_NB] = ne, self.n_g, self.n_J, self.n_b
-        dims[rk.D_NP], dims[rk.D_NZ], dims[rk.D_NT] = cl.n_pairs, cl.n_z, len(cl.tl)
+        dims[rk.D_NP], dims[rk.D_NZ], dims[rk.D_NT] = cl.n_pairs, cl.n_z, len(cl.t_link)
         dims[rk.D_NTB], dims[rk.D_NJP], dims[rk.D_NACT] = len(tr), len(jp), nact
         dims[rk.D_NS] = ns
         self._dims = dims
-        nz, nq = cl.n_z, self.n_q
-        self._st = np.zeros(nz + nq + nz * nq + 1)
-        self._st[:nz] = cl.z0
-        self._st[nz:nz + nq] = cl.q0
+        # the compiled closure's warm start (closure_kernels.W) from the reference assembly
+        self._st = ck.warm_init(cl.q_of_z(cl.z_ref), cl.z_ref)
         self._nb_args = (self._st, self._ff, self._fo, self._fi, self._io, self._dims)

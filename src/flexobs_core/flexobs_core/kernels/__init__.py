@@ -3,10 +3,12 @@
 
 ======================  ===================================================================
 ``jit``                 the numba shim (``njit``, ``njit_internal``), ``resolve_backend``
-``fast_kernels``        small dense LU, structure packs, loop closure, S, S_dot (eq. 1)
+``linalg``              the one small dense LU (lu_factor, lu_solve_vec, lu_solve), solve, spd_solve
+``closure_kernels``     the one loop closure (eq. 1): warm start, solve, Z, convective terms
+``fast_kernels``        Kinematics structure packs, S, S_dot (eq. 1) on ``closure_kernels``
 ``model_kernels``       the full model's eq. 2 (M_bar, C_bar, K_bar, F_bar, accelerations)
 ``newmark_kernels``     n Newmark steps of the truth in one call
-``reduction_kernels``   reduced model layout, small algebra, closure, boundary rotation
+``reduction_kernels``   reduced model layout, its closure call, boundary rotation
 ``reduced_matrices``    eq. 7 (M~, C~, K~, F~), eq. 9 accelerations, RK4 run
 ``observer_kernels``    the EKF interval: predict (eqs. 10-12), update (eqs. 13-15), tip
 ======================  ===================================================================

@@ -1,11 +1,16 @@
-"""The numba backend of the full model against the numpy reference (same results).
+"""The numba backend of the full model against the numpy reference (same results): eq. 2's
+matrices, accelerations and trajectories.  The kinematics under them (loop closure, Z, S,
+S_dot, at these same samples) are compared in test_backend_agreement.py.
 
 Relative agreement is measured per matrix/vector: max |a - b| / max |a|.  The closure is
 solved to a residual of 1e-12 by both backends from different warm starts, so a few 1e-12
 is the floor; the acceptance bound is 1e-10 (trajectories 1e-9).
 """
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 
 pytest.importorskip("numba")
 
@@ -26,20 +31,15 @@ def rel(a, b):
     return np.max(np.abs(a - b)) / (scale if scale > 0 else 1.0)
 
 
-def single_link_dict(n_el=6, L=0.5):
-    return {
-        "name": "single", "material": {"E": 69e9, "rho": 2700.0},
-        "points": {"O": [0, 0], "T": [L, 0]},
-        "links": [{"name": "b", "points": ["O", "T"], "elements": n_el, "diameter": 0.01}],
-        "joints": [{"point": "O", "links": ["b"], "ground": True}],
-        "coordinates": [{"name": "q", "link": "b", "point": "O"}],
-        "actuators": [{"name": "T", "link": "b", "point": "O"}],
-        "masses": [{"link": "b", "point": "O", "mass": 0.1, "inertia": 1e-3}],
-        "payload": {"link": "b", "point": "T", "mass": 0.2},
-        "tip": {"link": "b", "point": "T"},
-        "damping": {"type": "rayleigh", "zeta": 0.02, "f_low_hz": 10, "f_high_hz": 500},
-        "q_star": [0.3],
-    }
+SINGLE_LINK = Path(__file__).with_name("single_link_test.yaml")
+
+
+def single_link(n_el=None):
+    """The single link of the backend tests (single_link_test.yaml), optionally re-meshed."""
+    d = yaml.safe_load(SINGLE_LINK.read_text())
+    if n_el is not None:
+        d["links"][0]["elements"] = n_el
+    return mechanism_from_dict(d)
 
 
 @pytest.fixture(scope="module")
@@ -64,11 +64,6 @@ def compare_models(fa, fb, samples):
             note(name, a, b)
         x, xd = np.r_[q, u], np.r_[qd, ud]
         note("accel", fa.accel(x, xd, tau), fb.accel(x, xd, tau))
-        sa, sb = fa.kin.state(q), fb.kin.state(q)
-        for name in ("z", "Z", "S", "Phi_z"):
-            note(name, getattr(sa, name), getattr(sb, name))
-        note("Sdot", fa.kin.Sdot(sa, qd), fb.kin.Sdot(sb, qd))
-        note("Sdot_qdot", fa.kin.Sdot_qdot(sa, qd), fb.kin.Sdot_qdot(sb, qd))
         note("tip", fa.tip_position(x), fb.tip_position(x))
         # cached state (second call at the same q) must give the same numbers
         for name, a, b in zip("MCKF", fa.matrices(q, qd), fb.matrices(q, qd), strict=True):
@@ -102,7 +97,7 @@ def test_backends_agree_on_a_refined_mesh():
 
 
 def test_backends_agree_on_a_single_link():
-    mech = mechanism_from_dict(single_link_dict())
+    mech = single_link()
     fa, fb = FullModel(mech, backend="numpy"), FullModel(mech, backend="numba")
     rng = np.random.default_rng(5)
     samples = [(rng.uniform(-3, 3, 1), rng.standard_normal(1), 1e-4 * rng.standard_normal(fa.n_u),
@@ -144,17 +139,6 @@ def test_newmark_fast_path_matches_generic_with_corrector(reference):
     assert ib.x is not x_keep                            # fresh state arrays every step
 
 
-def test_large_jumps_and_explicit_guess_follow_the_same_branch(six_bar):
-    fa, fb = six_bar
-    q0 = fa.mech.q_star
-    for dq in ([0.45, 0.0, 0.0], [-0.3, 0.25, 0.1], [0.0, 0.0, 0.0]):
-        q = q0 + np.array(dq)
-        assert rel(fa.kin.state(q).z, fb.kin.state(q).z) < TOL
-        assert rel(fa.kin.solve(q), fb.kin.solve(q)) < TOL
-        z = fa.kin.solve(q)
-        assert rel(fa.kin.solve(q, z_guess=z + 1e-3), fb.kin.solve(q, z_guess=z + 1e-3)) < TOL
-
-
 def test_errors_are_the_same(six_bar):
     fa, fb = six_bar
     for fm in (fa, fb):
@@ -173,7 +157,7 @@ def test_errors_are_the_same(six_bar):
 
 
 def test_backend_selection(monkeypatch):
-    mech = mechanism_from_dict(single_link_dict(2))
+    mech = single_link(2)
     assert FullModel(mech).backend == "numba"           # default when numba is importable
     assert FullModel(mech, backend="numpy").backend == "numpy"
     assert Kinematics(mech, backend="numpy").backend == "numpy"
@@ -186,7 +170,7 @@ def test_backend_selection(monkeypatch):
 
 
 def test_refresh_after_changing_the_nodal_matrices():
-    mech = mechanism_from_dict(single_link_dict())
+    mech = single_link()
     fa, fb = FullModel(mech, backend="numpy"), FullModel(mech, backend="numba")
     for fm in (fa, fb):
         fm.Mloc = fm.Mloc * 1.1

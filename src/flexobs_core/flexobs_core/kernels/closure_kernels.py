@@ -7,8 +7,9 @@ Newmark steps of the truth, the reduced model and the observer through ``reducti
   drv_ref)`` (the arrays of ``LoopClosure``; each caller slices it from its own pack);
 - :func:`residual`, :func:`jacobian`: Phi(z, q) and Phi_z (rows as ``LoopClosure``);
 - :func:`solve`: the warm-started solve, step for step the algorithm of ``LoopClosure.solve``
-  (continuation in <= 0.2 rad sub-steps, at most 64; first-order prediction z + Z dq and chord
-  iterations with the stored LU of Phi_z while a first-order warm start is valid, then Newton);
+  (continuation in <= 0.2 rad sub-steps, at most 64; first-order prediction z + Z dq while a
+  first-order warm start is valid, optionally chord iterations with its stored LU of Phi_z,
+  then Newton);
 - :func:`first_order`: Phi_z, its LU and Z = dz/dq = Phi_z^{-1} E at a solution;
   :func:`solve_state` = solve + first_order + store the warm start;
 - :func:`convective`: Phi_z^{-1} c(za, zb), the second derivative z_qq[a, b] (for S_dot q_dot
@@ -197,8 +198,9 @@ def _factor_Z(z, nq, cs, cz, sz, Phi, LU, piv, Z):
 
 
 @njit_internal
-def solve(q, W, z_guess, use_guess, tol, max_iter, cs):
-    """LoopClosure.solve: from the warm start W, or by Newton from z_guess.  W is not changed.
+def solve(q, W, z_guess, use_guess, tol, max_iter, chord, cs):
+    """LoopClosure.solve: from the warm start W, or by Newton from z_guess; chord iterations
+    first when ``chord`` (LoopClosure's ``chord``).  W is not changed.
     Returns (z, status, residual, q where it stopped)."""
     nq = q.shape[0]
     nz = cs[4].shape[0] + nq
@@ -241,7 +243,8 @@ def solve(q, W, z_guess, use_guess, tol, max_iter, cs):
                 dq = qk[j] - qp[j]
                 for i in range(nz):
                     z[i] += Zp[i, j] * dq
-            done, res = _chord(qk, z, tol, LUp, pivp, cs, r, cz, sz)
+            if chord:
+                done, res = _chord(qk, z, tol, LUp, pivp, cs, r, cz, sz)
         if not done:
             st, res = _newton(qk, z, tol, max_iter, cs, r, J, piv, cz, sz)
             if st != OK:
@@ -270,11 +273,11 @@ def first_order(z, nq, cs):
 
 
 @njit_internal
-def solve_state(q, W, z_guess, use_guess, tol, max_iter, cs):
+def solve_state(q, W, z_guess, use_guess, tol, max_iter, chord, cs):
     """solve + first_order; on success the warm start W is updated in place (flag 1).
     Returns (z, Phi_z, LU, piv, Z, status, residual, q_failed)."""
     nq = q.shape[0]
-    z, st, res, qf = solve(q, W, z_guess, use_guess, tol, max_iter, cs)
+    z, st, res, qf = solve(q, W, z_guess, use_guess, tol, max_iter, chord, cs)
     n = z.shape[0]
     if st != OK:
         return (z, np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64), np.zeros((n, nq)),

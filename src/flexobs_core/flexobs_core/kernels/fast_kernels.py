@@ -77,12 +77,13 @@ def _cs(kin):
 # ---------------------------------------------------------------------- closure, first order
 @njit_internal
 def _state(q, W, z_guess, use_guess, tol, max_iter, kin):
-    """Closure + first order (closure_kernels.solve_state) + S = D Z (global axes); on
-    success the warm start W is updated in place.
+    """Closure (with chord iterations, as Kinematics' LoopClosure) + first order
+    (closure_kernels.solve_state) + S = D Z (global axes); on success the warm start W is
+    updated in place.
     Returns (z, Phi_z, LU, piv, Z, S, status, residual, q_failed)."""
     node_link, node_s = kin[7], kin[8]
     z, Phi, LU, piv, Z, st, res, qf = ck.solve_state(q, W, z_guess, use_guess, tol, max_iter,
-                                                     _cs(kin))
+                                                     True, _cs(kin))
     nq = q.shape[0]
     S = np.zeros((3 * node_link.shape[0], nq))
     if st != OK:
@@ -105,7 +106,7 @@ def _state(q, W, z_guess, use_guess, tol, max_iter, kin):
 def solve_closure(q, W, z_guess, use_guess, tol, max_iter, pi, pf, oi, of):
     """Kinematics.solve; returns (z, status, residual, q_failed); updates W (flag 0)."""
     kin = _kin(pi, pf, oi, of)
-    z, st, res, qf = ck.solve(q, W, z_guess, use_guess, tol, max_iter, _cs(kin))
+    z, st, res, qf = ck.solve(q, W, z_guess, use_guess, tol, max_iter, True, _cs(kin))
     if st == OK:
         ck.store(W, q, z, np.empty((0, 0)), np.empty((0, 0)), np.empty(0, np.int64), False)
     return z, st, res, qf

@@ -68,10 +68,11 @@ def _cs(ff, fo, fi, io):
 
 @njit_in
 def closure(q, st, ff, fo, fi, io, dims, z, Z, LU, piv):
-    """Solve Phi(z, q) = 0 from the warm start st (closure_kernels' W, updated in place);
+    """Solve Phi(z, q) = 0 from the warm start st (closure_kernels' W, updated in place), by
+    Newton only (no chord iterations, as ReducedModel's LoopClosure: module docstring there);
     fills z, Z = dz/dq and the LU factors (LU, piv) of Phi_z at the solution.  A failure
     (non-finite q included) returns NOT_CONVERGED and leaves st as it was."""
-    zs, Phi, LUs, pivs, Zs, status, res, qf = ck.solve_state(q, st, z, False, 1e-12, 30,
+    zs, Phi, LUs, pivs, Zs, status, res, qf = ck.solve_state(q, st, z, False, 1e-12, 30, False,
                                                              _cs(ff, fo, fi, io))
     if status != ck.OK:
         return NOT_CONVERGED

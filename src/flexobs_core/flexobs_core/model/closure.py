@@ -12,8 +12,9 @@ Z = dz/dq = Phi_z^{-1} E; the second derivative z_qq[a, b] = Phi_z^{-1} c(za, zb
 The solve, step for step as its compiled twin: from the last solution (the warm start), in
 continuation sub-steps of at most 0.2 rad (at most MAX_CONTINUATION of them); while the warm
 start has first order (Z and Phi_z at its solution) each sub-step starts from the prediction
-z + Z dq and runs up to 4 chord iterations with that Phi_z (while the residual is below 1e-3),
-then Newton to max |Phi| < tol (accepted up to 1e3 tol after max_iter iterations).
+z + Z dq and (``chord``, LoopClosure) runs up to 4 chord iterations with that Phi_z (while the
+residual is below 1e-3), then Newton to max |Phi| < tol (accepted up to 1e3 tol after max_iter
+iterations).
 """
 from __future__ import annotations
 
@@ -34,9 +35,17 @@ class KinematicsError(RuntimeError):
 
 
 class LoopClosure:
-    """Phi(z, q) = 0 of a validated Mechanism, its Jacobians and a warm-started solve."""
+    """Phi(z, q) = 0 of a validated Mechanism, its Jacobians and a warm-started solve.
 
-    def __init__(self, mech: Mechanism):
+    ``chord``: run the chord iterations (module docstring) before Newton.  They save LU
+    factorisations but stop at the tolerance with an error (<= ~tol) that depends on where
+    the warm start was; Newton from the prediction ends far below it (quadratic convergence),
+    so the solution hardly depends on the solve's history.  A caller that differentiates the
+    closure numerically (the observer: A's q columns by forward differences of 1e-7, which
+    would amplify a 1e-12 history-dependent error to 1e-5) uses ``chord=False``."""
+
+    def __init__(self, mech: Mechanism, chord: bool = True):
+        self.chord = bool(chord)
         L = len(mech.links)
         self.n_z, self.n_q = 3 * L, mech.n_q
         # joint constraint terms: term t = (pair, link, s, sign), pair p = rows 2p, 2p+1
@@ -192,7 +201,8 @@ class LoopClosure:
             done = False
             if Zp is not None:
                 z = z + Zp @ (qk - qp)
-                done, z = self._chord(qk, z, Pp, tol)
+                if self.chord:
+                    done, z = self._chord(qk, z, Pp, tol)
             if not done:
                 z = self._newton(qk, z, tol, max_iter)
             if k < nsub:      # first order at this sub-step: the next one's prediction, chord

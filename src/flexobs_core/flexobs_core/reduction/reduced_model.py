@@ -158,7 +158,8 @@ class ReducedModel(SuperelementBasis):
         self.slave_u = self.part.slave_u.copy()
         self.xm, self.xs = self.part.x_master, self.part.x_slave
         self.m, self.s = self.part.m, self.part.s
-        self.closure = LoopClosure(self.mech)       # its own warm start (not the full model's)
+        # its own warm start (not the full model's); Newton only: the observer differentiates it
+        self.closure = LoopClosure(self.mech, chord=False)
         self._cache: OrderedDict = OrderedDict()      # numpy path: q -> core dict
         self._nb_cache: OrderedDict = OrderedDict()   # numba path: q -> (M, C basis, K, F)
         self._cache_size = int(cache_size)

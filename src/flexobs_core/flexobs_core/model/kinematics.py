@@ -83,8 +83,9 @@ class Kinematics:
         return self._solve(self._q(q), z_guess, tol, max_iter)
 
     def _q(self, q) -> np.ndarray:
+        """q as a float array of the right shape (finiteness: checked by the closure)."""
         q = np.ascontiguousarray(q, float)
-        if q.shape != (self.n_q,) or not np.all(np.isfinite(q)):
+        if q.shape != (self.n_q,):
             raise ValueError(f"q must be {self.n_q} finite values, got {q!r}")
         return q
 

@@ -139,24 +139,26 @@ def _maxabs(r):
 
 
 @njit_internal
+def _res(q, z, cs, r, cz, sz):
+    """Phi(z, q) into r; returns max |Phi| (inf for NaN)."""
+    link_trig(z, cz, sz)
+    residual(z, q, cs, cz, sz, r)
+    return _maxabs(r)
+
+
+@njit_internal
 def _newton(q, z, tol, max_iter, cs, r, J, piv, cz, sz):
     """Newton on Phi(z, q) = 0 in place from z; returns (status, max |residual|)."""
-    n = z.shape[0]
     for _ in range(max_iter):
-        link_trig(z, cz, sz)
-        residual(z, q, cs, cz, sz, r)
-        res = _maxabs(r)
+        res = _res(q, z, cs, r, cz, sz)
         if res < tol:
             return OK, res
         jacobian(cs, cz, sz, J)
         if lu_factor(J, piv) != 0:
             return SINGULAR, res
         lu_solve_vec(J, piv, r)
-        for i in range(n):
-            z[i] -= r[i]
-    link_trig(z, cz, sz)
-    residual(z, q, cs, cz, sz, r)
-    res = _maxabs(r)
+        z -= r
+    res = _res(q, z, cs, r, cz, sz)
     if res < 1e3 * tol:
         return OK, res
     return NOT_CONVERGED, res
@@ -168,16 +170,13 @@ def _chord(q, z, tol, LU, piv, cs, r, cz, sz):
     returns (converged, max |residual|)."""
     res = np.inf
     for _ in range(CHORD_ITER):
-        link_trig(z, cz, sz)
-        residual(z, q, cs, cz, sz, r)
-        res = _maxabs(r)
+        res = _res(q, z, cs, r, cz, sz)
         if res < tol:
             return True, res
         if not res < CHORD_RES:
             return False, res
         lu_solve_vec(LU, piv, r)
-        for i in range(z.shape[0]):
-            z[i] -= r[i]
+        z -= r
     return False, res
 
 

@@ -10,8 +10,10 @@
   definite A (LU when a pivot is <= 0).
 
 The numpy reference of all of them is ``np.linalg.solve`` (LAPACK getrf/getrs): the results
-agree to round-off (test_backend_agreement.py, case ``lu``).  Written as row loops over 1-d
-views so that LLVM vectorises the updates; no data-dependent branch in the inner loops.
+agree to round-off (test_backend_agreement.py, cases ``lu_solves``, ``spd_solves``).  Written
+as row loops over 1-d views so that LLVM vectorises the updates; a zero multiplier skips its
+row update (outside the inner loop): the loop-closure Jacobians and the reduced model's
+matrices are sparse, and the observer's EKF interval ran 1.5x slower without the skip.
 """
 from __future__ import annotations
 
@@ -48,12 +50,13 @@ def lu_factor(A, piv):
         inv = 1.0 / A[k, k]
         rowk = A[k, k + 1:]      # 1-d row views: lets LLVM vectorise the update (2x faster)
         m = n - k - 1
-        for i in range(k + 1, n):   # no "if f != 0" here: a branch stops the vectorisation
+        for i in range(k + 1, n):
             f = A[i, k] * inv
             A[i, k] = f
-            rowi = A[i, k + 1:]
-            for j in range(m):
-                rowi[j] -= f * rowk[j]
+            if f != 0.0:            # sparse matrices (Phi_z: ~4 nonzeros a row) skip most rows
+                rowi = A[i, k + 1:]
+                for j in range(m):
+                    rowi[j] -= f * rowk[j]
     return info
 
 
@@ -97,16 +100,18 @@ def lu_solve(LU, piv, B):
         bi = B[i]
         for k in range(i):
             f = LU[i, k]
-            bk = B[k]
-            for j in range(m):
-                bi[j] -= f * bk[j]
+            if f != 0.0:
+                bk = B[k]
+                for j in range(m):
+                    bi[j] -= f * bk[j]
     for i in range(n - 1, -1, -1):
         bi = B[i]
         for k in range(i + 1, n):
             f = LU[i, k]
-            bk = B[k]
-            for j in range(m):
-                bi[j] -= f * bk[j]
+            if f != 0.0:
+                bk = B[k]
+                for j in range(m):
+                    bi[j] -= f * bk[j]
         inv = 1.0 / LU[i, i]
         for j in range(m):
             bi[j] *= inv

@@ -11,9 +11,11 @@
 
 The numpy reference of all of them is ``np.linalg.solve`` (LAPACK getrf/getrs): the results
 agree to round-off (test_backend_agreement.py, cases ``lu_solves``, ``spd_solves``).  Written
-as row loops over 1-d views so that LLVM vectorises the updates; a zero multiplier skips its
-row update (outside the inner loop): the loop-closure Jacobians and the reduced model's
-matrices are sparse, and the observer's EKF interval ran 1.5x slower without the skip.
+as row loops over 1-d views so that LLVM vectorises the updates.  The solves skip a zero
+multiplier's row update (outside the inner loop): the factors of the loop-closure Jacobian
+and of the reduced model's matrices are sparse, and the observer's EKF interval ran 1.5x
+slower without the skip; the factorisation does not (a branch there made the Newmark step's
+dense LU 1.5x slower).
 """
 from __future__ import annotations
 
@@ -50,13 +52,12 @@ def lu_factor(A, piv):
         inv = 1.0 / A[k, k]
         rowk = A[k, k + 1:]      # 1-d row views: lets LLVM vectorise the update (2x faster)
         m = n - k - 1
-        for i in range(k + 1, n):
-            f = A[i, k] * inv
+        for i in range(k + 1, n):   # no "if f != 0" here: it made the Newmark step's dense
+            f = A[i, k] * inv       # LU (n = 30) 1.5x slower (issue #15 measurements)
             A[i, k] = f
-            if f != 0.0:            # sparse matrices (Phi_z: ~4 nonzeros a row) skip most rows
-                rowi = A[i, k + 1:]
-                for j in range(m):
-                    rowi[j] -= f * rowk[j]
+            rowi = A[i, k + 1:]
+            for j in range(m):
+                rowi[j] -= f * rowk[j]
     return info
 
 

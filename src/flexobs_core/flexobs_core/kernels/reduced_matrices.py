@@ -15,6 +15,7 @@ import numpy as np
 from flexobs_core.kernels import reduced_geometric_kernels as rgk
 from flexobs_core.kernels.jit import njit
 from flexobs_core.kernels.jit import njit_internal as njit_in
+from flexobs_core.kernels.linalg import spd_solve
 from flexobs_core.kernels.reduction_kernels import (
     D_L,
     D_NACT,
@@ -47,7 +48,6 @@ from flexobs_core.kernels.reduction_kernels import (
     _view,
     boundary,
     convective,
-    spd_solve,
 )
 
 

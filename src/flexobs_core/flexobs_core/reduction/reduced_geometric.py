@@ -181,7 +181,7 @@ class _ReducedAsPrescribed:
         class _S:
             pass
         s = _S()
-        s.z = self.red.closure.solve(np.asarray(q, float))[0]
+        s.z = self.red.closure.solve(np.asarray(q, float))
         return s
 
     def tip_elastic(self, x):

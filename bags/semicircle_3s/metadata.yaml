@@ -2,8 +2,8 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    flexobs.recorder: '{"bag": "/tmp/tmp.BLBy7CFj0K/semicircle_3s", "duration_s":
-      11.926504425, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
+    flexobs.recorder: '{"bag": "/tmp/tmp.wqmaD4B3qF/semicircle_3s", "duration_s":
+      13.962267397, "lost": 0, "messages": 15010, "topics": {"/flexobs/applied_torques":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "sensor_msgs/msg/JointState"},
       "/flexobs/curvatures": {"lost": 0, "publishers": 1, "recorded": 1501, "type":
       "flexobs_msgs/msg/CurvatureArray"}, "/flexobs/estimator_status": {"lost": 0,
@@ -18,20 +18,20 @@ rosbag2_bagfile_information:
       "publishers": 1, "recorded": 1501, "type": "flexobs_msgs/msg/FlexState"}, "/flexobs/truth/tip_pose":
       {"lost": 0, "publishers": 1, "recorded": 1501, "type": "geometry_msgs/msg/PoseStamped"}}}'
   duration:
-    nanoseconds: 3516711111
+    nanoseconds: 4305184705
   files:
   - duration:
-      nanoseconds: 3516711111
+      nanoseconds: 4305184705
     message_count: 15010
     path: semicircle_3s.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797495387733242036
+      nanoseconds_since_epoch: 1797503612900958648
   message_count: 15010
   relative_file_paths:
   - semicircle_3s.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797495387733242036
+    nanoseconds_since_epoch: 1797503612900958648
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1501
@@ -194,7 +194,7 @@ rosbag2_bagfile_information:
       serialization_format: cdr
       type: flexobs_msgs/msg/EstimatorStatus
       type_description_hash: 
-        RIHS01_37755fd5643f90bd01504b5f266061d4471fc394429d81e7fb51f0476c0f8be4
+        RIHS01_d499a7065ae28e94d0607250fbb2fdae2466d036f61531bcc72599b62d8ed397
   - message_count: 1501
     topic_metadata:
       name: /flexobs/joint_states

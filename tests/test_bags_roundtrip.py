@@ -316,7 +316,11 @@ def demo_bag(tmp_path_factory):
         time.sleep(2.0)
         res = subprocess.run([sys.executable, "-m", "flexobs_bringup.demo", "--duration", "15",
                               "--plant-params", str(plant_yaml), "--json",
-                              "--log-dir", str(d / "logs"), "--domain-id", str(domain)],
+                              "--log-dir", str(d / "logs"), "--domain-id", str(domain),
+                              # the plant waits for the recorder too (as make_sample.sh): else the
+                              # recorder may match a measurement topic after the plant's first samples
+                              # (CI: 6 curvature messages neither recorded nor counted lost)
+                              "--extra-subscribers", "1"],
                              capture_output=True, text=True, timeout=600, env=env)
     finally:
         rec.send_signal(signal.SIGINT)
